@@ -1,0 +1,33 @@
+# Two commands on a fresh machine (see README):
+#   make train   set up .venv and run recipes/dagger_dnc.py on its small default
+#   make test    set up .venv and run the whole test suite
+# TORCH_SPEC picks the torch build; the default takes the CPU wheel where one lies on disk
+# and an ordinary PyPI build elsewhere. An existing torch in the venv is kept.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.memnav_installed
+
+.PHONY: setup train test lint bench
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[recipes,dev,bench]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+train: setup
+	$(PY) recipes/dagger_dnc.py
+
+test: setup
+	$(PY) -m pytest
+
+lint: setup
+	$(VENV)/bin/ruff check memnav_rl recipes tests benchmarks
+
+bench: setup
+	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done

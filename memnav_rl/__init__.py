@@ -1,0 +1,17 @@
+"""memnav_rl: memory architectures for robot navigation, as TorchRL components.
+
+Reference implementation of Chen et al., "Neural Network Memory Architectures for
+Autonomous Robot Navigation" (2017). Data flows one way through the wings:
+``envs -> experts -> modules -> objectives -> trainers -> evaluation``.
+"""
+
+__version__ = "0.1.0"
+
+# --- envs (paper §III, §VI-A) ---
+# --- experts (paper §III) ---
+# --- modules (paper §IV) ---
+# --- objectives (paper §V) ---
+# --- trainers (paper §V, Alg. 1) ---
+# --- evaluation (paper §VI, §VII) ---
+
+__all__ = ["__version__"]

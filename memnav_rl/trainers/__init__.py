@@ -1,0 +1,1 @@
+"""memnav_rl.trainers."""
