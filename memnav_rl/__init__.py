@@ -11,7 +11,8 @@ __version__ = "0.1.0"
 # --- experts (paper §III) ---
 # --- modules (paper §IV) ---
 # --- objectives (paper §V) ---
+from memnav_rl.objectives import DAggerLoss
 # --- trainers (paper §V, Alg. 1) ---
 # --- evaluation (paper §VI, §VII) ---
 
-__all__ = ["__version__"]
+__all__ = ["DAggerLoss", "__version__"]

@@ -1,1 +1,5 @@
-"""memnav_rl.objectives."""
+"""memnav_rl.objectives: the DAgger objective (paper §V)."""
+
+from memnav_rl.objectives.dagger import DAggerLoss
+
+__all__ = ["DAggerLoss"]

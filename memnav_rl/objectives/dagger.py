@@ -1,0 +1,201 @@
+"""The DAgger objective of paper §V: cross-entropy to the expert's action, plus L2 (§VII-B).
+
+For each learner window ``D`` of Algorithm 1 (a ``[B, T]`` batch of the policy's own
+steps, each labelled with the expert's action ``mu(i_t)``), the objective is
+
+    H = sum_{t in D, valid} -log softmax(logits_t)[expert_action_t] / #valid
+        + lambda * sum_{theta in Theta_reg} ||theta||^2
+
+The logits are recomputed with the *current* parameters, in TorchRL's recurrent mode, from
+the recurrent state the collector stored at the start of the window (truncated BPTT over
+the ``T`` steps; the stored state itself is data and receives no gradient). The L2 term is
+used for the regularized DNC only (``Theta_reg`` = the parameters that use or update the
+memory and the LSTM, ``lambda = 0.1`` in the paper).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+__all__ = ["DAggerLoss"]
+
+
+def _regularization_of(policy: nn.Module) -> tuple[list[nn.Parameter], float]:
+    """The policy's own L2 group and coefficient, if it declares one (else ``([], 0.0)``)."""
+    for module in policy.modules():
+        group = getattr(module, "regularized_parameters", None)
+        coef = getattr(module, "l2_coef", None)
+        if callable(group) and coef is not None:
+            params = list(group())
+            if params and float(coef) > 0:
+                return params, float(coef)
+    return [], 0.0
+
+
+class DAggerLoss(LossModule):
+    """Cross-entropy of the policy's logits against ``"expert_action"``, plus optional L2.
+
+    Args:
+        policy: a TensorDictModule writing ``"logits"`` ``[*B, T, A]`` from the window
+            (recurrent policies must honour :func:`torchrl.modules.set_recurrent_mode`,
+            which this loss switches on).
+
+    Keyword Args:
+        l2_coef: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
+            declaration (a module with ``regularized_parameters()`` and ``l2_coef``, as the
+            ``"dnc_reg"`` policy has) and otherwise uses no penalty.
+        l2_params: the parameters penalised; ``None`` takes the policy's declaration
+            (required when ``l2_coef > 0`` and the policy declares none).
+        mask_unreachable: if ``True`` (default), steps whose ``"expert_reachable"`` is
+            ``False`` (no path on the expert's map, so its label is meaningless) are left
+            out, along with steps masked by TorchRL's ``("collector", "mask")``.
+
+    Input keys: ``"observation"`` and the policy's other inputs, ``"expert_action"``
+    ``[*B, T]`` int64, optionally ``"expert_reachable"`` ``[*B, T, 1]`` bool, and
+    ``("collector", "mask")`` ``[*B, T]`` bool.
+
+    Output (a TensorDict of scalars): ``"loss_objective"`` (mean cross-entropy over valid
+    steps, nats), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
+    ``"accuracy"`` (fraction of valid steps whose argmax equals the expert's action; a
+    metric, detached) and ``"num_valid"`` (number of valid steps). Optimise the sum of
+    the ``"loss_*"`` entries.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> policy = TensorDictModule(torch.nn.Linear(145, 4), ["observation"], ["logits"])
+    >>> loss = DAggerLoss(policy)
+    >>> td = TensorDict({"observation": torch.randn(2, 5, 145),
+    ...                  "expert_action": torch.randint(4, (2, 5))}, [2, 5])
+    >>> out = loss(td)
+    >>> sorted(out.keys())
+    ['accuracy', 'loss_l2', 'loss_objective', 'num_valid']
+    >>> int(out["num_valid"])
+    10
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable input keys (``loss.set_keys(expert_action=...)``).
+
+        Attributes:
+            logits: the policy's logits. Defaults to ``"logits"``.
+            expert_action: the expert's label. Defaults to ``"expert_action"``.
+            expert_reachable: whether that label is meaningful. Defaults to
+                ``"expert_reachable"``.
+        """
+
+        logits: NestedKey = "logits"
+        expert_action: NestedKey = "expert_action"
+        expert_reachable: NestedKey = "expert_reachable"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        *,
+        l2_coef: float | None = None,
+        l2_params: Iterable[nn.Parameter] | None = None,
+        mask_unreachable: bool = True,
+    ) -> None:
+        super().__init__()
+        if not isinstance(policy, nn.Module):
+            raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
+        own_params, own_coef = _regularization_of(policy)
+        coef = own_coef if l2_coef is None else l2_coef
+        if not isinstance(coef, (int, float)) or isinstance(coef, bool) or coef < 0:
+            raise ValueError(f"l2_coef must be a float >= 0 or None, got {l2_coef!r}")
+        params = own_params if l2_params is None else list(l2_params)
+        if coef > 0 and not params:
+            raise ValueError(
+                f"l2_coef={coef} needs parameters to penalise: pass l2_params, or use a "
+                "policy that declares regularized_parameters() (arch 'dnc_reg')"
+            )
+        policy_ids = {id(p) for p in policy.parameters()}
+        stray = [i for i, p in enumerate(params) if id(p) not in policy_ids]
+        if stray:
+            raise ValueError(
+                f"l2_params entries {stray} are not parameters of the policy; pass a subset "
+                "of policy.parameters()"
+            )
+        self.policy = policy
+        self.l2_coef = float(coef) if params else 0.0
+        self._l2_ids = [id(p) for p in params] if self.l2_coef > 0 else []
+        self.mask_unreachable = bool(mask_unreachable)
+        self.in_keys = ["observation", self.tensor_keys.expert_action]
+        self.out_keys = ["loss_objective", "loss_l2", "accuracy", "num_valid"]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: nothing to forward."""
+
+    def l2_parameters(self) -> list[nn.Parameter]:
+        """The parameters in the L2 penalty (empty without one)."""
+        by_id = {id(p): p for p in self.policy.parameters()}
+        return [by_id[i] for i in self._l2_ids]
+
+    def l2_penalty(self) -> torch.Tensor:
+        """``lambda * sum_{theta in Theta_reg} ||theta||^2`` (a scalar; zero if unused)."""
+        params = self.l2_parameters()
+        if not params:
+            first = next(self.policy.parameters(), None)
+            return torch.zeros((), device=None if first is None else first.device)
+        return self.l2_coef * sum(p.pow(2).sum() for p in params)
+
+    def valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Boolean ``[*B, T]`` of the steps that count (reachable expert, collector mask)."""
+        target = tensordict.get(self.tensor_keys.expert_action)
+        valid = torch.ones(target.shape, dtype=torch.bool, device=target.device)
+        if self.mask_unreachable:
+            reachable = tensordict.get(self.tensor_keys.expert_reachable, default=None)
+            if reachable is not None:
+                valid = valid & reachable.reshape(target.shape).bool()
+        for key in self._loss_mask_keys():
+            mask = tensordict.get(key, default=None)
+            if mask is not None:
+                valid = valid & mask.reshape(target.shape).bool()
+        return valid
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Recompute the logits on the window and return the loss terms (see class doc)."""
+        target = tensordict.get(self.tensor_keys.expert_action)
+        if target.dtype not in (torch.int64, torch.int32):
+            raise TypeError(
+                f"{self.tensor_keys.expert_action!r} must hold integer actions, got {target.dtype}"
+            )
+        valid = self.valid_mask(tensordict)
+        work = tensordict.exclude(self.tensor_keys.logits, "action").copy()
+        work = self.policy(work)
+        logits = work.get(self.tensor_keys.logits)
+        if logits.shape[:-1] != target.shape:
+            raise ValueError(
+                f"logits of shape {tuple(logits.shape)} do not match expert_action of shape "
+                f"{tuple(target.shape)}"
+            )
+        safe_target = torch.where(valid, target, torch.zeros_like(target)).long()
+        ce = nn.functional.cross_entropy(
+            logits.flatten(0, -2), safe_target.flatten(), reduction="none"
+        ).reshape(target.shape)
+        num_valid = valid.sum()
+        denom = num_valid.clamp_min(1)
+        loss_objective = torch.where(valid, ce, torch.zeros_like(ce)).sum() / denom
+        with torch.no_grad():
+            correct = (logits.argmax(-1) == target) & valid
+            accuracy = correct.sum().float() / denom
+        return TensorDict(
+            {
+                "loss_objective": loss_objective,
+                "loss_l2": self.l2_penalty().to(loss_objective.device),
+                "accuracy": accuracy,
+                "num_valid": num_valid,
+            },
+            batch_size=[],
+        )

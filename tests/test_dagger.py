@@ -1,0 +1,196 @@
+"""Tests for memnav_rl.objectives.dagger (DAggerLoss)."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import LSTMModule, set_recurrent_mode
+
+from memnav_rl.objectives import DAggerLoss
+
+OBS = 6
+
+
+def _ff_policy(seed: int = 0) -> TensorDictModule:
+    torch.manual_seed(seed)
+    return TensorDictModule(torch.nn.Linear(OBS, 4), ["observation"], ["logits"])
+
+
+def _lstm_policy(seed: int = 0) -> TensorDictSequential:
+    torch.manual_seed(seed)
+    lstm = LSTMModule(input_size=OBS, hidden_size=5, in_key="observation", out_key="features")
+    head = TensorDictModule(torch.nn.Linear(5, 4), ["features"], ["logits"])
+    return TensorDictSequential(lstm, head)
+
+
+def _hand_ce(logits: torch.Tensor, target: torch.Tensor) -> float:
+    """-log softmax(logits)[target] from the definition, in float64."""
+    z = logits.double()
+    return float(torch.logsumexp(z, -1) - z[target])
+
+
+def test_ff_loss_equals_hand_computation_with_masking():
+    policy = _ff_policy()
+    obs = torch.randn(2, 3, OBS)
+    target = torch.tensor([[0, 1, 2], [3, 3, 0]])
+    reachable = torch.tensor([[True, False, True], [True, True, True]]).unsqueeze(-1)
+    td = TensorDict(
+        {"observation": obs, "expert_action": target, "expert_reachable": reachable}, [2, 3]
+    )
+    out = DAggerLoss(policy)(td).detach()
+    w, b = policy.module.weight.detach(), policy.module.bias.detach()
+    ces, hits = [], []
+    for i in range(2):
+        for t in range(3):
+            if not reachable[i, t, 0]:
+                continue
+            z = obs[i, t] @ w.T + b
+            ces.append(_hand_ce(z, target[i, t]))
+            hits.append(int(z.argmax()) == int(target[i, t]))
+    assert int(out["num_valid"]) == 5
+    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / 5, rel=1e-5)
+    assert float(out["accuracy"]) == pytest.approx(sum(hits) / 5)
+    assert float(out["loss_l2"]) == 0.0
+    # The collector's padding mask removes steps too.
+    td.set(("collector", "mask"), torch.tensor([[True, True, True], [False, True, True]]))
+    out2 = DAggerLoss(policy)(td).detach()
+    keep = [c for c, (i, t) in zip(ces, [(0, 0), (0, 2), (1, 0), (1, 1), (1, 2)]) if (i, t) != (1, 0)]
+    assert int(out2["num_valid"]) == 4
+    assert float(out2["loss_objective"]) == pytest.approx(sum(keep) / 4, rel=1e-5)
+
+
+def test_recurrent_loss_restarts_from_the_stored_window_state():
+    """Logits are recomputed step by step from the state stored at the window start,
+    and the state is reset where ``is_init`` marks a new episode inside the window."""
+    policy = _lstm_policy()
+    B, T = 2, 4
+    obs = torch.randn(B, T, OBS)
+    h0, c0 = torch.randn(B, 1, 5), torch.randn(B, 1, 5)
+    is_init = torch.zeros(B, T, 1, dtype=torch.bool)
+    is_init[1, 2] = True  # env 1 starts a new episode at t = 2
+    target = torch.randint(4, (B, T))
+    td = TensorDict(
+        {
+            "observation": obs,
+            "expert_action": target,
+            "is_init": is_init,
+            # the collector stores each step's incoming state; only the state at t = 0 and
+            # at a reset (zeros, written by the primer) may be used: fill the rest with junk
+            "recurrent_state_h": torch.randn(B, T, 1, 5),
+            "recurrent_state_c": torch.randn(B, T, 1, 5),
+        },
+        [B, T],
+    )
+    td["recurrent_state_h"][:, 0] = h0
+    td["recurrent_state_c"][:, 0] = c0
+    td["recurrent_state_h"][1, 2] = 0.0
+    td["recurrent_state_c"][1, 2] = 0.0
+    out = DAggerLoss(policy)(td).detach()
+
+    lstm = policy[0].lstm
+    head = policy[1].module
+    ces = []
+    with torch.no_grad():
+        for i in range(B):
+            h, c = h0[i].unsqueeze(1).clone(), c0[i].unsqueeze(1).clone()
+            for t in range(T):
+                if is_init[i, t, 0]:
+                    h, c = torch.zeros_like(h), torch.zeros_like(c)
+                y, (h, c) = lstm(obs[i, t].view(1, 1, OBS), (h, c))
+                ces.append(_hand_ce(head(y.view(5)), target[i, t]))
+    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / (B * T), rel=1e-5)
+
+    # Starting from zeros instead would give another number: the stored state is used.
+    td_zero = td.clone()
+    td_zero["recurrent_state_h"].zero_()
+    td_zero["recurrent_state_c"].zero_()
+    assert float(DAggerLoss(policy)(td_zero)["loss_objective"].detach()) != pytest.approx(
+        float(out["loss_objective"]), rel=1e-4
+    )
+
+
+def test_gradients_reach_only_the_policy_parameters_on_the_logits_path():
+    policy = _lstm_policy()
+    unused = TensorDictModule(torch.nn.Linear(5, 1), ["features"], ["value"])
+    net = TensorDictSequential(policy, unused)  # a head the objective does not use
+    B, T = 3, 5
+    h0 = torch.randn(B, T, 1, 5, requires_grad=True)
+    td = TensorDict(
+        {
+            "observation": torch.randn(B, T, OBS),
+            "expert_action": torch.randint(4, (B, T)),
+            "is_init": torch.zeros(B, T, 1, dtype=torch.bool),
+            "recurrent_state_h": h0,
+            "recurrent_state_c": torch.zeros(B, T, 1, 5),
+        },
+        [B, T],
+    )
+    out = DAggerLoss(net)(td)
+    (out["loss_objective"] + out["loss_l2"]).backward()
+    for name, p in policy.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    for p in unused.parameters():
+        assert p.grad is None
+    assert not out["accuracy"].requires_grad
+
+
+def test_explicit_l2_group_adds_lambda_sum_of_squares_and_its_gradient():
+    policy = _lstm_policy()
+    group = list(policy[0].parameters())  # the LSTM only
+    loss = DAggerLoss(policy, l2_coef=0.1, l2_params=group)
+    td = TensorDict(
+        {
+            "observation": torch.randn(1, 2, OBS),
+            "expert_action": torch.zeros(1, 2, dtype=torch.long),
+            "is_init": torch.ones(1, 2, 1, dtype=torch.bool),
+        },
+        [1, 2],
+    )
+    out = loss(td)
+    assert float(out["loss_l2"].detach()) > 0
+    expected = 0.1 * sum(float(p.detach().double().pow(2).sum()) for p in group)
+    assert float(out["loss_l2"].detach()) == pytest.approx(expected, rel=1e-5)
+    out["loss_l2"].backward()
+    for p in group:
+        torch.testing.assert_close(p.grad, 0.2 * p.detach())
+    for p in policy[1].parameters():
+        assert p.grad is None
+
+
+def test_argument_errors_name_the_argument():
+    policy = _ff_policy()
+    with pytest.raises(ValueError, match="l2_coef"):
+        DAggerLoss(policy, l2_coef=-1.0)
+    with pytest.raises(ValueError, match=r"l2_coef=0\.5 needs parameters"):
+        DAggerLoss(policy, l2_coef=0.5)
+    with pytest.raises(ValueError, match="not parameters of the policy"):
+        DAggerLoss(policy, l2_coef=0.5, l2_params=[torch.nn.Parameter(torch.ones(2))])
+    loss = DAggerLoss(policy)
+    td = TensorDict(
+        {"observation": torch.randn(2, OBS), "expert_action": torch.zeros(2)}, [2]
+    )
+    with pytest.raises(TypeError, match="integer actions"):
+        loss(td)
+
+
+def test_loss_runs_in_recurrent_mode_and_uniform_logits_give_log4():
+    policy = TensorDictModule(torch.nn.Linear(OBS, 4), ["observation"], ["logits"])
+    torch.nn.init.zeros_(policy.module.weight)
+    torch.nn.init.zeros_(policy.module.bias)
+    td = TensorDict(
+        {"observation": torch.randn(4, 5, OBS), "expert_action": torch.randint(4, (4, 5))}, [4, 5]
+    )
+    seen = {}
+
+    def probe(module, args):
+        from torchrl.modules.tensordict_module.rnn import recurrent_mode
+
+        seen["recurrent"] = recurrent_mode()
+
+    policy.register_forward_pre_hook(probe)
+    with set_recurrent_mode(False):
+        out = DAggerLoss(policy)(td).detach()
+    assert seen["recurrent"] is True
+    assert float(out["loss_objective"]) == pytest.approx(math.log(4), rel=1e-6)
