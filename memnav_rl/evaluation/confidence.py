@@ -1,0 +1,121 @@
+"""Confidence intervals for the test-set metrics of paper §VII (Tables III and IV).
+
+Success is a count of Bernoulli outcomes over episodes, so its interval is Wilson's score
+interval. Classification accuracy and the A* ratio are means of per-episode values whose
+steps are correlated within an episode, so their intervals come from a percentile bootstrap
+over episodes (the episode is the independent unit).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from statistics import NormalDist
+
+import numpy as np
+
+__all__ = ["bootstrap_interval", "wilson_interval"]
+
+
+def _check_confidence(confidence: float) -> None:
+    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)):
+        raise TypeError(f"confidence must be a float in (0, 1), got {confidence!r}")
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must lie in the open interval (0, 1), got {confidence!r}")
+
+
+def _z_score(confidence: float) -> float:
+    """Two-sided standard-normal quantile: P(|Z| <= z) = confidence."""
+    return NormalDist().inv_cdf(0.5 + confidence / 2.0)
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion.
+
+    Args:
+        successes: number of successes ``k``, ``0 <= k <= n``.
+        trials: number of trials ``n >= 1``.
+        confidence: two-sided coverage, e.g. 0.95.
+
+    Returns:
+        ``(low, high)`` as fractions in ``[0, 1]``. With ``p = k / n`` and ``z`` the normal
+        quantile, the centre is ``(p + z²/2n) / (1 + z²/n)`` and the half-width
+        ``z / (1 + z²/n) · sqrt(p(1 - p)/n + z²/4n²)``.
+
+    >>> low, high = wilson_interval(8, 10)
+    >>> round(low, 4), round(high, 4)
+    (0.4902, 0.9433)
+    """
+    for name, value in (("successes", successes), ("trials", trials)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {value!r}")
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must lie in [0, trials={trials}], got {successes}")
+    _check_confidence(confidence)
+    n = float(trials)
+    p = successes / n
+    z = _z_score(float(confidence))
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2.0 * n)) / denom
+    half = z / denom * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n))
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
+
+
+def bootstrap_interval(
+    values: Sequence[float] | np.ndarray,
+    weights: Sequence[float] | np.ndarray | None = None,
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of a (weighted) mean, resampling the items with replacement.
+
+    Args:
+        values: ``[n]`` per-item values (e.g. per-episode accuracy); NaN items are dropped
+            together with their weights.
+        weights: optional ``[n]`` non-negative weights; the statistic is
+            ``sum(w·v) / sum(w)`` (with weights = steps this is the step-pooled accuracy).
+        confidence: two-sided coverage.
+        n_resamples: number of bootstrap resamples.
+        seed: seed of the resampling generator, so the interval is reproducible.
+
+    Returns:
+        ``(low, high)``; ``(nan, nan)`` when no finite value is left, ``(m, m)`` for one item.
+
+    >>> bootstrap_interval([1.0, 1.0, 1.0])
+    (1.0, 1.0)
+    >>> low, high = bootstrap_interval([0.0, 1.0] * 50)
+    >>> 0.38 < low < 0.5 < high < 0.62
+    True
+    """
+    _check_confidence(confidence)
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    w = np.ones_like(v) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != v.shape:
+        raise ValueError(f"weights must have the shape of values {v.shape}, got {w.shape}")
+    if np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise ValueError("weights must be finite and non-negative")
+    keep = np.isfinite(v)
+    v, w = v[keep], w[keep]
+    if v.size == 0 or w.sum() <= 0:
+        return math.nan, math.nan
+    if v.size == 1 or np.all(v == v[0]):
+        m = float(v[0])
+        return m, m
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, v.size, size=(n_resamples, v.size))
+    ws = w[idx]
+    total = ws.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        stats = (ws * v[idx]).sum(axis=1) / total
+    stats = stats[total > 0]
+    alpha = (1.0 - float(confidence)) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(low), float(high)

@@ -1,0 +1,89 @@
+"""Tests of memnav_rl.evaluation.confidence: Wilson and bootstrap intervals."""
+
+import math
+
+import numpy as np
+import pytest
+
+from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
+
+
+def test_wilson_matches_hand_worked_example():
+    # k = 8, n = 10, z = 1.959964 (95 %): p = 0.8, z² = 3.841459,
+    # centre = (0.8 + 3.841459/20) / (1 + 3.841459/10) = 0.992073 / 1.384146 = 0.716740
+    # half = 1.959964 / 1.384146 * sqrt(0.8*0.2/10 + 3.841459/400) = 1.416009 * 0.160011
+    low, high = wilson_interval(8, 10)
+    centre = 0.992073 / 1.384146
+    half = 1.959964 / 1.384146 * math.sqrt(0.016 + 3.841459 / 400)
+    assert low == pytest.approx(centre - half, abs=1e-5)
+    assert high == pytest.approx(centre + half, abs=1e-5)
+    assert (round(low, 4), round(high, 4)) == (0.4902, 0.9433)
+
+
+def test_wilson_against_score_test_inversion():
+    # The Wilson interval is the set of p whose score statistic |p̂ - p| / sqrt(p(1-p)/n)
+    # stays below z: check it by brute force on a fine grid of p.
+    z = 1.959963984540054
+    for k, n in [(0, 5), (3, 7), (50, 50), (37, 100)]:
+        low, high = wilson_interval(k, n)
+        ps = np.linspace(1e-6, 1 - 1e-6, 200001)
+        inside = np.abs(k / n - ps) <= z * np.sqrt(ps * (1 - ps) / n)
+        assert low == pytest.approx(ps[inside].min(), abs=2e-5)
+        assert high == pytest.approx(ps[inside].max(), abs=2e-5)
+
+
+def test_wilson_edges_and_confidence_monotone():
+    assert wilson_interval(0, 10)[0] == 0.0
+    assert wilson_interval(10, 10)[1] == 1.0
+    narrow = wilson_interval(30, 60, confidence=0.5)
+    wide = wilson_interval(30, 60, confidence=0.99)
+    assert wide[0] < narrow[0] < 0.5 < narrow[1] < wide[1]
+
+
+@pytest.mark.parametrize(
+    ("args", "err"),
+    [((1, 0), ValueError), ((5, 4), ValueError), ((-1, 4), ValueError), ((1.0, 4), TypeError)],
+)
+def test_wilson_rejects_bad_counts(args, err):
+    with pytest.raises(err, match=r"successes|trials"):
+        wilson_interval(*args)
+
+
+def test_wilson_rejects_bad_confidence():
+    with pytest.raises(ValueError, match="confidence"):
+        wilson_interval(1, 2, confidence=1.0)
+
+
+def test_bootstrap_contains_mean_and_shrinks_with_n():
+    rng = np.random.default_rng(1)
+    small = rng.random(20)
+    large = rng.random(2000)
+    lo_s, hi_s = bootstrap_interval(small, seed=3)
+    lo_l, hi_l = bootstrap_interval(large, seed=3)
+    assert lo_s < small.mean() < hi_s
+    assert lo_l < large.mean() < hi_l
+    assert hi_l - lo_l < (hi_s - lo_s) / 3
+    # Normal approximation of the mean's spread: width ≈ 2·1.96·σ/√n within 15 %.
+    expected = 2 * 1.96 * large.std() / math.sqrt(large.size)
+    assert hi_l - lo_l == pytest.approx(expected, rel=0.15)
+
+
+def test_bootstrap_weighted_is_pooled_ratio_and_reproducible():
+    acc = np.array([1.0, 0.0, 0.5])
+    steps = np.array([10.0, 30.0, 20.0])
+    # Every resample's statistic is sum(steps*acc)/sum(steps) of the drawn episodes; the
+    # interval must contain the full-sample pooled value 20/60.
+    lo, hi = bootstrap_interval(acc, steps, seed=0)
+    assert lo <= 20 / 60 <= hi
+    assert (lo, hi) == bootstrap_interval(acc, steps, seed=0)
+    assert 0.0 <= lo and hi <= 1.0
+
+
+def test_bootstrap_drops_nan_and_degenerate_cases():
+    assert bootstrap_interval([math.nan, 2.0, math.nan]) == (2.0, 2.0)
+    lo, hi = bootstrap_interval([math.nan, math.nan])
+    assert math.isnan(lo) and math.isnan(hi)
+    with pytest.raises(ValueError, match="weights"):
+        bootstrap_interval([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="n_resamples"):
+        bootstrap_interval([1.0, 2.0], n_resamples=0)
