@@ -8,6 +8,8 @@ Autonomous Robot Navigation" (2017). Data flows one way through the wings:
 __version__ = "0.1.0"
 
 # --- envs (paper §III, §VI-A) ---
+from memnav_rl.envs import GridNavEnv, MapSpec, map_set
+
 # --- experts (paper §III) ---
 # --- modules (paper §IV) ---
 # --- objectives (paper §V) ---
@@ -15,4 +17,4 @@ from memnav_rl.objectives import DAggerLoss
 # --- trainers (paper §V, Alg. 1) ---
 # --- evaluation (paper §VI, §VII) ---
 
-__all__ = ["DAggerLoss", "__version__"]
+__all__ = ["DAggerLoss", "GridNavEnv", "MapSpec", "__version__", "map_set"]

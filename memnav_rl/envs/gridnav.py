@@ -1,0 +1,369 @@
+"""The batched grid-world navigation environment of the paper (§III, §VI-A), as a TorchRL env.
+
+Each of the ``B`` environments runs its own U-obstacle map (:class:`~memnav_rl.envs.maps.MapSpec`);
+all maps sit at the top-left of one common canvas ``[H, W]`` (the largest map size of
+``maps``, fixed at construction), the rest of the canvas being wall. The robot moves one
+cell per step (0 down = row + 1, 1 right = col + 1, 2 up = row - 1, 3 left = col - 1) and
+observes a 144-beam lidar scan plus the goal heading.
+
+Rewards and termination (DESIGN.md): moving into a wall is a collision — reward -1, the
+episode is terminated and the robot stays in the cell it tried to leave; reaching the goal
+gives +1 and terminates; every other step gives 0. An episode that reaches ``max_steps``
+steps without terminating is truncated.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite
+from torchrl.envs import EnvBase
+
+from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table, lidar_scan
+from memnav_rl.envs.maps import MapSpec, map_set
+
+__all__ = ["ACTIONS", "LIDAR_CACHE_BYTES", "GridNavEnv"]
+
+#: ``(d_row, d_col)`` of each action, in the paper's order: down, right, up, left.
+ACTIONS: tuple[tuple[int, int], ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
+#: With ``lidar_cache=None`` the per-cell observation table is built when it needs at
+#: most this many bytes; otherwise the lidar is traced at every step.
+LIDAR_CACHE_BYTES: int = 128 * 2**20
+
+_SAMPLINGS = ("random", "cycle")
+
+
+def _as_maps(maps: Sequence[MapSpec] | str) -> list[MapSpec]:
+    if isinstance(maps, str):
+        return map_set(maps)
+    if isinstance(maps, MapSpec):
+        return [maps]
+    maps = list(maps)
+    if not maps or not all(isinstance(m, MapSpec) for m in maps):
+        raise ValueError(
+            "maps must be a map-set name or a non-empty sequence of MapSpec, got "
+            f"{[type(m).__name__ for m in maps] if maps else maps!r}"
+        )
+    return maps
+
+
+class GridNavEnv(EnvBase):
+    """Batched U-obstacle navigation with lidar (paper §VI-A); every env on its own map.
+
+    Args:
+        maps: a list of :class:`MapSpec` or a map-set name (``"train"``, ``"interp"``,
+            ``"extrap"``, built with seed 0).
+        batch_size: ``[B]``, the number of environments.
+        max_steps: step limit per episode (an int, or one per env), after which the
+            episode is truncated.
+        device: torch device of every tensor (any device; CPU by default).
+        seed: seed of the map-drawing generator (``None``: drawn from torch's global RNG).
+        sampling: ``"random"`` draws each new episode's map uniformly from ``maps`` with
+            the env's generator; ``"cycle"`` gives env ``i`` the map
+            ``maps[(i + k * B) % len(maps)]`` at its ``k``-th reset.
+        lidar_cache: ``True`` precomputes the observation of every cell of every map (a
+            gather per step), ``False`` traces the beams at every step, ``None`` caches
+            when the table needs at most :data:`LIDAR_CACHE_BYTES`. Both give identical
+            readings.
+
+    Specs (``B`` = batch size; ``H, W`` = canvas size):
+
+    - observation: ``"lidar"`` ``[B, 144]`` float32 metres in ``[0, 5]``;
+      ``"goal_heading"`` ``[B, 1]`` float32 ``atan2(y - y_g, x - x_g)`` in ``[-π, π]``;
+      ``"observation"`` ``[B, 145]`` lidar then heading; ``"position"``, ``"goal"``
+      ``[B, 2]`` int64 ``(row, col)``; ``"obstacle_length"`` ``[B, 1]`` int64 and
+      ``"cul_de_sac"`` ``[B, 1]`` bool (episode constants); ``"step_count"`` ``[B, 1]``
+      int64; ``"is_init"`` ``[B, 1]`` bool, True on reset, False after a step.
+    - action: ``"action"`` ``[B]`` int64, ``Categorical(4)``. Anything else (another shape,
+      dtype or value) raises ``ValueError``.
+    - reward ``[B, 1]`` float32 in ``{-1, 0, 1}``; ``"done"``, ``"terminated"``,
+      ``"truncated"`` ``[B, 1]`` bool.
+
+    Partial resets: ``env.reset(td)`` with ``td["_reset"]`` ``[B, 1]`` bool resets only
+    those envs (each gets a new map by ``sampling``) and leaves the others untouched.
+    ``env.set_seed(s)`` makes everything that follows bit-identical for a given action
+    sequence. ``env.grid`` is the ``[B, H, W]`` bool map of every env (padding = wall),
+    ``env.map_specs`` the :class:`MapSpec` each env currently runs.
+
+    >>> from memnav_rl.envs import GridNavEnv, MapSpec
+    >>> env = GridNavEnv([MapSpec("cul_de_sac", 4, 0), MapSpec("parallel_walls", 6, 90)],
+    ...                  batch_size=[2], sampling="cycle", seed=0)
+    >>> td = env.reset()
+    >>> td["observation"].shape, td["position"].tolist(), td["goal"].tolist()
+    (torch.Size([2, 145]), [[4, 3], [14, 4]], [[4, 13], [3, 4]])
+    >>> td["action"] = torch.tensor([1, 2])      # right, up: both toward the corridor
+    >>> td = env.step(td)
+    >>> td["next", "position"].tolist(), td["next", "reward"].squeeze(-1).tolist()
+    ([[4, 4], [13, 4]], [0.0, 0.0])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        maps: Sequence[MapSpec] | str,
+        batch_size: Sequence[int] | torch.Size = (1,),
+        max_steps: int | Sequence[int] = 200,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+        sampling: str = "random",
+        lidar_cache: bool | None = None,
+    ) -> None:
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        if sampling not in _SAMPLINGS:
+            raise ValueError(f"sampling must be one of {_SAMPLINGS}, got {sampling!r}")
+        if lidar_cache not in (None, True, False):
+            raise ValueError(f"lidar_cache must be None, True or False, got {lidar_cache!r}")
+        super().__init__(device=device if device is not None else "cpu", batch_size=batch_size)
+        self._maps = _as_maps(maps)
+        self.sampling = sampling
+        n_env = batch_size[0]
+        self._max_steps = self._as_max_steps(max_steps, n_env)
+        self._build_static(lidar_cache)
+        self._make_specs()
+        self._gen = torch.Generator(device=self.device)
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, ()).item())
+        self._set_seed(seed)
+        dev = self.device
+        self._map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._pos = torch.zeros(n_env, 2, dtype=torch.int64, device=dev)
+        self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
+        self._env_arange = torch.arange(n_env, device=dev)
+        self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
+
+    # ----------------------------------------------------------------- construction
+    def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
+        values = [max_steps] * n_env if isinstance(max_steps, (int, np.integer)) else max_steps
+        values = list(values)
+        if len(values) != n_env or any(
+            isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in values
+        ):
+            raise ValueError(
+                f"max_steps must be an int >= 1 or {n_env} such ints, got {max_steps!r}"
+            )
+        return torch.tensor(values, dtype=torch.int64, device=self.device).unsqueeze(-1)
+
+    def _build_static(self, lidar_cache: bool | None) -> None:
+        """Canvas stack, starts/goals and (optionally) the per-cell observation table."""
+        built = {}
+        for spec in self._maps:
+            if spec not in built:
+                built[spec] = spec.build()
+        shapes = [built[s][0].shape for s in self._maps]
+        h = max(s[0] for s in shapes)
+        w = max(s[1] for s in shapes)
+        self.canvas_shape = (h, w)
+        canvases = np.ones((len(self._maps), h, w), dtype=np.bool_)
+        for i, spec in enumerate(self._maps):
+            grid = built[spec][0]
+            canvases[i, : grid.shape[0], : grid.shape[1]] = grid
+        dev = self.device
+        self._canvases = torch.as_tensor(canvases, device=dev)
+        self._canvas_flat = self._canvases.reshape(-1)
+        self._starts = torch.tensor([built[s][1] for s in self._maps], device=dev)
+        self._goals = torch.tensor([built[s][2] for s in self._maps], device=dev)
+        self._lengths = torch.tensor([s.length for s in self._maps], device=dev).unsqueeze(-1)
+        self._culs = torch.tensor([s.cul_de_sac for s in self._maps], device=dev).unsqueeze(-1)
+        self._moves = torch.tensor(ACTIONS, dtype=torch.int64, device=dev)
+        self._beams = beam_table(device=dev)
+        sizes = [int(np.prod(built[s][0].shape)) for s in self._maps]
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        self._cell_offsets = torch.as_tensor(offsets, dtype=torch.int64, device=dev)
+        self._map_widths = torch.tensor([built[s][0].shape[1] for s in self._maps], device=dev)
+        if lidar_cache is None:
+            lidar_cache = sum(sizes) * (NUM_BEAMS + 1) * 4 <= LIDAR_CACHE_BYTES
+        self._obs_table = self._observation_table(built) if lidar_cache else None
+
+    def _observation_table(self, built: dict) -> torch.Tensor:
+        """``[sum of H_m * W_m, 145]`` float32: the observation at every cell of every map,
+        map ``m``'s cell ``(r, c)`` at row ``cell_offsets[m] + r * W_m + c``."""
+        rows, done = [], {}
+        for m, spec in enumerate(self._maps):
+            if spec not in done:
+                grid = torch.as_tensor(built[spec][0], device=self.device)
+                h, w = grid.shape
+                cells = torch.cartesian_prod(
+                    torch.arange(h, device=self.device), torch.arange(w, device=self.device)
+                )
+                base = torch.zeros(len(cells), dtype=torch.int64, device=self.device)
+                lidar = _trace(grid.reshape(-1), base, cells, (h, w), self._beams)
+                heading = self._heading(cells, self._goals[m].expand(len(cells), 2))
+                done[spec] = torch.cat([lidar, heading], dim=-1)
+            rows.append(done[spec])
+        return torch.cat(rows)
+
+    def _make_specs(self) -> None:
+        bs = self.batch_size
+        dev = self.device
+        h, w = self.canvas_shape
+        cell_high = torch.tensor([h - 1, w - 1], dtype=torch.int64)
+        obs_low = torch.zeros(NUM_BEAMS + 1)
+        obs_high = torch.full((NUM_BEAMS + 1,), MAX_RANGE)
+        obs_low[-1], obs_high[-1] = -math.pi, math.pi
+        self.observation_spec = Composite(
+            lidar=Bounded(0.0, MAX_RANGE, (*bs, NUM_BEAMS), dev, torch.float32),
+            goal_heading=Bounded(-math.pi, math.pi, (*bs, 1), dev, torch.float32),
+            observation=Bounded(
+                obs_low.expand(*bs, -1), obs_high.expand(*bs, -1), (*bs, NUM_BEAMS + 1), dev,
+                torch.float32,
+            ),
+            position=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
+            goal=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
+            obstacle_length=Bounded(1, max(s.length for s in self._maps), (*bs, 1), dev,
+                                    torch.int64),
+            cul_de_sac=Binary(1, (*bs, 1), dev, torch.bool),
+            step_count=Bounded(0, int(self._max_steps.max()), (*bs, 1), dev, torch.int64),
+            is_init=Binary(1, (*bs, 1), dev, torch.bool),
+            shape=bs,
+            device=dev,
+        )
+        self.action_spec = Categorical(len(ACTIONS), bs, dev, torch.int64)
+        self.reward_spec = Bounded(-1.0, 1.0, (*bs, 1), dev, torch.float32)
+        self.full_done_spec = Composite(
+            done=Categorical(2, (*bs, 1), dev, torch.bool),
+            terminated=Categorical(2, (*bs, 1), dev, torch.bool),
+            truncated=Categorical(2, (*bs, 1), dev, torch.bool),
+            shape=bs,
+            device=dev,
+        )
+
+    # ----------------------------------------------------------------- public state
+    @property
+    def maps(self) -> list[MapSpec]:
+        """The maps episodes are drawn from."""
+        return list(self._maps)
+
+    @property
+    def map_specs(self) -> list[MapSpec]:
+        """The :class:`MapSpec` each env currently runs (length ``B``)."""
+        return [self._maps[i] for i in self._map_idx.tolist()]
+
+    @property
+    def map_index(self) -> torch.Tensor:
+        """``[B]`` int64: index into :attr:`maps` of each env's current map."""
+        return self._map_idx.clone()
+
+    @property
+    def grid(self) -> torch.Tensor:
+        """``[B, H, W]`` bool: each env's current map on the common canvas (padding = wall)."""
+        return self._canvases[self._map_idx]
+
+    @property
+    def position(self) -> torch.Tensor:
+        """``[B, 2]`` int64: each robot's ``(row, col)``."""
+        return self._pos.clone()
+
+    # ----------------------------------------------------------------- dynamics
+    @staticmethod
+    def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``[N, 1]`` float32 ``atan2(y - y_g, x - x_g)`` (row is y, col is x)."""
+        d = (pos - goal).to(torch.float32)
+        return torch.atan2(d[:, :1], d[:, 1:])
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        if self._obs_table is not None:
+            cell = self._cell_base + self._pos[:, 0] * self._cell_width + self._pos[:, 1]
+            obs = self._obs_table[cell]
+            lidar, heading = obs[:, :NUM_BEAMS], obs[:, NUM_BEAMS:]
+        else:
+            lidar = lidar_scan(self.grid, self._pos, self._beams)
+            heading = self._heading(self._pos, self._goal)
+            obs = torch.cat([lidar, heading], dim=-1)
+        return {
+            "lidar": lidar,
+            "goal_heading": heading,
+            "observation": obs,
+            "position": self._pos,
+            "goal": self._goal,
+            "obstacle_length": self._length,
+            "cul_de_sac": self._cul,
+            "step_count": self._step_count,
+        }
+
+    def _assign(self, mask: torch.Tensor) -> None:
+        """Start a new episode, on a newly drawn map, in every env where ``mask`` [B] is True."""
+        n_env, n_maps = self.batch_size[0], len(self._maps)
+        if self.sampling == "random":
+            drawn = torch.randint(
+                n_maps, (n_env,), generator=self._gen, device=self.device
+            )
+        else:
+            drawn = (self._env_arange + self._resets * n_env) % n_maps
+        self._resets = self._resets + mask
+        idx = torch.where(mask, drawn, self._map_idx)
+        self._map_idx = idx
+        self._pos = torch.where(mask[:, None], self._starts[idx], self._pos)
+        self._step_count = torch.where(mask[:, None], 0, self._step_count)
+        self._goal = self._goals[idx]
+        self._length = self._lengths[idx]
+        self._cul = self._culs[idx]
+        self._cell_base = self._cell_offsets[idx]
+        self._cell_width = self._map_widths[idx]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        else:
+            mask = mask.reshape(self.batch_size)
+        self._assign(mask)
+        out = self._observe()
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        out.update(is_init=~false, done=false, terminated=false, truncated=false)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _check_action(self, action: torch.Tensor | None) -> None:
+        if not isinstance(action, torch.Tensor):
+            raise ValueError(f"'action' must be a tensor of shape {list(self.batch_size)}, got "
+                             f"{type(action).__name__}")
+        if action.shape != self.batch_size or action.dtype != torch.int64:
+            raise ValueError(
+                f"'action' must be an int64 tensor of shape {list(self.batch_size)} with values "
+                f"in 0..3, got shape {list(action.shape)} and dtype {action.dtype}"
+            )
+        if bool((action & ~3).any()):
+            raise ValueError(
+                "'action' values must be in 0..3 (down, right, up, left), got "
+                f"{action[(action & ~3) != 0].unique().tolist()}"
+            )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action", None)
+        self._check_action(action)
+        h, w = self.canvas_shape
+        target = self._pos + self._moves[action]
+        collided = self._canvas_flat[(self._map_idx * h + target[:, 0]) * w + target[:, 1]]
+        collided = collided.unsqueeze(-1)
+        stepping = tensordict.get("_step", None)
+        if stepping is not None:
+            stepping = stepping.reshape(*self.batch_size, 1)
+            collided = collided & stepping
+            target = torch.where(stepping, target, self._pos)
+        self._pos = torch.where(collided, self._pos, target)
+        reached = (self._pos == self._goal).all(-1, keepdim=True)
+        self._step_count = self._step_count + (1 if stepping is None else stepping.long())
+        terminated = collided | reached
+        truncated = (self._step_count >= self._max_steps) & ~terminated
+        out = self._observe()
+        out.update(
+            reward=reached.float() - collided.float(),
+            done=terminated | truncated,
+            terminated=terminated,
+            truncated=truncated,
+            is_init=torch.zeros_like(terminated),
+        )
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, ()).item())
+        self._gen.manual_seed(int(seed))
+
