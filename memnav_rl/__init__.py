@@ -12,9 +12,12 @@ from memnav_rl.envs import GridNavEnv, MapSpec, map_set
 
 # --- experts (paper §III) ---
 # --- modules (paper §IV) ---
+from memnav_rl.modules import DNCMemory, DNCModule, make_policy
+
 # --- objectives (paper §V) ---
 from memnav_rl.objectives import DAggerLoss
+
 # --- trainers (paper §V, Alg. 1) ---
 # --- evaluation (paper §VI, §VII) ---
 
-__all__ = ["DAggerLoss", "GridNavEnv", "MapSpec", "__version__", "map_set"]
+__all__ = ["DAggerLoss", "DNCMemory", "DNCModule", "GridNavEnv", "MapSpec", "__version__", "make_policy", "map_set"]

@@ -1,1 +1,12 @@
-"""memnav_rl.modules."""
+"""memnav_rl.modules: the paper's policies (§IV) and the DNC memory, as TorchRL modules.
+
+>>> from memnav_rl.modules import make_policy
+>>> make_policy("dnc").arch
+'dnc'
+"""
+
+from memnav_rl.modules.dnc import DNCModule
+from memnav_rl.modules.memory import DNCMemory
+from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy
+
+__all__ = ["ARCHS", "DNCMemory", "DNCModule", "MemoryPolicy", "make_policy"]

@@ -1,0 +1,241 @@
+"""The DNC core as a TorchRL recurrent module: an LSTM controller driving :class:`DNCMemory`.
+
+:class:`DNCModule` follows the conventions of ``torchrl.modules.LSTMModule``: it reads its
+state from ``("dnc", name)`` and writes the updated state to ``("next", "dnc", name)``,
+resets the state to zeros where ``"is_init"`` is set, gives a
+:meth:`~DNCModule.make_tensordict_primer`, and runs either one step per call (sequential
+mode, for collection) or over the time dim of ``[B, T]`` data under
+``torchrl.modules.set_recurrent_mode(True)`` (for training).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.modules import recurrent_mode as _torchrl_recurrent_mode
+
+from memnav_rl.modules.memory import STATE_KEYS, DNCMemory, _positive_int
+
+CONTROLLER_KEYS: tuple[str, ...] = ("controller_h", "controller_c")
+"""Names of the controller LSTM's state tensors under ``"dnc"`` (each ``[B, hidden]``)."""
+
+MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
+"""Names of the memory-state tensors under ``"dnc"``: the ones detached across time steps."""
+
+
+class DNCModule(TensorDictModuleBase):
+    """LSTM controller + DNC memory, one or T time steps per call, state in the tensordict.
+
+    At step t the controller reads ``[x_t, r_{t−1}]`` (the input and the previous step's R
+    read vectors), emits h_t; a linear layer maps h_t to the interface vector ξ_t; the
+    memory steps to state_t; the module writes ``[h_t, r_t]`` to ``out_key``.
+
+    Args:
+        input_size: width of x_t (the ``in_key`` entry's last dim).
+        hidden_size: controller LSTM width (default 128).
+        memory_size: N (default 128).
+        word_size: W (default 32).
+        num_reads: R (default 2); one write head.
+
+    Keyword Args:
+        in_key: key of x_t, ``[*B, input_size]`` (``[*B, T, input_size]`` in recurrent mode).
+        out_key: key written with ``[h_t, r_t]``, ``[*B, hidden_size + R·W]``.
+        detach_memory: if ``True`` (default, as in the paper: no backpropagation through
+            the external memory across time steps), the memory-state tensors carried
+            into a step (:data:`MEMORY_STATE_KEYS`: memory, usage, link, precedence,
+            read_weights, write_weights and read_vectors) are detached; the controller's
+            h and c are not, so the LSTM is trained by BPTT over the window.
+        default_recurrent_mode: the mode used outside a ``set_recurrent_mode`` context
+            (default sequential).
+
+    State keys (read from ``("dnc", k)``, written to ``("next", "dnc", k)``):
+    ``memory [*B, N, W]``, ``usage [*B, N]``, ``link [*B, N, N]``, ``precedence [*B, N]``,
+    ``read_weights [*B, R, N]``, ``write_weights [*B, 1, N]``, ``read_vectors [*B, R, W]``,
+    ``controller_h``, ``controller_c`` ``[*B, hidden_size]``. A missing state reads as
+    zeros; a state of the wrong shape raises ``ValueError``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> dnc = DNCModule(6, hidden_size=8, memory_size=5, word_size=4, num_reads=2,
+        ...                 in_key="x", out_key="y")
+        >>> td = TensorDict({"x": torch.randn(3, 6), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+        >>> out = dnc(td)
+        >>> out["y"].shape, out["next", "dnc", "link"].shape
+        (torch.Size([3, 16]), torch.Size([3, 5, 5]))
+    """
+
+    def __init__(
+        self,
+        input_size: int,
+        hidden_size: int = 128,
+        memory_size: int = 128,
+        word_size: int = 32,
+        num_reads: int = 2,
+        *,
+        in_key: NestedKey = "dnc_input",
+        out_key: NestedKey = "dnc_output",
+        detach_memory: bool = True,
+        default_recurrent_mode: bool | None = None,
+    ) -> None:
+        super().__init__()
+        self.input_size = _positive_int("input_size", input_size)
+        self.hidden_size = _positive_int("hidden_size", hidden_size)
+        self.memory = DNCMemory(memory_size, word_size, num_reads)
+        read_width = self.memory.num_reads * self.memory.word_size
+        self.controller = nn.LSTMCell(self.input_size + read_width, self.hidden_size)
+        self.interface_layer = nn.Linear(self.hidden_size, self.memory.interface_size)
+        self.detach_memory = bool(detach_memory)
+        self._default_recurrent_mode = default_recurrent_mode
+        self.state_names = MEMORY_STATE_KEYS + CONTROLLER_KEYS
+        state_keys = [("dnc", k) for k in self.state_names]
+        self.in_key = in_key
+        self.out_key = out_key
+        self.in_keys = [in_key, "is_init", *state_keys]
+        self.out_keys = [out_key, *[("next", *k) for k in state_keys]]
+
+    @property
+    def output_size(self) -> int:
+        """Width of ``out_key``: hidden_size + R·W."""
+        return self.hidden_size + self.memory.num_reads * self.memory.word_size
+
+    @property
+    def recurrent_mode(self) -> bool:
+        """Whether a call runs over the time dim (torchrl's ``set_recurrent_mode`` decides)."""
+        mode = _torchrl_recurrent_mode()
+        return bool(self._default_recurrent_mode) if mode is None else bool(mode)
+
+    def state_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-sample shape of every state tensor under ``"dnc"``."""
+        shapes = self.memory.state_shapes()
+        shapes.update({k: (self.hidden_size,) for k in CONTROLLER_KEYS})
+        return shapes
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """A ``TensorDictPrimer`` that adds the zero state under ``("dnc", ...)`` at reset.
+
+        >>> sorted(DNCModule(4, 8, 5, 4, 1).make_tensordict_primer().primers["dnc"].keys())[:3]
+        ['controller_c', 'controller_h', 'link']
+        """
+        param = self.interface_layer.weight
+        specs = {
+            k: Unbounded(shape=shape, dtype=param.dtype, device=param.device)
+            for k, shape in self.state_shapes().items()
+        }
+        return TensorDictPrimer({"dnc": Composite(specs)}, expand_specs=True)
+
+    def initial_state(self, batch: int, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Zero state for ``batch`` samples with the dtype and device of ``like``."""
+        return {
+            k: torch.zeros(batch, *shape, dtype=like.dtype, device=like.device)
+            for k, shape in self.state_shapes().items()
+        }
+
+    def _read_state(
+        self, tensordict: TensorDictBase, batch_shape: torch.Size, x: torch.Tensor, batch: int
+    ) -> dict[str, torch.Tensor]:
+        """Gather the incoming state as ``[batch, ...]`` (the first step's, in recurrent mode)."""
+        state = {}
+        zeros = None
+        for name, shape in self.state_shapes().items():
+            value = tensordict.get(("dnc", name), None)
+            if value is None:
+                zeros = self.initial_state(batch, x) if zeros is None else zeros
+                state[name] = zeros[name]
+                continue
+            if tuple(value.shape) != (*batch_shape, *shape):
+                raise ValueError(
+                    f"state ('dnc', {name!r}) has shape {tuple(value.shape)}, expected "
+                    f"{(*batch_shape, *shape)} (batch dims {tuple(batch_shape)} then {shape})"
+                )
+            if self.recurrent_mode:
+                value = value.reshape(batch, batch_shape[-1], *shape)[:, 0]
+            state[name] = value.reshape(batch, *shape)
+        return state
+
+    def _carry(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The state passed to the next step: memory parts detached if ``detach_memory``."""
+        if not self.detach_memory:
+            return state
+        return {k: (v.detach() if k in MEMORY_STATE_KEYS else v) for k, v in state.items()}
+
+    def _step(
+        self, x: torch.Tensor, state: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """One time step: ``x [B, input_size]``, state_{t−1} → (``[h_t, r_t]``, state_t)."""
+        prev_reads = state["read_vectors"].flatten(1)
+        h, c = self.controller(
+            torch.cat([x, prev_reads], dim=-1), (state["controller_h"], state["controller_c"])
+        )
+        xi = self.interface_layer(h)
+        new = self.memory.step(self.memory.interface(xi), state)
+        new["controller_h"] = h
+        new["controller_c"] = c
+        out = torch.cat([h, new["read_vectors"].flatten(1)], dim=-1)
+        return out, new
+
+    @staticmethod
+    def _reset(state: dict[str, torch.Tensor], is_init: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Zero the state of the rows where ``is_init [B]`` is set."""
+        if not bool(is_init.any()):
+            return state
+        keep = ~is_init
+        return {k: v * keep.view(-1, *([1] * (v.dim() - 1))).to(v.dtype) for k, v in state.items()}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Run one step (sequential mode) or every step of the last batch dim (recurrent)."""
+        x_full = tensordict.get(self.in_key)
+        if x_full.shape[-1] != self.input_size:
+            raise ValueError(
+                f"{self.in_key!r} has last dim {x_full.shape[-1]}, expected input_size="
+                f"{self.input_size}"
+            )
+        batch_shape = tensordict.batch_size
+        is_init = tensordict.get("is_init", None)
+        if self.recurrent_mode:
+            if len(batch_shape) == 0:
+                raise ValueError(
+                    "recurrent mode needs a time dim: got a tensordict with batch_size []"
+                )
+            steps = batch_shape[-1]
+            x = x_full.reshape(-1, steps, self.input_size)
+        else:
+            steps = 1
+            x = x_full.reshape(-1, 1, self.input_size)
+        batch = x.shape[0]
+        if is_init is None:
+            init = torch.zeros(batch, steps, dtype=torch.bool, device=x.device)
+        else:
+            init = is_init.reshape(batch, steps)
+        state = self._carry(self._read_state(tensordict, batch_shape, x, batch))
+
+        outputs, states = [], []
+        for t in range(steps):
+            state = self._reset(state, init[:, t])
+            out, new = self._step(x[:, t], state)
+            outputs.append(out)
+            states.append(new)
+            state = self._carry(new)
+
+        shapes = self.state_shapes()
+        if self.recurrent_mode:
+            tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
+            for name in self.state_names:
+                value = torch.stack([s[name] for s in states], 1)
+                tensordict.set(("next", "dnc", name), value.reshape(*batch_shape, *shapes[name]))
+        else:
+            tensordict.set(self.out_key, outputs[0].reshape(*batch_shape, -1))
+            for name in self.state_names:
+                value = states[0][name].reshape(*batch_shape, *shapes[name])
+                tensordict.set(("next", "dnc", name), value)
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return (
+            f"input_size={self.input_size}, hidden_size={self.hidden_size}, "
+            f"detach_memory={self.detach_memory}"
+        )
