@@ -1,0 +1,266 @@
+"""Figures of paper §VII: metrics against obstacle length (Fig. 5) and driven trajectories.
+
+Matplotlib is an optional dependency (the ``recipes`` extra); it is imported, with the
+non-interactive Agg backend, only when a figure is drawn.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from memnav_rl.envs import MapSpec
+from memnav_rl.evaluation.paper_tables import ARCH_NAMES, KIND_NAMES
+from memnav_rl.evaluation.results import EvalResult, Trajectory
+
+__all__ = [
+    "METRIC_LABELS",
+    "cul_de_sac_round_trips",
+    "plot_metric_vs_length",
+    "plot_trajectory",
+    "save_trajectory_gif",
+]
+
+#: The per-episode metrics that :func:`plot_metric_vs_length` draws, with axis labels.
+METRIC_LABELS: dict[str, str] = {
+    "class_accuracy": "Classification accuracy (%)",
+    "astar_ratio": "Ratio to A* path length",
+}
+_KIND_MARKERS = {"parallel_walls": "o", "cul_de_sac": "x"}
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+    except ImportError as err:  # optional dependency
+        raise ValueError("plots need matplotlib (pip install memnav_rl[recipes])") from err
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _check_results(results: Mapping[str, EvalResult]) -> None:
+    if not isinstance(results, Mapping) or not results:
+        raise ValueError(
+            f"results must be a non-empty mapping {{name: EvalResult}}, got {results!r}"
+        )
+    for name, res in results.items():
+        if not isinstance(res, EvalResult):
+            raise TypeError(f"results[{name!r}] must be an EvalResult, got {type(res).__name__}")
+
+
+def plot_metric_vs_length(
+    results: Mapping[str, EvalResult],
+    metric: str,
+    path: str | os.PathLike,
+    title: str | None = None,
+) -> Path:
+    """One PNG of a per-episode metric against obstacle length, all architectures overlaid.
+
+    Each episode is a point (``o`` parallel walls, ``x`` cul-de-sac, one colour per entry of
+    ``results``); a line joins the per-length means of each entry. For ``"astar_ratio"``
+    only successful episodes have a value, and the means are drawn per kind, since the two
+    kinds form the separate regimes the paper discusses.
+
+    Args:
+        results: ``{arch or label: EvalResult}`` (usually on the extrapolation set).
+        metric: ``"class_accuracy"`` (plotted in percent) or ``"astar_ratio"``.
+        path: the PNG to write; parent folders are created.
+        title: figure title (default: the metric's label).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    if metric not in METRIC_LABELS:
+        raise ValueError(f"metric must be one of {sorted(METRIC_LABELS)}, got {metric!r}")
+    _check_results(results)
+    plt = _pyplot()
+    scale = 100.0 if metric == "class_accuracy" else 1.0
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, result) in enumerate(results.items()):
+        colour = colours[i % len(colours)]
+        display = ARCH_NAMES.get(name, name)
+        for kind, marker in _KIND_MARKERS.items():
+            eps = [e for e in result.episodes if e["kind"] == kind]
+            xs = np.array([e["length"] for e in eps], dtype=float)
+            ys = np.array([e[metric] for e in eps], dtype=float) * scale
+            keep = np.isfinite(ys)
+            if keep.any():
+                ax.scatter(
+                    xs[keep], ys[keep], s=12, marker=marker, color=colour, alpha=0.5, linewidths=0.8
+                )
+        key = "class_acc_pct" if metric == "class_accuracy" else "astar_ratio"
+        groups = [None] if metric == "class_accuracy" else list(_KIND_MARKERS)
+        for kind in groups:
+            rows = result.by_length(kind)
+            xs = np.array([r["length"] for r in rows], dtype=float)
+            ys = np.array([r[key] for r in rows], dtype=float)
+            keep = np.isfinite(ys)
+            if keep.any():
+                suffix = "" if kind is None else f" ({KIND_NAMES[kind]})"
+                ax.plot(
+                    xs[keep],
+                    ys[keep],
+                    color=colour,
+                    linewidth=1.2,
+                    linestyle="-" if kind in (None, "parallel_walls") else "--",
+                    label=f"{display}{suffix}",
+                )
+    ax.set_xlabel("Obstacle length (m)")
+    ax.set_ylabel(METRIC_LABELS[metric])
+    ax.set_title(title or METRIC_LABELS[metric] + " vs obstacle length")
+    if metric == "class_accuracy":
+        ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _corridor(spec: MapSpec) -> tuple[set[tuple[int, int]], tuple[int, int]]:
+    """The free cells inside the U and its deepest axis cell, in the built map's frame."""
+    canon, _, _ = spec.build_canonical()
+    top = spec.margin + 1  # canonical row of the upper wall
+    wall_cols = np.nonzero(canon[top, 1:-1])[0] + 1
+    c0 = int(wall_cols.min())
+    label = np.zeros(canon.shape, dtype=np.int8)
+    label[top + 1 : top + 1 + spec.width, c0 : c0 + spec.length] = 1
+    label[spec.axis_row(), c0 + spec.length - 1] = 2
+    label = np.rot90(label, k=spec.orientation // 90)  # the same turns as MapSpec.build
+    inside = {(int(r), int(c)) for r, c in zip(*np.nonzero(label))}
+    r, c = np.argwhere(label == 2)[0]
+    return inside, (int(r), int(c))
+
+
+def cul_de_sac_round_trips(result: EvalResult, count: int = 2) -> list[int]:
+    """Indices of episodes that entered a cul-de-sac and came back out, longest first.
+
+    An episode qualifies when its map is a cul-de-sac and its trajectory visits the
+    corridor's deepest cell and later a cell outside the corridor — the behaviour the
+    paper's memory architectures must show. Falls back to any cul-de-sac episodes.
+
+    Args:
+        result: an :class:`EvalResult` with trajectories (from :func:`evaluate`).
+        count: how many indices to return at most.
+    """
+    if not result.trajectories:
+        raise ValueError("result has no trajectories (was it read back from CSV?)")
+    scored = []
+    others = []
+    for i, (e, traj) in enumerate(zip(result.episodes, result.trajectories)):
+        if e["kind"] != "cul_de_sac":
+            continue
+        spec = MapSpec("cul_de_sac", e["length"], e["orientation"], width=e.get("width", 1))
+        inside, deepest = _corridor(spec)
+        cells = [tuple(p) for p in traj.positions.tolist()]
+        reached = [t for t, c in enumerate(cells) if c == deepest]
+        if reached and any(c not in inside for c in cells[reached[0] :]):
+            scored.append((e["length"], bool(e["success"]), i))
+        else:
+            others.append((e["length"], i))
+    scored.sort(key=lambda x: (x[1], x[0]), reverse=True)
+    picks = [i for _, _, i in scored][:count]
+    if len(picks) < count:
+        picks += [i for _, i in sorted(others, reverse=True)][: count - len(picks)]
+    return picks
+
+
+def _trajectory_arrays(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.asarray(traj.positions, dtype=float)
+    wrong = np.asarray(traj.actions) != np.asarray(traj.expert_actions)
+    return pos, wrong
+
+
+def plot_trajectory(
+    spec: MapSpec,
+    trajectory: Trajectory,
+    path: str | os.PathLike,
+    title: str | None = None,
+) -> Path:
+    """A PNG of one episode: the map, the driven path, start, goal, and disagreements.
+
+    Walls are dark; the path runs from the start (green) to its last cell (the goal is a
+    red star); red dots mark the cells where the policy's action differed from the
+    expert's label for that history.
+    """
+    if not isinstance(spec, MapSpec):
+        raise TypeError(f"spec must be a MapSpec, got {type(spec).__name__}")
+    if not isinstance(trajectory, Trajectory):
+        raise TypeError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
+    plt = _pyplot()
+    grid, start, goal = spec.build()
+    pos, wrong = _trajectory_arrays(trajectory)
+    h, w = grid.shape
+    scale = min(12.0 / w, 8.0 / h, 0.5)
+    fig, ax = plt.subplots(figsize=(max(3.0, w * scale), max(2.0, h * scale + 0.6)), dpi=120)
+    ax.imshow(grid, cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
+    if len(pos):
+        ax.plot(pos[:, 1], pos[:, 0], color="tab:blue", linewidth=1.2)
+    if wrong.any():
+        bad = pos[:-1][wrong]
+        ax.scatter(bad[:, 1], bad[:, 0], s=10, color="tab:red", zorder=3, label="action ≠ expert")
+        ax.legend(fontsize=6, loc="upper right")
+    ax.scatter([start[1]], [start[0]], s=40, color="tab:green", zorder=4)
+    ax.scatter([goal[1]], [goal[0]], s=80, marker="*", color="tab:red", zorder=4)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title or f"{KIND_NAMES[spec.kind]}, length {spec.length}", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def save_trajectory_gif(
+    spec: MapSpec,
+    trajectory: Trajectory,
+    path: str | os.PathLike,
+    cell_px: int = 6,
+    frame_ms: int = 60,
+    max_frames: int = 300,
+) -> Path:
+    """An animated GIF of one episode (Pillow): walls grey, trail blue, robot red.
+
+    Args:
+        spec, trajectory: the map and the driven path.
+        path: the ``.gif`` to write.
+        cell_px: pixels per grid cell.
+        frame_ms: duration of one frame.
+        max_frames: at most this many frames (long episodes are subsampled evenly).
+    """
+    from PIL import Image
+
+    if cell_px < 1 or max_frames < 2:
+        raise ValueError(f"cell_px must be >= 1 and max_frames >= 2, got {cell_px}, {max_frames}")
+    grid, _, goal = spec.build()
+    base = np.where(grid[..., None], 90, 255).astype(np.uint8).repeat(3, axis=-1)
+    base[goal] = (0, 170, 0)
+    pos = np.asarray(trajectory.positions, dtype=int)
+    frames_at = np.unique(np.linspace(0, len(pos) - 1, min(len(pos), max_frames)).round())
+    frames = []
+    for t in frames_at.astype(int):
+        img = base.copy()
+        for r, c in pos[: t + 1]:
+            if 0 <= r < grid.shape[0] and 0 <= c < grid.shape[1]:
+                img[r, c] = (150, 180, 255)
+        r, c = pos[t]
+        if 0 <= r < grid.shape[0] and 0 <= c < grid.shape[1]:
+            img[r, c] = (220, 30, 30)
+        big = img.repeat(cell_px, 0).repeat(cell_px, 1)
+        frames.append(Image.fromarray(big))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=frame_ms, loop=0)
+    return path

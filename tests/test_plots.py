@@ -1,0 +1,142 @@
+"""Tests of memnav_rl.evaluation.plots: Fig. 5 curves, trajectory pictures, episode choice."""
+
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from memnav_rl.envs import MapSpec
+from memnav_rl.evaluation.plots import (
+    _corridor,
+    cul_de_sac_round_trips,
+    plot_metric_vs_length,
+    plot_trajectory,
+    save_trajectory_gif,
+)
+from memnav_rl.evaluation.results import EvalResult, Trajectory
+
+
+def _episode(kind, length, acc, ratio, orientation=0):
+    return dict(
+        index=0,
+        kind=kind,
+        length=length,
+        orientation=orientation,
+        width=1,
+        success=not math.isnan(ratio),
+        collision=math.isnan(ratio),
+        truncated=False,
+        steps=10,
+        expert_steps=10,
+        expert_success=True,
+        agree_steps=int(10 * acc),
+        class_accuracy=acc,
+        astar_ratio=ratio,
+    )
+
+
+def _result(shift=0.0):
+    eps = [
+        _episode(
+            k,
+            L,
+            min(1.0, 0.5 + shift + L / 300),
+            1.0 + (L / 100 if k == "parallel_walls" else -L / 200),
+        )
+        for L in range(20, 121, 10)
+        for k in ("parallel_walls", "cul_de_sac")
+    ]
+    eps.append(_episode("cul_de_sac", 50, 0.3, math.nan))
+    return EvalResult(eps, max_steps=500)
+
+
+@pytest.mark.parametrize("metric", ["class_accuracy", "astar_ratio"])
+def test_metric_vs_length_png(tmp_path, metric):
+    path = plot_metric_vs_length(
+        {"lstm": _result(), "dnc_reg": _result(0.2)}, metric, tmp_path / "sub" / f"{metric}.png"
+    )
+    img = np.asarray(Image.open(path).convert("RGB"))
+    assert img.shape[0] > 200 and img.shape[1] > 300
+    # Something besides the white background and black axes was drawn (the coloured series).
+    colourful = (img.max(-1).astype(int) - img.min(-1).astype(int)) > 80
+    assert colourful.sum() > 200
+
+
+def test_metric_vs_length_rejects_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="metric"):
+        plot_metric_vs_length({"a": _result()}, "success", tmp_path / "x.png")
+    with pytest.raises(ValueError, match="results"):
+        plot_metric_vs_length({}, "astar_ratio", tmp_path / "x.png")
+    with pytest.raises(TypeError, match="EvalResult"):
+        plot_metric_vs_length({"a": [1]}, "astar_ratio", tmp_path / "x.png")
+
+
+@pytest.mark.parametrize("orientation", [0, 90, 180, 270])
+@pytest.mark.parametrize("kind", ["cul_de_sac", "parallel_walls"])
+def test_corridor_cells_lie_between_the_walls(kind, orientation):
+    spec = MapSpec(kind, 6, orientation)
+    grid, start, goal = spec.build()
+    inside, deepest = _corridor(spec)
+    assert len(inside) == spec.length
+    assert deepest in inside
+    for r, c in inside:
+        assert not grid[r, c]
+        # Narrow corridor: walls on both sides across the axis.
+        across = ((r - 1, c), (r + 1, c)) if start[0] == goal[0] else ((r, c - 1), (r, c + 1))
+        assert all(grid[a] for a in across)
+    # The deepest cell is the corridor cell farthest from the start.
+    far = max(inside, key=lambda p: abs(p[0] - start[0]) + abs(p[1] - start[1]))
+    assert far == deepest
+    if kind == "cul_de_sac":  # closed end right behind it
+        step = np.sign(np.subtract(goal, start))
+        assert grid[tuple(np.add(deepest, step))]
+
+
+def _straight(spec, cells):
+    pos = np.array(cells)
+    moves = pos[1:] - pos[:-1]
+    lookup = {(1, 0): 0, (0, 1): 1, (-1, 0): 2, (0, -1): 3}
+    actions = np.array([lookup[tuple(m)] for m in moves])
+    return Trajectory(pos, actions, actions.copy())
+
+
+def test_round_trips_are_chosen_first():
+    short, long_ = MapSpec("cul_de_sac", 3, 0), MapSpec("cul_de_sac", 5, 0)
+    _, start, _ = short.build()
+    # Round trip in the short U: in to its deepest cell (4, 8) and back out to the start.
+    enter = [(4, c) for c in range(3, 9)]
+    assert enter[0] == start and _corridor(short)[1] == enter[-1]
+    round_trip = _straight(short, enter + enter[-2::-1])
+    # Long U: goes in but only halfway, then stops.
+    halfway = _straight(long_, [(4, c) for c in range(3, 8)])
+    res = EvalResult(
+        [
+            _episode("cul_de_sac", 5, 1.0, math.nan),
+            _episode("parallel_walls", 3, 1.0, 1.0),
+            _episode("cul_de_sac", 3, 1.0, 1.0),
+        ],
+        max_steps=200,
+        trajectories=[halfway, _straight(short, [(4, 3), (4, 4)]), round_trip],
+    )
+    assert cul_de_sac_round_trips(res, 1) == [2]
+    assert cul_de_sac_round_trips(res, 3) == [2, 0]  # fallback: other cul-de-sacs, never walls
+    with pytest.raises(ValueError, match="trajectories"):
+        cul_de_sac_round_trips(EvalResult(res.episodes, max_steps=200), 1)
+
+
+def test_trajectory_png_and_gif(tmp_path):
+    spec = MapSpec("cul_de_sac", 3, 0)
+    cells = [(4, c) for c in range(3, 9)]
+    traj = _straight(spec, cells + cells[-2::-1])
+    traj = Trajectory(
+        traj.positions, traj.actions, np.where(np.arange(len(traj.actions)) == 2, 3, traj.actions)
+    )
+    png = plot_trajectory(spec, traj, tmp_path / "t.png")
+    assert Image.open(png).size[0] > 100
+    gif = save_trajectory_gif(spec, traj, tmp_path / "t.gif", cell_px=4)
+    im = Image.open(gif)
+    assert im.n_frames == len(traj.positions)
+    assert im.size == (spec.shape[1] * 4, spec.shape[0] * 4)
+    with pytest.raises(TypeError, match="MapSpec"):
+        plot_trajectory("map", traj, tmp_path / "u.png")

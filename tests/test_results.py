@@ -1,0 +1,106 @@
+"""Tests of memnav_rl.evaluation.results: per-map-type tables, per-length aggregates, writers."""
+
+import math
+
+import pytest
+
+from memnav_rl.evaluation.confidence import wilson_interval
+from memnav_rl.evaluation.results import (
+    EPISODE_FIELDS,
+    EvalResult,
+    comparison_markdown,
+    write_rows_csv,
+)
+
+
+def _row(kind, length, success, steps, agree, expert_steps=10):
+    return dict(
+        index=0,
+        kind=kind,
+        length=length,
+        orientation=0,
+        width=1,
+        success=success,
+        collision=not success,
+        truncated=False,
+        steps=steps,
+        expert_steps=expert_steps,
+        expert_success=True,
+        agree_steps=agree,
+        class_accuracy=agree / steps,
+        astar_ratio=steps / expert_steps if success else math.nan,
+    )
+
+
+SYNTHETIC = [
+    _row("cul_de_sac", 20, True, 10, 10),
+    _row("cul_de_sac", 20, False, 4, 1),
+    _row("cul_de_sac", 30, True, 15, 12),
+    _row("parallel_walls", 20, True, 8, 8, expert_steps=8),
+    _row("parallel_walls", 30, False, 20, 5),
+]
+
+
+def test_table_aggregates_per_map_type():
+    rows = EvalResult(SYNTHETIC, max_steps=500).table()
+    assert [r["kind"] for r in rows] == ["parallel_walls", "cul_de_sac"]
+    pw, cds = rows
+    assert (cds["episodes"], cds["successes"]) == (3, 2)
+    assert cds["success_pct"] == pytest.approx(200 / 3)
+    lo, hi = wilson_interval(2, 3)
+    assert cds["success_pct_ci"] == pytest.approx((100 * lo, 100 * hi))
+    # Mean of per-episode accuracies (1.0, 0.25, 0.8) and of successful ratios (1.0, 1.5).
+    assert cds["class_acc_pct"] == pytest.approx(100 * (1.0 + 0.25 + 0.8) / 3)
+    assert cds["astar_ratio"] == pytest.approx(1.25)
+    assert cds["class_acc_pct_ci"][0] <= cds["class_acc_pct"] <= cds["class_acc_pct_ci"][1]
+    assert pw["astar_ratio"] == 1.0 and pw["success_pct"] == 50.0
+    # Step-pooled accuracy: (10 + 1 + 12) / (10 + 4 + 15).
+    pooled = EvalResult(SYNTHETIC, max_steps=500).table(accuracy="step")[1]
+    assert pooled["class_acc_pct"] == pytest.approx(100 * 23 / 29)
+
+
+def test_by_length_for_fig5():
+    res = EvalResult(SYNTHETIC, max_steps=500)
+    allk = res.by_length()
+    assert [r["length"] for r in allk] == [20, 30]
+    assert allk[0]["episodes"] == 3
+    assert allk[0]["class_acc_pct"] == pytest.approx(100 * (1.0 + 0.25 + 1.0) / 3)
+    assert allk[0]["astar_ratio"] == pytest.approx(1.0)
+    cds = res.by_length("cul_de_sac")
+    assert cds[1]["astar_ratio"] == pytest.approx(1.5) and cds[1]["success_pct"] == 100.0
+    assert math.isnan(res.by_length("parallel_walls")[1]["astar_ratio"])
+    with pytest.raises(ValueError, match="kind"):
+        res.by_length("corridor")
+
+
+def test_csv_round_trip_and_markdown(tmp_path):
+    res = EvalResult(SYNTHETIC, max_steps=500, label="dnc")
+    path = res.to_csv(tmp_path / "ep.csv", extra={"test_set": "extrap"})
+    header = path.read_text().splitlines()[0].split(",")
+    assert header == ["test_set", "label", *EPISODE_FIELDS]
+    back = EvalResult.from_csv(path, max_steps=500)
+    for a, b in zip(back.episodes, SYNTHETIC):
+        for k in EPISODE_FIELDS:
+            assert a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])), k
+    md = res.to_markdown()
+    assert "| Cul-de-sac | 3 | 66.7 [" in md and "| 1.250 [" in md
+
+
+def test_comparison_puts_paper_numbers_beside_ours():
+    res = EvalResult(SYNTHETIC, max_steps=500)
+    md = comparison_markdown({"dnc": res, "expert": res}, "extrap")
+    lines = md.splitlines()
+    assert "(paper)" in lines[0]
+    dnc_pw = next(line for line in lines if line.startswith("| DNC LSTM | Parallel Walls"))
+    assert "| 56.5 |" in dnc_pw and "| 65.9 |" in dnc_pw and "| 1.781 |" in dnc_pw
+    expert = next(line for line in lines if line.startswith("| expert | Cul-de-sac"))
+    assert "—" in expert
+    assert "(paper)" not in comparison_markdown({"dnc": res}).splitlines()[0]
+
+
+def test_write_rows_csv_splits_intervals(tmp_path):
+    rows = EvalResult(SYNTHETIC, max_steps=500).table()
+    text = write_rows_csv(rows, tmp_path / "t.csv").read_text().splitlines()
+    header = text[0].split(",")
+    assert "success_pct_ci_low" in header and "success_pct_ci_high" in header
+    assert len(text) == 3
