@@ -14,6 +14,7 @@ steps without terminating is truncated.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -23,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite
 from torchrl.envs import EnvBase
 
-from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table, lidar_scan
+from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table
 from memnav_rl.envs.maps import MapSpec, map_set
 
 __all__ = ["ACTIONS", "LIDAR_CACHE_BYTES", "GridNavEnv"]
@@ -133,8 +134,8 @@ class GridNavEnv(EnvBase):
         self._set_seed(seed)
         dev = self.device
         self._map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._cell = torch.zeros(n_env, dtype=torch.int64, device=dev)
         self._resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._pos = torch.zeros(n_env, 2, dtype=torch.int64, device=dev)
         self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
         self._env_arange = torch.arange(n_env, device=dev)
         self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
@@ -152,52 +153,57 @@ class GridNavEnv(EnvBase):
         return torch.tensor(values, dtype=torch.int64, device=self.device).unsqueeze(-1)
 
     def _build_static(self, lidar_cache: bool | None) -> None:
-        """Canvas stack, starts/goals and (optionally) the per-cell observation table."""
-        built = {}
-        for spec in self._maps:
-            if spec not in built:
-                built[spec] = spec.build()
-        shapes = [built[s][0].shape for s in self._maps]
-        h = max(s[0] for s in shapes)
-        w = max(s[1] for s in shapes)
+        """Everything that does not change during a run, indexed by a global cell id.
+
+        Map ``m``'s cell ``(r, c)`` has the global id ``cell_offsets[m] + r * W_m + c``. The
+        dynamics are tables over ``id * 4 + action``: the id after the move (the same id on
+        a collision) and the reward (-1 collision, +1 goal, 0 otherwise).
+        """
+        built = [spec.build() for spec in self._maps]
+        h = max(g.shape[0] for g, _, _ in built)
+        w = max(g.shape[1] for g, _, _ in built)
         self.canvas_shape = (h, w)
-        canvases = np.ones((len(self._maps), h, w), dtype=np.bool_)
-        for i, spec in enumerate(self._maps):
-            grid = built[spec][0]
-            canvases[i, : grid.shape[0], : grid.shape[1]] = grid
+        canvases = np.ones((len(built), h, w), dtype=np.bool_)
+        sizes = [g.size for g, _, _ in built]
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        positions, nexts, rewards = [], [], []
+        for m, (grid, _, goal) in enumerate(built):
+            canvases[m, : grid.shape[0], : grid.shape[1]] = grid
+            pos, nxt, rew = _transitions(grid, goal)
+            positions.append(pos)
+            nexts.append(nxt + offsets[m])
+            rewards.append(rew)
         dev = self.device
-        self._canvases = torch.as_tensor(canvases, device=dev)
+        as_t = functools.partial(torch.as_tensor, device=dev)
+        self._canvases = as_t(canvases)
         self._canvas_flat = self._canvases.reshape(-1)
-        self._starts = torch.tensor([built[s][1] for s in self._maps], device=dev)
-        self._goals = torch.tensor([built[s][2] for s in self._maps], device=dev)
-        self._lengths = torch.tensor([s.length for s in self._maps], device=dev).unsqueeze(-1)
-        self._culs = torch.tensor([s.cul_de_sac for s in self._maps], device=dev).unsqueeze(-1)
-        self._moves = torch.tensor(ACTIONS, dtype=torch.int64, device=dev)
+        self._cell_pos = as_t(np.concatenate(positions))
+        self._next_cell = as_t(np.concatenate(nexts))
+        self._cell_reward = as_t(np.concatenate(rewards))
+        self._start_cells = as_t(
+            [offsets[m] + s[0] * g.shape[1] + s[1] for m, (g, s, _) in enumerate(built)]
+        )
+        self._goals = as_t([goal for _, _, goal in built])
+        self._lengths = as_t([s.length for s in self._maps]).unsqueeze(-1)
+        self._culs = as_t([s.cul_de_sac for s in self._maps]).unsqueeze(-1)
         self._beams = beam_table(device=dev)
-        sizes = [int(np.prod(built[s][0].shape)) for s in self._maps]
-        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        self._cell_offsets = torch.as_tensor(offsets, dtype=torch.int64, device=dev)
-        self._map_widths = torch.tensor([built[s][0].shape[1] for s in self._maps], device=dev)
         if lidar_cache is None:
             lidar_cache = sum(sizes) * (NUM_BEAMS + 1) * 4 <= LIDAR_CACHE_BYTES
-        self._obs_table = self._observation_table(built) if lidar_cache else None
+        self._obs_table = self._observation_table(built, offsets) if lidar_cache else None
 
-    def _observation_table(self, built: dict) -> torch.Tensor:
-        """``[sum of H_m * W_m, 145]`` float32: the observation at every cell of every map,
-        map ``m``'s cell ``(r, c)`` at row ``cell_offsets[m] + r * W_m + c``."""
-        rows, done = [], {}
+    def _observation_table(self, built: list, offsets: np.ndarray) -> torch.Tensor:
+        """``[number of cells, 145]`` float32: the observation at every cell of every map."""
+        rows, seen = [], {}
         for m, spec in enumerate(self._maps):
-            if spec not in done:
-                grid = torch.as_tensor(built[spec][0], device=self.device)
-                h, w = grid.shape
-                cells = torch.cartesian_prod(
-                    torch.arange(h, device=self.device), torch.arange(w, device=self.device)
-                )
+            if spec not in seen:
+                grid = torch.as_tensor(built[m][0], device=self.device)
+                ids = slice(int(offsets[m]), int(offsets[m]) + grid.numel())
+                cells = self._cell_pos[ids]
                 base = torch.zeros(len(cells), dtype=torch.int64, device=self.device)
-                lidar = _trace(grid.reshape(-1), base, cells, (h, w), self._beams)
-                heading = self._heading(cells, self._goals[m].expand(len(cells), 2))
-                done[spec] = torch.cat([lidar, heading], dim=-1)
-            rows.append(done[spec])
+                lidar = _trace(grid.reshape(-1), base, cells, grid.shape, self._beams)
+                heading = _heading(cells, self._goals[m].expand(len(cells), 2))
+                seen[spec] = torch.cat([lidar, heading], dim=-1)
+            rows.append(seen[spec])
         return torch.cat(rows)
 
     def _make_specs(self) -> None:
@@ -259,29 +265,25 @@ class GridNavEnv(EnvBase):
     @property
     def position(self) -> torch.Tensor:
         """``[B, 2]`` int64: each robot's ``(row, col)``."""
-        return self._pos.clone()
+        return self._cell_pos[self._cell]
 
     # ----------------------------------------------------------------- dynamics
-    @staticmethod
-    def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """``[N, 1]`` float32 ``atan2(y - y_g, x - x_g)`` (row is y, col is x)."""
-        d = (pos - goal).to(torch.float32)
-        return torch.atan2(d[:, :1], d[:, 1:])
-
     def _observe(self) -> dict[str, torch.Tensor]:
+        pos = self._cell_pos[self._cell]
         if self._obs_table is not None:
-            cell = self._cell_base + self._pos[:, 0] * self._cell_width + self._pos[:, 1]
-            obs = self._obs_table[cell]
+            obs = self._obs_table[self._cell]
             lidar, heading = obs[:, :NUM_BEAMS], obs[:, NUM_BEAMS:]
         else:
-            lidar = lidar_scan(self.grid, self._pos, self._beams)
-            heading = self._heading(self._pos, self._goal)
+            h, w = self.canvas_shape
+            base = self._map_idx * (h * w)
+            lidar = _trace(self._canvas_flat, base, pos, (h, w), self._beams)
+            heading = _heading(pos, self._goal)
             obs = torch.cat([lidar, heading], dim=-1)
         return {
             "lidar": lidar,
             "goal_heading": heading,
             "observation": obs,
-            "position": self._pos,
+            "position": pos,
             "goal": self._goal,
             "obstacle_length": self._length,
             "cul_de_sac": self._cul,
@@ -292,21 +294,17 @@ class GridNavEnv(EnvBase):
         """Start a new episode, on a newly drawn map, in every env where ``mask`` [B] is True."""
         n_env, n_maps = self.batch_size[0], len(self._maps)
         if self.sampling == "random":
-            drawn = torch.randint(
-                n_maps, (n_env,), generator=self._gen, device=self.device
-            )
+            drawn = torch.randint(n_maps, (n_env,), generator=self._gen, device=self.device)
         else:
             drawn = (self._env_arange + self._resets * n_env) % n_maps
         self._resets = self._resets + mask
         idx = torch.where(mask, drawn, self._map_idx)
         self._map_idx = idx
-        self._pos = torch.where(mask[:, None], self._starts[idx], self._pos)
+        self._cell = torch.where(mask, self._start_cells[idx], self._cell)
         self._step_count = torch.where(mask[:, None], 0, self._step_count)
         self._goal = self._goals[idx]
         self._length = self._lengths[idx]
         self._cul = self._culs[idx]
-        self._cell_base = self._cell_offsets[idx]
-        self._cell_width = self._map_widths[idx]
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
@@ -322,8 +320,10 @@ class GridNavEnv(EnvBase):
 
     def _check_action(self, action: torch.Tensor | None) -> None:
         if not isinstance(action, torch.Tensor):
-            raise ValueError(f"'action' must be a tensor of shape {list(self.batch_size)}, got "
-                             f"{type(action).__name__}")
+            raise ValueError(
+                f"'action' must be an int64 tensor of shape {list(self.batch_size)}, got "
+                f"{type(action).__name__}"
+            )
         if action.shape != self.batch_size or action.dtype != torch.int64:
             raise ValueError(
                 f"'action' must be an int64 tensor of shape {list(self.batch_size)} with values "
@@ -338,23 +338,22 @@ class GridNavEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action", None)
         self._check_action(action)
-        h, w = self.canvas_shape
-        target = self._pos + self._moves[action]
-        collided = self._canvas_flat[(self._map_idx * h + target[:, 0]) * w + target[:, 1]]
-        collided = collided.unsqueeze(-1)
+        move = self._cell * len(ACTIONS) + action
+        reward = self._cell_reward[move].unsqueeze(-1)
         stepping = tensordict.get("_step", None)
-        if stepping is not None:
-            stepping = stepping.reshape(*self.batch_size, 1)
-            collided = collided & stepping
-            target = torch.where(stepping, target, self._pos)
-        self._pos = torch.where(collided, self._pos, target)
-        reached = (self._pos == self._goal).all(-1, keepdim=True)
-        self._step_count = self._step_count + (1 if stepping is None else stepping.long())
-        terminated = collided | reached
+        if stepping is None:
+            self._cell = self._next_cell[move]
+            self._step_count = self._step_count + 1
+        else:
+            stepping = stepping.reshape(self.batch_size)
+            self._cell = torch.where(stepping, self._next_cell[move], self._cell)
+            self._step_count = self._step_count + stepping.unsqueeze(-1)
+            reward = reward * stepping.unsqueeze(-1)
+        terminated = reward != 0
         truncated = (self._step_count >= self._max_steps) & ~terminated
         out = self._observe()
         out.update(
-            reward=reached.float() - collided.float(),
+            reward=reward,
             done=terminated | truncated,
             terminated=terminated,
             truncated=truncated,
@@ -367,3 +366,32 @@ class GridNavEnv(EnvBase):
             seed = int(torch.randint(0, 2**62, ()).item())
         self._gen.manual_seed(int(seed))
 
+
+def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``[N, 1]`` float32 goal heading ``atan2(y - y_g, x - x_g)`` (row is y, col is x)."""
+    d = (pos - goal).to(torch.float32)
+    return torch.atan2(d[:, :1], d[:, 1:])
+
+
+def _transitions(
+    grid: np.ndarray, goal: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dynamics of one ``[H, W]`` map, per cell id ``r * W + c``.
+
+    Returns ``(position [H*W, 2] int64, next_id [H*W*4] int64, reward [H*W*4] float32)``
+    where entry ``id * 4 + a`` is the cell id after action ``a`` and its reward: a move
+    into a wall (or off the map) leaves the robot in place with reward -1; a move onto
+    the goal gives +1.
+    """
+    h, w = grid.shape
+    rows, cols = np.divmod(np.arange(h * w, dtype=np.int64), w)
+    moves = np.asarray(ACTIONS, dtype=np.int64)
+    tr = rows[:, None] + moves[None, :, 0]
+    tc = cols[:, None] + moves[None, :, 1]
+    inside = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+    target = np.clip(tr, 0, h - 1) * w + np.clip(tc, 0, w - 1)
+    blocked = ~inside | grid.reshape(-1)[target]
+    nxt = np.where(blocked, np.arange(h * w)[:, None], target)
+    reward = np.where(blocked, -1.0, 0.0)
+    reward[~blocked & (target == goal[0] * w + goal[1])] = 1.0
+    return np.stack([rows, cols], -1), nxt.reshape(-1), reward.astype(np.float32).reshape(-1)
