@@ -1,0 +1,155 @@
+"""DNCModule: sequential vs recurrent mode, resets, what is detached, primer, dtype."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.modules import set_recurrent_mode
+
+from memnav_rl.modules import DNCModule
+from memnav_rl.modules.dnc import CONTROLLER_KEYS, MEMORY_STATE_KEYS
+
+B, T, D = 3, 6, 5
+
+
+def _module(**kw):
+    torch.manual_seed(0)
+    return DNCModule(
+        D, hidden_size=8, memory_size=7, word_size=4, num_reads=2, in_key="x", out_key="y", **kw
+    )
+
+
+def _sequence(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, T, D, generator=g)
+    is_init = torch.zeros(B, T, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    is_init[0, 3] = True  # a reset in the middle of row 0
+    is_init[2, 4] = True
+    return x, is_init
+
+
+def _run_sequential(module, x, is_init):
+    """Step by step, carrying ("next", "dnc") into the next step's ("dnc")."""
+    outs, nexts = [], []
+    state = None
+    for t in range(x.shape[1]):
+        td = TensorDict({"x": x[:, t], "is_init": is_init[:, t]}, [x.shape[0]])
+        if state is not None:
+            td["dnc"] = state
+        td = module(td)
+        outs.append(td["y"])
+        nexts.append(td["next", "dnc"])
+        state = td["next", "dnc"]
+    return torch.stack(outs, 1), torch.stack(nexts, 1)
+
+
+def test_sequential_steps_equal_one_recurrent_call_with_mid_reset():
+    module = _module()
+    x, is_init = _sequence()
+    y_seq, next_seq = _run_sequential(module, x, is_init)
+    td = TensorDict({"x": x, "is_init": is_init}, [B, T])
+    # the recurrent call takes the state of the first step only (here the zero state)
+    zeros = module.initial_state(B * T, x)
+    td["dnc"] = TensorDict({k: v.reshape(B, T, *v.shape[1:]) for k, v in zeros.items()}, [B, T])
+    with set_recurrent_mode(True):
+        out = module(td)
+    torch.testing.assert_close(out["y"], y_seq, atol=1e-5, rtol=1e-5)
+    for key in MEMORY_STATE_KEYS + CONTROLLER_KEYS:
+        torch.testing.assert_close(out["next", "dnc", key], next_seq[key], atol=1e-5, rtol=1e-5)
+
+
+def test_recurrent_call_starts_from_the_first_steps_state():
+    module = _module()
+    x, is_init = _sequence(1)
+    is_init[:, 0] = False
+    # a non-trivial starting state: the state after running 4 warm-up steps
+    warm_x, warm_init = _sequence(2)
+    _, warm = _run_sequential(module, warm_x[:, :4], warm_init[:, :4])
+    start = warm[:, -1]
+    seq_td = TensorDict({"x": x[:, 0], "is_init": is_init[:, 0], "dnc": start}, [B])
+    first = module(seq_td)["y"]
+    td = TensorDict({"x": x, "is_init": is_init, "dnc": start.unsqueeze(1).expand(B, T)}, [B, T])
+    with set_recurrent_mode(True):
+        out = module(td.clone())
+    torch.testing.assert_close(out["y"][:, 0], first, atol=1e-6, rtol=1e-6)
+    # and a garbage state at steps 1.. is ignored: only the first step's is read
+    td2 = td.clone()
+    td2["dnc", "memory"][:, 1:] = 1e3
+    with set_recurrent_mode(True):
+        out2 = module(td2)
+    torch.testing.assert_close(out2["y"], out["y"])
+
+
+def test_reads_of_previous_step_feed_the_controller():
+    module = _module()
+    seen = []
+    module.controller.register_forward_hook(lambda m, inp, out: seen.append(inp[0].detach()))
+    x, is_init = _sequence()
+    _, nexts = _run_sequential(module, x[:, :3], is_init[:, :3])
+    read_width = module.memory.num_reads * module.memory.word_size
+    assert torch.equal(seen[0][:, D:], torch.zeros(B, read_width))  # empty memory at reset
+    for t in (1, 2):
+        torch.testing.assert_close(seen[t][:, :D], x[:, t])
+        torch.testing.assert_close(seen[t][:, D:], nexts[:, t - 1]["read_vectors"].flatten(1))
+
+
+def test_is_init_resets_state_to_zero():
+    module = _module()
+    x, is_init = _sequence()
+    _, nexts = _run_sequential(module, x[:, :3], is_init[:, :3])
+    used = nexts[:, -1]
+    assert used["memory"].abs().sum() > 0
+    xt = torch.randn(B, D)
+    reset = torch.ones(B, 1, dtype=torch.bool)
+    a = module(TensorDict({"x": xt, "is_init": reset, "dnc": used}, [B]))
+    b = module(TensorDict({"x": xt, "is_init": reset}, [B]))  # missing state reads as zeros
+    torch.testing.assert_close(a["y"], b["y"])
+    c = module(TensorDict({"x": xt, "is_init": ~reset, "dnc": used}, [B]))
+    assert (c["y"] - a["y"]).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_detach_memory_stops_gradients_through_memory_state_only(detach):
+    module = _module(detach_memory=detach)
+    x, is_init = _sequence()
+    is_init[:] = False
+    _, nexts = _run_sequential(module, x[:, :2], torch.ones(B, 2, 1, dtype=torch.bool))
+    start = nexts[:, -1].apply(lambda v: v.detach().clone().requires_grad_())
+    td = TensorDict({"x": x, "is_init": is_init, "dnc": start.unsqueeze(1).expand(B, T)}, [B, T])
+    leaves = {k: start[k] for k in MEMORY_STATE_KEYS + CONTROLLER_KEYS}
+    with set_recurrent_mode(True):
+        out = module(td)
+    out["y"][:, -1].sum().backward()
+    for key in CONTROLLER_KEYS:  # BPTT through the controller is kept in both settings
+        assert leaves[key].grad is not None and leaves[key].grad.abs().sum() > 0
+    for key in ("memory", "usage", "link", "read_weights", "read_vectors"):
+        grad = leaves[key].grad
+        if detach:
+            assert grad is None or grad.abs().sum() == 0, key
+        else:
+            assert grad is not None and grad.abs().sum() > 0, key
+
+
+def test_wrong_state_or_input_shape_raises():
+    module = _module()
+    td = TensorDict({"x": torch.randn(B, D), "is_init": torch.zeros(B, 1, dtype=torch.bool)}, [B])
+    td["dnc", "link"] = torch.zeros(B, 7, 6)
+    with pytest.raises(ValueError, match="'link'"):
+        module(td)
+    with pytest.raises(ValueError, match="input_size"):
+        module(TensorDict({"x": torch.randn(B, D + 1)}, [B]))
+
+
+def test_primer_specs_match_the_state_and_follow_dtype():
+    module = _module()
+    primer = module.make_tensordict_primer()
+    specs = primer.primers["dnc"]
+    assert set(specs.keys()) == set(MEMORY_STATE_KEYS + CONTROLLER_KEYS)
+    for key, shape in module.state_shapes().items():
+        assert tuple(specs[key].shape) == shape
+    assert tuple(specs["link"].shape) == (7, 7) and tuple(specs["write_weights"].shape) == (1, 7)
+    module = module.to(torch.float64)
+    assert module.make_tensordict_primer().primers["dnc", "memory"].dtype == torch.float64
+    assert all(b.dtype == torch.float64 for b in module.buffers())
+    td = TensorDict({"x": torch.randn(B, D, dtype=torch.float64)}, [B])
+    assert module(td)["next", "dnc", "link"].dtype == torch.float64
