@@ -105,7 +105,7 @@ def _traverse(dx: float, dy: float, max_range: float) -> list[tuple[int, int, fl
     cells = []
     while True:
         t = min(t_max_x, t_max_y)
-        if t >= max_range:
+        if t >= max_range - _TIE * max_range:  # a cell entered exactly at max_range is not seen
             return cells
         if abs(t_max_x - t_max_y) <= _TIE * max(1.0, t):
             # exact corner: the two edge neighbours and the diagonal cell are touched
