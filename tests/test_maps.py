@@ -53,7 +53,7 @@ def _walk_axis(spec):
 def test_geometry_every_kind_length_orientation(kind, orientation):
     for length in ALL_LENGTHS:
         spec = MapSpec(kind, length, orientation)
-        grid, start, goal, d, cells, corridor = _walk_axis(spec)
+        grid, start, goal, _, cells, corridor = _walk_axis(spec)
         assert grid.shape == spec.shape
         # border is wall, start and goal free
         assert grid[0].all() and grid[-1].all() and grid[:, 0].all() and grid[:, -1].all()
