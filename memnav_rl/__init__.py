@@ -11,6 +11,8 @@ __version__ = "0.1.0"
 from memnav_rl.envs import GridNavEnv, MapSpec, map_set
 
 # --- experts (paper §III) ---
+from memnav_rl.experts import AStarExpert, ExpertPolicy, astar
+
 # --- modules (paper §IV) ---
 from memnav_rl.modules import DNCMemory, DNCModule, make_policy
 
@@ -20,4 +22,4 @@ from memnav_rl.objectives import DAggerLoss
 # --- trainers (paper §V, Alg. 1) ---
 # --- evaluation (paper §VI, §VII) ---
 
-__all__ = ["DAggerLoss", "DNCMemory", "DNCModule", "GridNavEnv", "MapSpec", "__version__", "make_policy", "map_set"]
+__all__ = ["AStarExpert", "DAggerLoss", "DNCMemory", "DNCModule", "ExpertPolicy", "GridNavEnv", "MapSpec", "__version__", "astar", "make_policy", "map_set"]

@@ -1,1 +1,20 @@
-"""memnav_rl.experts."""
+"""memnav_rl.experts: the paper's A* expert (§III) — occupancy-grid mapping, A*, the Transform."""
+
+from memnav_rl.experts.astar import ACTION_DELTAS, astar, path_actions
+from memnav_rl.experts.expert import AStarExpert, ExpertPolicy
+from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN, update_occupancy
+from memnav_rl.experts.planner import UNREACHABLE_ACTION, IncrementalPlanner
+
+__all__ = [
+    "ACTION_DELTAS",
+    "FREE",
+    "OCCUPIED",
+    "UNKNOWN",
+    "UNREACHABLE_ACTION",
+    "AStarExpert",
+    "ExpertPolicy",
+    "IncrementalPlanner",
+    "astar",
+    "path_actions",
+    "update_occupancy",
+]

@@ -267,10 +267,10 @@ class IncrementalPlanner:
         n = self.batch_size
         self.occupancy = np.zeros((n, h, w), dtype=np.uint8)
         self.distance = np.full((n, h, w), _INF, dtype=np.int32)
-        self._path = np.zeros((n, h * w), dtype=np.int64)
+        self._path = np.zeros((n, h * w), dtype=np.int32)
         self._path_len = np.zeros(n, dtype=np.int64)
         self._path_lo = np.zeros(n, dtype=np.int64)
-        self._path_pos = np.full((n, h, w), -1, dtype=np.int64)
+        self._path_pos = np.full((n, h, w), -1, dtype=np.int32)
         self._has_field = np.zeros(n, dtype=np.bool_)
         self.num_searches = np.zeros(n, dtype=np.int64)
         self._goal = np.zeros((n, 2), dtype=np.int64)

@@ -1,0 +1,199 @@
+"""The A* expert of the paper (§III) as a TorchRL Transform, and a policy that follows it.
+
+:class:`AStarExpert` is appended to a :class:`~memnav_rl.envs.GridNavEnv`
+(``TransformedEnv(GridNavEnv(...), AStarExpert())``). On every reset and every step, for
+every env of the batch, it updates that env's occupancy grid from ``"lidar"`` at
+``"position"`` and labels the state with the first action of the lexicographically
+smallest shortest path to ``"goal"`` on that map (unknown = free), the same label as
+:func:`~memnav_rl.experts.astar.astar` on a copy of the map. The label therefore depends
+on the history of the trajectory actually driven, whoever drove it: the expert itself,
+a learner, a random policy. It never reads the true grid; from the env it takes only the
+canvas shape and each map's extent (the bounding box of the workspace).
+
+:class:`ExpertPolicy` copies ``"expert_action"`` to ``"action"``: the env driven by the
+expert (evaluation, the A* ratio, the VC data set).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Binary, Categorical, Composite
+from torchrl.envs.transforms import Transform
+
+from memnav_rl.experts.planner import IncrementalPlanner
+
+__all__ = ["AStarExpert", "ExpertPolicy"]
+
+_IN_KEYS = ["lidar", "position", "goal"]
+_OUT_KEYS = ["expert_action", "expert_reachable"]
+
+
+class AStarExpert(Transform):
+    """Occupancy-grid mapping + A* labels on every reset and step (paper §III).
+
+    Reads ``"lidar"`` ``[B, 144]`` (metres), ``"position"`` and ``"goal"`` ``[B, 2]``
+    int64 ``(row, col)``; writes
+
+    - ``"expert_action"`` ``[B]`` int64, ``Categorical(4)`` (0 down, 1 right, 2 up, 3 left):
+      first action of the lexicographically smallest shortest 4-connected path to the goal
+      on the expert's current map (order down < right < up < left);
+    - ``"expert_reachable"`` ``[B, 1]`` bool: whether the goal is reachable on that map.
+      Where it is not, the label is the fixed
+      :data:`~memnav_rl.experts.planner.UNREACHABLE_ACTION` (0), not an invented plan; at
+      the goal itself (a terminal state) the label is also 0, with ``True``.
+
+    Each env's map is cleared when that env resets (``"_reset"`` partial resets included)
+    and is updated only for the envs that step (``"_step"``). Both keys are registered in
+    the observation spec. The parent must be a :class:`~memnav_rl.envs.GridNavEnv` (or
+    expose ``canvas_shape``, ``maps`` and ``map_index`` the same way). Work per step is a
+    compiled batch loop that searches only when a newly seen obstacle blocks the plan (see
+    :mod:`memnav_rl.experts.planner`).
+
+    Args:
+        parallel: spread the batch loop over numba's threads (default: one thread).
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from memnav_rl.envs import GridNavEnv, MapSpec
+    >>> env = TransformedEnv(GridNavEnv([MapSpec("cul_de_sac", 4, 0)], batch_size=[1]),
+    ...                      AStarExpert())
+    >>> td = env.rollout(40, ExpertPolicy())
+    >>> td["action"][0].tolist()   # toward the opening, sees the closed end, goes round
+    [1, 1, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2]
+    >>> td["next", "reward"][0, -1].item()
+    1.0
+    """
+
+    def __init__(self, parallel: bool = False) -> None:
+        super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
+        self.parallel = bool(parallel)
+        self._planner: IncrementalPlanner | None = None
+        self._shapes: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add ``"expert_action"`` ``Categorical(4)`` ``[B]`` and ``"expert_reachable"``
+        ``[B, 1]`` bool to the observation spec."""
+        shape = observation_spec.shape
+        device = observation_spec.device
+        observation_spec["expert_action"] = Categorical(4, shape, device, torch.int64)
+        observation_spec["expert_reachable"] = Binary(1, (*shape, 1), device, torch.bool)
+        return observation_spec
+
+    # ------------------------------------------------------------------ state
+    @property
+    def planner(self) -> IncrementalPlanner:
+        """The per-env maps and plans (created on the first reset)."""
+        if self._planner is None:
+            raise RuntimeError("AStarExpert has no state yet: reset its env first")
+        return self._planner
+
+    def planning_grid(self, index: int) -> np.ndarray:
+        """Env ``index``'s current map as the expert plans on it: ``[H, W]`` bool over the
+        canvas, ``True`` = occupied or outside the env's map; unknown cells are free."""
+        return self.planner.planning_grid(index)
+
+    @property
+    def occupancy(self) -> torch.Tensor:
+        """``[B, H, W]`` uint8 copy of the maps: 0 unknown, 1 free, 2 occupied."""
+        return torch.from_numpy(self.planner.occupancy.copy())
+
+    def _base_env(self):
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError("AStarExpert must be appended to an env (TransformedEnv)")
+        base = parent.base_env
+        for name in ("canvas_shape", "maps", "map_index"):
+            if not hasattr(base, name):
+                raise TypeError(
+                    f"AStarExpert needs a GridNavEnv-like base env with '{name}', got "
+                    f"{type(base).__name__}"
+                )
+        return base
+
+    def _ensure_planner(self, batch_size: int):
+        base = self._base_env()
+        if self._planner is None or self._planner.batch_size != batch_size:
+            self._planner = IncrementalPlanner(batch_size, base.canvas_shape, parallel=self.parallel)
+            self._shapes = np.array([m.shape for m in base.maps], dtype=np.int64)
+        return base
+
+    # ------------------------------------------------------------------ labelling
+    def _label(
+        self,
+        data: TensorDictBase,
+        reset: torch.Tensor | None,
+        active: torch.Tensor | None,
+        extent: np.ndarray | None,
+    ) -> TensorDictBase:
+        missing = [k for k in _IN_KEYS if k not in data.keys()]
+        if missing:
+            raise KeyError(f"AStarExpert needs {_IN_KEYS} in the env's output, missing {missing}")
+        lidar, position, goal = (data.get(k) for k in _IN_KEYS)
+        n = self.planner.batch_size
+        action, reachable = self.planner.observe(
+            lidar.detach().cpu().numpy(),
+            position.detach().cpu().numpy(),
+            goal.detach().cpu().numpy() if reset is not None else None,
+            extent,
+            reset=None if reset is None else reset.reshape(n).cpu().numpy(),
+            active=None if active is None else active.reshape(n).cpu().numpy(),
+        )
+        device = position.device
+        data.set("expert_action", torch.from_numpy(action.copy()).to(device))
+        data.set("expert_reachable", torch.from_numpy(reachable.copy()).to(device).unsqueeze(-1))
+        return data
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if tensordict_reset.batch_dims != 1:
+            raise ValueError(
+                f"AStarExpert needs a batched env with batch_size [B], got "
+                f"{list(tensordict_reset.batch_size)}"
+            )
+        n = int(tensordict_reset.batch_size[0])
+        base = self._ensure_planner(n)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            mask = torch.ones(n, dtype=torch.bool)
+        extent = np.zeros((n, 4), dtype=np.int64)
+        extent[:, 2:] = self._shapes[base.map_index.cpu().numpy()]
+        return self._label(tensordict_reset, mask, None, extent)
+
+    def _step(
+        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    ) -> TensorDictBase:
+        return self._label(next_tensordict, None, tensordict.get("_step", None), None)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Not available: the expert is stateful; append it to an env instead."""
+        raise RuntimeError(
+            "AStarExpert labels from the history of an episode; append it to a GridNavEnv "
+            "with TransformedEnv(env, AStarExpert()) instead of calling it on a tensordict"
+        )
+
+
+class _CopyLabel(nn.Module):
+    def forward(self, expert_action: torch.Tensor) -> torch.Tensor:
+        return expert_action.clone()
+
+
+class ExpertPolicy(TensorDictModule):
+    """Drive by the expert: copy ``"expert_action"`` ``[B]`` int64 to ``"action"``.
+
+    Used with an env carrying :class:`AStarExpert` for evaluation, the A* ratio and the VC
+    data set. Where the goal is unreachable on the expert's map it forwards the fixed label
+    (``expert_reachable`` tells such states apart).
+
+    >>> from tensordict import TensorDict
+    >>> ExpertPolicy()(TensorDict(expert_action=torch.tensor([2, 0]), batch_size=[2]))["action"]
+    tensor([2, 0])
+    """
+
+    def __init__(self) -> None:
+        super().__init__(_CopyLabel(), in_keys=["expert_action"], out_keys=["action"])
+
