@@ -23,6 +23,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical as CategoricalSpec
+from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 from torchrl.modules import LSTMModule, ProbabilisticActor
 
@@ -69,7 +70,27 @@ class _PrimerOwnedByPolicy:
 
 
 class _PolicyLSTMModule(_PrimerOwnedByPolicy, LSTMModule):
-    """``LSTMModule`` whose primer is given by the enclosing :class:`MemoryPolicy`."""
+    """``LSTMModule`` whose primer is given by the enclosing :class:`MemoryPolicy`.
+
+    It also checks the shape of an incoming state, ``[*B, 1, hidden]``, and raises
+    ``ValueError`` naming the key instead of failing inside ``nn.LSTM``; a missing
+    ``"is_init"`` reads as "no reset" (as in :class:`DNCModule`).
+    """
+
+    def forward(self, tensordict):
+        hidden = self.lstm.hidden_size
+        for key in self.in_keys[1:3]:
+            value = tensordict.get(key, None)
+            expected = (*tensordict.batch_size, 1, hidden)
+            if value is not None and tuple(value.shape) != expected:
+                raise ValueError(
+                    f"LSTM state {key!r} has shape {tuple(value.shape)}, expected {expected}"
+                )
+        if "is_init" in tensordict.keys():
+            return super().forward(tensordict)
+        flags = torch.zeros((*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device)
+        out = super().forward(tensordict.set("is_init", flags))
+        return out.exclude("is_init", inplace=True)
 
 
 class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
@@ -77,9 +98,21 @@ class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
 
 
 def _core_primer(module: nn.Module) -> TensorDictPrimer:
-    """The primer of a recurrent core, looked up on its public class."""
-    base = LSTMModule if isinstance(module, LSTMModule) else DNCModule
-    return base.make_tensordict_primer(module)
+    """The primer of a recurrent core, with the dtype and device of its parameters.
+
+    For the LSTM this is ``LSTMModule.make_tensordict_primer``'s (zeros ``[1, H]`` under
+    each state key), built here because torchrl's always uses float32.
+    """
+    if isinstance(module, LSTMModule):
+        weight = module.lstm.weight_hh_l0
+        spec = {
+            key: Unbounded(
+                shape=(1, module.lstm.hidden_size), dtype=weight.dtype, device=weight.device
+            )
+            for key in module.in_keys[1:3]
+        }
+        return TensorDictPrimer(spec, expand_specs=True)
+    return DNCModule.make_tensordict_primer(module)
 
 
 def _mlp(
