@@ -8,7 +8,7 @@ Autonomous Robot Navigation" (2017). Data flows one way through the wings:
 __version__ = "0.1.0"
 
 # --- envs (paper §III, §VI-A) ---
-from memnav_rl.envs import GridNavEnv, MapSpec, map_set
+from memnav_rl.envs import GridNavEnv, MapSpec, map_set  # noqa: I001  (wings in data-flow order)
 
 # --- experts (paper §III) ---
 from memnav_rl.experts import AStarExpert, ExpertPolicy, astar
@@ -21,5 +21,13 @@ from memnav_rl.objectives import DAggerLoss
 
 # --- trainers (paper §V, Alg. 1) ---
 # --- evaluation (paper §VI, §VII) ---
+from memnav_rl.evaluation import (
+    EvalResult,
+    EvalSet,
+    eval_set,
+    evaluate,
+    extrapolation_set,
+    interpolation_set,
+)
 
-__all__ = ["AStarExpert", "DAggerLoss", "DNCMemory", "DNCModule", "ExpertPolicy", "GridNavEnv", "MapSpec", "__version__", "astar", "make_policy", "map_set"]
+__all__ = ["AStarExpert", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "MapSpec", "__version__", "astar", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "make_policy", "map_set"]

@@ -1,0 +1,287 @@
+"""Tests of memnav_rl.evaluation.metrics: evaluate() and EvalResult (paper §VII, Tables III-IV)."""
+
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from memnav_rl.envs import MAX_RANGE, MapSpec
+from memnav_rl.evaluation.eval_sets import extrapolation_set, interpolation_set
+from memnav_rl.evaluation.metrics import evaluate
+from memnav_rl.evaluation.results import EvalResult
+from memnav_rl.experts import ExpertPolicy
+
+# (d_row, d_col) of the actions: down, right, up, left.
+DELTAS = ((1, 0), (0, 1), (-1, 0), (0, -1))
+
+
+def _toward_goal(position: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Step along the axis of the larger offset to the goal (never around obstacles)."""
+    d = goal - position
+    use_row = d[:, 0].abs() >= d[:, 1].abs()
+    row_action = torch.where(d[:, 0] > 0, 0, 2)
+    col_action = torch.where(d[:, 1] > 0, 1, 3)
+    return torch.where(use_row, row_action, col_action).long()
+
+
+def toward_goal_policy() -> TensorDictModule:
+    return TensorDictModule(_toward_goal, in_keys=["position", "goal"], out_keys=["action"])
+
+
+def random_policy(seed: int = 0) -> TensorDictModule:
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(observation: torch.Tensor) -> torch.Tensor:
+        return torch.randint(0, 4, observation.shape[:1], generator=gen)
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
+
+
+def _bfs_length(grid: np.ndarray, start, goal) -> int:
+    """Shortest 4-connected path length on the full (known) map, by breadth-first search."""
+    dist = {tuple(start): 0}
+    queue = deque([tuple(start)])
+    while queue:
+        r, c = queue.popleft()
+        if (r, c) == tuple(goal):
+            return dist[(r, c)]
+        for dr, dc in DELTAS:
+            n = (r + dr, c + dc)
+            if not grid[n] and n not in dist:
+                dist[n] = dist[(r, c)] + 1
+                queue.append(n)
+    raise AssertionError("goal unreachable")
+
+
+# ------------------------------------------------------------------ the expert itself
+
+
+def _assert_perfect(result: EvalResult) -> None:
+    for e in result.episodes:
+        assert e["success"] and not e["collision"] and not e["truncated"], e
+        assert e["class_accuracy"] == 1.0
+        assert e["astar_ratio"] == 1.0
+        assert e["steps"] == e["expert_steps"]
+    for row in result.table():
+        assert row["success_pct"] == 100.0
+        assert row["class_acc_pct"] == 100.0
+        assert row["astar_ratio"] == 1.0
+
+
+def test_expert_is_perfect_on_the_full_interpolation_set():
+    ts = interpolation_set()
+    result = evaluate(ExpertPolicy(), ts.maps, ts.max_steps)
+    assert len(result) == 100
+    _assert_perfect(result)
+    assert [r["map_type"] for r in result.table()] == ["Parallel Walls", "Cul-de-sac"]
+
+
+def test_expert_is_perfect_on_extrapolation_subsample_with_length_120():
+    # Speed: a subsample of the 202 extrapolation maps (both kinds at lengths 20, 61, 120,
+    # the longest included) under the set's 500-step limit; the full set runs in the
+    # benchmark and the recipe.
+    ts = extrapolation_set()
+    maps = [m for m in ts.maps if m.length in (20, 61, 120)]
+    assert {(m.length, m.kind) for m in maps} >= {(120, "cul_de_sac"), (120, "parallel_walls")}
+    result = evaluate(ExpertPolicy(), maps, ts.max_steps)
+    _assert_perfect(result)
+    # The expert's path on a cul-de-sac enters the U, sees the closed end, comes back out
+    # and goes around: longer than the shortest path on the known map; on parallel walls
+    # it is the straight shortest path.
+    for spec, e in zip(maps, result.episodes):
+        grid, start, goal = spec.build()
+        shortest = _bfs_length(grid, start, goal)
+        if spec.kind == "parallel_walls":
+            assert e["expert_steps"] == shortest
+        else:
+            assert e["expert_steps"] > shortest + spec.length
+
+
+# ------------------------------------------------------------------ hand-computed policy
+
+HAND_MAPS = [
+    MapSpec("parallel_walls", 3, 0),
+    MapSpec("cul_de_sac", 7, 180),
+    MapSpec("parallel_walls", 5, 90),
+    MapSpec("cul_de_sac", 9, 270),
+]
+
+
+def _hand_expected(spec: MapSpec, max_steps: int) -> dict:
+    """What the toward-goal policy must score, worked out from the map geometry.
+
+    Start and goal lie on the corridor axis. On parallel walls the straight line is free:
+    the policy walks start_offset + length + goal_offset - 1 cells to the goal, and the
+    expert (unknown = free, the straight line is the only Manhattan-shortest path) labels
+    every step "toward the goal" and drives the same path. On a cul-de-sac the policy walks
+    into the closing wall: start_offset + length moves, the last one a collision. The
+    expert sees the closing wall once a beam enters it closer than MAX_RANGE (5 m), i.e.
+    at d <= 5 cells from the wall (entry at d - 0.5 m); before that (d >= 6) its label is
+    "toward the goal", after it the way back out.
+    """
+    if spec.kind == "parallel_walls":
+        n = spec.start_offset + spec.length + spec.goal_offset - 1
+        if n <= max_steps:
+            return dict(
+                success=True,
+                collision=False,
+                truncated=False,
+                steps=n,
+                agree=n,
+                expert_steps=n,
+                ratio=1.0,
+            )
+        return dict(
+            success=False,
+            collision=False,
+            truncated=True,
+            steps=max_steps,
+            agree=max_steps,
+            ratio=math.nan,
+        )
+    d0 = spec.start_offset + spec.length  # cells from the start to the closing wall
+    seen_within = math.ceil(MAX_RANGE + 0.5) - 1  # largest d with d - 0.5 < 5: 5
+    steps = min(d0, max_steps)
+    distances = range(d0, d0 - steps, -1)  # d before each move
+    agree = sum(d > seen_within for d in distances)
+    return dict(
+        success=False,
+        collision=d0 <= max_steps,
+        truncated=d0 > max_steps,
+        steps=steps,
+        agree=agree,
+        ratio=math.nan,
+    )
+
+
+@pytest.mark.parametrize("max_steps", [200, 6])
+def test_toward_goal_policy_matches_hand_computation(max_steps):
+    result = evaluate(toward_goal_policy(), HAND_MAPS, max_steps)
+    # By hand for the default geometry (start_offset = goal_offset = 3):
+    # parallel walls L=3: 8 steps, L=5: 10 steps; cul-de-sac L=7: 10 moves, 5 agreeing;
+    # L=9: 12 moves, 7 agreeing. With max_steps = 6 all four are truncated.
+    if max_steps == 200:
+        assert [e["steps"] for e in result.episodes] == [8, 10, 10, 12]
+        assert [e["agree_steps"] for e in result.episodes] == [8, 5, 10, 7]
+    for spec, e in zip(HAND_MAPS, result.episodes):
+        want = _hand_expected(spec, max_steps)
+        assert (e["success"], e["collision"], e["truncated"]) == (
+            want["success"],
+            want["collision"],
+            want["truncated"],
+        ), spec
+        assert e["steps"] == want["steps"], spec
+        assert e["agree_steps"] == want["agree"], spec
+        assert e["class_accuracy"] == pytest.approx(want["agree"] / want["steps"])
+        if want["success"]:
+            assert e["expert_steps"] == want["expert_steps"]
+            assert e["astar_ratio"] == pytest.approx(want["ratio"])
+        else:
+            assert math.isnan(e["astar_ratio"])
+        assert (e["kind"], e["length"], e["orientation"]) == (
+            spec.kind,
+            spec.length,
+            spec.orientation,
+        )
+    # The trajectory is the straight line: each cell one step closer to the goal.
+    for spec, traj, e in zip(HAND_MAPS, result.trajectories, result.episodes):
+        assert len(traj.actions) == e["steps"] and len(traj.positions) == e["steps"] + 1
+        _, start, _ = spec.build()
+        assert tuple(traj.positions[0]) == start
+        assert len(set(traj.actions.tolist())) == 1
+
+
+def test_chunked_batches_give_the_same_rows():
+    whole = evaluate(toward_goal_policy(), HAND_MAPS, 200)
+    chunked = evaluate(toward_goal_policy(), HAND_MAPS, 200, batch_size=3)
+    assert chunked.episodes == whole.episodes
+
+
+# ------------------------------------------------------------------ random and learned policies
+
+
+def test_random_policy_scores_low_and_rows_are_consistent():
+    maps = list(interpolation_set().maps[:24])
+    result = evaluate(random_policy(0), maps, 200)
+    rows = result.table()
+    assert all(r["success_pct"] <= 20.0 for r in rows)
+    mean_acc = np.mean([e["class_accuracy"] for e in result.episodes])
+    assert 0.05 < mean_acc < 0.5  # chance is 1/4
+    for e, traj in zip(result.episodes, result.trajectories):
+        # Accuracy is counted over the policy's own steps only, until done.
+        assert e["agree_steps"] == int((traj.actions == traj.expert_actions).sum())
+        assert len(traj.actions) == e["steps"] >= 1
+        assert e["success"] + e["collision"] + e["truncated"] == 1
+        # Every move but a colliding last one follows the action.
+        moves = traj.positions[1:] - traj.positions[:-1]
+        ok = [tuple(m) == DELTAS[a] for m, a in zip(moves, traj.actions)]
+        assert all(ok[:-1]) and (ok[-1] or e["collision"])
+
+
+@pytest.mark.parametrize("arch", ["lstm", "dnc"])
+def test_untrained_recurrent_policy_runs_greedy_and_deterministic(arch):
+    from memnav_rl.modules import make_policy
+
+    torch.manual_seed(0)
+    policy = make_policy(arch)
+    first = evaluate(policy, HAND_MAPS, 30)
+    again = evaluate(policy, HAND_MAPS, 30)
+    assert first.episodes == again.episodes  # greedy: no sampling
+    for e in first.episodes:
+        assert 1 <= e["steps"] <= 30
+        assert 0.0 <= e["class_accuracy"] <= 1.0
+
+
+# ------------------------------------------------------------------ errors
+
+
+def test_policy_without_action_key_is_rejected():
+    logits_only = TensorDictModule(
+        lambda obs: torch.zeros(obs.shape[0], 4), in_keys=["observation"], out_keys=["logits"]
+    )
+    with pytest.raises(ValueError, match="'action'"):
+        evaluate(logits_only, HAND_MAPS, 10)
+
+
+def test_policy_reading_unknown_keys_is_rejected():
+    needs_camera = TensorDictModule(
+        lambda img: torch.zeros(img.shape[0], dtype=torch.long),
+        in_keys=["camera"],
+        out_keys=["action"],
+    )
+    with pytest.raises(ValueError, match="camera"):
+        evaluate(needs_camera, HAND_MAPS, 10)
+
+
+def test_policy_writing_bad_actions_is_rejected():
+    floats = TensorDictModule(
+        lambda obs: torch.zeros(obs.shape[0]), in_keys=["observation"], out_keys=["action"]
+    )
+    with pytest.raises(ValueError, match="integer"):
+        evaluate(floats, HAND_MAPS, 10)
+    out_of_range = TensorDictModule(
+        lambda obs: torch.full((obs.shape[0],), 4), in_keys=["observation"], out_keys=["action"]
+    )
+    with pytest.raises(ValueError, match=r"0\.\.3"):
+        evaluate(out_of_range, HAND_MAPS, 10)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "err", "match"),
+    [
+        (dict(maps=[]), ValueError, "maps"),
+        (dict(maps="interp"), TypeError, "maps"),
+        (dict(maps=[1, 2]), TypeError, "MapSpec"),
+        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(max_steps=2.5), ValueError, "max_steps"),
+        (dict(max_steps=True), ValueError, "max_steps"),
+        (dict(batch_size=0), ValueError, "batch_size"),
+    ],
+)
+def test_invalid_arguments(kwargs, err, match):
+    args = dict(policy=toward_goal_policy(), maps=HAND_MAPS, max_steps=10) | kwargs
+    with pytest.raises(err, match=match):
+        evaluate(**args)
