@@ -191,14 +191,13 @@ def test_collector_registers_the_primer_once(arch):
         assert batches[0]["next", "recurrent_state_h"].shape == (3, 4, 1, 128)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc"])
 def test_rollout_in_gridnav_env(arch):
-    from memnav_rl.envs import GridNavEnv
+    from memnav_rl.envs import GridNavEnv, MapSpec
 
     policy = _policy(arch)
-    env = TransformedEnv(
-        GridNavEnv("train", batch_size=[2], seed=0), policy.make_tensordict_primer()
-    )
+    maps = [MapSpec("cul_de_sac", 4, 0), MapSpec("parallel_walls", 6, 90)]
+    env = TransformedEnv(GridNavEnv(maps, batch_size=[2], seed=0), policy.make_tensordict_primer())
     with torch.no_grad():
         data = env.rollout(5, policy, break_when_any_done=False)
     assert data["action"].shape == (2, 5)
