@@ -14,6 +14,7 @@ steps without terminating is truncated.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Sequence
@@ -24,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite
 from torchrl.envs import EnvBase
 
-from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table
+from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table, lidar_scan
 from memnav_rl.envs.maps import MapSpec, map_set
 
 __all__ = ["ACTIONS", "LIDAR_CACHE_BYTES", "GridNavEnv"]
@@ -139,6 +140,7 @@ class GridNavEnv(EnvBase):
         self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
         self._env_arange = torch.arange(n_env, device=dev)
         self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
+        self._resets.zero_()  # the first reset() is reset number 0
 
     # ----------------------------------------------------------------- construction
     def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
@@ -192,18 +194,15 @@ class GridNavEnv(EnvBase):
         self._obs_table = self._observation_table(built, offsets) if lidar_cache else None
 
     def _observation_table(self, built: list, offsets: np.ndarray) -> torch.Tensor:
-        """``[number of cells, 145]`` float32: the observation at every cell of every map."""
-        rows, seen = [], {}
+        """``[number of cells, 145]`` float32: the observation at every free cell of every
+        map (rows of wall cells are zero; no robot ever stands there)."""
+        _canonical_lidars([dataclasses.replace(s, orientation=0) for s in self._maps])
+        rows = []
         for m, spec in enumerate(self._maps):
-            if spec not in seen:
-                grid = torch.as_tensor(built[m][0], device=self.device)
-                ids = slice(int(offsets[m]), int(offsets[m]) + grid.numel())
-                cells = self._cell_pos[ids]
-                base = torch.zeros(len(cells), dtype=torch.int64, device=self.device)
-                lidar = _trace(grid.reshape(-1), base, cells, grid.shape, self._beams)
-                heading = _heading(cells, self._goals[m].expand(len(cells), 2))
-                seen[spec] = torch.cat([lidar, heading], dim=-1)
-            rows.append(seen[spec])
+            lidar = torch.as_tensor(_map_lidar(spec), device=self.device)
+            ids = slice(int(offsets[m]), int(offsets[m]) + built[m][0].size)
+            heading = _heading(self._cell_pos[ids], self._goals[m].expand(len(lidar), 2))
+            rows.append(torch.cat([lidar, heading], dim=-1))
         return torch.cat(rows)
 
     def _make_specs(self) -> None:
@@ -365,6 +364,62 @@ class GridNavEnv(EnvBase):
         if seed is None:
             seed = int(torch.randint(0, 2**62, ()).item())
         self._gen.manual_seed(int(seed))
+
+
+_CANONICAL_LIDAR: dict[MapSpec, np.ndarray] = {}
+
+
+def _canonical_lidars(specs: Sequence[MapSpec]) -> None:
+    """Trace the lidar at every free cell of the canonical maps ``specs`` into the cache.
+
+    A reading depends only on the cells within ``MAX_RANGE`` of the robot, i.e. on the
+    ``(2R + 1) x (2R + 1)`` window around it (``R = ceil(MAX_RANGE)``, outside the map =
+    occupied). The free cells of all maps share few distinct windows (a long corridor
+    looks the same all along its middle), so each distinct window is traced once.
+    """
+    todo = [s for s in dict.fromkeys(specs) if s not in _CANONICAL_LIDAR]
+    if not todo:
+        return
+    r = math.ceil(MAX_RANGE)
+    side = 2 * r + 1
+    grids, frees, windows = [], [], []
+    for spec in todo:
+        grid = spec.build_canonical()[0]
+        padded = np.pad(grid, r, constant_values=True)
+        free = np.argwhere(~grid)
+        win = np.lib.stride_tricks.sliding_window_view(padded, (side, side))
+        grids.append(grid)
+        frees.append(free)
+        windows.append(win[free[:, 0], free[:, 1]].reshape(len(free), -1))
+    packed = np.ascontiguousarray(np.packbits(np.concatenate(windows), axis=1))
+    keys, inverse = np.unique(packed.view(f"V{packed.shape[1]}").ravel(), return_inverse=True)
+    unique = np.unpackbits(keys.view(np.uint8).reshape(len(keys), -1), axis=1)
+    unique = unique[:, : side * side].astype(np.bool_).reshape(-1, side, side)
+    centre = torch.full((len(unique), 2), r, dtype=torch.int64)
+    traced = lidar_scan(torch.as_tensor(unique), centre).numpy()
+    start = 0
+    for spec, grid, free in zip(todo, grids, frees):
+        out = np.zeros((*grid.shape, NUM_BEAMS), dtype=np.float32)
+        out[free[:, 0], free[:, 1]] = traced[inverse.reshape(-1)[start : start + len(free)]]
+        out.flags.writeable = False
+        _CANONICAL_LIDAR[spec] = out
+        start += len(free)
+
+
+def _map_lidar(spec: MapSpec) -> np.ndarray:
+    """``[H * W, 144]`` float32 lidar at every cell of the built map (zero at walls).
+
+    The map is the canonical one turned ``q = orientation / 90`` times counter-clockwise as
+    displayed; each world direction turns with it, by -90° per turn in the lidar's angle
+    convention, so beam ``k`` of the turned map is beam ``k + 36 q`` of the canonical one.
+    The beam table is exactly quarter-turn symmetric, so this equals tracing the turned map.
+    """
+    q = spec.orientation // 90
+    canonical_spec = dataclasses.replace(spec, orientation=0)
+    _canonical_lidars([canonical_spec])
+    canonical = _CANONICAL_LIDAR[canonical_spec]
+    turned = np.roll(np.rot90(canonical, q, axes=(0, 1)), -q * (NUM_BEAMS // 4), axis=-1)
+    return np.ascontiguousarray(turned).reshape(-1, NUM_BEAMS)
 
 
 def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

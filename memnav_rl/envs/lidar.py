@@ -10,7 +10,9 @@ The robot always sits at a cell centre, so the cells a beam passes through, and 
 distances at which it enters them, are the same from every cell. :func:`beam_table`
 computes that traversal once, exactly (Amanatides–Woo grid traversal: step to whichever
 cell boundary, vertical or horizontal, the ray crosses next), and :func:`lidar_scan` is
-a batched gather over it.
+a batched gather over it. The beams of one quadrant are traced and the other three
+quadrants are their exact quarter turns, so the scan of a map rotated by 90° is exactly
+the rotated scan (beams shifted by 36), bit for bit.
 
 Exact corners. A ray that passes exactly through a lattice corner (with 2.5° steps this
 happens only on the diagonals 45°, 135°, 225°, 315°) is taken to *touch* all three cells
@@ -125,7 +127,16 @@ def _traverse(dx: float, dy: float, max_range: float) -> list[tuple[int, int, fl
 
 @functools.lru_cache(maxsize=8)
 def _cpu_table(num_beams: int, max_range: float) -> BeamTable:
-    rays = [_traverse(*_direction(k, num_beams), max_range) for k in range(num_beams)]
+    if num_beams % 4 == 0:
+        # trace one quadrant; the others are its exact quarter turns, (dr, dc) -> (dc, -dr),
+        # so that the lidar of a rotated map is exactly the rotated lidar
+        quarter = [_traverse(*_direction(k, num_beams), max_range) for k in range(num_beams // 4)]
+        rays = list(quarter)
+        for _ in range(3):
+            quarter = [[(dc, -dr, t) for dr, dc, t in ray] for ray in quarter]
+            rays += quarter
+    else:
+        rays = [_traverse(*_direction(k, num_beams), max_range) for k in range(num_beams)]
     k_max = max(1, *(len(r) for r in rays))
     offsets = torch.zeros(num_beams, k_max, 2, dtype=torch.int64)
     entry = torch.full((num_beams, k_max), float(max_range), dtype=torch.float64)
