@@ -135,7 +135,6 @@ def test_reaching_the_goal_gives_plus_one():
 
 def test_cul_de_sac_end_is_a_collision():
     spec = MapSpec("cul_de_sac", 5, 0)
-    _, start, _ = spec.build()
     env = GridNavEnv([spec], seed=0)
     td = env.reset()
     steps = spec.start_offset + spec.length  # to the last corridor cell
