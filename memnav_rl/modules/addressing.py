@@ -184,7 +184,7 @@ def temporal_link(
     """Temporal link matrix L_t[i, j] = (1 − w[i] − w[j]) L_{t−1}[i, j] + w[i] p_{t−1}[j].
 
     L_t[i, j] is how much slot i was written right after slot j. The diagonal is set to
-    exactly 0. Built with one ``[B, N, N]`` allocation (the result) and in-place updates.
+    exactly 0.
 
     Args:
         prev_link: L_{t−1} ∈ [0, 1], ``[B, N, N]``.
@@ -200,9 +200,8 @@ def temporal_link(
              [1., 0.]]])
     """
     w_i = w.unsqueeze(-1)
-    link = prev_link * (1.0 - w_i)
-    link = link.addcmul(prev_link, w.unsqueeze(-2), value=-1.0)
-    link = link.baddbmm(w_i, prev_precedence.unsqueeze(-2))
+    scale = (1.0 - w_i) - w.unsqueeze(-2)  # 1 − w[i] − w[j]
+    link = (prev_link * scale).baddbmm_(w_i, prev_precedence.unsqueeze(-2))
     link.diagonal(dim1=-2, dim2=-1).zero_()
     return link
 
@@ -232,11 +231,11 @@ def directional_weights(
     """Forward and backward weightings f = L_t w^r_{t−1}, b = L_tᵀ w^r_{t−1}, from L_{t−1}.
 
     Expanding :func:`temporal_link` gives both products from the *previous* link matrix
-    with two batched matrix products, without forming L_t (so the backward pass needs no
-    ``[B, N, N]`` temporaries). With ρ = w^r_{t−1} of one head and d_i = L_{t−1}[i, i]:
+    with two batched matrix products, without forming L_t, so no gradient has to flow
+    through L_t and the backward pass needs no ``[B, N, N]`` temporaries. With ρ = w^r_{t−1} of one head and d_i = L_{t−1}[i, i]:
 
         f_i = (1 − w_i)(L_{t−1} ρ)_i − (L_{t−1}(w∘ρ))_i + w_i (p_{t−1}·ρ) − ((1 − 2w_i) d_i + w_i p_i) ρ_i
-        b_j = (L_{t−1}ᵀ((1 − w)∘ρ))_j − w_j (L_{t−1}ᵀ ρ)_j + p_j (w·ρ) − ((1 − 2w_j) d_j + w_j p_j) ρ_j
+        b_j = (1 − w_j)(L_{t−1}ᵀ ρ)_j − (L_{t−1}ᵀ(w∘ρ))_j + p_j (w·ρ) − ((1 − 2w_j) d_j + w_j p_j) ρ_j
 
     Equal to ``temporal_link(...) @ ρ`` and ``temporal_link(...)ᵀ @ ρ``.
 
@@ -259,16 +258,19 @@ def directional_weights(
     num_reads = rho.shape[1]
     w_row = w.unsqueeze(1)  # [B, 1, N]
     p_row = prev_precedence.unsqueeze(1)
-    # Forward: rows of ρ·L_{t−1}ᵀ for ρ and w∘ρ, in one product.
-    fwd = torch.bmm(torch.cat([rho, w_row * rho], dim=1), prev_link.transpose(1, 2))
-    # Backward: ρ·L_{t−1} for ρ and (1 − w)∘ρ, in one product.
-    bwd = torch.bmm(torch.cat([rho, (1.0 - w_row) * rho], dim=1), prev_link)
+    # Both directions need L_{t−1} applied to ρ and w∘ρ (since (1 − w)∘ρ = ρ − w∘ρ):
+    # rows of [ρ; w∘ρ]·L_{t−1}ᵀ give the forward sums, rows of [ρ; w∘ρ]·L_{t−1} the backward.
+    x = torch.cat([rho, w_row * rho], dim=1)
+    fwd = torch.bmm(x, prev_link.transpose(1, 2))
+    bwd = torch.bmm(x, prev_link)
+    l_rho, l_wrho = fwd[:, :num_reads], fwd[:, num_reads:]
+    lt_rho, lt_wrho = bwd[:, :num_reads], bwd[:, num_reads:]
     diag = torch.diagonal(prev_link, dim1=-2, dim2=-1).unsqueeze(1)
     self_loop = ((1.0 - 2.0 * w_row) * diag + w_row * p_row) * rho
     p_dot = (p_row * rho).sum(-1, keepdim=True)  # [B, R, 1]
     w_dot = (w_row * rho).sum(-1, keepdim=True)
-    forward = (1.0 - w_row) * fwd[:, :num_reads] - fwd[:, num_reads:] + w_row * p_dot - self_loop
-    backward = bwd[:, num_reads:] - w_row * bwd[:, :num_reads] + p_row * w_dot - self_loop
+    forward = (1.0 - w_row) * l_rho - l_wrho + w_row * p_dot - self_loop
+    backward = (1.0 - w_row) * lt_rho - lt_wrho + p_row * w_dot - self_loop
     return forward, backward
 
 

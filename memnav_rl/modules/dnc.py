@@ -172,7 +172,7 @@ class DNCModule(TensorDictModuleBase):
             torch.cat([x, prev_reads], dim=-1), (state["controller_h"], state["controller_c"])
         )
         xi = self.interface_layer(h)
-        new = self.memory.step(self.memory.interface(xi), state)
+        new = self.memory.step(self.memory.interface(xi), state, link_grad=not self.detach_memory)
         new["controller_h"] = h
         new["controller_c"] = c
         out = torch.cat([h, new["read_vectors"].flatten(1)], dim=-1)
@@ -183,8 +183,12 @@ class DNCModule(TensorDictModuleBase):
         """Zero the state of the rows where ``is_init [B]`` is set."""
         if not bool(is_init.any()):
             return state
-        keep = ~is_init
-        return {k: v * keep.view(-1, *([1] * (v.dim() - 1))).to(v.dtype) for k, v in state.items()}
+        if bool(is_init.all()):
+            return {k: torch.zeros_like(v) for k, v in state.items()}
+        return {
+            k: torch.where(is_init.view(-1, *([1] * (v.dim() - 1))), 0.0, v)
+            for k, v in state.items()
+        }
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Run one step (sequential mode) or every step of the last batch dim (recurrent)."""

@@ -194,8 +194,18 @@ class DNCMemory(nn.Module):
             read_modes=F.softmax(modes.reshape(-1, r, 3), dim=-1),
         )
 
-    def step(self, interface: DNCInterface, state: Mapping[str, torch.Tensor]) -> dict:
+    def step(
+        self,
+        interface: DNCInterface,
+        state: Mapping[str, torch.Tensor],
+        link_grad: bool = True,
+    ) -> dict:
         """One memory time step from an already split interface; returns the new state dict.
+
+        ``link_grad=False`` computes L_t without autograd: valid when the state is
+        detached before the next step, since the reads of this step use L_{t−1} (see
+        :func:`~memnav_rl.modules.addressing.directional_weights`), so no gradient of
+        this step's outputs flows through L_t.
 
         Order (Graves et al. 2016, Methods): usage u_t from w^w_{t−1}, w^r_{t−1} and the
         free gates; allocation a_t; write content c^w_t on M_{t−1}; write weighting w^w_t;
@@ -223,7 +233,8 @@ class DNCMemory(nn.Module):
             alloc, write_content, interface.allocation_gate, interface.write_gate
         )
         memory = addressing.erase_and_add(prev_memory, w, interface.erase, interface.write_vector)
-        link = addressing.temporal_link(prev_link, w, prev_precedence)
+        with torch.set_grad_enabled(link_grad and torch.is_grad_enabled()):
+            link = addressing.temporal_link(prev_link, w, prev_precedence)
         forward, backward = addressing.directional_weights(
             prev_link, w, prev_precedence, prev_read_weights
         )
