@@ -153,6 +153,49 @@ def _read_action(td: TensorDictBase, batch: int) -> torch.Tensor:
     return action
 
 
+def _act(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    td: TensorDictBase,
+    active: torch.Tensor,
+    buffers: dict[Any, torch.Tensor],
+) -> TensorDictBase:
+    """Call the policy on the envs still running only and scatter its outputs to ``[B]``.
+
+    Finished envs are dropped from the policy's batch, so a long tail of a few running
+    episodes costs the network a few rows, not the whole batch. Their rows of the outputs
+    keep stale values (``buffers`` holds one ``[B, ...]`` tensor per output key, reused
+    from step to step); the env ignores them under ``"_step"`` and they are never counted.
+    """
+    if bool(active.all()):
+        return policy(td)
+    idx = active.nonzero().squeeze(-1)
+    in_keys = getattr(policy, "in_keys", None)
+    source = td.select(*in_keys, strict=False) if in_keys else td
+    sub = policy(source[idx])
+    keys = getattr(policy, "out_keys", None) or list(sub.keys(True, True))
+    leaves = []
+    for key in keys:
+        value = sub.get(key, None)
+        if isinstance(value, TensorDictBase):
+            leaves += [(_join(key, k), value.get(k)) for k in value.keys(True, True)]
+        elif isinstance(value, torch.Tensor):
+            leaves.append((key, value))
+    batch = td.batch_size[0]
+    for key, value in leaves:
+        full = buffers.get(key)
+        if full is None or full.shape[1:] != value.shape[1:] or full.dtype != value.dtype:
+            full = torch.zeros((batch, *value.shape[1:]), dtype=value.dtype, device=value.device)
+            buffers[key] = full
+        full[idx] = value
+        td.set(key, full)
+    return td
+
+
+def _join(prefix: Any, key: Any) -> tuple:
+    head = prefix if isinstance(prefix, tuple) else (prefix,)
+    return head + (key if isinstance(key, tuple) else (key,))
+
+
 def _rollout_chunk(
     env: TransformedEnv,
     policy: Callable[[TensorDictBase], TensorDictBase],
@@ -176,8 +219,9 @@ def _rollout_chunk(
     agree = torch.zeros_like(steps)
     positions = [td.get("position").reshape(batch, 2).clone()]
     actions, labels = [], []
+    buffers: dict[Any, torch.Tensor] = {}
     for _ in range(max_steps):
-        td = policy(td)
+        td = _act(policy, td, active, buffers)
         action = _read_action(td, batch)
         label = td.get("expert_action").reshape(batch)
         actions.append(action.clone())
