@@ -181,6 +181,16 @@ def _trajectory_arrays(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     return pos, wrong
 
 
+def _lane_segments(pos: np.ndarray, offset: float = 0.18) -> np.ndarray:
+    """``[T, 2, 2]`` (row, col) segments of a path of cells ``[T + 1, 2]``, each shifted by
+    ``offset`` cells to the right of its direction of travel (drawn with row growing down)."""
+    start, end = pos[:-1], pos[1:]
+    d = end - start
+    # Right of travel with row pointing down: (d_row, d_col) -> (d_col, -d_row).
+    shift = np.stack([d[:, 1], -d[:, 0]], axis=-1) * offset
+    return np.stack([start + shift, end + shift], axis=1)
+
+
 def plot_trajectory(
     spec: MapSpec,
     trajectory: Trajectory,
@@ -189,9 +199,11 @@ def plot_trajectory(
 ) -> Path:
     """A PNG of one episode: the map, the driven path, start, goal, and disagreements.
 
-    Walls are dark; the path runs from the start (green) to its last cell (the goal is a
-    red star); red dots mark the cells where the policy's action differed from the
-    expert's label for that history.
+    Walls are dark; the path runs from the start (green dot) and is coloured by time step;
+    each move is drawn a little to the right of its direction of travel (like traffic), so
+    the way into a cul-de-sac and the way back out stay apart. The goal is a red star; red
+    dots mark the cells where the policy's action differed from the expert's label for
+    that history.
     """
     if not isinstance(spec, MapSpec):
         raise TypeError(f"spec must be a MapSpec, got {type(spec).__name__}")
@@ -204,8 +216,16 @@ def plot_trajectory(
     scale = min(12.0 / w, 8.0 / h, 0.5)
     fig, ax = plt.subplots(figsize=(max(3.0, w * scale), max(2.0, h * scale + 0.6)), dpi=120)
     ax.imshow(grid, cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
-    if len(pos):
-        ax.plot(pos[:, 1], pos[:, 0], color="tab:blue", linewidth=1.2)
+    if len(pos) > 1:
+        from matplotlib.collections import LineCollection
+
+        segments = _lane_segments(pos)
+        lines = LineCollection(segments[:, :, ::-1], cmap="viridis", linewidths=1.6)
+        lines.set_array(np.arange(len(segments), dtype=float))
+        ax.add_collection(lines)
+        bar = fig.colorbar(lines, ax=ax, fraction=0.03, pad=0.01)
+        bar.set_label("step", fontsize=7)
+        bar.ax.tick_params(labelsize=6)
     if wrong.any():
         bad = pos[:-1][wrong]
         ax.scatter(bad[:, 1], bad[:, 0], s=10, color="tab:red", zorder=3, label="action ≠ expert")
