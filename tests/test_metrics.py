@@ -79,19 +79,18 @@ def test_expert_is_perfect_on_the_full_interpolation_set():
     assert [r["map_type"] for r in result.table()] == ["Parallel Walls", "Cul-de-sac"]
 
 
-def test_expert_is_perfect_on_extrapolation_subsample_with_length_120():
-    # Speed: a subsample of the 202 extrapolation maps (both kinds at lengths 20, 61, 120,
-    # the longest included) under the set's 500-step limit; the full set runs in the
-    # benchmark and the recipe.
+def test_expert_is_perfect_on_the_full_extrapolation_set():
     ts = extrapolation_set()
-    maps = [m for m in ts.maps if m.length in (20, 61, 120)]
-    assert {(m.length, m.kind) for m in maps} >= {(120, "cul_de_sac"), (120, "parallel_walls")}
-    result = evaluate(ExpertPolicy(), maps, ts.max_steps)
+    result = evaluate(ExpertPolicy(), ts.maps, ts.max_steps)
+    assert len(result) == 202
+    assert max(e["length"] for e in result.episodes) == 120
     _assert_perfect(result)
     # The expert's path on a cul-de-sac enters the U, sees the closed end, comes back out
     # and goes around: longer than the shortest path on the known map; on parallel walls
-    # it is the straight shortest path.
-    for spec, e in zip(maps, result.episodes):
+    # it is the straight shortest path. Checked against breadth-first search on a subset.
+    for spec, e in zip(ts.maps, result.episodes):
+        if spec.length not in (20, 61, 120):
+            continue
         grid, start, goal = spec.build()
         shortest = _bfs_length(grid, start, goal)
         if spec.kind == "parallel_walls":
