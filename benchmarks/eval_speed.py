@@ -5,7 +5,11 @@ on the interpolation set (100 maps, 200 steps) and the extrapolation set (202 ma
 500 steps) with ``evaluate``; prints a markdown table. The first pass also measures the
 expert's own path on every map (cached per map afterwards), the second pass reuses it.
 
-    python benchmarks/eval_speed.py [--threads 2] [--repeats 2]
+    python benchmarks/eval_speed.py [--threads 1] [--repeats 2]
+
+One torch thread is the default: the per-step tensors are small (batch <= 202), so
+intra-op threads gain little, and on a busy 2-core machine a second spinning thread can
+slow each step down many times over.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from memnav_rl.modules import make_policy
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--arch", default="dnc")
     args = parser.parse_args()

@@ -61,7 +61,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--trajectories", type=int, default=2, help="cul-de-sac pictures per policy and set"
     )
     parser.add_argument("--gif", action="store_true", help="also write trajectory GIFs")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (default 1: the per-step tensors are small, and more "
+        "threads than free cores slow every step down)",
+    )
     parser.add_argument(
         "--maps",
         type=int,
