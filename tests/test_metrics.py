@@ -199,6 +199,51 @@ def test_chunked_batches_give_the_same_rows():
     assert chunked.episodes == whole.episodes
 
 
+class DetourPolicy(TensorDictModule):
+    """Recurrent hand-written policy: toward the goal, but steps 5-6 of each episode go
+    back (away from the goal); a step counter in its recurrent state ("counter", reset on
+    "is_init") decides. A corrupted or leaked state shows up as a different path."""
+
+    def __init__(self) -> None:
+        def act(position, goal, counter, is_init):
+            count = torch.where(is_init, torch.zeros_like(counter), counter)
+            toward = _toward_goal(position, goal)
+            back = (toward + 2) % 4  # the opposite action
+            detour = ((count == 4) | (count == 5)).squeeze(-1)
+            return torch.where(detour, back, toward), count + 1
+
+        super().__init__(
+            act,
+            in_keys=["position", "goal", "counter", "is_init"],
+            out_keys=["action", ("next", "counter")],
+        )
+
+    def make_tensordict_primer(self):
+        from torchrl.data import Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer(counter=Unbounded(shape=(1,), dtype=torch.int64))
+
+
+def test_recurrent_state_survives_batches_whose_episodes_end_at_different_times():
+    # By hand: 4 moves toward the goal, 2 back, then toward the goal again = 4 extra steps.
+    # Parallel walls: start_offset + length + goal_offset - 1 + 4 steps, success.
+    # Cul-de-sac: start_offset + length + 4 moves, the last into the closing wall.
+    maps = [*HAND_MAPS, MapSpec("parallel_walls", 15, 270), MapSpec("cul_de_sac", 19, 0)]
+    result = evaluate(DetourPolicy(), maps, 200)
+    want = [
+        (s.start_offset + s.length + s.goal_offset - 1 + 4, True)
+        if s.kind == "parallel_walls"
+        else (s.start_offset + s.length + 4, False)
+        for s in maps
+    ]
+    assert [(e["steps"], e["success"]) for e in result.episodes] == want
+    assert len({n for n, _ in want}) >= 4  # episodes end at different steps
+    # One env at a time (no batch, nothing to compact) gives the same rows.
+    alone = evaluate(DetourPolicy(), maps, 200, batch_size=1)
+    assert alone.episodes == result.episodes
+
+
 # ------------------------------------------------------------------ random and learned policies
 
 
