@@ -1,6 +1,8 @@
-"""memnav_rl.envs: the paper's grid world (§III, §VI-A) — maps, lidar, the batched TorchRL env."""
+"""memnav_rl.envs: the paper's grid world (§III, §VI-A) — maps, lidar, the batched TorchRL
+env, its Gymnasium face (registered on import) and rendering."""
 
 from memnav_rl.envs.gridnav import GridNavEnv
+from memnav_rl.envs.gym import GYM_IDS, GridNavGymEnv, register_envs
 from memnav_rl.envs.lidar import (
     MAX_RANGE,
     NUM_BEAMS,
@@ -10,8 +12,12 @@ from memnav_rl.envs.lidar import (
     lidar_scan,
 )
 from memnav_rl.envs.maps import KINDS, MAP_SETS, ORIENTATIONS, MapSpec, map_set
+from memnav_rl.envs.render import frame_ansi, render_frame, rollout_frames, save_frames
+
+register_envs()
 
 __all__ = [
+    "GYM_IDS",
     "KINDS",
     "MAP_SETS",
     "MAX_RANGE",
@@ -19,9 +25,15 @@ __all__ = [
     "ORIENTATIONS",
     "BeamTable",
     "GridNavEnv",
+    "GridNavGymEnv",
     "MapSpec",
     "beam_angles",
     "beam_table",
+    "frame_ansi",
     "lidar_scan",
     "map_set",
+    "register_envs",
+    "render_frame",
+    "rollout_frames",
+    "save_frames",
 ]
