@@ -88,11 +88,13 @@ def test_csv_round_trip_and_markdown(tmp_path):
 
 def test_comparison_puts_paper_numbers_beside_ours():
     res = EvalResult(SYNTHETIC, max_steps=500)
-    md = comparison_markdown({"dnc": res, "expert": res}, "extrap")
+    md = comparison_markdown({"dnc": res, "expert": res, "lstm:run2": res}, "extrap")
     lines = md.splitlines()
     assert "(paper)" in lines[0]
     dnc_pw = next(line for line in lines if line.startswith("| DNC LSTM | Parallel Walls"))
     assert "| 56.5 |" in dnc_pw and "| 65.9 |" in dnc_pw and "| 1.781 |" in dnc_pw
+    run2 = next(line for line in lines if line.startswith("| LSTM (run2) | Parallel Walls"))
+    assert "| 1.660 |" in run2
     expert = next(line for line in lines if line.startswith("| expert | Cul-de-sac"))
     assert "—" in expert
     assert "(paper)" not in comparison_markdown({"dnc": res}).splitlines()[0]

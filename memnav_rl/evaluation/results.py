@@ -321,9 +321,10 @@ def comparison_markdown(
     """Our numbers beside the paper's, in the layout of Tables III–IV.
 
     Args:
-        results: ``{arch: EvalResult}``; an arch of :data:`~memnav_rl.evaluation.paper_tables.ARCH_NAMES`
-            gets the paper's published numbers beside ours, any other label (``"expert"``)
-            shows "—" there.
+        results: ``{label: EvalResult}``; a label that is an arch of
+            :data:`~memnav_rl.evaluation.paper_tables.ARCH_NAMES`, or ``"arch:name"`` (two
+            checkpoints of one arch), gets the paper's published numbers beside ours; any
+            other label (``"expert"``) shows "—" there.
         test_set: ``"interp"`` or ``"extrap"`` to pick the paper table; ``None`` omits the
             paper's columns.
         confidence: coverage of our intervals.
@@ -347,8 +348,9 @@ def comparison_markdown(
         head = "| Model | Map Type | Success % | Class. Acc % | A* Ratio |"
         sep = "|---|---|---|---|---|"
     lines = [head, sep]
-    for arch, result in results.items():
-        model = ARCH_NAMES.get(arch, arch)
+    for label, result in results.items():
+        arch, _, suffix = label.partition(":")
+        model = ARCH_NAMES.get(arch, arch) + (f" ({suffix})" if suffix else "")
         for row in result.table(confidence):
             ours = (
                 _fmt_pct(row["success_pct"], row["success_pct_ci"]),
