@@ -138,5 +138,15 @@ def test_trajectory_png_and_gif(tmp_path):
     im = Image.open(gif)
     assert im.n_frames == len(traj.positions)
     assert im.size == (spec.shape[1] * 4, spec.shape[0] * 4)
+    # Frame t shows the robot (red) at cell t of the path.
+    for t in (0, 5, len(traj.positions) - 1):
+        im.seek(t)
+        frame = np.asarray(im.convert("RGB"))
+        r, c = traj.positions[t]
+        assert frame[r * 4 + 2, c * 4 + 2].tolist() == [220, 30, 30]
+    short = save_trajectory_gif(spec, traj, tmp_path / "s.gif", cell_px=4, max_frames=3)
+    assert Image.open(short).n_frames == 3
+    with pytest.raises(ValueError, match="gif"):
+        save_trajectory_gif(spec, traj, tmp_path / "s.png")
     with pytest.raises(TypeError, match="MapSpec"):
         plot_trajectory("map", traj, tmp_path / "u.png")

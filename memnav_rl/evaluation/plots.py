@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from memnav_rl.envs import MapSpec
 from memnav_rl.evaluation.paper_tables import ARCH_NAMES, KIND_NAMES
@@ -248,39 +249,49 @@ def save_trajectory_gif(
     trajectory: Trajectory,
     path: str | os.PathLike,
     cell_px: int = 6,
-    frame_ms: int = 60,
+    fps: float = 15.0,
     max_frames: int = 300,
+    lidar: bool = True,
 ) -> Path:
-    """An animated GIF of one episode (Pillow): walls grey, trail blue, robot red.
+    """An animated GIF of one episode, drawn with the env's renderer
+    (:func:`memnav_rl.envs.render.render_frame`): walls dark, trail light blue, goal
+    green, robot red and, with ``lidar``, the scan's hit points in orange.
 
     Args:
         spec, trajectory: the map and the driven path.
         path: the ``.gif`` to write.
-        cell_px: pixels per grid cell.
-        frame_ms: duration of one frame.
-        max_frames: at most this many frames (long episodes are subsampled evenly).
+        cell_px: pixels per grid cell (>= 2).
+        fps: frames per second.
+        max_frames: at most this many frames (long episodes are subsampled evenly; the
+            first and last cell are always shown).
+        lidar: draw the lidar reading at each frame's cell.
     """
-    from PIL import Image
+    from memnav_rl.envs.lidar import lidar_scan
+    from memnav_rl.envs.render import render_frame, save_frames
 
-    if cell_px < 1 or max_frames < 2:
-        raise ValueError(f"cell_px must be >= 1 and max_frames >= 2, got {cell_px}, {max_frames}")
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 2:
+        raise ValueError(f"max_frames must be an int >= 2, got {max_frames!r}")
+    if Path(path).suffix.lower() != ".gif":
+        raise ValueError(f"path must end in .gif, got {str(path)!r}")
     grid, _, goal = spec.build()
-    base = np.where(grid[..., None], 90, 255).astype(np.uint8).repeat(3, axis=-1)
-    base[goal] = (0, 170, 0)
-    pos = np.asarray(trajectory.positions, dtype=int)
-    frames_at = np.unique(np.linspace(0, len(pos) - 1, min(len(pos), max_frames)).round())
-    frames = []
-    for t in frames_at.astype(int):
-        img = base.copy()
-        for r, c in pos[: t + 1]:
-            if 0 <= r < grid.shape[0] and 0 <= c < grid.shape[1]:
-                img[r, c] = (150, 180, 255)
-        r, c = pos[t]
-        if 0 <= r < grid.shape[0] and 0 <= c < grid.shape[1]:
-            img[r, c] = (220, 30, 30)
-        big = img.repeat(cell_px, 0).repeat(cell_px, 1)
-        frames.append(Image.fromarray(big))
+    pos = np.asarray(trajectory.positions, dtype=np.int64)
+    at = np.unique(np.linspace(0, len(pos) - 1, min(len(pos), max_frames)).round().astype(int))
+    scans = None
+    if lidar:
+        cells = torch.as_tensor(pos[at])
+        grids = torch.as_tensor(grid).expand(len(at), *grid.shape)
+        scans = lidar_scan(grids, cells).numpy()
+    frames = [
+        render_frame(
+            grid,
+            pos[t],
+            goal,
+            None if scans is None else scans[i],
+            [tuple(c) for c in pos[:t]],
+            cell_px,
+        )
+        for i, t in enumerate(at)
+    ]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=frame_ms, loop=0)
-    return path
+    return save_frames(frames, path, fps=fps)
