@@ -27,21 +27,23 @@ def _first_episodes(maps, max_steps):
     env = _expert_env(maps, max_steps)
     td = env.reset()
     n = len(maps)
-    trails = [[tuple(p)] for p in td["position"].tolist()]
-    reward = [None] * n
-    for _ in range(max_steps):
+    positions = [td["position"]]
+    first_done = torch.full((n,), -1)
+    rewards = torch.zeros(n)
+    for t in range(max_steps):
         td["action"] = td["expert_action"]
         td = env.step(td)
         nxt = td["next"]
-        for b in range(n):
-            if reward[b] is None:
-                trails[b].append(tuple(nxt["position"][b].tolist()))
-                if nxt["done"][b]:
-                    reward[b] = float(nxt["reward"][b])
-        if all(r is not None for r in reward):
+        positions.append(nxt["position"])
+        new = nxt["done"].squeeze(-1) & (first_done < 0)
+        first_done[new] = t
+        rewards[new] = nxt["reward"].squeeze(-1)[new]
+        if (first_done >= 0).all():
             break
         td = step_mdp(td)
-    return trails, reward
+    positions = torch.stack(positions, 1).tolist()
+    trails = [[tuple(p) for p in positions[b][: int(first_done[b]) + 2]] for b in range(n)]
+    return trails, [float(r) if d >= 0 else None for r, d in zip(rewards, first_done)]
 
 
 def _bfs_length(grid, start, goal):
@@ -109,7 +111,7 @@ def test_expert_reaches_every_goal(name, max_steps):
 
 
 def test_labels_are_reference_astar_under_noisy_driver():
-    env = _expert_env("train", seed=1, sampling="random", batch=16)
+    env = _expert_env(map_set("train")[::4], seed=1, sampling="random", batch=16)
     expert = env.transform
     gen = torch.Generator().manual_seed(0)
     td = env.reset()

@@ -148,23 +148,3 @@ def test_partial_update_keeps_other_labels():
                                               pos[:1], goal[:1])
     with pytest.raises(ValueError, match="batch_size"):
         IncrementalPlanner(0, (6, 6))
-
-
-def test_parallel_kernel_gives_the_same_labels():
-    rng = np.random.default_rng(3)
-    grid, extents, pos, goals = _random_worlds(rng, 16, (10, 10), 0.2)
-    true = torch.as_tensor(grid)
-    serial = IncrementalPlanner(16, (10, 10))
-    parallel = IncrementalPlanner(16, (10, 10), parallel=True)
-    reset = np.ones(16, dtype=bool)
-    for _ in range(20):
-        scan = lidar_scan(true, torch.as_tensor(pos))
-        a1, r1 = serial.observe(scan, pos, goals, extents, reset=reset)
-        a2, r2 = parallel.observe(scan, pos, goals, extents, reset=reset)
-        np.testing.assert_array_equal(a1, a2)
-        np.testing.assert_array_equal(r1, r2)
-        target = pos + np.array(ACTION_DELTAS)[rng.integers(0, 4, 16)]
-        ok = ~grid[np.arange(16), target[:, 0], target[:, 1]]
-        pos = np.where(ok[:, None], target, pos)
-        reset = np.zeros(16, dtype=bool)
-    np.testing.assert_array_equal(serial.occupancy, parallel.occupancy)

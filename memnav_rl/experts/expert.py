@@ -53,9 +53,6 @@ class AStarExpert(Transform):
     compiled batch loop that searches only when a newly seen obstacle blocks the plan (see
     :mod:`memnav_rl.experts.planner`).
 
-    Args:
-        parallel: spread the batch loop over numba's threads (default: one thread).
-
     >>> from torchrl.envs import TransformedEnv
     >>> from memnav_rl.envs import GridNavEnv, MapSpec
     >>> env = TransformedEnv(GridNavEnv([MapSpec("cul_de_sac", 4, 0)], batch_size=[1]),
@@ -67,9 +64,8 @@ class AStarExpert(Transform):
     1.0
     """
 
-    def __init__(self, parallel: bool = False) -> None:
+    def __init__(self) -> None:
         super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
-        self.parallel = bool(parallel)
         self._planner: IncrementalPlanner | None = None
         self._shapes: np.ndarray | None = None
 
@@ -117,7 +113,7 @@ class AStarExpert(Transform):
     def _ensure_planner(self, batch_size: int):
         base = self._base_env()
         if self._planner is None or self._planner.batch_size != batch_size:
-            self._planner = IncrementalPlanner(batch_size, base.canvas_shape, parallel=self.parallel)
+            self._planner = IncrementalPlanner(batch_size, base.canvas_shape)
             self._shapes = np.array([m.shape for m in base.maps], dtype=np.int64)
         return base
 

@@ -43,40 +43,46 @@ _TOL = 1e-4
 
 
 @njit(cache=True)
-def _scan_update(occ, r, c, scan, offsets, entry, valid, max_range, extent, first_hit, new_cells):
+def _scan_update(occ, r, c, scan, d_row, d_col, entry, n_valid, max_range, extent, first_hit,
+                 new_cells):
     """Apply one scan to one env's map; return how many cells became occupied.
 
     Args:
         occ: ``[H, W]`` uint8 map of this env (modified in place).
         r, c: the robot's cell.
         scan: ``[num_beams]`` float32 readings in metres.
-        offsets, entry, valid: the beam table, ``[num_beams, K, 2]`` / ``[num_beams, K]``.
+        d_row, d_col: ``[num_beams, K]`` offsets of the cells each beam enters, in order.
+        entry: ``[num_beams, K]`` distances at which they are entered.
+        n_valid: ``[num_beams]`` how many of the ``K`` entries are real (not padding).
         max_range: the sensor range in metres.
         extent: ``[4]`` ``(row0, col0, height, width)`` of the env's map on the canvas.
         first_hit: ``[num_beams]`` int scratch.
         new_cells: ``[num_beams]`` int output: flat ``row * W + col`` of the new obstacles.
     """
     width = occ.shape[1]
-    r0, c0, r1, c1 = extent[0], extent[1], extent[0] + extent[2], extent[1] + extent[3]
-    if occ[r, c] == UNKNOWN:
-        occ[r, c] = FREE
-    num_beams, k_max = valid.shape
+    flat = occ.reshape(-1)
+    r0, c0 = extent[0], extent[1]
+    r1, c1 = r0 + extent[2], c0 + extent[3]
+    v = r * width + c
+    if flat[v] == UNKNOWN:
+        flat[v] = FREE
+    num_beams = entry.shape[0]
     # pass 1: cells entered before the reading are free
     for k in range(num_beams):
-        d = scan[k]
-        first_hit[k] = -1
-        for j in range(k_max):
-            if not valid[k, j]:
+        d = scan[k] - _TOL
+        hit = -1
+        for j in range(n_valid[k]):
+            if entry[k, j] >= d:
+                hit = j
                 break
-            if entry[k, j] >= d - _TOL:
-                first_hit[k] = j
-                break
-            rr = r + offsets[k, j, 0]
-            cc = c + offsets[k, j, 1]
+            rr = r + d_row[k, j]
+            cc = c + d_col[k, j]
             if rr < r0 or rr >= r1 or cc < c0 or cc >= c1:
                 break  # outside the map: the ray cannot have gone on
-            if occ[rr, cc] == UNKNOWN:
-                occ[rr, cc] = FREE
+            v = rr * width + cc
+            if flat[v] == UNKNOWN:
+                flat[v] = FREE
+        first_hit[k] = hit
     # pass 2: the hit cell, where it is unambiguous
     n_new = 0
     for k in range(num_beams):
@@ -87,49 +93,64 @@ def _scan_update(occ, r, c, scan, offsets, entry, valid, max_range, extent, firs
         n_cand = 0
         cand = -1
         explained = False
-        for j in range(j0, k_max):
-            if not valid[k, j] or entry[k, j] > d + _TOL:
+        for j in range(j0, n_valid[k]):
+            if entry[k, j] > d + _TOL:
                 break
-            rr = r + offsets[k, j, 0]
-            cc = c + offsets[k, j, 1]
-            if rr < r0 or rr >= r1 or cc < c0 or cc >= c1 or occ[rr, cc] == OCCUPIED:
+            rr = r + d_row[k, j]
+            cc = c + d_col[k, j]
+            if rr < r0 or rr >= r1 or cc < c0 or cc >= c1:
                 explained = True
                 break
-            if occ[rr, cc] == UNKNOWN:
+            v = rr * width + cc
+            state = flat[v]
+            if state == OCCUPIED:
+                explained = True
+                break
+            if state == UNKNOWN:
                 n_cand += 1
-                cand = rr * width + cc
+                cand = v
         if not explained and n_cand == 1:
-            occ[cand // width, cand % width] = OCCUPIED
+            flat[cand] = OCCUPIED
             new_cells[n_new] = cand
             n_new += 1
     return n_new
 
 
 @njit(cache=True)
-def _update_batch(occ, scans, positions, offsets, entry, valid, max_range, extents, mask, n_new):
-    first_hit = np.empty(valid.shape[0], dtype=np.int64)
-    new_cells = np.empty(valid.shape[0], dtype=np.int64)
+def _update_batch(occ, scans, positions, d_row, d_col, entry, n_valid, max_range, extents, mask,
+                  n_new):
+    first_hit = np.empty(entry.shape[0], dtype=np.int64)
+    new_cells = np.empty(entry.shape[0], dtype=np.int64)
     for b in range(occ.shape[0]):
         if mask[b]:
             n_new[b] = _scan_update(
-                occ[b], positions[b, 0], positions[b, 1], scans[b], offsets, entry, valid,
+                occ[b], positions[b, 0], positions[b, 1], scans[b], d_row, d_col, entry, n_valid,
                 max_range, extents[b], first_hit, new_cells,
             )
 
 
-def table_arrays(table: BeamTable | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """The beam table as contiguous numpy arrays ``(offsets int64, entry float32, valid bool,
-    max_range)`` for the compiled kernels (default: :func:`~memnav_rl.envs.lidar.beam_table`).
+def table_arrays(
+    table: BeamTable | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The beam table as contiguous numpy arrays for the compiled kernels: ``(d_row
+    [num_beams, K] int64, d_col [num_beams, K] int64, entry [num_beams, K] float32, n_valid
+    [num_beams] int64, max_range)`` (default table: :func:`~memnav_rl.envs.lidar.beam_table`).
 
-    >>> offsets, entry, valid, max_range = table_arrays()
-    >>> offsets.shape[0], entry.dtype, max_range
-    (144, dtype('float32'), 5.0)
+    >>> d_row, d_col, entry, n_valid, max_range = table_arrays()
+    >>> d_col[0, :3].tolist(), int(n_valid[0]), max_range   # beam 0: along +col, 5 cells
+    ([1, 2, 3], 5, 5.0)
     """
     table = beam_table() if table is None else table
+    valid = table.valid.cpu().numpy().astype(np.bool_)
+    n_valid = valid.sum(axis=1).astype(np.int64)
+    if not (valid == (np.arange(valid.shape[1]) < n_valid[:, None])).all():
+        raise ValueError("table.valid must mark a prefix of each beam's cells")
+    offsets = table.offsets.cpu().numpy().astype(np.int64)
     return (
-        np.ascontiguousarray(table.offsets.cpu().numpy().astype(np.int64)),
+        np.ascontiguousarray(offsets[..., 0]),
+        np.ascontiguousarray(offsets[..., 1]),
         np.ascontiguousarray(table.entry.cpu().numpy().astype(np.float32)),
-        np.ascontiguousarray(table.valid.cpu().numpy().astype(np.bool_)),
+        n_valid,
         float(table.max_range),
     )
 
@@ -182,11 +203,11 @@ def update_occupancy(
     if not occ.flags.c_contiguous:
         raise ValueError("occ must be C-contiguous (it is updated in place)")
     n_env, h, w = occ.shape
-    offsets, entry, valid, max_range = table_arrays(table)
+    d_row, d_col, entry, n_valid, max_range = table_arrays(table)
     scans = _np(lidar, np.float32, "lidar")
     positions = _np(position, np.int64, "position")
-    if scans.shape != (n_env, valid.shape[0]):
-        raise ValueError(f"lidar must have shape [{n_env}, {valid.shape[0]}], got {scans.shape}")
+    if scans.shape != (n_env, entry.shape[0]):
+        raise ValueError(f"lidar must have shape [{n_env}, {entry.shape[0]}], got {scans.shape}")
     if positions.shape != (n_env, 2):
         raise ValueError(f"position must have shape [{n_env}, 2], got {positions.shape}")
     if extent is None:
@@ -198,11 +219,15 @@ def update_occupancy(
     _check_inside(positions, extents, h, w)
     masks = np.ones(n_env, np.bool_) if mask is None else _np(mask, np.bool_, "mask").reshape(-1)
     n_new = np.zeros(n_env, dtype=np.int64)
-    _update_batch(occ, scans, positions, offsets, entry, valid, max_range, extents, masks, n_new)
+    _update_batch(
+        occ, scans, positions, d_row, d_col, entry, n_valid, max_range, extents, masks, n_new
+    )
     return n_new
 
 
-def _check_inside(positions: np.ndarray, extents: np.ndarray, h: int, w: int) -> None:
+def _check_inside(
+    positions: np.ndarray, extents: np.ndarray, h: int, w: int, name: str = "position"
+) -> None:
     r0, c0 = extents[:, 0], extents[:, 1]
     r1, c1 = r0 + extents[:, 2], c0 + extents[:, 3]
     if (r0 < 0).any() or (c0 < 0).any() or (r1 > h).any() or (c1 > w).any():
@@ -211,6 +236,6 @@ def _check_inside(positions: np.ndarray, extents: np.ndarray, h: int, w: int) ->
     bad = (r < r0) | (r >= r1) | (c < c0) | (c >= c1)
     if bad.any():
         raise ValueError(
-            f"position must lie inside each env's map extent, got {positions[bad].tolist()} "
+            f"{name} must lie inside each env's map extent, got {positions[bad].tolist()} "
             f"outside {extents[bad].tolist()}"
         )

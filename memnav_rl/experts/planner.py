@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from numba import njit, prange
+from numba import njit
 
 from memnav_rl.envs.lidar import BeamTable
 from memnav_rl.experts.occupancy import (
@@ -129,29 +129,36 @@ def _install(b, buf, n, path, path_len, path_lo, path_pos, width):
 
 @njit(cache=True)
 def _observe_one(
-    b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search,
-    scan, r, c, goal_r, goal_c, extent, reset,
-    offsets, entry, valid, max_range, action, reachable,
+    b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned, episode,
+    first_hit, new_cells, scan, r, c, goal_r, goal_c, extent, reset,
+    d_row, d_col, entry, n_valid, max_range, action, reachable,
 ):
     """Map env ``b``'s scan at ``(r, c)`` and write its label into ``action[b]``, ``reachable[b]``."""
     height, width = occ.shape[1], occ.shape[2]
+    if r < extent[0] or r >= extent[0] + extent[2] or c < extent[1] or c >= extent[1] + extent[3]:
+        action[b] = -1  # the caller raises: the robot is outside its map
+        return
     if reset:
         _install(b, path[b], 0, path, path_len, path_lo, path_pos, width)
         occ[b, :, :] = 0
         has_field[b] = False
+        episode[b] += 1
     # where the robot stands on the current plan, if anywhere
     j = -1
     if path_len[b] > 0:
         j = path_pos[b, r, c]
         if j < path_lo[b]:
             j = -1
-    first_hit = np.empty(valid.shape[0], dtype=np.int64)
-    new_cells = np.empty(valid.shape[0], dtype=np.int64)
-    n_new = _scan_update(
-        occ[b], r, c, scan, offsets, entry, valid, max_range, extent, first_hit, new_cells
-    )
+    # a scan is a function of the cell (static world, exact sensor): one per cell and episode
+    n_new = 0
+    if scanned[b, r, c] != episode[b]:
+        scanned[b, r, c] = episode[b]
+        n_new = _scan_update(
+            occ[b], r, c, scan, d_row, d_col, entry, n_valid, max_range, extent, first_hit[b],
+            new_cells[b],
+        )
     for q in range(n_new):
-        v = new_cells[q]
+        v = new_cells[b, q]
         i = path_pos[b, v // width, v % width]
         if i >= 0 and j >= 0:
             if i >= j:
@@ -190,32 +197,18 @@ def _observe_one(
 
 
 @njit(cache=True)
-def _observe_serial(
-    occ, dist, path, path_len, path_lo, path_pos, has_field, n_search,
-    scans, positions, goals, extents, reset, active,
-    offsets, entry, valid, max_range, action, reachable,
+def _observe_batch(
+    occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned, episode,
+    first_hit, new_cells, scans, positions, goals, extents, reset, active,
+    d_row, d_col, entry, n_valid, max_range, action, reachable,
 ):
     for b in range(occ.shape[0]):
         if active[b]:
             _observe_one(
-                b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search,
-                scans[b], positions[b, 0], positions[b, 1], goals[b, 0], goals[b, 1],
-                extents[b], reset[b], offsets, entry, valid, max_range, action, reachable,
-            )
-
-
-@njit(cache=True, parallel=True)
-def _observe_parallel(
-    occ, dist, path, path_len, path_lo, path_pos, has_field, n_search,
-    scans, positions, goals, extents, reset, active,
-    offsets, entry, valid, max_range, action, reachable,
-):
-    for b in prange(occ.shape[0]):
-        if active[b]:
-            _observe_one(
-                b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search,
-                scans[b], positions[b, 0], positions[b, 1], goals[b, 0], goals[b, 1],
-                extents[b], reset[b], offsets, entry, valid, max_range, action, reachable,
+                b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned,
+                episode, first_hit, new_cells, scans[b], positions[b, 0], positions[b, 1],
+                goals[b, 0], goals[b, 1], extents[b], reset[b],
+                d_row, d_col, entry, n_valid, max_range, action, reachable,
             )
 
 
@@ -227,8 +220,6 @@ class IncrementalPlanner:
         canvas_shape: ``(H, W)`` of the common canvas the positions live on.
         table: the beam table the scans are taken with (default
             :func:`~memnav_rl.envs.lidar.beam_table`).
-        parallel: run the batch loop on numba's thread pool (``prange``) instead of one
-            thread.
 
     State (numpy, per env): ``occupancy [B, H, W]`` uint8 (see
     :mod:`~memnav_rl.experts.occupancy`), the distance field ``[B, H, W]`` int32, the
@@ -250,7 +241,6 @@ class IncrementalPlanner:
         batch_size: int,
         canvas_shape: tuple[int, int],
         table: BeamTable | None = None,
-        parallel: bool = False,
     ) -> None:
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -262,7 +252,6 @@ class IncrementalPlanner:
             raise ValueError(f"canvas_shape must be positive, got {canvas_shape!r}")
         self.batch_size = int(batch_size)
         self.canvas_shape = (h, w)
-        self.parallel = bool(parallel)
         self._table = table_arrays(table)
         n = self.batch_size
         self.occupancy = np.zeros((n, h, w), dtype=np.uint8)
@@ -272,10 +261,17 @@ class IncrementalPlanner:
         self._path_lo = np.zeros(n, dtype=np.int64)
         self._path_pos = np.full((n, h, w), -1, dtype=np.int32)
         self._has_field = np.zeros(n, dtype=np.bool_)
+        self._scanned = np.zeros((n, h, w), dtype=np.int32)
+        self._episode = np.zeros(n, dtype=np.int32)
+        self._first_hit = np.zeros((n, self._table[2].shape[0]), dtype=np.int64)
+        self._new_cells = np.zeros((n, self._table[2].shape[0]), dtype=np.int64)
         self.num_searches = np.zeros(n, dtype=np.int64)
         self._goal = np.zeros((n, 2), dtype=np.int64)
         self._extent = np.tile(np.array([0, 0, h, w], dtype=np.int64), (n, 1))
         self._seen = np.zeros(n, dtype=np.bool_)
+        self._all_seen = False
+        self._none = np.zeros(n, dtype=np.bool_)
+        self._all = np.ones(n, dtype=np.bool_)
         self.action = np.full(n, UNREACHABLE_ACTION, dtype=np.int64)
         self.reachable = np.zeros(n, dtype=np.bool_)
 
@@ -314,38 +310,53 @@ class IncrementalPlanner:
             )
         if positions.shape != (n, 2):
             raise ValueError(f"position must have shape [{n}, 2], got {positions.shape}")
-        resets = np.zeros(n, np.bool_) if reset is None else _np(reset, np.bool_, "reset").reshape(-1)
-        actives = np.ones(n, np.bool_) if active is None else _np(active, np.bool_, "active").reshape(-1)
+        resets = self._none if reset is None else _np(reset, np.bool_, "reset").reshape(-1)
+        actives = self._all if active is None else _np(active, np.bool_, "active").reshape(-1)
         if resets.shape != (n,) or actives.shape != (n,):
             raise ValueError(
                 f"reset and active must have {n} entries, got {resets.shape} and {actives.shape}"
             )
-        actives = actives | resets
-        if not (self._seen | resets)[actives].all():
+        if reset is not None:
+            actives = actives | resets
+            self._start_episodes(resets, goal, extent)
+        if not self._all_seen and not self._seen[actives].all():
             raise ValueError("reset must be True for an env's first observation")
+        previous = self.action.copy()
+        _observe_batch(
+            self.occupancy, self.distance, self._path, self._path_len, self._path_lo,
+            self._path_pos, self._has_field, self.num_searches, self._scanned, self._episode,
+            self._first_hit, self._new_cells, scans, positions, self._goal, self._extent,
+            resets, actives, *self._table, self.action, self.reachable,
+        )
+        bad = self.action < 0
+        if bad.any():
+            self.action[bad] = previous[bad]
+            raise ValueError(
+                f"position must lie inside each env's map extent, got {positions[bad].tolist()} "
+                f"outside {self._extent[bad].tolist()}"
+            )
+        return self.action, self.reachable
+
+    def _start_episodes(self, resets: np.ndarray, goal: object, extent: object) -> None:
+        """Record goal and extent of the envs in ``resets`` ``[B]``, validated."""
+        if not resets.any():
+            return
+        n = self.batch_size
         if goal is not None:
             goals = _np(goal, np.int64, "goal")
             if goals.shape != (n, 2):
                 raise ValueError(f"goal must have shape [{n}, 2], got {goals.shape}")
-            self._goal[resets] = goals[resets]
         if extent is not None:
             extents = _np(extent, np.int64, "extent")
             if extents.shape != (n, 4):
                 raise ValueError(f"extent must have shape [{n}, 4], got {extents.shape}")
-            self._extent[resets] = extents[resets]
-        h, w = self.canvas_shape
-        _check_inside(positions[actives], self._extent[actives], h, w)
-        _check_inside(self._goal[resets], self._extent[resets], h, w)
+        new_goal = goals[resets] if goal is not None else self._goal[resets]
+        new_extent = extents[resets] if extent is not None else self._extent[resets]
+        _check_inside(new_goal, new_extent, *self.canvas_shape, name="goal")
+        self._goal[resets] = new_goal
+        self._extent[resets] = new_extent
         self._seen |= resets
-        kernel = _observe_parallel if self.parallel else _observe_serial
-        offsets, entry, valid, max_range = self._table
-        kernel(
-            self.occupancy, self.distance, self._path, self._path_len, self._path_lo,
-            self._path_pos, self._has_field, self.num_searches,
-            scans, positions, self._goal, self._extent, resets, actives,
-            offsets, entry, valid, max_range, self.action, self.reachable,
-        )
-        return self.action, self.reachable
+        self._all_seen = bool(self._seen.all())
 
     def planning_grid(self, index: int) -> np.ndarray:
         """Env ``index``'s map as the planner sees it, ``[H, W]`` bool (``True`` = obstacle):
