@@ -200,8 +200,11 @@ def temporal_link(
              [1., 0.]]])
     """
     w_i = w.unsqueeze(-1)
-    scale = (1.0 - w_i) - w.unsqueeze(-2)  # 1 − w[i] − w[j]
-    link = (prev_link * scale).baddbmm_(w_i, prev_precedence.unsqueeze(-2))
+    # One [B, N, N] allocation (the result), then in-place updates: a second large
+    # temporary such as the full (1 − w[i] − w[j]) matrix costs far more than its flops.
+    link = prev_link * (1.0 - w_i)
+    link.addcmul_(prev_link, w.unsqueeze(-2), value=-1.0)
+    link.addcmul_(w_i, prev_precedence.unsqueeze(-2))
     link.diagonal(dim1=-2, dim2=-1).zero_()
     return link
 

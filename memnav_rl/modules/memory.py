@@ -181,10 +181,12 @@ class DNCMemory(nn.Module):
         keys, beta_r, key_w, beta_w, erase, vec, free, g_a, g_w, modes = torch.split(
             xi, self._split, dim=-1
         )
+        # The keys feed batched matrix products: make them contiguous (split gives views
+        # with the interface's row stride, which send bmm's backward down a slow path).
         return DNCInterface(
-            read_keys=keys.reshape(-1, r, w),
+            read_keys=keys.reshape(-1, r, w).contiguous(),
             read_strengths=addressing.oneplus(beta_r),
-            write_key=key_w.unsqueeze(1),
+            write_key=key_w.unsqueeze(1).contiguous(),
             write_strength=addressing.oneplus(beta_w),
             erase=torch.sigmoid(erase),
             write_vector=vec,
