@@ -300,6 +300,17 @@ def test_policy_reading_unknown_keys_is_rejected():
         evaluate(needs_camera, HAND_MAPS, 10)
 
 
+def test_int32_column_actions_are_accepted():
+    # A [B, 1] int32 action is read as the [B] int64 the env's spec asks for.
+    def act(position, goal):
+        return _toward_goal(position, goal).to(torch.int32).unsqueeze(-1)
+
+    policy = TensorDictModule(act, in_keys=["position", "goal"], out_keys=["action"])
+    assert evaluate(policy, HAND_MAPS, 200).episodes == evaluate(
+        toward_goal_policy(), HAND_MAPS, 200
+    ).episodes
+
+
 def test_policy_writing_bad_actions_is_rejected():
     floats = TensorDictModule(
         lambda obs: torch.zeros(obs.shape[0]), in_keys=["observation"], out_keys=["action"]

@@ -129,7 +129,9 @@ def _make_env(
 def _missing_in_keys(policy: object, td: TensorDictBase) -> list[Any]:
     in_keys = getattr(policy, "in_keys", None) or []
     present = set(td.keys(include_nested=True, leaves_only=False))
-    return [k for k in in_keys if k not in present]
+    # A one-element tuple key ("observation",) names the root key "observation".
+    flat = [k[0] if isinstance(k, tuple) and len(k) == 1 else k for k in in_keys]
+    return [k for k, f in zip(in_keys, flat) if f not in present]
 
 
 def _read_action(td: TensorDictBase, batch: int) -> torch.Tensor:
@@ -150,6 +152,9 @@ def _read_action(td: TensorDictBase, batch: int) -> torch.Tensor:
         raise ValueError(
             f"policy's 'action' must lie in 0..{NUM_ACTIONS - 1}, got {action.tolist()}"
         )
+    if action.dtype != torch.int64:
+        action = action.to(torch.int64)
+    td.set("action", action)  # the env's action spec: [B] int64
     return action
 
 
