@@ -134,13 +134,14 @@ class GridNavEnv(EnvBase):
             seed = int(torch.randint(0, 2**62, ()).item())
         self._set_seed(seed)
         dev = self.device
-        self._map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._cell = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
+        self._s = _State()
+        self._s.map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._s.cell = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._s.resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
+        self._s.step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
         self._env_arange = torch.arange(n_env, device=dev)
         self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
-        self._resets.zero_()  # the first reset() is reset number 0
+        self._s.resets.zero_()  # the first reset() is reset number 0
 
     # ----------------------------------------------------------------- construction
     def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
@@ -249,44 +250,44 @@ class GridNavEnv(EnvBase):
     @property
     def map_specs(self) -> list[MapSpec]:
         """The :class:`MapSpec` each env currently runs (length ``B``)."""
-        return [self._maps[i] for i in self._map_idx.tolist()]
+        return [self._maps[i] for i in self._s.map_idx.tolist()]
 
     @property
     def map_index(self) -> torch.Tensor:
         """``[B]`` int64: index into :attr:`maps` of each env's current map."""
-        return self._map_idx.clone()
+        return self._s.map_idx.clone()
 
     @property
     def grid(self) -> torch.Tensor:
         """``[B, H, W]`` bool: each env's current map on the common canvas (padding = wall)."""
-        return self._canvases[self._map_idx]
+        return self._canvases[self._s.map_idx]
 
     @property
     def position(self) -> torch.Tensor:
         """``[B, 2]`` int64: each robot's ``(row, col)``."""
-        return self._cell_pos[self._cell]
+        return self._cell_pos[self._s.cell]
 
     # ----------------------------------------------------------------- dynamics
     def _observe(self) -> dict[str, torch.Tensor]:
-        pos = self._cell_pos[self._cell]
+        pos = self._cell_pos.index_select(0, self._s.cell)
         if self._obs_table is not None:
-            obs = self._obs_table[self._cell]
+            obs = self._obs_table.index_select(0, self._s.cell)
             lidar, heading = obs[:, :NUM_BEAMS], obs[:, NUM_BEAMS:]
         else:
             h, w = self.canvas_shape
-            base = self._map_idx * (h * w)
+            base = self._s.map_idx * (h * w)
             lidar = _trace(self._canvas_flat, base, pos, (h, w), self._beams)
-            heading = _heading(pos, self._goal)
+            heading = _heading(pos, self._s.goal)
             obs = torch.cat([lidar, heading], dim=-1)
         return {
             "lidar": lidar,
             "goal_heading": heading,
             "observation": obs,
             "position": pos,
-            "goal": self._goal,
-            "obstacle_length": self._length,
-            "cul_de_sac": self._cul,
-            "step_count": self._step_count,
+            "goal": self._s.goal,
+            "obstacle_length": self._s.length,
+            "cul_de_sac": self._s.cul,
+            "step_count": self._s.step_count,
         }
 
     def _assign(self, mask: torch.Tensor) -> None:
@@ -295,15 +296,20 @@ class GridNavEnv(EnvBase):
         if self.sampling == "random":
             drawn = torch.randint(n_maps, (n_env,), generator=self._gen, device=self.device)
         else:
-            drawn = (self._env_arange + self._resets * n_env) % n_maps
-        self._resets = self._resets + mask
-        idx = torch.where(mask, drawn, self._map_idx)
-        self._map_idx = idx
-        self._cell = torch.where(mask, self._start_cells[idx], self._cell)
-        self._step_count = torch.where(mask[:, None], 0, self._step_count)
-        self._goal = self._goals[idx]
-        self._length = self._lengths[idx]
-        self._cul = self._culs[idx]
+            drawn = (self._env_arange + self._s.resets * n_env) % n_maps
+        self._s.resets = self._s.resets + mask
+        idx = torch.where(mask, drawn, self._s.map_idx)
+        self._s.map_idx = idx
+        self._s.cell = torch.where(mask, self._start_cells[idx], self._s.cell)
+        self._s.step_count = torch.where(mask[:, None], 0, self._s.step_count)
+        self._s.goal = self._goals[idx]
+        self._s.length = self._lengths[idx]
+        self._s.cul = self._culs[idx]
+
+    def _pack(self, out: dict[str, torch.Tensor]) -> TensorDictBase:
+        # every value is a fresh tensor of the right batch size and device, built above;
+        # the unchecked constructor skips per-key validation on this hot path
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
@@ -315,7 +321,7 @@ class GridNavEnv(EnvBase):
         out = self._observe()
         false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         out.update(is_init=~false, done=false, terminated=false, truncated=false)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return self._pack(out)
 
     def _check_action(self, action: torch.Tensor | None) -> None:
         if not isinstance(action, torch.Tensor):
@@ -337,19 +343,19 @@ class GridNavEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action", None)
         self._check_action(action)
-        move = self._cell * len(ACTIONS) + action
-        reward = self._cell_reward[move].unsqueeze(-1)
+        move = self._s.cell * len(ACTIONS) + action
+        reward = self._cell_reward.index_select(0, move).unsqueeze(-1)
         stepping = tensordict.get("_step", None)
         if stepping is None:
-            self._cell = self._next_cell[move]
-            self._step_count = self._step_count + 1
+            self._s.cell = self._next_cell.index_select(0, move)
+            self._s.step_count = self._s.step_count + 1
         else:
             stepping = stepping.reshape(self.batch_size)
-            self._cell = torch.where(stepping, self._next_cell[move], self._cell)
-            self._step_count = self._step_count + stepping.unsqueeze(-1)
+            self._s.cell = torch.where(stepping, self._next_cell[move], self._s.cell)
+            self._s.step_count = self._s.step_count + stepping.unsqueeze(-1)
             reward = reward * stepping.unsqueeze(-1)
         terminated = reward != 0
-        truncated = (self._step_count >= self._max_steps) & ~terminated
+        truncated = (self._s.step_count >= self._max_steps) & ~terminated
         out = self._observe()
         out.update(
             reward=reward,
@@ -358,7 +364,7 @@ class GridNavEnv(EnvBase):
             truncated=truncated,
             is_init=torch.zeros_like(terminated),
         )
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return self._pack(out)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -420,6 +426,17 @@ def _map_lidar(spec: MapSpec) -> np.ndarray:
     canonical = _CANONICAL_LIDAR[canonical_spec]
     turned = np.roll(np.rot90(canonical, q, axes=(0, 1)), -q * (NUM_BEAMS // 4), axis=-1)
     return np.ascontiguousarray(turned).reshape(-1, NUM_BEAMS)
+
+
+class _State:
+    """The per-env dynamic state (a plain holder: no ``nn.Module`` attribute machinery).
+
+    ``map_idx`` [B] map of each env, ``cell`` [B] global cell id of each robot, ``resets``
+    [B] resets so far, ``step_count`` [B, 1], and the episode constants ``goal`` [B, 2],
+    ``length`` [B, 1], ``cul`` [B, 1] of the current maps.
+    """
+
+    __slots__ = ("cell", "cul", "goal", "length", "map_idx", "resets", "step_count")
 
 
 def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
