@@ -33,7 +33,12 @@ Unreachable goal: ``reachable`` is False and the label is :data:`UNREACHABLE_ACT
 (0, down), a fixed value rather than an invented plan. At the goal itself (a terminal
 state) the label is also :data:`UNREACHABLE_ACTION` with ``reachable`` True.
 
-The batch loop is compiled with numba (``@njit(cache=True)``); arrays are numpy.
+A scan is a function of the robot's cell (static world, exact sensor), so a cell already
+scanned in the current episode is not mapped again.
+
+The batch loop is compiled with numba (``@njit(cache=True)``) and runs on one thread by
+design: numba's OpenMP pool would compete with torch's threads in the same process, and
+the training pipeline gets its parallelism from collector processes. Arrays are numpy.
 """
 
 from __future__ import annotations
