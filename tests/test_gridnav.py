@@ -318,3 +318,16 @@ def test_cached_map_lidar_equals_tracing_every_free_cell():
                             free)
         cached = torch.as_tensor(_map_lidar(spec)).reshape(*grid.shape, -1)
         assert torch.equal(cached[free[:, 0], free[:, 1]], traced), spec
+
+
+def test_partial_step_advances_only_the_marked_envs():
+    env = GridNavEnv(MIXED[:3], batch_size=[3], sampling="cycle", seed=0)
+    td = env.reset()
+    pos = env.position
+    td["action"] = torch.tensor([UP, UP, UP])
+    td["_step"] = torch.tensor([True, False, True])
+    out = env.step(td)["next"]
+    assert out["position"][1].tolist() == pos[1].tolist()
+    assert out["step_count"].squeeze(-1).tolist() == [1, 0, 1]
+    assert out["reward"][1].item() == 0.0 and not out["done"][1].item()
+    assert out["position"][0].tolist() == [pos[0, 0].item() - 1, pos[0, 1].item()]
