@@ -53,8 +53,8 @@ class GridNavGymEnv(gymnasium.Env):
         maps: map-set name or list of :class:`MapSpec`; each episode draws one uniformly.
         kind: keep only the maps of this kind (``"cul_de_sac"`` or ``"parallel_walls"``).
         max_steps: steps after which an episode is truncated.
-        render_mode: ``None``, ``"rgb_array"`` (``[H * 8, W * 8, 3]`` uint8 of the
-            current map) or ``"ansi"`` (text).
+        render_mode: ``None``, ``"rgb_array"`` (``[H * cell_px, W * cell_px, 3]`` uint8 of
+            the current ``H x W`` map) or ``"ansi"`` (text).
         cell_px: pixels per cell of ``"rgb_array"`` frames.
 
     >>> env = GridNavGymEnv("train", kind="cul_de_sac", render_mode="ansi")
@@ -146,7 +146,8 @@ class GridNavGymEnv(gymnasium.Env):
         """The current frame in ``render_mode`` (``None`` when it is ``None``)."""
         if self.render_mode is None or self._td is None:
             return None
-        grid = self._env.grid[0]
+        h, w = self._env.map_specs[0].shape
+        grid = self._env.grid[0, :h, :w]  # the map itself, without the canvas padding
         pos, goal = self._td["position"][0], self._td["goal"][0]
         if self.render_mode == "ansi":
             return frame_ansi(grid, pos, goal, self._path[:-1])
