@@ -61,7 +61,7 @@ __all__ = ["UNREACHABLE_ACTION", "IncrementalPlanner"]
 #: Label written where the goal is unreachable on the expert's map (and at the goal).
 UNREACHABLE_ACTION: int = 0
 
-_INF = np.iinfo(np.int32).max
+_UNSEEN = -1  # distance of a cell the last search did not reach
 _DR = np.array([1, 0, -1, 0], dtype=np.int64)
 _DC = np.array([0, 1, 0, -1], dtype=np.int64)
 
@@ -73,7 +73,7 @@ def _bfs(occ, dist, goal_r, goal_c, extent, queue):
     width = occ.shape[1]
     for r in range(r0, r1):
         for c in range(c0, c1):
-            dist[r, c] = _INF
+            dist[r, c] = _UNSEEN
     if occ[goal_r, goal_c] == OCCUPIED:
         return
     dist[goal_r, goal_c] = 0
@@ -88,7 +88,7 @@ def _bfs(occ, dist, goal_r, goal_c, extent, queue):
             rr, cc = r + _DR[a], c + _DC[a]
             if rr < r0 or rr >= r1 or cc < c0 or cc >= c1:
                 continue
-            if dist[rr, cc] == _INF and occ[rr, cc] != OCCUPIED:
+            if dist[rr, cc] == _UNSEEN and occ[rr, cc] != OCCUPIED:
                 dist[rr, cc] = nd
                 queue[tail] = rr * width + cc
                 tail += 1
@@ -134,7 +134,7 @@ def _install(b, buf, n, path, path_len, path_lo, path_pos, width):
 
 @njit(cache=True)
 def _observe_one(
-    b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned, episode,
+    b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned,
     first_hit, new_cells, scan, r, c, goal_r, goal_c, extent, reset,
     d_row, d_col, entry, n_valid, max_range, action, reachable,
 ):
@@ -146,8 +146,8 @@ def _observe_one(
     if reset:
         _install(b, path[b], 0, path, path_len, path_lo, path_pos, width)
         occ[b, :, :] = 0
+        scanned[b, :, :] = False
         has_field[b] = False
-        episode[b] += 1
     # where the robot stands on the current plan, if anywhere
     j = -1
     if path_len[b] > 0:
@@ -156,8 +156,8 @@ def _observe_one(
             j = -1
     # a scan is a function of the cell (static world, exact sensor): one per cell and episode
     n_new = 0
-    if scanned[b, r, c] != episode[b]:
-        scanned[b, r, c] = episode[b]
+    if not scanned[b, r, c]:
+        scanned[b, r, c] = True
         n_new = _scan_update(
             occ[b], r, c, scan, d_row, d_col, entry, n_valid, max_range, extent, first_hit[b],
             new_cells[b],
@@ -174,7 +174,7 @@ def _observe_one(
         buf = np.empty(height * width, dtype=np.int64)
         n = -1
         if has_field[b]:
-            if dist[b, r, c] == _INF:
+            if dist[b, r, c] == _UNSEEN:
                 n = 0
             else:
                 n = _read_out(occ[b], dist[b], r, c, extent, buf)
@@ -182,7 +182,7 @@ def _observe_one(
             _bfs(occ[b], dist[b], goal_r, goal_c, extent, buf)
             n_search[b] += 1
             has_field[b] = True
-            n = 0 if dist[b, r, c] == _INF else _read_out(occ[b], dist[b], r, c, extent, buf)
+            n = 0 if dist[b, r, c] == _UNSEEN else _read_out(occ[b], dist[b], r, c, extent, buf)
         _install(b, buf, n, path, path_len, path_lo, path_pos, width)
         if n == 0:
             action[b] = UNREACHABLE_ACTION
@@ -203,7 +203,7 @@ def _observe_one(
 
 @njit(cache=True)
 def _observe_batch(
-    occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned, episode,
+    occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned,
     first_hit, new_cells, scans, positions, goals, extents, reset, active,
     d_row, d_col, entry, n_valid, max_range, action, reachable,
 ):
@@ -211,7 +211,7 @@ def _observe_batch(
         if active[b]:
             _observe_one(
                 b, occ, dist, path, path_len, path_lo, path_pos, has_field, n_search, scanned,
-                episode, first_hit, new_cells, scans[b], positions[b, 0], positions[b, 1],
+                first_hit, new_cells, scans[b], positions[b, 0], positions[b, 1],
                 goals[b, 0], goals[b, 1], extents[b], reset[b],
                 d_row, d_col, entry, n_valid, max_range, action, reachable,
             )
@@ -227,7 +227,8 @@ class IncrementalPlanner:
             :func:`~memnav_rl.envs.lidar.beam_table`).
 
     State (numpy, per env): ``occupancy [B, H, W]`` uint8 (see
-    :mod:`~memnav_rl.experts.occupancy`), the distance field ``[B, H, W]`` int32, the
+    :mod:`~memnav_rl.experts.occupancy`), the distance field ``[B, H, W]`` (int16, or
+    int32 on canvases of 32,767 cells or more; -1 where the last search did not reach), the
     plan, and ``num_searches [B]``: how many BFS were run (the cost the lazy replanning
     saves).
 
@@ -260,14 +261,14 @@ class IncrementalPlanner:
         self._table = table_arrays(table)
         n = self.batch_size
         self.occupancy = np.zeros((n, h, w), dtype=np.uint8)
-        self.distance = np.full((n, h, w), _INF, dtype=np.int32)
+        small = np.int16 if h * w < np.iinfo(np.int16).max else np.int32  # less memory traffic
+        self.distance = np.full((n, h, w), _UNSEEN, dtype=small)
         self._path = np.zeros((n, h * w), dtype=np.int32)
         self._path_len = np.zeros(n, dtype=np.int64)
         self._path_lo = np.zeros(n, dtype=np.int64)
-        self._path_pos = np.full((n, h, w), -1, dtype=np.int32)
+        self._path_pos = np.full((n, h, w), -1, dtype=small)
         self._has_field = np.zeros(n, dtype=np.bool_)
-        self._scanned = np.zeros((n, h, w), dtype=np.int32)
-        self._episode = np.zeros(n, dtype=np.int32)
+        self._scanned = np.zeros((n, h, w), dtype=np.bool_)
         self._first_hit = np.zeros((n, self._table[2].shape[0]), dtype=np.int64)
         self._new_cells = np.zeros((n, self._table[2].shape[0]), dtype=np.int64)
         self.num_searches = np.zeros(n, dtype=np.int64)
@@ -329,7 +330,7 @@ class IncrementalPlanner:
         previous = self.action.copy()
         _observe_batch(
             self.occupancy, self.distance, self._path, self._path_len, self._path_lo,
-            self._path_pos, self._has_field, self.num_searches, self._scanned, self._episode,
+            self._path_pos, self._has_field, self.num_searches, self._scanned,
             self._first_hit, self._new_cells, scans, positions, self._goal, self._extent,
             resets, actives, *self._table, self.action, self.reachable,
         )
