@@ -20,6 +20,8 @@ from memnav_rl.modules import DNCMemory, DNCModule, make_policy
 from memnav_rl.objectives import DAggerLoss
 
 # --- trainers (paper §V, Alg. 1) ---
+from memnav_rl.trainers import AsyncDAgger, LinearBeta, load_policy, save_checkpoint
+
 # --- evaluation (paper §VI, §VII) ---
 from memnav_rl.evaluation import (
     EvalResult,
@@ -30,4 +32,4 @@ from memnav_rl.evaluation import (
     interpolation_set,
 )
 
-__all__ = ["AStarExpert", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "MapSpec", "__version__", "astar", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "make_policy", "map_set"]
+__all__ = ["AStarExpert", "AsyncDAgger", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "__version__", "astar", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "load_policy", "make_policy", "map_set", "save_checkpoint"]

@@ -139,7 +139,7 @@ def test_gradients_reach_only_the_policy_parameters_on_the_logits_path():
 def test_explicit_l2_group_adds_lambda_sum_of_squares_and_its_gradient():
     policy = _lstm_policy()
     group = list(policy[0].parameters())  # the LSTM only
-    loss = DAggerLoss(policy, l2_coef=0.1, l2_params=group)
+    loss = DAggerLoss(policy, l2_lambda=0.1, l2_params=group)
     td = TensorDict(
         {
             "observation": torch.randn(1, 2, OBS),
@@ -161,12 +161,12 @@ def test_explicit_l2_group_adds_lambda_sum_of_squares_and_its_gradient():
 
 def test_argument_errors_name_the_argument():
     policy = _ff_policy()
-    with pytest.raises(ValueError, match="l2_coef"):
-        DAggerLoss(policy, l2_coef=-1.0)
-    with pytest.raises(ValueError, match=r"l2_coef=0\.5 needs parameters"):
-        DAggerLoss(policy, l2_coef=0.5)
+    with pytest.raises(ValueError, match="l2_lambda"):
+        DAggerLoss(policy, l2_lambda=-1.0)
+    with pytest.raises(ValueError, match=r"l2_lambda=0\.5 needs parameters"):
+        DAggerLoss(policy, l2_lambda=0.5)
     with pytest.raises(ValueError, match="not parameters of the policy"):
-        DAggerLoss(policy, l2_coef=0.5, l2_params=[torch.nn.Parameter(torch.ones(2))])
+        DAggerLoss(policy, l2_lambda=0.5, l2_params=[torch.nn.Parameter(torch.ones(2))])
     loss = DAggerLoss(policy)
     td = TensorDict(
         {"observation": torch.randn(2, OBS), "expert_action": torch.zeros(2)}, [2]
@@ -194,3 +194,42 @@ def test_loss_runs_in_recurrent_mode_and_uniform_logits_give_log4():
         out = DAggerLoss(policy)(td).detach()
     assert seen["recurrent"] is True
     assert float(out["loss_objective"]) == pytest.approx(math.log(4), rel=1e-6)
+
+
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc", "dnc_reg"])
+def test_l2_term_appears_for_dnc_reg_only(arch):
+    from memnav_rl.modules import make_policy
+
+    torch.manual_seed(0)
+    policy = make_policy(arch, hidden=16, **({"memory_size": 8, "word_size": 4} if "dnc" in arch else {}))
+    B, T = 2, 3
+    td = TensorDict(
+        {
+            "observation": torch.randn(B, T, 145),
+            "expert_action": torch.randint(4, (B, T)),
+            "is_init": torch.zeros(B, T, 1, dtype=torch.bool),
+        },
+        [B, T],
+    )
+    td["is_init"][:, 0] = True
+    primer = policy.make_tensordict_primer()
+    for key, spec in primer.primers.items(True, True):
+        td.set(key, spec.zero((B, T)))
+    loss = DAggerLoss(policy)
+    out = loss(td)
+    group = loss.l2_parameters()
+    if arch != "dnc_reg":
+        assert group == [] and float(out["loss_l2"].detach()) == 0.0
+        return
+    # lambda = 0.1 times the sum of squares of exactly the policy's declared group
+    declared = {id(p) for p in policy.regularized_parameters()}
+    assert {id(p) for p in group} == declared and len(group) > 0
+    expected = 0.1 * sum(float(p.detach().double().pow(2).sum()) for p in group)
+    assert float(out["loss_l2"].detach()) == pytest.approx(expected, rel=1e-5)
+    policy.zero_grad()
+    out["loss_l2"].backward()
+    for p in policy.parameters():
+        if id(p) in declared:
+            torch.testing.assert_close(p.grad, 0.2 * p.detach())
+        else:
+            assert p.grad is None or p.grad.abs().sum() == 0

@@ -32,7 +32,7 @@ def _regularization_of(policy: nn.Module) -> tuple[list[nn.Parameter], float]:
     """The policy's own L2 group and coefficient, if it declares one (else ``([], 0.0)``)."""
     for module in policy.modules():
         group = getattr(module, "regularized_parameters", None)
-        coef = getattr(module, "l2_coef", None)
+        coef = getattr(module, "l2_lambda", None)
         if callable(group) and coef is not None:
             params = list(group())
             if params and float(coef) > 0:
@@ -49,11 +49,11 @@ class DAggerLoss(LossModule):
             which this loss switches on).
 
     Keyword Args:
-        l2_coef: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
-            declaration (a module with ``regularized_parameters()`` and ``l2_coef``, as the
-            ``"dnc_reg"`` policy has) and otherwise uses no penalty.
+        l2_lambda: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
+            declaration (a module with ``regularized_parameters()`` and ``l2_lambda``, as
+            ``make_policy("dnc_reg")`` has: lambda = 0.1) and otherwise uses no penalty.
         l2_params: the parameters penalised; ``None`` takes the policy's declaration
-            (required when ``l2_coef > 0`` and the policy declares none).
+            (required when ``l2_lambda > 0`` and the policy declares none).
         mask_unreachable: if ``True`` (default), steps whose ``"expert_reachable"`` is
             ``False`` (no path on the expert's map, so its label is meaningless) are left
             out, along with steps masked by TorchRL's ``("collector", "mask")``.
@@ -103,7 +103,7 @@ class DAggerLoss(LossModule):
         self,
         policy: TensorDictModuleBase,
         *,
-        l2_coef: float | None = None,
+        l2_lambda: float | None = None,
         l2_params: Iterable[nn.Parameter] | None = None,
         mask_unreachable: bool = True,
     ) -> None:
@@ -111,13 +111,13 @@ class DAggerLoss(LossModule):
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
         own_params, own_coef = _regularization_of(policy)
-        coef = own_coef if l2_coef is None else l2_coef
+        coef = own_coef if l2_lambda is None else l2_lambda
         if not isinstance(coef, (int, float)) or isinstance(coef, bool) or coef < 0:
-            raise ValueError(f"l2_coef must be a float >= 0 or None, got {l2_coef!r}")
+            raise ValueError(f"l2_lambda must be a float >= 0 or None, got {l2_lambda!r}")
         params = own_params if l2_params is None else list(l2_params)
         if coef > 0 and not params:
             raise ValueError(
-                f"l2_coef={coef} needs parameters to penalise: pass l2_params, or use a "
+                f"l2_lambda={coef} needs parameters to penalise: pass l2_params, or use a "
                 "policy that declares regularized_parameters() (arch 'dnc_reg')"
             )
         policy_ids = {id(p) for p in policy.parameters()}
@@ -128,8 +128,8 @@ class DAggerLoss(LossModule):
                 "of policy.parameters()"
             )
         self.policy = policy
-        self.l2_coef = float(coef) if params else 0.0
-        self._l2_ids = [id(p) for p in params] if self.l2_coef > 0 else []
+        self.l2_lambda = float(coef) if params else 0.0
+        self._l2_ids = [id(p) for p in params] if self.l2_lambda > 0 else []
         self.mask_unreachable = bool(mask_unreachable)
         self.in_keys = ["observation", self.tensor_keys.expert_action]
         self.out_keys = ["loss_objective", "loss_l2", "accuracy", "num_valid"]
@@ -148,7 +148,7 @@ class DAggerLoss(LossModule):
         if not params:
             first = next(self.policy.parameters(), None)
             return torch.zeros((), device=None if first is None else first.device)
-        return self.l2_coef * sum(p.pow(2).sum() for p in params)
+        return self.l2_lambda * sum(p.pow(2).sum() for p in params)
 
     def valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Boolean ``[*B, T]`` of the steps that count (reachable expert, collector mask)."""

@@ -1,0 +1,697 @@
+"""Asynchronous DAgger (paper §V, Algorithm 1) over TorchRL's multi-process collectors.
+
+Each TorchRL worker process is a group of Algorithm 1's learner threads: a batched
+environment of ``B`` learners, each running the current global policy (actions *sampled*
+from it) and labelling every visited state with the expert's action
+(``AStarExpert`` in the env). A worker hands over its learners' latest ``j_max = T``
+steps as one ``[B, T]`` window; the learner process turns the window into one gradient
+step of the global parameters ``theta`` (RMSProp) and pushes ``theta`` back to all workers
+(``collector.update_policy_weights_()``). The learner trains its *own* copy of the network:
+workers act on the parameters of the last completed update, never on a half-applied one.
+There is no replay: every window is used once, then dropped.
+
+Public pieces: :class:`AsyncDAgger` (the loop), :class:`LinearBeta` (a beta schedule),
+:class:`ExpertMixing` (the acting policy of the workers: the network, optionally mixed with
+the expert, stamped with its version) and :class:`GreedyValidation` (success rate and
+accuracy against the expert of the greedy policy on a fixed set of maps).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import shutil
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.utils import get_primers_from_module
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from memnav_rl.objectives import DAggerLoss
+from memnav_rl.trainers.checkpoint import restore_checkpoint, save_checkpoint
+
+__all__ = ["AsyncDAgger", "ExpertMixing", "GreedyValidation", "LinearBeta"]
+
+_MODES = ("async", "sync", "single")
+
+
+class LinearBeta:
+    """A beta schedule: the expert's share of the acting policy, linear in frames.
+
+    ``beta(frames) = start + (end - start) * min(frames / frames_to_end, 1)``. DAgger's
+    mixture ``pi_i = beta_i * expert + (1 - beta_i) * policy`` is applied per step.
+    ``LinearBeta(0.0, 0.0, 1)`` is the paper (the policy always acts).
+
+    >>> beta = LinearBeta(start=1.0, end=0.0, frames_to_end=1000)
+    >>> beta(0), beta(500), beta(5000)
+    (1.0, 0.5, 0.0)
+    """
+
+    def __init__(self, start: float = 1.0, end: float = 0.0, frames_to_end: int = 1) -> None:
+        for name, value in (("start", start), ("end", end)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise TypeError(f"{name} must be a float in [0, 1], got {value!r}")
+            if not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
+        if not isinstance(frames_to_end, int) or isinstance(frames_to_end, bool):
+            raise TypeError(f"frames_to_end must be a positive int, got {frames_to_end!r}")
+        if frames_to_end < 1:
+            raise ValueError(f"frames_to_end must be >= 1, got {frames_to_end}")
+        self.start, self.end, self.frames_to_end = float(start), float(end), frames_to_end
+
+    def __call__(self, frames: int) -> float:
+        if frames < 0:
+            raise ValueError(f"frames must be >= 0, got {frames}")
+        frac = min(frames / self.frames_to_end, 1.0)
+        return self.start + (self.end - self.start) * frac
+
+    def __repr__(self) -> str:
+        return f"LinearBeta(start={self.start}, end={self.end}, frames_to_end={self.frames_to_end})"
+
+
+def _check_beta(value: float, frames: int) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
+        raise TypeError(f"the beta schedule returned {value!r} at frames={frames}; expected a float")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"the beta schedule returned {value} at frames={frames}; expected [0, 1]")
+    return float(value)
+
+
+class ExpertMixing(TensorDictModuleBase):
+    """The acting policy of a worker: the network, mixed with the expert with prob. ``beta``.
+
+    Runs ``policy`` (so its recurrent state advances every step), then, per environment
+    and step, replaces ``"action"`` by ``"expert_action"`` with probability ``beta``. Writes
+    ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
+    acted, and ``"expert_acted"`` ``[*B]`` bool. ``beta`` and ``version`` are buffers, so
+    they travel to the workers with the weights.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> net = TensorDictModule(lambda x: torch.zeros(x.shape[0], dtype=torch.long),
+    ...                        ["observation"], ["action"])
+    >>> mix = ExpertMixing(net, beta=1.0)
+    >>> td = mix(TensorDict({"observation": torch.zeros(3, 145),
+    ...                      "expert_action": torch.tensor([1, 2, 3])}, [3]))
+    >>> td["action"].tolist(), td["policy_version"].tolist()
+    ([1, 2, 3], [0, 0, 0])
+    """
+
+    def __init__(self, policy: TensorDictModuleBase, beta: float = 0.0) -> None:
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
+        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
+        in_keys = list(policy.in_keys)
+        if "expert_action" not in in_keys:
+            in_keys.append("expert_action")
+        self.in_keys = in_keys
+        self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        action = tensordict.get("action")
+        beta = float(self.beta)
+        if beta > 0.0:
+            expert = tensordict.get("expert_action").to(action.dtype)
+            take = torch.rand(action.shape, device=action.device) < beta
+            action = torch.where(take, expert, action)
+            tensordict.set("action", action)
+        else:
+            take = torch.zeros(action.shape, dtype=torch.bool, device=action.device)
+        tensordict.set("expert_acted", take)
+        tensordict.set("policy_version", self.version.expand(action.shape).clone())
+        return tensordict
+
+
+def _primer_of(policy: nn.Module):
+    """The policy's recurrent-state primer (its own, else its submodules'), or ``None``."""
+    make = getattr(policy, "make_tensordict_primer", None)
+    if callable(make):
+        return make()
+    return get_primers_from_module(policy, warn=False)
+
+
+class _ReportingEnv(TransformedEnv):
+    """A TransformedEnv that writes the traceback of a failing step/reset to a file, so the
+    learner can show a worker's error instead of only its exit code."""
+
+    _error_dir: str | None = None
+
+    def _record(self) -> None:
+        if self._error_dir is not None:
+            path = Path(self._error_dir) / f"worker-{os.getpid()}.txt"
+            path.write_text(traceback.format_exc())
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return super()._step(tensordict)
+        except Exception:
+            self._record()
+            raise
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        try:
+            return super()._reset(tensordict, **kwargs)
+        except Exception:
+            self._record()
+            raise
+
+
+class _EnvMaker:
+    """Picklable factory: ``env_fn()`` with the policy's primer appended; with
+    ``error_dir``, a failing step or reset leaves its traceback there."""
+
+    def __init__(
+        self, env_fn: Callable[[], EnvBase], policy: nn.Module, error_dir: str | None = None
+    ) -> None:
+        self.env_fn = env_fn
+        self.primer = _primer_of(policy)
+        self.error_dir = error_dir
+
+    def __call__(self) -> EnvBase:
+        try:
+            env = self.env_fn()
+        except Exception:
+            if self.error_dir is not None:
+                path = Path(self.error_dir) / f"worker-{os.getpid()}.txt"
+                path.write_text(traceback.format_exc())
+            raise
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"env_fn must return a torchrl EnvBase, got {type(env).__name__}")
+        if self.primer is not None:
+            keys = set(self.primer.primers.keys(True, True))
+            have = set(env.observation_spec.keys(True, True)) | set(
+                env.full_state_spec.keys(True, True)
+            )
+            if not keys <= have:
+                env = TransformedEnv(env, self.primer.clone())
+        if self.error_dir is None:
+            return env
+        wrapped = _ReportingEnv(env, auto_unwrap=False)
+        wrapped._error_dir = self.error_dir
+        return wrapped
+
+
+class GreedyValidation:
+    """Success rate and accuracy against the expert of the greedy policy on fixed maps.
+
+    Each environment of ``env_fn()`` (a batched env with the ``AStarExpert`` transform,
+    e.g. ``GridNavEnv(maps, batch_size=[len(maps)], sampling="cycle")``) runs its first
+    episode with ``argmax`` actions; later episodes are ignored.
+
+    Returns ``{"success": fraction of episodes ending in the goal (reward +1),
+    "accuracy": fraction of steps with a reachable goal whose action equals the expert's,
+    "episodes": number of environments}``.
+    """
+
+    def __init__(self, env_fn: Callable[[], EnvBase], max_steps: int = 200) -> None:
+        if not callable(env_fn):
+            raise TypeError(f"env_fn must be callable, got {type(env_fn).__name__}")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        self.env_fn = env_fn
+        self.max_steps = max_steps
+        self._env: EnvBase | None = None
+
+    def __call__(self, policy: TensorDictModuleBase) -> dict[str, float]:
+        if self._env is None:
+            self._env = _EnvMaker(self.env_fn, policy)()
+        env = self._env
+        was_training = policy.training
+        policy.eval()
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                td = env.reset()
+                n = int(td.batch_size.numel())
+                alive = torch.ones(td.batch_size, dtype=torch.bool)
+                success = torch.zeros(td.batch_size, dtype=torch.bool)
+                correct = torch.zeros((), dtype=torch.long)
+                counted = torch.zeros((), dtype=torch.long)
+                for _ in range(self.max_steps):
+                    td = policy(td)
+                    expert = td.get("expert_action")
+                    valid = alive.clone()
+                    reachable = td.get("expert_reachable", default=None)
+                    if reachable is not None:
+                        valid &= reachable.reshape(valid.shape)
+                    correct += ((td.get("action") == expert) & valid).sum()
+                    counted += valid.sum()
+                    td, td_next = env.step_and_maybe_reset(td)
+                    done = td.get(("next", "done")).reshape(alive.shape)
+                    reward = td.get(("next", "reward")).reshape(alive.shape)
+                    success |= alive & done & (reward > 0)
+                    alive &= ~done
+                    if not alive.any():
+                        break
+                    td = td_next
+        finally:
+            policy.train(was_training)
+        return {
+            "success": float(success.float().mean()),
+            "accuracy": float(correct) / max(int(counted), 1),
+            "episodes": float(n),
+        }
+
+    def close(self) -> None:
+        if self._env is not None and not self._env.is_closed:
+            self._env.close()
+        self._env = None
+
+
+class AsyncDAgger:
+    """Algorithm 1: workers act with the global policy and label with the expert; the
+    learner takes one optimizer step per window and pushes the weights back.
+
+    Args:
+        policy: the network to train (a TensorDictModule from
+            :func:`~memnav_rl.modules.make_policy`); this object is the learner's copy.
+        env_fn: picklable callable returning one worker's batched env, including the
+            ``AStarExpert`` transform (so ``"expert_action"`` is in every step). The
+            policy's primer is appended if the env lacks it.
+
+    Keyword Args:
+        num_workers: worker processes (Algorithm 1's parallel learners, ``B`` each).
+        frames_per_batch: frames of one window, ``B * T`` (``T = j_max``, 5 in the paper).
+        total_frames: frames to train on (one window is used once).
+        mode: ``"async"`` (default, ``MultiAsyncCollector``), ``"sync"``
+            (``MultiSyncCollector``, workers stacked) or ``"single"`` (``Collector`` in
+            this process: for debugging and tests).
+        loss_module: defaults to ``DAggerLoss(policy)`` (L2 for ``"dnc_reg"``).
+        optimizer: defaults to ``RMSprop(policy.parameters(), lr=1e-4)`` (the paper).
+        beta: expert share of the acting policy: a float or a callable ``frames -> beta``
+            (e.g. :class:`LinearBeta`); ``0.0`` is the paper.
+        max_grad_norm: clip the gradient norm to this value (``None``: no clipping).
+        validator: callable ``policy -> {"success": .., "accuracy": ..}`` (e.g.
+            :class:`GreedyValidation`), run every ``validate_every`` frames and at the end.
+        validate_every: frames between validations (``None``: only at the end).
+        checkpoint_dir: where ``last.pt`` and ``best.pt`` go (``None``: no checkpoints).
+        config: plain mapping stored in checkpoints; ``config["model"]`` holds the
+            ``make_policy`` kwargs so :func:`~memnav_rl.trainers.load_policy` works.
+        logger: a TorchRL logger (``CSVLogger``, ``TensorboardLogger``, ``WandbLogger``).
+        log_every: updates between scalar logs.
+        progress_bar: show a tqdm bar over total frames.
+        seed: seed of the collector's environments and of this process.
+        num_threads: torch threads of the learner process (``None``: leave as is). One
+            thread per process is fastest when workers share a few cores.
+        collector_kwargs: extra keyword arguments for the TorchRL collector.
+
+    Counters (``trainer.counters``, saved in checkpoints): ``frames``, ``updates`` (the
+    global update counter ``J``), ``episodes``, ``successes``, ``validations``,
+    ``best_success``, ``best_accuracy``.
+
+    >>> import torch
+    >>> from tensordict.nn import TensorDictModule
+    >>> net = TensorDictModule(torch.nn.Linear(145, 4), ["observation"], ["logits"])
+    >>> trainer = AsyncDAgger(net, env_fn=lambda: None, frames_per_batch=20,
+    ...                       total_frames=100, mode="single", progress_bar=False)
+    >>> trainer.counters["updates"], type(trainer.optimizer).__name__
+    (0, 'RMSprop')
+    """
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        env_fn: Callable[[], EnvBase],
+        *,
+        num_workers: int = 2,
+        frames_per_batch: int,
+        total_frames: int,
+        mode: str = "async",
+        loss_module: DAggerLoss | None = None,
+        optimizer: torch.optim.Optimizer | None = None,
+        beta: float | Callable[[int], float] = 0.0,
+        max_grad_norm: float | None = None,
+        validator: Callable[[TensorDictModuleBase], Mapping[str, float]] | None = None,
+        validate_every: int | None = None,
+        checkpoint_dir: str | os.PathLike | None = None,
+        config: Mapping[str, Any] | None = None,
+        logger: Any = None,
+        log_every: int = 10,
+        progress_bar: bool = True,
+        seed: int | None = 0,
+        num_threads: int | None = 1,
+        collector_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(policy, nn.Module):
+            raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
+        if not callable(env_fn):
+            raise TypeError(f"env_fn must be callable, got {type(env_fn).__name__}")
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        for name, value in (("frames_per_batch", frames_per_batch), ("total_frames", total_frames)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not isinstance(num_workers, int) or num_workers < 1:
+            raise ValueError(f"num_workers must be a positive int, got {num_workers!r}")
+        if not (callable(beta) or isinstance(beta, (int, float))):
+            raise TypeError(f"beta must be a float or a callable frames -> float, got {beta!r}")
+        if not callable(beta):
+            _check_beta(float(beta), 0)
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be > 0 or None, got {max_grad_norm!r}")
+        if validate_every is not None and validate_every < 1:
+            raise ValueError(f"validate_every must be a positive int or None, got {validate_every!r}")
+        if log_every < 1:
+            raise ValueError(f"log_every must be a positive int, got {log_every!r}")
+
+        self.policy = policy
+        self.env_fn = env_fn
+        self.num_workers = num_workers if mode != "single" else 1
+        self.frames_per_batch = frames_per_batch
+        self.total_frames = total_frames
+        self.mode = mode
+        self.loss_module = loss_module if loss_module is not None else DAggerLoss(policy)
+        self.optimizer = (
+            optimizer
+            if optimizer is not None
+            else torch.optim.RMSprop(policy.parameters(), lr=1e-4)
+        )
+        self.beta = beta
+        self.max_grad_norm = max_grad_norm
+        self.validator = validator
+        self.validate_every = validate_every
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        self.config = dict(config) if config is not None else {}
+        self.logger = logger
+        self.log_every = log_every
+        self.progress_bar = progress_bar
+        self.seed = seed
+        if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
+            raise ValueError(f"num_threads must be a positive int or None, got {num_threads!r}")
+        self.num_threads = num_threads
+        self.collector_kwargs = dict(collector_kwargs or {})
+        self.counters: dict[str, float] = {
+            "frames": 0,
+            "updates": 0,
+            "episodes": 0,
+            "successes": 0,
+            "validations": 0,
+            "best_success": -1.0,
+            "best_accuracy": -1.0,
+        }
+        self.history: list[dict[str, float]] = []
+        self.last_validation: dict[str, float] = {}
+        # The acting copy is separate from the learner: the workers receive it whole.
+        self._learner_actor = ExpertMixing(policy, beta=self._beta_now())
+        self.collector = None
+        self._error_dir: str | None = None
+        self._pbar = None
+        self._next_validation = validate_every
+        self._t_start = None
+        self._frames_at_start = 0
+
+    # ----------------------------------------------------------------- set-up / teardown
+    def _beta_now(self) -> float:
+        frames = int(self.counters["frames"]) if hasattr(self, "counters") else 0
+        if callable(self.beta):
+            return _check_beta(self.beta(frames), frames)
+        return float(self.beta)
+
+    def _remaining_frames(self) -> int:
+        left = self.total_frames - int(self.counters["frames"])
+        # the collector needs a multiple of frames_per_batch
+        return max(0, math.ceil(left / self.frames_per_batch) * self.frames_per_batch)
+
+    def start(self) -> AsyncDAgger:
+        """Start the collector (worker processes) for the remaining frames."""
+        if self.collector is not None:
+            return self
+        remaining = self._remaining_frames()
+        if remaining == 0:
+            return self
+        if self.num_threads is not None:
+            torch.set_num_threads(self.num_threads)
+        if self.seed is not None:
+            torch.manual_seed(self.seed + int(self.counters["updates"]))
+        self._learner_actor.beta.fill_(self._beta_now())
+        self._learner_actor.version.fill_(int(self.counters["updates"]))
+        acting = copy.deepcopy(self._learner_actor)
+        for p in acting.parameters():
+            p.requires_grad_(False)
+        self._error_dir = tempfile.mkdtemp(prefix="memnav_dagger_")
+        make_env = _EnvMaker(self.env_fn, self.policy, self._error_dir)
+        common = {
+            "frames_per_batch": self.frames_per_batch,
+            "total_frames": remaining,
+            "exploration_type": ExplorationType.RANDOM,
+            "auto_register_policy_transforms": True,
+        }
+        common.update(self.collector_kwargs)
+        if self.mode == "single":
+            collector = Collector(make_env, acting, **common)
+        else:
+            cls = MultiAsyncCollector if self.mode == "async" else MultiSyncCollector
+            if self.mode == "sync":
+                common["frames_per_batch"] = self.frames_per_batch * self.num_workers
+                common["total_frames"] = (
+                    math.ceil(remaining / common["frames_per_batch"]) * common["frames_per_batch"]
+                )
+            if self.num_threads is not None:
+                common.setdefault("num_threads", self.num_threads)
+            # Non-blocking push: the shared buffer is written in place, then each worker
+            # applies it between its steps; a dead worker cannot stall the learner.
+            common.setdefault(
+                "weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(sync=False)}
+            )
+            collector = cls([make_env] * self.num_workers, acting, **common)
+        self.collector = collector
+        if self.seed is not None:
+            collector.set_seed(self.seed + 1000 * int(self.counters["updates"]))
+        self._t_start = time.perf_counter()
+        self._frames_at_start = int(self.counters["frames"])
+        if self.progress_bar:
+            from tqdm import tqdm
+
+            self._pbar = tqdm(
+                total=self.total_frames, initial=int(self.counters["frames"]), unit="frame"
+            )
+        return self
+
+    def shutdown(self) -> None:
+        """Stop the workers (always safe to call), close the progress bar."""
+        collector, self.collector = self.collector, None
+        if collector is not None:
+            collector.shutdown(raise_on_error=False)
+        if self._error_dir is not None:
+            shutil.rmtree(self._error_dir, ignore_errors=True)
+            self._error_dir = None
+        if self._pbar is not None:
+            self._pbar.close()
+            self._pbar = None
+
+    def __enter__(self) -> AsyncDAgger:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    # ----------------------------------------------------------------- Algorithm 1 steps
+    def collect(self) -> Iterator[TensorDictBase]:
+        """Windows ``[B, T]`` of the learners' latest steps, labelled by the expert."""
+        if self.collector is None:
+            self.start()
+        if self.collector is None:
+            return
+        for batch in self._guarded(self.collector):
+            if self.mode == "sync":
+                batch = batch.reshape(-1, batch.shape[-1])
+            yield batch
+            if int(self.counters["frames"]) >= self.total_frames:
+                break
+
+    def _guarded(self, collector) -> Iterator[TensorDictBase]:
+        """Iterate the collector; a failed worker raises with its own traceback."""
+        iterator = iter(collector)
+        while True:
+            try:
+                batch = next(iterator)
+            except StopIteration:
+                return
+            except Exception as err:
+                reports = sorted(Path(self._error_dir).glob("worker-*.txt")) if self._error_dir else []
+                if reports:
+                    text = "\n".join(f"--- {p.stem} ---\n{p.read_text()}" for p in reports)
+                    raise RuntimeError(
+                        f"a DAgger worker failed ({err}); its traceback:\n{text}"
+                    ) from err
+                raise
+            yield batch
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One update of ``theta`` from one window: d theta = grad H, then RMSProp.
+
+        Returns the window's scalars (losses, accuracy against the expert, episodes that
+        ended in it and their successes, policy lag).
+        """
+        self.policy.train()
+        losses = self.loss_module(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = float("nan")
+        if self.max_grad_norm is not None:
+            grad_norm = float(
+                nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            )
+        self.optimizer.step()
+        frames = int(batch.numel())
+        done = batch.get(("next", "done")).reshape(batch.shape)
+        reward = batch.get(("next", "reward")).reshape(batch.shape)
+        episodes = int(done.sum())
+        successes = int((done & (reward > 0)).sum())
+        self.counters["frames"] += frames
+        self.counters["updates"] += 1
+        self.counters["episodes"] += episodes
+        self.counters["successes"] += successes
+        out = {
+            "loss_objective": float(losses["loss_objective"].detach()),
+            "loss_l2": float(losses["loss_l2"].detach()),
+            "accuracy": float(losses["accuracy"]),
+            "episodes": float(episodes),
+            "successes": float(successes),
+            "grad_norm": grad_norm,
+            "beta": float(self._learner_actor.beta),
+        }
+        version = batch.get("policy_version", default=None)
+        if version is not None:
+            out["policy_version"] = float(version.max())
+            out["policy_lag"] = float(self.counters["updates"] - 1 - version.float().mean())
+        expert_acted = batch.get("expert_acted", default=None)
+        if expert_acted is not None:
+            out["expert_acted"] = float(expert_acted.float().mean())
+        return out
+
+    def push_weights(self) -> None:
+        """Send the learner's ``theta`` (and the current beta, version) to every worker."""
+        self._learner_actor.beta.fill_(self._beta_now())
+        self._learner_actor.version.fill_(int(self.counters["updates"]))
+        if self.collector is not None:
+            from tensordict import TensorDict
+
+            self.collector.update_policy_weights_(TensorDict.from_module(self._learner_actor).data)
+
+    def log(self, metrics: Mapping[str, float]) -> dict[str, float] | None:
+        """Record the update's scalars; validate and checkpoint when due.
+
+        Returns the validation result when one ran, else ``None``.
+        """
+        frames = int(self.counters["frames"])
+        updates = int(self.counters["updates"])
+        self.history.append({"frames": frames, "updates": updates, **metrics})
+        if self._pbar is not None:
+            self._pbar.update(frames - self._pbar.n)
+        if self.logger is not None and updates % self.log_every == 0:
+            window = self.history[-self.log_every :]
+            for key in ("loss_objective", "loss_l2", "accuracy", "policy_lag", "beta"):
+                vals = [h[key] for h in window if key in h]
+                if vals:
+                    self.logger.log_scalar(f"train/{key}", sum(vals) / len(vals), step=frames)
+            eps = sum(h["episodes"] for h in window)
+            if eps:
+                succ = sum(h["successes"] for h in window)
+                self.logger.log_scalar("train/episode_success", succ / eps, step=frames)
+            self.logger.log_scalar("train/fps", self.frames_per_second(), step=frames)
+        if self._pbar is not None and updates % self.log_every == 0:
+            window = self.history[-self.log_every :]
+            acc = sum(h["accuracy"] for h in window) / len(window)
+            loss = sum(h["loss_objective"] for h in window) / len(window)
+            postfix = {"loss": f"{loss:.3f}", "acc": f"{acc:.3f}"}
+            if self.last_validation:
+                postfix["val_success"] = f"{self.last_validation['success']:.2f}"
+            self._pbar.set_postfix(postfix)
+        if (
+            self.validator is not None
+            and self._next_validation is not None
+            and frames >= self._next_validation
+        ):
+            while self._next_validation <= frames:
+                self._next_validation += self.validate_every
+            return self.validate()
+        return None
+
+    def frames_per_second(self) -> float:
+        """Training frames per second since :meth:`start` (wall clock)."""
+        if self._t_start is None:
+            return 0.0
+        elapsed = time.perf_counter() - self._t_start
+        return (int(self.counters["frames"]) - self._frames_at_start) / max(elapsed, 1e-9)
+
+    def validate(self) -> dict[str, float]:
+        """Run the validator, log it, save ``last.pt`` and (if better) ``best.pt``."""
+        result: dict[str, float] = {}
+        if self.validator is not None:
+            result = {k: float(v) for k, v in self.validator(self.policy).items()}
+            self.counters["validations"] += 1
+            self.last_validation = result
+            frames = int(self.counters["frames"])
+            if self.logger is not None:
+                for key, value in result.items():
+                    self.logger.log_scalar(f"val/{key}", value, step=frames)
+            better = (result.get("success", 0.0), result.get("accuracy", 0.0)) > (
+                self.counters["best_success"],
+                self.counters["best_accuracy"],
+            )
+            if better:
+                self.counters["best_success"] = result.get("success", 0.0)
+                self.counters["best_accuracy"] = result.get("accuracy", 0.0)
+                self.save("best.pt")
+        self.save("last.pt")
+        return result
+
+    # ----------------------------------------------------------------- whole loop
+    def train(self) -> dict[str, float]:
+        """Run Algorithm 1 to ``total_frames``; return the final counters and validation."""
+        try:
+            self.start()
+            for batch in self.collect():  # each learner's latest j_max steps
+                metrics = self.update(batch)  # accumulate d theta, asynchronous update, J += 1
+                self.push_weights()  # the global theta reaches every learner
+                self.log(metrics)
+        finally:
+            self.shutdown()
+        if self.validator is not None or self.checkpoint_dir is not None:
+            self.validate()
+        return {**self.counters, **{f"val_{k}": v for k, v in self.last_validation.items()}}
+
+    # ----------------------------------------------------------------- checkpoints
+    def checkpoint_path(self, name: str) -> Path | None:
+        """``checkpoint_dir / name`` (``None`` without a checkpoint folder)."""
+        return None if self.checkpoint_dir is None else self.checkpoint_dir / name
+
+    def save(self, name: str = "last.pt") -> Path | None:
+        """Save model, optimizer, config and counters to ``checkpoint_dir / name``."""
+        path = self.checkpoint_path(name)
+        if path is None:
+            return None
+        return save_checkpoint(path, self.policy, self.optimizer, self.config, self.counters)
+
+    def resume(self, path: str | os.PathLike) -> dict[str, Any]:
+        """Continue from a checkpoint: weights, optimizer state and counters.
+
+        Call before :meth:`start` / :meth:`train`; training goes on to ``total_frames``.
+        """
+        if self.collector is not None:
+            raise RuntimeError("resume() must be called before start(): the workers are running")
+        arch = (self.config.get("model") or {}).get("arch") if self.config else None
+        ckpt = restore_checkpoint(path, self.policy, self.optimizer, arch=arch)
+        for key, value in ckpt["counters"].items():
+            if key in self.counters:
+                self.counters[key] = value
+        if self.validate_every is not None:
+            frames = int(self.counters["frames"])
+            self._next_validation = (frames // self.validate_every + 1) * self.validate_every
+        return ckpt

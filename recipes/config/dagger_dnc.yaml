@@ -1,0 +1,50 @@
+# Asynchronous DAgger (paper §V, Algorithm 1) — the small default, sized for a 2-core laptop
+# (about 10 minutes, including the final evaluation). `preset=paper` switches to the
+# paper's settings (RMSProp lr 1e-4, truncated BPTT 5, no expert mixing, long run).
+defaults:
+  - _self_
+  - preset: null
+
+env:
+  train_maps: train        # paper Table I: lengths 2..20 even, 4 orientations, both kinds
+  envs_per_worker: 16      # B learners per worker process
+  max_steps: 200           # step limit of a training episode
+  val_maps: train          # greedy validation on a fixed set of maps
+  val_stride: 2            # every 2nd map of that set (40 maps)
+  val_max_steps: 200
+  seed: 0
+
+collector:
+  mode: async              # async (MultiAsyncCollector) | sync | single (one process)
+  num_workers: 2
+  window: 5                # j_max: steps per learner per update (truncated BPTT 5, FF batch 5)
+  total_frames: 300000
+
+model:
+  arch: dnc_reg            # ff | lstm | dnc | dnc_reg
+  hidden: 128
+
+optim:
+  name: adam               # rmsprop (paper) | adam
+  lr: 1.0e-3
+  max_grad_norm: 1.0       # null: no clipping
+
+loss:
+  l2_lambda: null          # null: the policy's own (0.1 for dnc_reg, none otherwise)
+  mask_unreachable: true
+  beta:                    # expert share of the acting policy, linear in frames
+    start: 0.0
+    end: 0.0
+    frames: 1
+
+logger:
+  backend: csv             # csv | tensorboard | wandb | "" (none)
+  exp_name: null           # default: dagger_<arch>
+  log_dir: runs
+  log_every: 20            # updates between logged scalars
+  validate_every: 50000    # frames between validations (and checkpoints)
+  progress_bar: true
+
+eval:
+  set: interp              # evaluate the best checkpoint on this test set at the end
+  enabled: true

@@ -1,0 +1,221 @@
+"""Tests for memnav_rl.trainers.async_dagger (AsyncDAgger, LinearBeta, ExpertMixing,
+GreedyValidation)."""
+
+import functools
+import multiprocessing as mp
+import statistics
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Transform, TransformedEnv
+
+from memnav_rl.envs import GridNavEnv, map_set
+from memnav_rl.experts import AStarExpert, ExpertPolicy
+from memnav_rl.modules import make_policy
+from memnav_rl.trainers import (
+    AsyncDAgger,
+    ExpertMixing,
+    GreedyValidation,
+    LinearBeta,
+    load_checkpoint,
+)
+
+TRAIN = map_set("train")
+
+
+def _env(batch_size: int = 8, maps=None, sampling: str = "random", seed: int | None = None):
+    env = GridNavEnv(maps or TRAIN, batch_size=[batch_size], max_steps=100, sampling=sampling, seed=seed)
+    return TransformedEnv(env, AStarExpert())
+
+
+class _FailAfter(Transform):
+    """Test-only: raises from a worker's env after a few steps."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.steps, self.count = steps, 0
+
+    def _step(self, tensordict, next_tensordict):
+        self.count += 1
+        if self.count > self.steps:
+            raise RuntimeError("env exploded on purpose in the worker")
+        return next_tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        return tensordict_reset
+
+
+def _failing_env():
+    env = _env(4)
+    env.append_transform(_FailAfter(12))
+    return env
+
+
+def _ff(seed=0, hidden=32):
+    torch.manual_seed(seed)
+    return make_policy("ff", hidden=hidden)
+
+
+def test_two_workers_lower_the_loss_raise_accuracy_and_advance_the_policy_version():
+    policy = _ff()
+    trainer = AsyncDAgger(
+        policy,
+        functools.partial(_env, 8),
+        num_workers=2,
+        frames_per_batch=8 * 5,
+        total_frames=8 * 5 * 120,
+        optimizer=torch.optim.Adam(policy.parameters(), lr=3e-3),
+        progress_bar=False,
+        seed=1,
+    )
+    out = trainer.train()
+    hist = trainer.history
+    assert out["updates"] == 120 and out["frames"] == 4800
+    first, last = hist[:20], hist[-20:]
+    loss0 = statistics.mean(h["loss_objective"] for h in first)
+    loss1 = statistics.mean(h["loss_objective"] for h in last)
+    acc0 = statistics.mean(h["accuracy"] for h in first)
+    acc1 = statistics.mean(h["accuracy"] for h in last)
+    assert loss1 < loss0 - 0.2, (loss0, loss1)
+    assert acc1 > acc0 + 0.15, (acc0, acc1)
+    # The workers acted with ever newer weights: the version stamped on their frames
+    # rises with the learner's update counter and trails it by at most a few updates.
+    versions = [h["policy_version"] for h in hist]
+    assert versions[-1] >= 100 and versions[-1] > versions[20] > versions[0]
+    assert max(h["policy_lag"] for h in hist[10:]) <= 6
+    # shutdown leaves no process behind
+    assert trainer.collector is None
+    assert mp.active_children() == []
+
+
+def test_a_raising_worker_surfaces_its_error_and_leaves_no_process():
+    trainer = AsyncDAgger(
+        _ff(),
+        _failing_env,
+        num_workers=1,
+        frames_per_batch=4 * 5,
+        total_frames=4 * 5 * 1000,
+        progress_bar=False,
+    )
+    with pytest.raises(RuntimeError, match="env exploded on purpose in the worker"):
+        trainer.train()
+    assert trainer.collector is None
+    assert mp.active_children() == []
+
+
+def test_resume_continues_counters_and_optimizer_state(tmp_path):
+    def make(total):
+        policy = _ff()
+        return AsyncDAgger(
+            policy,
+            functools.partial(_env, 4),
+            mode="single",
+            frames_per_batch=20,
+            total_frames=total,
+            optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-3),
+            checkpoint_dir=tmp_path,
+            config={"model": dict(policy.config)},
+            progress_bar=False,
+        )
+
+    first = make(200)
+    first.train()
+    saved = load_checkpoint(tmp_path / "last.pt")
+    assert saved["counters"]["frames"] == 200 and saved["counters"]["updates"] == 10
+    second = make(400)
+    second.resume(tmp_path / "last.pt")
+    assert second.counters["updates"] == 10
+    state = second.optimizer.state_dict()["state"]
+    assert all(float(s["step"]) == 10 for s in state.values())
+    for k, v in saved["model"].items():
+        torch.testing.assert_close(second.policy.state_dict()[k], v)
+    second.train()
+    assert second.counters["frames"] == 400 and second.counters["updates"] == 20
+    state = second.optimizer.state_dict()["state"]
+    assert all(float(s["step"]) == 20 for s in state.values())  # RMSProp kept counting
+    assert load_checkpoint(tmp_path / "last.pt")["counters"]["updates"] == 20
+    # a checkpoint of another architecture is refused by name
+    other = AsyncDAgger(
+        make_policy("lstm", hidden=8), _env, mode="single", frames_per_batch=20,
+        total_frames=40, config={"model": {"arch": "lstm"}}, progress_bar=False,
+    )
+    with pytest.raises(ValueError, match=r"model\.arch='ff', but arch='lstm'"):
+        other.resume(tmp_path / "last.pt")
+
+
+def test_beta_one_lets_the_expert_act_and_beta_zero_the_policy():
+    for beta, expert_share in ((1.0, 1.0), (0.0, 0.0)):
+        trainer = AsyncDAgger(
+            _ff(), functools.partial(_env, 6), mode="single", frames_per_batch=30,
+            total_frames=90, beta=beta, progress_bar=False,
+        )
+        with trainer:
+            batches = list(trainer.collect())
+        data = torch.cat([b.reshape(-1) for b in batches])
+        assert float(data["expert_acted"].float().mean()) == expert_share
+        agree = (data["action"] == data["expert_action"]).float().mean()
+        if beta == 1.0:
+            assert float(agree) == 1.0
+            # driving by the expert never collides
+            assert not bool((data["next", "reward"] < 0).any())
+        else:
+            assert float(agree) < 0.9
+
+
+def test_linear_beta_schedule_and_its_errors():
+    beta = LinearBeta(0.8, 0.2, 100)
+    assert [beta(f) for f in (0, 50, 100, 1000)] == pytest.approx([0.8, 0.5, 0.2, 0.2])
+    with pytest.raises(ValueError, match="start must lie in"):
+        LinearBeta(1.5, 0.0, 10)
+    with pytest.raises(ValueError, match="frames_to_end must be >= 1"):
+        LinearBeta(1.0, 0.0, 0)
+    with pytest.raises(TypeError, match="frames_to_end must be a positive int"):
+        LinearBeta(1.0, 0.0, 2.5)
+    with pytest.raises(ValueError, match=r"beta schedule returned 2.0 at frames=0; expected \[0, 1\]"):
+        AsyncDAgger(_ff(), _env, mode="single", frames_per_batch=10, total_frames=10,
+                    beta=lambda frames: 2.0 if frames == 0 else 0.0, progress_bar=False)
+    late = AsyncDAgger(_ff(), _env, mode="single", frames_per_batch=10, total_frames=10,
+                       beta=lambda frames: 0.0 if frames == 0 else -0.1, progress_bar=False)
+    late.counters["frames"] = 10
+    with pytest.raises(ValueError, match=r"returned -0.1 at frames=10"):
+        late.push_weights()
+
+
+def test_expert_mixing_mixes_per_step_with_probability_beta():
+    net = make_policy("ff", hidden=8)
+    mix = ExpertMixing(net, beta=0.5)
+    torch.manual_seed(0)
+    td = TensorDict({"observation": torch.randn(4000, 145),
+                     "expert_action": torch.full((4000,), 3)}, [4000])
+    out = mix(td)
+    share = float(out["expert_acted"].float().mean())
+    assert 0.46 < share < 0.54
+    assert bool((out["action"][out["expert_acted"]] == 3).all())
+
+
+def test_greedy_validation_scores_the_expert_perfect_and_a_wall_walker_zero():
+    maps = TRAIN[::8]
+    val = GreedyValidation(functools.partial(_env, len(maps), maps, "cycle", 0), max_steps=100)
+    res = val(ExpertPolicy())
+    assert res == {"success": 1.0, "accuracy": 1.0, "episodes": float(len(maps))}
+
+    class AlwaysUp(torch.nn.Module):
+        in_keys, out_keys = ["observation"], ["action"]
+
+        def forward(self, td):
+            return td.set("action", torch.full(td.batch_size, 2, dtype=torch.long))
+
+    up = val(AlwaysUp())
+    assert up["success"] == 0.0 and up["accuracy"] < 0.5
+
+
+def test_argument_errors_name_the_argument():
+    with pytest.raises(ValueError, match="mode must be one of"):
+        AsyncDAgger(_ff(), _env, mode="threads", frames_per_batch=10, total_frames=10)
+    with pytest.raises(ValueError, match="frames_per_batch must be a positive int, got 0"):
+        AsyncDAgger(_ff(), _env, frames_per_batch=0, total_frames=10)
+    with pytest.raises(TypeError, match="env_fn must be callable"):
+        AsyncDAgger(_ff(), "train", frames_per_batch=10, total_frames=10)
+    with pytest.raises(ValueError, match="max_grad_norm must be > 0"):
+        AsyncDAgger(_ff(), _env, frames_per_batch=10, total_frames=10, max_grad_norm=0.0)
