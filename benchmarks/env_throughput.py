@@ -10,7 +10,7 @@ Prints a markdown table: for B = 1, 64, 256 the throughput of
 and, in the same run, a single ``MiniGrid-Empty-8x8-v0`` env stepped with random actions
 (reset when done). Each figure is the best of ``--repeats`` timings.
 
-    python benchmarks/env_throughput.py --threads 2
+    python benchmarks/env_throughput.py            # --threads 2 to compare
 """
 
 from __future__ import annotations
@@ -64,11 +64,15 @@ def _minigrid(steps: int) -> float | None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch intra-op threads (1 is fastest for these small ops, even on 2 cores)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--maps", default="train", help="map-set name")
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 256])
     parser.add_argument("--frames", type=int, default=200_000, help="env steps per timing")
+    parser.add_argument("--max-iters", type=int, default=4000, help="at most this many steps")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -78,7 +82,7 @@ def main() -> None:
     rows = []
     for b in args.batch:
         env = GridNavEnv(args.maps, batch_size=[b], seed=0, device=args.device)
-        steps = max(200, args.frames // b)
+        steps = min(args.max_iters, max(200, args.frames // b))
         _loop(env, 50)
         _rollout(env, 50)
         for name, fn in (("loop", _loop), ("rollout", _rollout)):
