@@ -148,3 +148,21 @@ def test_partial_update_keeps_other_labels():
                                               pos[:1], goal[:1])
     with pytest.raises(ValueError, match="batch_size"):
         IncrementalPlanner(0, (6, 6))
+
+
+def test_large_canvas_uses_wide_fields_and_agrees():
+    # 190 x 190 = 36,100 cells: the distance field and plan index need int32
+    grid = torch.zeros(1, 190, 190, dtype=torch.bool)
+    grid[0, 0, :] = grid[0, -1, :] = grid[0, :, 0] = grid[0, :, -1] = True
+    grid[0, 5:180, 95] = True
+    pos, goal = np.array([[100, 90]]), np.array([[100, 100]])
+    extent = np.array([[0, 0, 190, 190]])
+    planner = IncrementalPlanner(1, (190, 190))
+    assert planner.distance.dtype == np.int32
+    reset = [True]
+    for _ in range(8):
+        a, ok = planner.observe(lidar_scan(grid, torch.as_tensor(pos)), pos, goal, extent, reset)
+        reset = [False]
+        assert (int(a[0]), bool(ok[0])) == _reference(planner, 0, extent[0], pos[0], goal[0])
+        pos = pos + np.array(ACTION_DELTAS)[a]
+    assert planner.distance[0, 100, 100] == 0
