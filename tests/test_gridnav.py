@@ -331,3 +331,37 @@ def test_partial_step_advances_only_the_marked_envs():
     assert out["step_count"].squeeze(-1).tolist() == [1, 0, 1]
     assert out["reward"][1].item() == 0.0 and not out["done"][1].item()
     assert out["position"][0].tolist() == [pos[0, 0].item() - 1, pos[0, 1].item()]
+
+
+@pytest.mark.parametrize("orientation", [0, 90, 180, 270])
+def test_corridor_readings_same_entering_and_leaving_every_kind_and_length(orientation):
+    maps = [MapSpec(k, n, orientation) for k in ("cul_de_sac", "parallel_walls")
+            for n in (1, 2, 5, 11)]
+    env = GridNavEnv(maps, batch_size=[len(maps)], sampling="cycle", seed=0)
+    forward = {0: RIGHT, 90: UP, 180: LEFT, 270: DOWN}[orientation]
+    backward = {RIGHT: LEFT, LEFT: RIGHT, UP: DOWN, DOWN: UP}[forward]
+    depth = torch.tensor([s.start_offset + s.length - 1 for s in maps])  # to the last cell
+    td = env.reset()
+    seen = [{} for _ in maps]
+    for phase, action in enumerate((forward, backward)):
+        for t in range(int(depth.max())):
+            td["action"] = torch.full((len(maps),), action)
+            td["_step"] = t < depth
+            out = env.step(td)
+            assert not out["next", "done"].any()
+            td = step_mdp(out)
+            for i in torch.nonzero(t < depth).flatten().tolist():
+                cell = tuple(td["position"][i].tolist())
+                if phase == 0:
+                    seen[i][cell] = td["observation"][i].clone()
+                elif cell in seen[i]:
+                    assert torch.equal(td["observation"][i], seen[i][cell]), (maps[i], cell)
+    # the walk went all the way in: the deepest cell is walled on both sides
+    for i, spec in enumerate(maps):
+        grid, start, goal = spec.build()
+        assert len(seen[i]) == int(depth[i])
+        d = np.sign(np.subtract(goal, start))
+        deepest = np.add(start, d * int(depth[i]))
+        side = d[::-1]
+        assert grid[tuple(deepest + side)] and grid[tuple(deepest - side)]
+        assert tuple(deepest) in seen[i]
