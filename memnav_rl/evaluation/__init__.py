@@ -7,6 +7,7 @@ Fig. 5, :func:`interpolation_set` / :func:`extrapolation_set` are the paper's fi
 
 # --- metrics (paper §VII) ---
 from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
+from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball  # VC (paper §VI)
 from memnav_rl.evaluation.eval_sets import (
     EXTRAP_MAX_STEPS,
     INTERP_MAX_STEPS,
@@ -23,21 +24,31 @@ from memnav_rl.evaluation.results import (
     comparison_markdown,
     write_rows_csv,
 )
+from memnav_rl.evaluation.svm import SVMResult, linear_svm  # VC estimate (paper §VI)
+from memnav_rl.evaluation.vc import VCClassEstimate, VCEstimate, estimate_vc, vc_table
 
 __all__ = [
     "EXTRAP_MAX_STEPS",
     "INTERP_MAX_STEPS",
     "PAPER_RESULTS",
+    "Ball",
     "EvalResult",
     "EvalSet",
+    "SVMResult",
     "Trajectory",
+    "VCClassEstimate",
+    "VCEstimate",
     "bootstrap_interval",
     "comparison_markdown",
+    "estimate_vc",
     "eval_set",
     "evaluate",
     "extrapolation_set",
     "interpolation_set",
+    "linear_svm",
+    "min_enclosing_ball",
     "paper_table",
+    "vc_table",
     "wilson_interval",
     "write_rows_csv",
 ]

@@ -1,0 +1,156 @@
+"""linear_svm: against scikit-learn's SVC(kernel="linear"), hand cases and the KKT conditions."""
+
+import numpy as np
+import pytest
+import torch
+from sklearn.svm import SVC
+
+from memnav_rl.evaluation.svm import SVMResult, linear_svm
+
+
+def _primal(res_w: np.ndarray, res_b: float, x: np.ndarray, y: np.ndarray, c: float) -> float:
+    return 0.5 * res_w @ res_w + c * np.maximum(0.0, 1.0 - y * (x @ res_w + res_b)).sum()
+
+
+def _reference(x: np.ndarray, y: np.ndarray, c: float = 1.0) -> SVC:
+    return SVC(kernel="linear", C=c, tol=1e-6, max_iter=-1).fit(x, y)
+
+
+def _check_kkt(res: SVMResult, x: np.ndarray, y: np.ndarray, c: float, tol: float = 1e-6) -> None:
+    """Dual feasibility, w = Σαᵢyᵢxᵢ, and complementary slackness on every point."""
+    alpha = np.zeros(len(y))
+    alpha[res.support] = res.dual_coef
+    assert np.all((alpha >= 0) & (alpha <= c * (1 + 1e-12)))
+    assert abs(alpha @ y) < 1e-8 * max(1.0, alpha.sum())
+    np.testing.assert_allclose((alpha * y) @ x, res.weights, atol=1e-8)
+    margins = y * (x @ res.weights + res.bias)
+    assert np.all(margins[alpha == 0] >= 1 - tol)
+    assert np.all(margins[alpha >= c * (1 - 1e-6)] <= 1 + tol)
+    free = (alpha > 1e-6 * c) & (alpha < c * (1 - 1e-6))
+    np.testing.assert_allclose(margins[free], 1.0, atol=tol)
+
+
+def _blobs(n: int, dim: int, gap: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    y = np.where(rng.random(n) < 0.45, 1, -1)
+    direction = rng.normal(size=dim)
+    direction /= np.linalg.norm(direction)
+    x = rng.normal(size=(n, dim)) + 0.5 * gap * y[:, None] * direction + rng.normal(size=dim)
+    return x, y
+
+
+def test_hand_case_two_points():
+    res = linear_svm([[0.0, 1.0], [2.0, 1.0]], [-1, 1])
+    np.testing.assert_allclose(res.weights, [1.0, 0.0], atol=1e-9)
+    assert res.bias == pytest.approx(-1.0, abs=1e-9)
+    assert res.margin == pytest.approx(1.0, rel=1e-9)
+    assert res.n_support == 2 and res.train_error == 0.0
+
+
+def test_hand_case_soft_margin_saturates():
+    # Two points 0.5 apart: the hard margin needs |w| = 4, so α = 8 > C = 1 — both at the bound.
+    res = linear_svm([[0.0], [0.5]], [-1, 1], C=1.0)
+    # With α = C for both: w = C·0.5 = 0.5; any b in [−1.0, 0.75] works, midpoint chosen.
+    np.testing.assert_allclose(res.weights, [0.5], atol=1e-9)
+    assert res.margin == pytest.approx(2.0, rel=1e-9)
+    np.testing.assert_allclose(res.dual_coef, [1.0, 1.0], atol=1e-9)
+    assert -1.0 - 1e-9 <= res.bias <= 0.75 + 1e-9
+
+
+@pytest.mark.parametrize(
+    ("n", "dim", "gap", "seed"),
+    [(200, 5, 6.0, 0), (300, 10, 8.0, 1), (60, 150, 0.5, 2)],
+    ids=["separable", "separable-10d", "wide-D>N"],
+)
+def test_matches_sklearn_separable(n, dim, gap, seed):
+    x, y = _blobs(n, dim, gap, seed)
+    ref = _reference(x, y)
+    res = linear_svm(x, y)
+    ref_margin = 1 / np.linalg.norm(ref.coef_[0])
+    assert res.margin == pytest.approx(ref_margin, rel=1e-4)
+    assert res.n_support == ref.n_support_.sum()
+    assert res.train_error == pytest.approx(np.mean(ref.predict(x) != y))
+    np.testing.assert_allclose(res.weights, ref.coef_[0], rtol=1e-3, atol=1e-4)
+    assert _primal(res.weights, res.bias, x, y, 1.0) <= _primal(
+        ref.coef_[0], ref.intercept_[0], x, y, 1.0
+    ) * (1 + 1e-9)
+    _check_kkt(res, x, y, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("n", "dim", "gap", "seed", "c"),
+    [(300, 5, 1.5, 3, 1.0), (400, 20, 1.0, 4, 1.0), (250, 8, 0.0, 5, 0.3), (200, 3, 2.0, 6, 10.0)],
+    ids=["overlap", "overlap-20d", "no-signal-C0.3", "overlap-C10"],
+)
+def test_matches_sklearn_non_separable(n, dim, gap, seed, c):
+    x, y = _blobs(n, dim, gap, seed)
+    ref = _reference(x, y, c)
+    res = linear_svm(x, y, C=c)
+    assert res.train_error > 0
+    assert res.margin == pytest.approx(1 / np.linalg.norm(ref.coef_[0]), rel=1e-4)
+    assert res.n_support == ref.n_support_.sum()
+    assert res.train_error == pytest.approx(np.mean(ref.predict(x) != y))
+    assert res.bias == pytest.approx(ref.intercept_[0], abs=1e-3)
+    assert _primal(res.weights, res.bias, x, y, c) <= _primal(
+        ref.coef_[0], ref.intercept_[0], x, y, c
+    ) * (1 + 1e-9)
+    _check_kkt(res, x, y, c)
+
+
+def test_duplicated_points_with_conflicting_labels():
+    x, y = _blobs(120, 4, 3.0, 7)
+    x = np.vstack([x, x[:10]])
+    y = np.concatenate([y, -y[:10]])  # the same features labelled both ways
+    ref = _reference(x, y)
+    res = linear_svm(x, y)
+    assert res.margin == pytest.approx(1 / np.linalg.norm(ref.coef_[0]), rel=1e-4)
+    assert res.train_error == pytest.approx(np.mean(ref.predict(x) != y))
+    _check_kkt(res, x, y, 1.0)
+
+
+def test_larger_network_like_problem_kkt():
+    rng = np.random.default_rng(8)
+    truth = rng.integers(0, 4, 1200)
+    x = np.maximum(rng.normal(size=(4, 64))[truth] + 0.5 * rng.normal(size=(1200, 64)), 0.0) * 3
+    labels = truth.copy()
+    flip = rng.random(1200) < 0.08
+    labels[flip] = rng.integers(0, 4, flip.sum())  # label noise: not separable
+    y = np.where(labels == 2, 1, -1)
+    res = linear_svm(x, y)
+    assert 0 < res.train_error < 0.2
+    _check_kkt(res, x, y, 1.0, tol=1e-7)
+
+
+def test_translation_only_moves_the_bias():
+    x, y = _blobs(150, 6, 2.0, 9)
+    shift = np.arange(6.0) * 50
+    a, b = linear_svm(x, y), linear_svm(x + shift, y)
+    np.testing.assert_allclose(b.weights, a.weights, atol=1e-7)
+    assert b.bias == pytest.approx(a.bias - a.weights @ shift, abs=1e-6)
+    assert b.n_support == a.n_support
+
+
+def test_predict_and_torch_input():
+    x, y = _blobs(100, 3, 5.0, 10)
+    res = linear_svm(torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(y))
+    np.testing.assert_array_equal(res.predict(x), np.where(x @ res.weights + res.bias > 0, 1, -1))
+    assert np.mean(res.predict(x) != y) == res.train_error
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "kwargs", "error", "match"),
+    [
+        ([[0.0], [1.0]], [0, 1], {}, ValueError, "only -1 and \\+1"),
+        ([[0.0], [1.0]], [1, 1], {}, ValueError, "both classes"),
+        ([[0.0]], [1], {}, ValueError, "both classes"),
+        ([[0.0], [1.0]], [-1, 1, 1], {}, ValueError, "shape"),
+        ([[0.0], [np.nan]], [-1, 1], {}, ValueError, "finite"),
+        ([0.0, 1.0], [-1, 1], {}, ValueError, r"\[N, D\]"),
+        ([[0.0], [1.0]], [True, False], {}, TypeError, "dtype"),
+        ([[0.0], [1.0]], [-1, 1], {"C": 0.0}, ValueError, "C must"),
+        ([[0.0], [1.0]], [-1, 1], {"C": float("inf")}, ValueError, "C must"),
+    ],
+)
+def test_rejects_bad_input(x, y, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        linear_svm(x, y, **kwargs)

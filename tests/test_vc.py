@@ -1,0 +1,127 @@
+"""estimate_vc: a configuration with a known margin, one-vs-all against sklearn, the table."""
+
+import numpy as np
+import pytest
+from sklearn.svm import SVC
+
+from memnav_rl.evaluation.enclosing_ball import min_enclosing_ball
+from memnav_rl.evaluation.vc import VCEstimate, estimate_vc, vc_table
+
+
+def _known_margin_features(a: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Class k at a·e_k (+ a push r·e_k, r >= 0) + noise u orthogonal to e_0..e_3, D = 12.
+
+    One-vs-all for class k: the closest points of the two hulls are a·e_k + u and the mean of
+    the three other vertices + u (the u-parts are symmetric, so their hulls share u = 0), at
+    distance a·sqrt(4/3); the maximal margin is half of it, a/√3, with w ∝ e_k − ⅓Σ_{j≠k} e_j.
+    The push r only moves points away from that hyperplane, and u is orthogonal to it.
+    """
+    rng = np.random.default_rng(seed)
+    rows, labels = [], []
+    for k in range(4):
+        u = rng.normal(size=(20, 8))
+        u = np.vstack([u, -u])  # symmetric, so 0 is in the hull of every class's u-part
+        push = np.zeros(40)
+        push[10:20] = rng.uniform(0.1, 2.0, 10)  # pushed points (their mirrors too) ...
+        push[30:40] = rng.uniform(0.1, 2.0, 10)  # ... leave ±u of rows 0-9 unpushed
+        x = np.zeros((40, 12))
+        x[:, k] = a + push
+        x[:, 4:] = u
+        rows.append(x)
+        labels.append(np.full(40, k))
+    return np.vstack(rows), np.concatenate(labels)
+
+
+def test_known_margin_and_eta():
+    a = 3.0
+    x, y = _known_margin_features(a)
+    est = estimate_vc(x, y)
+    radius = min_enclosing_ball(x, method="dense").radius
+    assert est.radius == pytest.approx(radius, rel=1e-10)
+    for row in est.classes:
+        assert row.margin == pytest.approx(a / np.sqrt(3), rel=1e-6)
+        assert row.eta == pytest.approx(radius**2 * 3 / a**2, rel=1e-6)
+        assert row.train_error == 0.0
+        assert row.count == 40
+        assert row.n_support >= 2
+    assert [row.name for row in est.classes] == ["down", "right", "up", "left"]
+    assert est.n_samples == 160 and est.dim == 12 and est.C == 1.0
+
+
+def test_eta_scales_as_the_square_of_the_feature_scale_when_hard_margin():
+    # With all αᵢ < C (a wide margin), scaling Ψ by s leaves R·|w₀| unchanged.
+    x, y = _known_margin_features(3.0, seed=1)
+    base, scaled = estimate_vc(x, y), estimate_vc(2.0 * x, y)
+    assert scaled.radius == pytest.approx(2 * base.radius, rel=1e-10)
+    for a, b in zip(base.classes, scaled.classes):
+        assert b.margin == pytest.approx(2 * a.margin, rel=1e-6)
+        assert b.eta == pytest.approx(a.eta, rel=1e-6)
+
+
+def test_one_vs_all_matches_sklearn_on_overlapping_classes():
+    rng = np.random.default_rng(2)
+    truth = rng.integers(0, 4, 400)
+    x = rng.normal(size=(4, 10))[truth] * 1.5 + rng.normal(size=(400, 10))
+    labels = np.where(rng.random(400) < 0.05, rng.integers(0, 4, 400), truth)
+    est = estimate_vc(x, labels, class_names=("d", "r", "u", "l"))
+    radius = min_enclosing_ball(x).radius
+    for k, row in enumerate(est.classes):
+        yk = np.where(labels == k, 1, -1)
+        ref = SVC(kernel="linear", C=1.0, tol=1e-6).fit(x, yk)
+        w_sq = float(ref.coef_[0] @ ref.coef_[0])
+        assert row.label == k and row.count == int((labels == k).sum())
+        assert row.margin == pytest.approx(1 / np.sqrt(w_sq), rel=1e-4)
+        assert row.eta == pytest.approx(radius**2 * w_sq, rel=2e-4)
+        assert row.n_support == ref.n_support_.sum()
+        assert row.train_error == pytest.approx(100 * np.mean(ref.predict(x) != yk))
+
+
+def test_table_and_rows():
+    x, y = _known_margin_features(3.0)
+    est = estimate_vc(x, y)
+    table = est.table("toy")
+    lines = table.splitlines()
+    assert lines[0] == "| Model (radius) | Measure | down | right | up | left |"
+    assert lines[2].startswith(f"| toy ({est.radius:.2f}) | η_est | ")
+    assert [line.split("|")[2].strip() for line in lines[2:]] == [
+        "η_est",
+        "margin",
+        "nSV",
+        "Training Err. (%)",
+    ]
+    assert lines[3].split("|")[3].strip() == f"{est['down'].margin:.2f}"
+    two = vc_table({"a": est, "b": est}).splitlines()
+    assert len(two) == 2 + 8 and two[6].startswith("| b (")
+    rows = est.rows("toy")
+    assert [r["class"] for r in rows] == ["down", "right", "up", "left"]
+    assert rows[1]["eta_est"] == est["right"].eta and rows[0]["radius"] == est.radius
+    assert est.eta == {r.name: r.eta for r in est.classes}
+    with pytest.raises(KeyError, match="stay"):
+        est["stay"]
+
+
+def test_absent_class_is_an_error_naming_it():
+    x, y = _known_margin_features(3.0)
+    keep = y != 2
+    with pytest.raises(ValueError, match=r"class 'up' \(label 2\) has no sample"):
+        estimate_vc(x[keep], y[keep])
+    only = estimate_vc(x[keep], np.searchsorted([0, 1, 3], y[keep]), class_names=("d", "r", "l"))
+    assert isinstance(only, VCEstimate) and len(only.classes) == 3
+    with pytest.raises(ValueError, match="every sample"):
+        estimate_vc(x[:40], y[:40], class_names=("down", "right"))
+
+
+@pytest.mark.parametrize(
+    ("features", "labels", "kwargs", "error", "match"),
+    [
+        (np.zeros((4, 2)), [0, 1, 2], {}, ValueError, "shape"),
+        (np.eye(4), [0, 1, 2, 4], {}, ValueError, r"0\.\.3"),
+        (np.eye(4), [0.0, 1.0, 2.0, 3.0], {}, TypeError, "integers"),
+        (np.eye(4), [0, 1, 2, 3], {"class_names": ("a", "a")}, ValueError, "distinct"),
+        (np.array([[0.0, np.inf], [1, 1], [2, 2], [3, 3]]), [0, 1, 2, 3], {}, ValueError, "finite"),
+        (np.eye(4), [0, 1, 2, 3], {"C": -1.0}, ValueError, "C must"),
+    ],
+)
+def test_rejects_bad_input(features, labels, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        estimate_vc(features, labels, **kwargs)
