@@ -9,8 +9,8 @@ the obstacle's last cell (beyond the closing wall for a cul-de-sac). At least ``
 free cells surround the obstacle, the start and the goal, so the robot can always go
 around; the outermost ring of the map is wall.
 
-Canonical frame (orientation 0): the corridor runs along the rows' direction of growing
-``col`` (world +x), the opening faces ``col = 0`` and the goal lies to the right. Other
+Canonical frame (orientation 0): the corridor runs along +col (world +x), the opening
+faces ``col = 0`` and the goal lies to the right of the obstacle. Other
 orientations rotate the whole canonical map with ``np.rot90(grid, k=orientation // 90)``,
 i.e. counter-clockwise *as displayed* with row 0 at the top: at 90° the robot travels up
 (decreasing row) from start to goal, at 180° left, at 270° down. A cell ``(r, c)`` of the
