@@ -94,14 +94,24 @@ def test_beam_table_structure():
     steps = (t.offsets[:, 1:] - t.offsets[:, :-1]).abs().sum(-1)
     pair = valid[:, 1:]
     assert (steps[pair] <= 2).all()
-    # a quarter turn of the beam is a quarter turn of its cells: (x, y) -> (-y, x)
-    for k in range(NUM_BEAMS):
-        k2 = (k + 36) % NUM_BEAMS
-        a = {(int(dr), int(dc), round(float(d), 5)) for (dr, dc), d, v
-             in zip(t.offsets[k], t.entry[k], t.valid[k]) if v}
-        b = {(int(dr), int(dc), round(float(d), 5)) for (dr, dc), d, v
-             in zip(t.offsets[k2], t.entry[k2], t.valid[k2]) if v}
-        assert {(dc, -dr, d) for dr, dc, d in a} == b
+    # a quarter turn of the beam is a quarter turn of its cells, (x, y) -> (-y, x), exactly
+    k2 = (torch.arange(NUM_BEAMS) + 36) % NUM_BEAMS
+    rotated = torch.stack([t.offsets[..., 1], -t.offsets[..., 0]], -1)
+    assert torch.equal(t.entry[k2], t.entry) and torch.equal(t.valid[k2], t.valid)
+    assert torch.equal(torch.where(t.valid[..., None], rotated, 0),
+                       torch.where(t.valid[..., None], t.offsets[k2], 0))
+    # and the traced distances match the straight-line geometry: entering a cell across
+    # the vertical line x = c (or horizontal y = r) happens at |c - 0.5| / |cos θ|
+    theta = beam_angles().double()
+    for k in (1, 7, 13, 30, 41):
+        for j in range(int(t.valid[k].sum())):
+            dr, dc = t.offsets[k, j].tolist()
+            prev = t.offsets[k, j - 1].tolist() if j else [0, 0]
+            if dc != prev[1]:
+                d = (abs(dc) - 0.5) / abs(math.cos(theta[k]))
+            else:
+                d = (abs(dr) - 0.5) / abs(math.sin(theta[k]))
+            assert t.entry[k, j].item() == pytest.approx(d, abs=1e-5)
 
 
 def _march(grid, pos, step, shift):

@@ -10,9 +10,10 @@ The robot always sits at a cell centre, so the cells a beam passes through, and 
 distances at which it enters them, are the same from every cell. :func:`beam_table`
 computes that traversal once, exactly (Amanatides–Woo grid traversal: step to whichever
 cell boundary, vertical or horizontal, the ray crosses next), and :func:`lidar_scan` is
-a batched gather over it. The beams of one quadrant are traced and the other three
-quadrants are their exact quarter turns, so the scan of a map rotated by 90° is exactly
-the rotated scan (beams shifted by 36), bit for bit.
+a batched gather over it. When the number of beams is a multiple of 4, the beams of one
+quadrant are traced and the other three quadrants are their exact quarter turns, so the
+scan of a map rotated by 90° is exactly the rotated scan (beams shifted by a quarter of
+the beams), bit for bit.
 
 Exact corners. A ray that passes exactly through a lattice corner (with 2.5° steps this
 happens only on the diagonals 45°, 135°, 225°, 315°) is taken to *touch* all three cells
