@@ -31,6 +31,13 @@ from memnav_rl.evaluation import (
     extrapolation_set,
     interpolation_set,
 )
-from memnav_rl.evaluation import Ball, SVMResult, estimate_vc, linear_svm, min_enclosing_ball
+from memnav_rl.evaluation import (
+    Ball,
+    SVMResult,
+    collect_vc_dataset,
+    estimate_vc,
+    linear_svm,
+    min_enclosing_ball,
+)
 
-__all__ = ["AStarExpert", "AsyncDAgger", "Ball", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "SVMResult", "__version__", "astar", "estimate_vc", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "linear_svm", "load_policy", "make_policy", "map_set", "min_enclosing_ball", "save_checkpoint"]
+__all__ = ["AStarExpert", "AsyncDAgger", "Ball", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "SVMResult", "__version__", "astar", "collect_vc_dataset", "estimate_vc", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "linear_svm", "load_policy", "make_policy", "map_set", "min_enclosing_ball", "save_checkpoint"]

@@ -2,10 +2,18 @@
 
 import numpy as np
 import pytest
+import torch
 from sklearn.svm import SVC
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.modules import set_recurrent_mode
 
+from memnav_rl.envs import map_set
 from memnav_rl.evaluation.enclosing_ball import min_enclosing_ball
-from memnav_rl.evaluation.vc import VCEstimate, estimate_vc, vc_table
+from memnav_rl.evaluation.metrics import evaluate
+from memnav_rl.evaluation.vc import VCEstimate, collect_vc_dataset, estimate_vc, vc_table
+from memnav_rl.experts import ExpertPolicy
+from memnav_rl.modules import make_policy
 
 
 def _known_margin_features(a: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -125,3 +133,68 @@ def test_absent_class_is_an_error_naming_it():
 def test_rejects_bad_input(features, labels, kwargs, error, match):
     with pytest.raises(error, match=match):
         estimate_vc(features, labels, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------
+# collect_vc_dataset
+# ---------------------------------------------------------------------------------------
+
+
+def test_collected_labels_are_the_expert_episodes():
+    torch.manual_seed(0)
+    data = collect_vc_dataset(make_policy("ff"), episodes=5, seed=3, batch_size=3)
+    train = map_set("train")
+    assert len(data.maps) == 5 and len(set(data.maps)) == 5 and set(data.maps) <= set(train)
+    # An independent rollout of the expert on the same maps (evaluate's own loop).
+    ref = evaluate(ExpertPolicy(), list(data.maps), max_steps=200)
+    assert all(e["success"] for e in ref.episodes)
+    for i, traj in enumerate(ref.trajectories):
+        mine = data.episode == i
+        np.testing.assert_array_equal(data.actions[mine].numpy(), traj.actions)
+        np.testing.assert_array_equal(data.step[mine].numpy(), np.arange(len(traj.actions)))
+    assert len(data.actions) == sum(e["steps"] for e in ref.episodes)
+    assert data.features.shape == (len(data.actions), 128)
+    assert data.features.dtype == torch.float32 and data.actions.dtype == torch.int64
+    # Deterministic given the seed; the map order follows it.
+    again = collect_vc_dataset(make_policy("ff"), episodes=5, seed=3, batch_size=5)
+    assert again.maps == data.maps
+    np.testing.assert_array_equal(again.actions.numpy(), data.actions.numpy())
+
+
+def test_first_pass_covers_the_map_set_once():
+    maps = map_set("train")[:6]
+    data = collect_vc_dataset(make_policy("ff"), episodes=8, map_set=maps, seed=0)
+    assert set(data.maps[:6]) == set(maps) and len(data.maps) == 8
+
+
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc"])
+def test_features_are_the_policy_on_the_episode_history(arch):
+    """Each episode's features = the policy run over that episode alone from a fresh state."""
+    torch.manual_seed(1)
+    policy = make_policy(arch)
+    data = collect_vc_dataset(policy, episodes=3, seed=4, batch_size=2)
+    zeros = policy.make_tensordict_primer()
+    for e in range(3):
+        mine = data.episode == e
+        obs = data.observations[mine][None]
+        steps = obs.shape[1]
+        is_init = torch.zeros(1, steps, 1, dtype=torch.bool)
+        is_init[0, 0] = True
+        td = TensorDict({"observation": obs, "is_init": is_init}, [1, steps])
+        for key, value in getattr(zeros, "primers", {}).zero().items(True, True):
+            td.set(key, value.expand(1, steps, *value.shape).clone())
+        with torch.no_grad(), set_recurrent_mode(True):
+            out = policy(td)
+        torch.testing.assert_close(out["features"][0], data.features[mine], atol=1e-5, rtol=1e-5)
+
+
+def test_collect_rejects_a_policy_without_features_and_bad_args():
+    no_features = TensorDictModule(
+        lambda obs: torch.zeros(obs.shape[0], 4), ["observation"], ["logits"]
+    )
+    with pytest.raises(ValueError, match="'features'"):
+        collect_vc_dataset(no_features, episodes=1)
+    with pytest.raises(ValueError, match="episodes"):
+        collect_vc_dataset(make_policy("ff"), episodes=0)
+    with pytest.raises(ValueError, match="map_set name"):
+        collect_vc_dataset(make_policy("ff"), episodes=1, map_set="test")

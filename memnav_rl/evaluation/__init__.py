@@ -25,7 +25,14 @@ from memnav_rl.evaluation.results import (
     write_rows_csv,
 )
 from memnav_rl.evaluation.svm import SVMResult, linear_svm  # VC estimate (paper §VI)
-from memnav_rl.evaluation.vc import VCClassEstimate, VCEstimate, estimate_vc, vc_table
+from memnav_rl.evaluation.vc import (
+    VCClassEstimate,
+    VCDataset,
+    VCEstimate,
+    collect_vc_dataset,
+    estimate_vc,
+    vc_table,
+)
 
 __all__ = [
     "EXTRAP_MAX_STEPS",
@@ -37,8 +44,10 @@ __all__ = [
     "SVMResult",
     "Trajectory",
     "VCClassEstimate",
+    "VCDataset",
     "VCEstimate",
     "bootstrap_interval",
+    "collect_vc_dataset",
     "comparison_markdown",
     "estimate_vc",
     "eval_set",

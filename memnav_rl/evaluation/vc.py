@@ -15,16 +15,30 @@ policy along expert-driven episodes (the same data for every architecture).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from memnav_rl.envs import GridNavEnv, MapSpec, map_set
 from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball
 from memnav_rl.evaluation.svm import linear_svm
+from memnav_rl.experts import AStarExpert
 
-__all__ = ["ACTION_NAMES", "VCClassEstimate", "VCEstimate", "estimate_vc", "vc_table"]
+__all__ = [
+    "ACTION_NAMES",
+    "VCClassEstimate",
+    "VCDataset",
+    "VCEstimate",
+    "collect_vc_dataset",
+    "estimate_vc",
+    "vc_table",
+]
 
 ACTION_NAMES = ("down", "right", "up", "left")
 
@@ -233,4 +247,188 @@ def estimate_vc(
         n_samples=n,
         dim=dim,
         C=float(C),
+    )
+
+
+@dataclass(frozen=True)
+class VCDataset:
+    """Features of a policy along expert-driven episodes, and the expert's actions.
+
+    Attributes:
+        features: [N, D] float32, the policy's ``"features"`` at every counted step.
+        actions: [N] int64, the expert's action (the label) at that step, in 0..3.
+        observations: [N, 145] float32, the observation the policy read at that step.
+        episode: [N] int64, index (into ``maps``) of the episode of each sample.
+        step: [N] int64, the step of each sample within its episode (0 = after reset).
+        maps: the map of each episode, in order.
+    """
+
+    features: torch.Tensor
+    actions: torch.Tensor
+    observations: torch.Tensor
+    episode: torch.Tensor
+    step: torch.Tensor
+    maps: tuple[MapSpec, ...]
+
+
+def _episode_maps(maps: Sequence[MapSpec] | str, episodes: int, seed: int) -> list[MapSpec]:
+    """``episodes`` maps: shuffled passes over the set (each map once per pass), seeded."""
+    pool = map_set(maps, seed=seed) if isinstance(maps, str) else list(maps)
+    if not pool or not all(isinstance(m, MapSpec) for m in pool):
+        raise TypeError(f"map_set must be a map-set name or a sequence of MapSpec, got {maps!r}")
+    rng = np.random.default_rng(seed)
+    order: list[int] = []
+    while len(order) < episodes:
+        order.extend(rng.permutation(len(pool)).tolist())
+    return [pool[i] for i in order[:episodes]]
+
+
+def _positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+def _drive_expert(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    maps: list[MapSpec],
+    max_steps: int,
+    device: torch.device,
+    seed: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One expert-driven episode per map, batched; the policy reads every step in order.
+
+    Returns (features [B, T, D], actions [B, T], observations [B, T, 145], counted [B, T]),
+    where ``counted`` marks the steps of each episode up to and including its last action.
+    """
+    base = GridNavEnv(
+        maps,
+        batch_size=[len(maps)],
+        max_steps=max_steps,
+        device=device,
+        seed=seed,
+        sampling="cycle",
+    )
+    transforms = [AStarExpert()]
+    primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
+    if primer is not None:
+        transforms.append(primer)
+    env = TransformedEnv(base, Compose(*transforms))
+    batch = len(maps)
+    try:
+        td = env.reset()
+        active = torch.ones(batch, dtype=torch.bool, device=device)
+        features, actions, observations, counted = [], [], [], []
+        for _ in range(max_steps):
+            td = policy(td)  # reads "observation", "is_init" and its carried state
+            if "features" not in td.keys():
+                raise ValueError(
+                    "policy must write 'features' [B, D] (the last upstream layer); keys "
+                    f"after the call: {sorted(str(k) for k in td.keys())}"
+                )
+            label = td.get("expert_action").reshape(batch)
+            features.append(td.get("features").reshape(batch, -1).detach().float().clone())
+            observations.append(td.get("observation").reshape(batch, -1).clone())
+            actions.append(label.clone())
+            counted.append(active.clone())
+            td.set("action", label.to(torch.int64))  # the expert drives
+            td.set("_step", active.clone())  # finished episodes stay where they ended
+            td = env.step(td)
+            active = active & ~td.get(("next", "done")).reshape(batch)
+            if not bool(active.any()):
+                break
+            td = step_mdp(td, exclude_done=False)
+    finally:
+        env.close()
+    return (
+        torch.stack(features, 1).cpu(),
+        torch.stack(actions, 1).cpu(),
+        torch.stack(observations, 1).cpu(),
+        torch.stack(counted, 1).cpu(),
+    )
+
+
+def collect_vc_dataset(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    episodes: int = 100,
+    map_set: Sequence[MapSpec] | str = "train",
+    seed: int = 0,
+    max_steps: int = 200,
+    batch_size: int = 50,
+    device: torch.device | str | None = None,
+    progress: bool = False,
+) -> VCDataset:
+    """The data set of the VC estimate: a policy's features along expert-driven episodes.
+
+    The expert (`AStarExpert`'s label) drives every episode, not the policy, so every
+    architecture sees the same states (paper §VI); the policy reads the observations in
+    order with its recurrent state carried from step to step (reset by ``"is_init"``), and
+    its ``"features"`` are recorded with the expert's action as label. Only the steps of
+    each episode up to its end (goal, collision or ``max_steps``) count.
+
+    Args:
+        policy: a TensorDictModule reading ``"observation"`` (+ ``"is_init"`` and its state,
+            primed by ``policy.make_tensordict_primer()`` when it has one) and writing
+            ``"features"`` [B, D]; e.g. ``make_policy("dnc")`` or a loaded checkpoint.
+        episodes: number of episodes (the paper: 100).
+        map_set: a map-set name or a list of MapSpec; episodes take shuffled passes over
+            it (every map once per pass), seeded by ``seed``.
+        seed: seeds the map order and the env.
+        max_steps: step limit per episode.
+        batch_size: episodes run side by side (one env each).
+        device: where env and policy run; default the policy's parameter device, else CPU.
+        progress: show a tqdm bar over the batches.
+
+    Returns:
+        `VCDataset` with features [N, D], actions [N] and, per sample, observation,
+        episode and step.
+
+    >>> from memnav_rl.modules import make_policy
+    >>> data = collect_vc_dataset(make_policy("ff"), episodes=2, seed=0)
+    >>> data.features.shape[1], data.actions.dtype, len(data.maps), int(data.step[0])
+    (128, torch.int64, 2, 0)
+    """
+    if not callable(policy):
+        raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
+    episodes = _positive_int("episodes", episodes)
+    max_steps = _positive_int("max_steps", max_steps)
+    batch_size = min(_positive_int("batch_size", batch_size), episodes)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+    if device is None:
+        params = policy.parameters() if isinstance(policy, torch.nn.Module) else iter(())
+        device = next((p.device for p in params), torch.device("cpu"))
+    device = torch.device(device)
+    maps = _episode_maps(map_set, episodes, int(seed))
+    chunks = [maps[s : s + batch_size] for s in range(0, episodes, batch_size)]
+    if progress:
+        from tqdm.auto import tqdm
+
+        chunks_iter = tqdm(chunks, desc="VC data set", unit="batch")
+    else:
+        chunks_iter = chunks
+    feats, acts, obs, episode, step = [], [], [], [], []
+    training = policy.training if isinstance(policy, torch.nn.Module) else None
+    if training:
+        policy.eval()
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for c, chunk in enumerate(chunks_iter):
+                f, a, o, counted = _drive_expert(policy, chunk, max_steps, device, int(seed) + c)
+                rows, cols = counted.nonzero(as_tuple=True)  # episode-major, steps in order
+                feats.append(f[rows, cols])
+                acts.append(a[rows, cols])
+                obs.append(o[rows, cols])
+                episode.append(rows + c * batch_size)
+                step.append(cols)
+    finally:
+        if training:
+            policy.train()
+    return VCDataset(
+        features=torch.cat(feats),
+        actions=torch.cat(acts).to(torch.int64),
+        observations=torch.cat(obs),
+        episode=torch.cat(episode).to(torch.int64),
+        step=torch.cat(step).to(torch.int64),
+        maps=tuple(maps),
     )
