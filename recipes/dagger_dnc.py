@@ -34,7 +34,14 @@ def main(cfg: DictConfig) -> None:
     # Global shared parameters theta: the policy; J, the update counter, lives in the trainer.
     policy = utils.make_policy(cfg.model)
     config["model"] = dict(policy.config)
-    loss = DAggerLoss(policy, l2_lambda=cfg.loss.l2_lambda, mask_unreachable=cfg.loss.mask_unreachable)
+    # L2 on the memory/LSTM group exists for dnc_reg only; other archs ignore loss.l2_lambda.
+    has_l2_group = bool(getattr(policy, "regularized_parameters", list)())
+    loss = DAggerLoss(
+        policy,
+        l2_lambda=cfg.loss.l2_lambda if has_l2_group else None,
+        mask_unreachable=cfg.loss.mask_unreachable,
+        reduction=cfg.loss.reduction,
+    )
     optimizer = utils.make_optimizer(policy, cfg.optim)
     window = cfg.collector.window
     trainer = AsyncDAgger(

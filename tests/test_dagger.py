@@ -50,12 +50,15 @@ def test_ff_loss_equals_hand_computation_with_masking():
             ces.append(_hand_ce(z, target[i, t]))
             hits.append(int(z.argmax()) == int(target[i, t]))
     assert int(out["num_valid"]) == 5
-    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / 5, rel=1e-5)
+    # default reduction: each learner's window summed (Algorithm 1), mean over the 2 learners
+    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / 2, rel=1e-5)
+    per_step = DAggerLoss(policy, reduction="step")(td).detach()
+    assert float(per_step["loss_objective"]) == pytest.approx(sum(ces) / 5, rel=1e-5)
     assert float(out["accuracy"]) == pytest.approx(sum(hits) / 5)
     assert float(out["loss_l2"]) == 0.0
     # The collector's padding mask removes steps too.
     td.set(("collector", "mask"), torch.tensor([[True, True, True], [False, True, True]]))
-    out2 = DAggerLoss(policy)(td).detach()
+    out2 = DAggerLoss(policy, reduction="step")(td).detach()
     keep = [c for c, (i, t) in zip(ces, [(0, 0), (0, 2), (1, 0), (1, 1), (1, 2)]) if (i, t) != (1, 0)]
     assert int(out2["num_valid"]) == 4
     assert float(out2["loss_objective"]) == pytest.approx(sum(keep) / 4, rel=1e-5)
@@ -100,7 +103,7 @@ def test_recurrent_loss_restarts_from_the_stored_window_state():
                     h, c = torch.zeros_like(h), torch.zeros_like(c)
                 y, (h, c) = lstm(obs[i, t].view(1, 1, OBS), (h, c))
                 ces.append(_hand_ce(head(y.view(5)), target[i, t]))
-    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / (B * T), rel=1e-5)
+    assert float(out["loss_objective"]) == pytest.approx(sum(ces) / B, rel=1e-5)
 
     # Starting from zeros instead would give another number: the stored state is used.
     td_zero = td.clone()
@@ -163,6 +166,8 @@ def test_argument_errors_name_the_argument():
     policy = _ff_policy()
     with pytest.raises(ValueError, match="l2_lambda"):
         DAggerLoss(policy, l2_lambda=-1.0)
+    with pytest.raises(ValueError, match="reduction must be one of"):
+        DAggerLoss(policy, reduction="sum")
     with pytest.raises(ValueError, match=r"l2_lambda=0\.5 needs parameters"):
         DAggerLoss(policy, l2_lambda=0.5)
     with pytest.raises(ValueError, match="not parameters of the policy"):
@@ -193,7 +198,7 @@ def test_loss_runs_in_recurrent_mode_and_uniform_logits_give_log4():
     with set_recurrent_mode(False):
         out = DAggerLoss(policy)(td).detach()
     assert seen["recurrent"] is True
-    assert float(out["loss_objective"]) == pytest.approx(math.log(4), rel=1e-6)
+    assert float(out["loss_objective"]) == pytest.approx(5 * math.log(4), rel=1e-6)
 
 
 @pytest.mark.parametrize("arch", ["ff", "lstm", "dnc", "dnc_reg"])

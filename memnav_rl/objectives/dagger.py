@@ -3,8 +3,13 @@
 For each learner window ``D`` of Algorithm 1 (a ``[B, T]`` batch of the policy's own
 steps, each labelled with the expert's action ``mu(i_t)``), the objective is
 
-    H = sum_{t in D, valid} -log softmax(logits_t)[expert_action_t] / #valid
+    H = (1 / B) sum_b sum_{t in D_b, valid} -log softmax(logits_bt)[expert_action_bt]
         + lambda * sum_{theta in Theta_reg} ||theta||^2
+
+i.e. each learner's cross-entropy is *summed* over its window, as Algorithm 1 accumulates
+``d theta`` over its ``j_max`` steps, and averaged over the ``B`` learners of the batch
+(``reduction="window"``, the default); ``reduction="step"`` averages over valid steps
+instead (``T`` times smaller, which makes the L2 term relatively ``T`` times stronger).
 
 The logits are recomputed with the *current* parameters, in TorchRL's recurrent mode, from
 the recurrent state the collector stored at the start of the window (truncated BPTT over
@@ -26,6 +31,8 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 __all__ = ["DAggerLoss"]
+
+_REDUCTIONS = ("window", "step")
 
 
 def _regularization_of(policy: nn.Module) -> tuple[list[nn.Parameter], float]:
@@ -57,13 +64,16 @@ class DAggerLoss(LossModule):
         mask_unreachable: if ``True`` (default), steps whose ``"expert_reachable"`` is
             ``False`` (no path on the expert's map, so its label is meaningless) are left
             out, along with steps masked by TorchRL's ``("collector", "mask")``.
+        reduction: ``"window"`` (default: sum over each learner's ``T`` steps, mean over
+            the learners — the leading batch dimensions) or ``"step"`` (mean over valid
+            steps).
 
     Input keys: ``"observation"`` and the policy's other inputs, ``"expert_action"``
     ``[*B, T]`` int64, optionally ``"expert_reachable"`` ``[*B, T, 1]`` bool, and
     ``("collector", "mask")`` ``[*B, T]`` bool.
 
-    Output (a TensorDict of scalars): ``"loss_objective"`` (mean cross-entropy over valid
-    steps, nats), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
+    Output (a TensorDict of scalars): ``"loss_objective"`` (the cross-entropy, nats,
+    reduced as ``reduction`` says), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
     ``"accuracy"`` (fraction of valid steps whose argmax equals the expert's action; a
     metric, detached) and ``"num_valid"`` (number of valid steps). Optimise the sum of
     the ``"loss_*"`` entries.
@@ -106,8 +116,12 @@ class DAggerLoss(LossModule):
         l2_lambda: float | None = None,
         l2_params: Iterable[nn.Parameter] | None = None,
         mask_unreachable: bool = True,
+        reduction: str = "window",
     ) -> None:
         super().__init__()
+        if reduction not in _REDUCTIONS:
+            raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        self.reduction = reduction
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
         own_params, own_coef = _regularization_of(policy)
@@ -186,7 +200,12 @@ class DAggerLoss(LossModule):
         ).reshape(target.shape)
         num_valid = valid.sum()
         denom = num_valid.clamp_min(1)
-        loss_objective = torch.where(valid, ce, torch.zeros_like(ce)).sum() / denom
+        total = torch.where(valid, ce, torch.zeros_like(ce)).sum()
+        if self.reduction == "window":
+            learners = max(1, target[..., 0].numel()) if target.ndim > 0 else 1
+            loss_objective = total / learners
+        else:
+            loss_objective = total / denom
         with torch.no_grad():
             correct = (logits.argmax(-1) == target) & valid
             accuracy = correct.sum().float() / denom

@@ -1,13 +1,13 @@
 # Asynchronous DAgger (paper §V, Algorithm 1) — the small default, sized for a 2-core laptop
-# (about 10 minutes, including the final evaluation). `preset=paper` switches to the
-# paper's settings (RMSProp lr 1e-4, truncated BPTT 5, no expert mixing, long run).
+# (a few minutes, including the final evaluation). `preset=paper` switches to the paper's
+# settings (RMSProp lr 1e-4, L2 lambda 0.1, no expert mixing, a long run).
 defaults:
   - _self_
   - preset: null
 
 env:
   train_maps: train        # paper Table I: lengths 2..20 even, 4 orientations, both kinds
-  envs_per_worker: 16      # B learners per worker process
+  envs_per_worker: 16      # B learners per worker process (32 learners in all)
   max_steps: 200           # step limit of a training episode
   val_maps: train          # greedy validation on a fixed set of maps
   val_stride: 2            # every 2nd map of that set (40 maps)
@@ -30,12 +30,15 @@ optim:
   max_grad_norm: 1.0       # null: no clipping
 
 loss:
-  l2_lambda: null          # null: the policy's own (0.1 for dnc_reg, none otherwise)
+  l2_lambda: 0.001         # dnc_reg only (other archs have no L2 group); null: the
+                           # policy's own, the paper's 0.1, which with lambda * sum theta^2
+                           # over the 212k memory/LSTM parameters stops learning here
   mask_unreachable: true
+  reduction: window        # window: sum over each learner's j_max steps (Alg. 1) | step: mean
   beta:                    # expert share of the acting policy, linear in frames
-    start: 0.0
-    end: 0.0
-    frames: 1
+    start: 1.0             # the expert drives first, so episodes reach the U's far end
+    end: 0.0               # ... then only the policy acts (the paper's beta = 0)
+    frames: 100000
 
 logger:
   backend: csv             # csv | tensorboard | wandb | "" (none)

@@ -10,7 +10,7 @@ optim:
   lr: 1.0e-4
   max_grad_norm: null
 loss:
-  l2_lambda: null
+  l2_lambda: 0.1
   beta:
     start: 0.0
     end: 0.0
