@@ -199,3 +199,28 @@ def test_bad_arguments_raise_value_error():
     state["link"] = torch.zeros(2, 4, 5)
     with pytest.raises(ValueError, match="'link' has shape"):
         mem(torch.zeros(2, mem.interface_size), state)
+
+
+def test_fused_detached_step_equals_differentiable_step_values_and_gradients():
+    """link_grad=False on a detached state (the fused link pass) changes no value or gradient."""
+    mem = DNCMemory(6, 3, 2).to(torch.float64)
+    g = torch.Generator().manual_seed(4)
+    state = mem.initial_state(4)
+    with torch.no_grad():  # a non-trivial state: a few random steps
+        for _ in range(4):
+            xi = torch.randn(4, mem.interface_size, generator=g, dtype=torch.float64)
+            state = mem.step(mem.interface(xi), state)
+    xi = torch.randn(4, mem.interface_size, generator=g, dtype=torch.float64)
+    weights = {k: torch.randn(state[k].shape, generator=g, dtype=torch.float64) for k in STATE_KEYS}
+    results = []
+    for link_grad in (True, False):
+        leaf = xi.clone().requires_grad_()
+        new = mem.step(mem.interface(leaf), dict(state.items()), link_grad=link_grad)
+        loss = sum((new[k] * weights[k]).sum() for k in STATE_KEYS if k != "link")
+        (grad,) = torch.autograd.grad(loss, leaf)
+        results.append(({k: new[k].detach() for k in STATE_KEYS}, grad))
+    (ref, ref_grad), (got, got_grad) = results
+    for key in STATE_KEYS:
+        torch.testing.assert_close(got[key], ref[key], atol=1e-12, rtol=0)
+    assert ref_grad.abs().sum() > 0
+    torch.testing.assert_close(got_grad, ref_grad, atol=1e-12, rtol=0)

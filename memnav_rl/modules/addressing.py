@@ -14,6 +14,7 @@ R read heads, one write head. Shapes use ``B`` for the (flattened) batch.
                                                                           :func:`temporal_link`
 - precedence          p_t = (1 − Σ_i w^w_t[i]) p_{t−1} + w^w_t               :func:`precedence`
 - forward / backward  f^r_t = L_t w^r_{t−1},  b^r_t = L_tᵀ w^r_{t−1}         :func:`directional_weights`
+  (L_t, f and b in one pass over the link, gradient to w^w_t only:         :func:`link_and_directional`)
 - read weighting      w^r_t = π[0] b + π[1] c + π[2] f                      :func:`read_weighting`
 - read vectors        r_t = M_tᵀ w^r_t                                       :func:`read_vectors`
 """
@@ -179,7 +180,10 @@ def erase_and_add(
 
 
 def temporal_link(
-    prev_link: torch.Tensor, w: torch.Tensor, prev_precedence: torch.Tensor
+    prev_link: torch.Tensor,
+    w: torch.Tensor,
+    prev_precedence: torch.Tensor,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Temporal link matrix L_t[i, j] = (1 − w[i] − w[j]) L_{t−1}[i, j] + w[i] p_{t−1}[j].
 
@@ -190,9 +194,12 @@ def temporal_link(
         prev_link: L_{t−1} ∈ [0, 1], ``[B, N, N]``.
         w: write weighting w^w_t, ``[B, N]``.
         prev_precedence: p_{t−1}, ``[B, N]``.
+        out: optional ``[B, N, N]`` tensor (any strides, not overlapping ``prev_link``) to
+            write L_t into, e.g. a time slice of a preallocated ``[B, T, N, N]`` buffer.
+            Not differentiable; use it under ``torch.no_grad()``.
 
     Returns:
-        L_t, ``[B, N, N]``.
+        L_t, ``[B, N, N]`` (``out`` if given).
 
     >>> temporal_link(torch.zeros(1, 2, 2), torch.tensor([[0.0, 1.0]]),
     ...               torch.tensor([[1.0, 0.0]]))
@@ -200,9 +207,12 @@ def temporal_link(
              [1., 0.]]])
     """
     w_i = w.unsqueeze(-1)
-    # One [B, N, N] allocation (the result), then in-place updates: a second large
-    # temporary such as the full (1 − w[i] − w[j]) matrix costs far more than its flops.
-    link = prev_link * (1.0 - w_i)
+    # One [B, N, N] result, then in-place updates: a second large temporary such as the
+    # full (1 − w[i] − w[j]) matrix costs far more than its flops.
+    if out is None:
+        link = prev_link * (1.0 - w_i)
+    else:
+        link = torch.mul(prev_link, 1.0 - w_i, out=out)
     link.addcmul_(prev_link, w.unsqueeze(-2), value=-1.0)
     link.addcmul_(w_i, prev_precedence.unsqueeze(-2))
     link.diagonal(dim1=-2, dim2=-1).zero_()
@@ -275,6 +285,114 @@ def directional_weights(
     forward = (1.0 - w_row) * l_rho - l_wrho + w_row * p_dot - self_loop
     backward = (1.0 - w_row) * lt_rho - lt_wrho + p_row * w_dot - self_loop
     return forward, backward
+
+
+_LINK_CHUNK_BYTES = 1 << 18
+"""Batch chunk of the fused link pass: about this many bytes of L per chunk, so that L_{t−1}
+and L_t of a chunk stay in the core's cache between the update and the products."""
+
+
+def _chunks(batch: int, n: int, itemsize: int) -> list[slice]:
+    size = max(1, _LINK_CHUNK_BYTES // max(1, n * n * itemsize))
+    return [slice(i, min(i + size, batch)) for i in range(0, batch, size)]
+
+
+class _LinkAndDirectional(torch.autograd.Function):
+    """L_t, f = L_t ρ and b = L_tᵀ ρ with the gradient w.r.t. w^w_t only (see the caller)."""
+
+    @staticmethod
+    def forward(ctx, w, prev_link, prev_precedence, rho, out):
+        batch, n = w.shape
+        link = torch.empty_like(prev_link) if out is None else out
+        forward = rho.new_empty(rho.shape)
+        backward = rho.new_empty(rho.shape)
+        for c in _chunks(batch, n, prev_link.element_size()):
+            lc = temporal_link(prev_link[c], w[c], prev_precedence[c], out=link[c])
+            torch.bmm(rho[c], lc.transpose(1, 2), out=forward[c])
+            torch.bmm(rho[c], lc, out=backward[c])
+        ctx.save_for_backward(prev_precedence, rho)  # f and b are linear in w
+        # Kept outside save_for_backward: L_{t−1} may be a time slice of a buffer whose
+        # later slices are written afterwards (which bumps the shared version counter);
+        # this slice itself is never written again.
+        ctx.prev_link = prev_link
+        ctx.mark_non_differentiable(link)
+        return link, forward, backward
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_link, grad_f, grad_b):
+        # With L = L_{t−1}, d = diag L and, for one head, ρ, g_f, g_b (i ≠ j in L_t's formula):
+        #   ∂/∂w_k Σ_i g_f,i f_i = g_f,k (p·ρ − p_k ρ_k − (Lρ)_k + d_k ρ_k) − ρ_k ((Lᵀg_f)_k − d_k g_f,k)
+        #   ∂/∂w_k Σ_j g_b,j b_j = ρ_k (p·g_b − p_k g_b,k − (L g_b)_k + d_k g_b,k) − g_b,k ((Lᵀρ)_k − d_k ρ_k)
+        prev_precedence, rho = ctx.saved_tensors
+        prev_link = ctx.prev_link
+        batch, num_reads, n = rho.shape
+        grad_f = torch.zeros_like(rho) if grad_f is None else grad_f
+        grad_b = torch.zeros_like(rho) if grad_b is None else grad_b
+        # Rows [g_f; ρ]·L give [Lᵀ g_f; Lᵀ ρ]; rows [g_b; ρ]·Lᵀ give [L g_b; L ρ].
+        left = torch.cat([grad_f, rho], dim=1)
+        right = torch.cat([grad_b, rho], dim=1)
+        lt_prod = torch.empty_like(left)
+        l_prod = torch.empty_like(right)
+        for c in _chunks(batch, n, prev_link.element_size()):
+            torch.bmm(left[c], prev_link[c], out=lt_prod[c])
+            torch.bmm(right[c], prev_link[c].transpose(1, 2), out=l_prod[c])
+        lt_gf, lt_rho = lt_prod[:, :num_reads], lt_prod[:, num_reads:]
+        l_gb, l_rho = l_prod[:, :num_reads], l_prod[:, num_reads:]
+        d = torch.diagonal(prev_link, dim1=-2, dim2=-1).unsqueeze(1)
+        p = prev_precedence.unsqueeze(1)
+        p_rho = (p * rho).sum(-1, keepdim=True)
+        p_gb = (p * grad_b).sum(-1, keepdim=True)
+        from_f = grad_f * (p_rho - p * rho - l_rho + d * rho) - rho * (lt_gf - d * grad_f)
+        from_b = rho * (p_gb - p * grad_b - l_gb + d * grad_b) - grad_b * (lt_rho - d * rho)
+        return (from_f + from_b).sum(1), None, None, None, None
+
+
+def link_and_directional(
+    prev_link: torch.Tensor,
+    w: torch.Tensor,
+    prev_precedence: torch.Tensor,
+    prev_read_weights: torch.Tensor,
+    out: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """L_t (:func:`temporal_link`) and f = L_t w^r_{t−1}, b = L_tᵀ w^r_{t−1} in one pass.
+
+    For the detached-memory case: L_{t−1}, p_{t−1} and w^r_{t−1} must not require grad
+    (``ValueError`` otherwise). The gradient of f and b w.r.t. the write weighting w^w_t is
+    exact (the expansion of :func:`directional_weights`, done analytically in the backward
+    pass); L_t itself carries no gradient. The batch is processed in chunks small enough
+    for L_{t−1} and L_t to stay in cache, and L_t is written straight into ``out`` when
+    given, so per step the link is read once and written once forward, read once backward.
+
+    Args:
+        prev_link: L_{t−1}, ``[B, N, N]``.
+        w: write weighting w^w_t, ``[B, N]``.
+        prev_precedence: p_{t−1}, ``[B, N]``.
+        prev_read_weights: w^r_{t−1}, ``[B, R, N]``.
+        out: optional ``[B, N, N]`` destination of L_t (see :func:`temporal_link`).
+
+    Returns:
+        ``(link, forward, backward)``: L_t ``[B, N, N]`` and f, b ``[B, R, N]``.
+
+    >>> link = torch.tensor([[[0.0, 0.0], [1.0, 0.0]]])  # slot 1 written after slot 0
+    >>> new, f, b = link_and_directional(link, torch.zeros(1, 2), torch.zeros(1, 2),
+    ...                                  torch.tensor([[[1.0, 0.0]]]))
+    >>> f, b
+    (tensor([[[0., 1.]]]), tensor([[[0., 0.]]]))
+    """
+    for name, value in (
+        ("prev_link", prev_link),
+        ("prev_precedence", prev_precedence),
+        ("prev_read_weights", prev_read_weights),
+    ):
+        if value.requires_grad:
+            raise ValueError(
+                f"link_and_directional needs a detached {name} (got one that requires grad); "
+                "use temporal_link and directional_weights to differentiate through it"
+            )
+    return _LinkAndDirectional.apply(
+        w, prev_link, prev_precedence, prev_read_weights.contiguous(), out
+    )
 
 
 def read_weighting(

@@ -27,6 +27,8 @@ CONTROLLER_KEYS: tuple[str, ...] = ("controller_h", "controller_c")
 MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
 """Names of the memory-state tensors under ``"dnc"``: the ones detached across time steps."""
 
+_BROADCAST_ZERO = frozenset({"link", "memory"})
+
 
 class DNCModule(TensorDictModuleBase):
     """LSTM controller + DNC memory, one or T time steps per call, state in the tensordict.
@@ -164,7 +166,10 @@ class DNCModule(TensorDictModuleBase):
         return {k: (v.detach() if k in MEMORY_STATE_KEYS else v) for k, v in state.items()}
 
     def _step(
-        self, x: torch.Tensor, state: dict[str, torch.Tensor]
+        self,
+        x: torch.Tensor,
+        state: dict[str, torch.Tensor],
+        link_out: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One time step: ``x [B, input_size]``, state_{t−1} → (``[h_t, r_t]``, state_t)."""
         prev_reads = state["read_vectors"].flatten(1)
@@ -172,7 +177,9 @@ class DNCModule(TensorDictModuleBase):
             torch.cat([x, prev_reads], dim=-1), (state["controller_h"], state["controller_c"])
         )
         xi = self.interface_layer(h)
-        new = self.memory.step(self.memory.interface(xi), state, link_grad=not self.detach_memory)
+        new = self.memory.step(
+            self.memory.interface(xi), state, link_grad=not self.detach_memory, link_out=link_out
+        )
         new["controller_h"] = h
         new["controller_c"] = c
         out = torch.cat([h, new["read_vectors"].flatten(1)], dim=-1)
@@ -184,7 +191,14 @@ class DNCModule(TensorDictModuleBase):
         if not bool(is_init.any()):
             return state
         if bool(is_init.all()):
-            return {k: torch.zeros_like(v) for k, v in state.items()}
+            # The large zero states (link, memory) as broadcast views of one zero: no fresh
+            # [B, N, N] buffer to fault in; the step only reads them.
+            return {
+                k: (
+                    v.new_zeros(()).expand(v.shape) if k in _BROADCAST_ZERO else torch.zeros_like(v)
+                )
+                for k, v in state.items()
+            }
         return {
             k: torch.where(is_init.view(-1, *([1] * (v.dim() - 1))), 0.0, v)
             for k, v in state.items()
@@ -217,10 +231,17 @@ class DNCModule(TensorDictModuleBase):
             init = is_init.reshape(batch, steps)
         state = self._carry(self._read_state(tensordict, batch_shape, x, batch))
 
+        # In recurrent mode with a detached memory, L_t of every step is written straight
+        # into its slice of the [B, T, N, N] output: no per-step allocation, no stacking.
+        link_buffer = None
+        if self.recurrent_mode and self.detach_memory:
+            n = self.memory.memory_size
+            link_buffer = x.new_empty(batch, steps, n, n)
         outputs, states = [], []
         for t in range(steps):
             state = self._reset(state, init[:, t])
-            out, new = self._step(x[:, t], state)
+            link_out = None if link_buffer is None else link_buffer[:, t]
+            out, new = self._step(x[:, t], state, link_out)
             outputs.append(out)
             states.append(new)
             state = self._carry(new)
@@ -229,7 +250,10 @@ class DNCModule(TensorDictModuleBase):
         if self.recurrent_mode:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
             for name in self.state_names:
-                value = torch.stack([s[name] for s in states], 1)
+                if name == "link" and link_buffer is not None:
+                    value = link_buffer
+                else:
+                    value = torch.stack([s[name] for s in states], 1)
                 tensordict.set(("next", "dnc", name), value.reshape(*batch_shape, *shapes[name]))
         else:
             tensordict.set(self.out_key, outputs[0].reshape(*batch_shape, -1))

@@ -201,13 +201,19 @@ class DNCMemory(nn.Module):
         interface: DNCInterface,
         state: Mapping[str, torch.Tensor],
         link_grad: bool = True,
+        link_out: torch.Tensor | None = None,
     ) -> dict:
         """One memory time step from an already split interface; returns the new state dict.
 
         ``link_grad=False`` computes L_t without autograd: valid when the state is
         detached before the next step, since the reads of this step use L_{t−1} (see
         :func:`~memnav_rl.modules.addressing.directional_weights`), so no gradient of
-        this step's outputs flows through L_t.
+        this step's outputs flows through L_t. Then, if L_{t−1}, p_{t−1} and w^r_{t−1}
+        are detached too, the link update and the forward/backward weightings run fused
+        (:func:`~memnav_rl.modules.addressing.link_and_directional`), with the same values
+        and the same gradient w.r.t. w^w_t. ``link_out`` (``[B, N, N]``, e.g. a time slice
+        of a preallocated buffer) receives L_t: on the fused path the returned
+        ``"link"`` is ``link_out`` itself; otherwise L_t is also copied there.
 
         Order (Graves et al. 2016, Methods): usage u_t from w^w_{t−1}, w^r_{t−1} and the
         free gates; allocation a_t; write content c^w_t on M_{t−1}; write weighting w^w_t;
@@ -235,11 +241,23 @@ class DNCMemory(nn.Module):
             alloc, write_content, interface.allocation_gate, interface.write_gate
         )
         memory = addressing.erase_and_add(prev_memory, w, interface.erase, interface.write_vector)
-        with torch.set_grad_enabled(link_grad and torch.is_grad_enabled()):
-            link = addressing.temporal_link(prev_link, w, prev_precedence)
-        forward, backward = addressing.directional_weights(
-            prev_link, w, prev_precedence, prev_read_weights
+        detached = not (
+            prev_link.requires_grad
+            or prev_precedence.requires_grad
+            or prev_read_weights.requires_grad
         )
+        if not link_grad and detached:
+            link, forward, backward = addressing.link_and_directional(
+                prev_link, w, prev_precedence, prev_read_weights, out=link_out
+            )
+        else:
+            with torch.set_grad_enabled(link_grad and torch.is_grad_enabled()):
+                link = addressing.temporal_link(prev_link, w, prev_precedence)
+            if link_out is not None:
+                link_out.copy_(link.detach())
+            forward, backward = addressing.directional_weights(
+                prev_link, w, prev_precedence, prev_read_weights
+            )
         p = addressing.precedence(prev_precedence, w)
         read_content = addressing.content_weights(
             memory, interface.read_keys, interface.read_strengths, eps
