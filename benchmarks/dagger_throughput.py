@@ -89,7 +89,7 @@ def main() -> None:
     print(
         f"\nAsync DAgger training throughput ({args.mode}, {args.workers} workers x "
         f"{args.envs} envs, window {args.window}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} learner thread(s); best of {args.repeats})\n"
+        f"1 torch thread per process; best of {args.repeats})\n"
     )
     print("| arch | frames/s | updates/s | mean policy lag (updates) |")
     print("|---|---|---|---|")

@@ -6,9 +6,11 @@ from it) and labelling every visited state with the expert's action
 (``AStarExpert`` in the env). A worker hands over its learners' latest ``j_max = T``
 steps as one ``[B, T]`` window; the learner process turns the window into one gradient
 step of the global parameters ``theta`` (RMSProp) and pushes ``theta`` back to all workers
-(``collector.update_policy_weights_()``). The learner trains its *own* copy of the network:
-workers act on the parameters of the last completed update, never on a half-applied one.
-There is no replay: every window is used once, then dropped.
+(``collector.update_policy_weights_()``). The learner trains its *own* copy of the network,
+so the optimizer never writes into the weights the workers act with: those change only
+when a completed update is copied into TorchRL's shared weight buffer (a copy of
+microseconds; a worker step that overlaps it may see two consecutive versions). There is
+no replay: every window is used once, then dropped.
 
 Public pieces: :class:`AsyncDAgger` (the loop), :class:`LinearBeta` (a beta schedule),
 :class:`ExpertMixing` (the acting policy of the workers: the network, optionally mixed with
@@ -216,6 +218,15 @@ class GreedyValidation:
     Returns ``{"success": fraction of episodes ending in the goal (reward +1),
     "accuracy": fraction of steps with a reachable goal whose action equals the expert's,
     "episodes": number of environments}``.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from memnav_rl.envs import GridNavEnv, MapSpec
+    >>> from memnav_rl.experts import AStarExpert, ExpertPolicy
+    >>> maps = [MapSpec("cul_de_sac", 4, 0), MapSpec("parallel_walls", 6, 90)]
+    >>> val = GreedyValidation(lambda: TransformedEnv(
+    ...     GridNavEnv(maps, batch_size=[2], sampling="cycle"), AStarExpert()), max_steps=100)
+    >>> val(ExpertPolicy())
+    {'success': 1.0, 'accuracy': 1.0, 'episodes': 2.0}
     """
 
     def __init__(self, env_fn: Callable[[], EnvBase], max_steps: int = 200) -> None:
