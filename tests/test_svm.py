@@ -57,6 +57,20 @@ def test_hand_case_soft_margin_saturates():
     assert -1.0 - 1e-9 <= res.bias <= 0.75 + 1e-9
 
 
+def test_bias_only_solution_has_infinite_margin():
+    # Positives in ± pairs, negatives with mean 0, twice as many positives: α = C on the
+    # negatives and α = C·n₋/n₊ on the positives give w = 0, b = 1 (the KKT conditions hold).
+    rng = np.random.default_rng(11)
+    v, u = rng.normal(size=(30, 4)), rng.normal(size=(15, 4))
+    x = np.vstack([v, -v, u, -u])
+    y = np.concatenate([np.ones(60), -np.ones(30)]).astype(int)
+    res = linear_svm(x, y, C=0.1)
+    assert res.margin == float("inf")
+    np.testing.assert_array_equal(res.weights, 0.0)
+    assert res.bias == pytest.approx(1.0, abs=1e-6)
+    assert res.train_error == pytest.approx(30 / 90)
+
+
 @pytest.mark.parametrize(
     ("n", "dim", "gap", "seed"),
     [(200, 5, 6.0, 0), (300, 10, 8.0, 1), (60, 150, 0.5, 2)],

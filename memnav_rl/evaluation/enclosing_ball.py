@@ -176,6 +176,27 @@ def _polish(y: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p
 
 
+def _drop_interior(y: np.ndarray, p: np.ndarray, tol: float) -> np.ndarray:
+    """Zero the (solver-noise) weights of points strictly inside the ball, then re-polish.
+
+    At the optimum only points on the sphere carry weight; a QP solution can leave tiny
+    weights on interior points. They are removed while the certificate stays within tol.
+    """
+    for _ in range(3):
+        center, radius, _ = _bounds(y, p)
+        distance = np.linalg.norm(y - center, axis=1)
+        inside = (p > 0.0) & (distance < radius * (1.0 - 1e-9))
+        if not inside.any():
+            break
+        q = p.copy()
+        q[inside] = 0.0
+        q = _polish(y, _on_simplex(q))
+        if _gap(y, q) > max(_gap(y, p), tol * radius):
+            break
+        p = q
+    return p
+
+
 def _bounds(y: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float, float]:
     """(centre [D], dual radius sqrt(Σpᵢ|yᵢ − c|²), max distance over all points)."""
     center = p @ y
@@ -276,7 +297,7 @@ def min_enclosing_ball(
             p = _on_simplex(_solve_simplex_qp(y, None, eps_abs))
         else:
             p = _working_set(y, tol, initial_size, batch, eps_abs)
-        p = _polish(y, p)
+        p = _drop_interior(y, _polish(y, p), tol)
     center, radius, upper = _bounds(y, p)
     if upper > radius * (1.0 + tol):
         raise RuntimeError(

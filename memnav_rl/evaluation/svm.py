@@ -37,7 +37,8 @@ class SVMResult:
     Attributes:
         weights: [D] float64, w₀.
         bias: b.
-        margin: Δ = 1/|w₀| (``inf`` when w₀ = 0), in the units of x.
+        margin: Δ = 1/|w₀|, in the units of x; ``inf`` when w₀ = 0 (|w₀|·max|xᵢ − x̄| below
+            1e-7: the bias alone classifies, as for uninformative data with a small C).
         n_support: number of support vectors (αᵢ > 0).
         train_error: fraction (0..1) of training points with sign(f(xᵢ)) ≠ yᵢ, where
             f(x) > 0 predicts +1 and f(x) <= 0 predicts −1.
@@ -134,27 +135,66 @@ def _solve_dual(
     return np.clip(solution.x, 0.0, c), float(solution.y[0])
 
 
-def _bias(
-    f0: np.ndarray, y: np.ndarray, alpha: np.ndarray, c: float, tiny: float, fallback: float
-) -> float:
-    """b from the free support vectors (0 < α < C: yᵢ(f0ᵢ + b) = 1), else the KKT interval.
+def _bias(f0: np.ndarray, y: np.ndarray, alpha: np.ndarray, c: float, multiplier: float) -> float:
+    """b that best satisfies the KKT conditions of all points, given w (f0 [N] = w·xᵢ).
 
-    f0 [N] is w·xᵢ without bias, alpha [N] the dual variables of all points.
+    Candidates: ProxQP's multiplier of Σαᵢyᵢ = 0 (the bias at the QP's optimum), the mean of
+    yᵢ − f0ᵢ over the clearly free support vectors (there yᵢ(f0ᵢ + b) = 1), and the middle
+    of the interval of b that the KKT conditions allow when no vector is free. The one with
+    the smallest largest KKT violation wins.
     """
-    free = (alpha > tiny) & (alpha < c - tiny)
+    candidates = [multiplier]
+    free = (alpha > 1e-6 * c) & (alpha < c * (1.0 - 1e-6))
     if np.any(free):
-        return float(np.mean(y[free] - f0[free]))
-    # No free vector: b lies in the interval allowed by the KKT conditions of all points,
-    # yᵢ(f0ᵢ + b) >= 1 where αᵢ = 0 and <= 1 where αᵢ = C.
-    at_zero = alpha <= tiny
+        candidates.append(float(np.mean(y[free] - f0[free])))
+    # yᵢ(f0ᵢ + b) >= 1 where αᵢ = 0 and <= 1 where αᵢ = C bound b from below or above.
+    at_zero = alpha <= 0.5 * c
     lower_mask = (at_zero & (y > 0)) | (~at_zero & (y < 0))
-    upper_mask = ~lower_mask
     bound = y - f0  # b = y − f0 makes yᵢ(f0ᵢ + b) = 1
-    lower = bound[lower_mask].max() if np.any(lower_mask) else -np.inf
-    upper = bound[upper_mask].min() if np.any(upper_mask) else np.inf
-    if np.isfinite(lower) and np.isfinite(upper):
-        return float(0.5 * (lower + upper))
-    return float(np.clip(fallback, lower, upper))
+    if np.any(lower_mask) and np.any(~lower_mask):
+        candidates.append(float(0.5 * (bound[lower_mask].max() + bound[~lower_mask].min())))
+    worst = [float(_kkt_violation(alpha, y * (f0 + b), c).max()) for b in candidates]
+    return candidates[int(np.argmin(worst))]
+
+
+def _at_least(work: np.ndarray, margins: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """``work`` (indices) grown to ``size`` with the points nearest their margin, both classes.
+
+    A working set of one point (or of one class) cannot move under Σαᵢyᵢ = 0; this keeps at
+    least ``size`` points, including the point of each class nearest its margin.
+    """
+    chosen = np.zeros(y.size, dtype=bool)
+    chosen[work] = True
+    distance = np.abs(margins - 1.0)
+    for label in (1.0, -1.0):
+        members = np.flatnonzero(y == label)
+        chosen[members[np.argmin(distance[members])]] = True
+    missing = size - int(chosen.sum())
+    if missing > 0:
+        order = np.argsort(np.where(chosen, np.inf, distance), kind="stable")
+        chosen[order[:missing]] = True
+    return np.flatnonzero(chosen)
+
+
+def _balance(alpha: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """α [N] with the larger class's total scaled down so that Σαᵢyᵢ = 0 (stays in the box)."""
+    pos, neg = float(alpha[y > 0].sum()), float(alpha[y < 0].sum())
+    alpha = alpha.copy()
+    if pos > neg:
+        alpha[y > 0] *= neg / pos
+    elif neg > pos:
+        alpha[y < 0] *= pos / neg
+    return alpha
+
+
+def _kkt_violation(alpha: np.ndarray, margins: np.ndarray, c: float) -> np.ndarray:
+    """[N] how far each point is from its KKT condition, given αᵢ and yᵢf(xᵢ).
+
+    αᵢ = 0 needs yᵢf(xᵢ) >= 1, αᵢ = C needs yᵢf(xᵢ) <= 1, 0 < αᵢ < C needs yᵢf(xᵢ) = 1;
+    αᵢ within 1e-6·C of a bound (the QP solver's accuracy) counts as at the bound.
+    """
+    at_zero, at_c = alpha <= 1e-6 * c, alpha >= c * (1.0 - 1e-6)
+    return np.where(at_zero, 1.0 - margins, np.where(at_c, margins - 1.0, np.abs(margins - 1.0)))
 
 
 def _smoothed_primal(
@@ -237,7 +277,7 @@ def linear_svm(
         `SVMResult` with weights [D], bias, margin 1/|w|, support count and training error.
 
     >>> res = linear_svm([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [4.0, 1.0]], [-1, -1, 1, 1])
-    >>> res.weights.round(6).tolist(), round(res.bias, 6), round(res.margin, 6), res.n_support
+    >>> (res.weights.round(6) + 0.0).tolist(), round(res.bias, 6), round(res.margin, 6), res.n_support
     ([1.0, 0.0], -2.0, 1.0, 2)
     """
     if isinstance(C, bool) or not isinstance(C, (int, float, np.floating)) or not 0 < C < np.inf:
@@ -256,17 +296,17 @@ def linear_svm(
     xc = x - mean  # translation changes only the bias: b = b_c − w·mean
     z = labels[:, None] * xc
     tiny = 1e-8 * c
+    min_work = min(n, 64)  # a working set needs room to move under Σαᵢyᵢ = 0
 
     with threadpoolctl.threadpool_limits(1):
         v, alpha = _smoothed_primal(np.hstack([xc, np.ones((n, 1))]), labels, c, smoothing)
+        # Snap to the bounds, then scale one class down so that Σαᵢyᵢ = 0: a feasible start.
+        free = (alpha > tiny) & (alpha < c - tiny)
+        alpha = _balance(np.where(free, alpha, np.where(alpha > 0.5 * c, c, 0.0)), labels)
         margins = labels * (xc @ v[:-1] + v[-1])
         free = (alpha > tiny) & (alpha < c - tiny)
         near = free | (np.abs(margins - 1.0) < band)
-        for label in (1.0, -1.0):  # at least the point of each class nearest its margin
-            members = np.flatnonzero(labels == label)
-            near[members[np.argmin(np.abs(margins[members] - 1.0))]] = True
-        work = np.flatnonzero(near)
-        alpha = np.where(free, alpha, np.where(alpha > 0.5 * c, c, 0.0))
+        work = _at_least(np.flatnonzero(near), margins, labels, min_work)
         # Decomposition: points outside the working set keep αᵢ fixed at 0 or at C.
         for _ in range(max_rounds):
             fixed = np.ones(n, dtype=bool)
@@ -280,11 +320,19 @@ def linear_svm(
             alpha[work] = alpha_work
             w = alpha @ z
             f0 = xc @ w
-            b = _bias(f0, labels, alpha, c, tiny, multiplier)
+            b = _bias(f0, labels, alpha, c, multiplier)
             margins = labels * (f0 + b)
-            violation = np.where(alpha > 0.5 * c, margins - 1.0, 1.0 - margins)
+            violation = _kkt_violation(alpha, margins, c)
             violators = np.flatnonzero(fixed & (violation > tol))
             if violators.size == 0:
+                # The working-set QP itself must have been solved (and feasible).
+                inner = float(violation[work].max())
+                balance = abs(float(alpha @ labels))
+                if inner > 1e-5 or balance > 1e-6 * max(1.0, float(alpha.sum())):
+                    raise RuntimeError(
+                        f"linear_svm: the ProxQP working-set solution violates the KKT "
+                        f"conditions by {inner:.1e} (|Σαy| = {balance:.1e}); try eps_abs smaller"
+                    )
                 break
             worst = violators[np.argsort(-violation[violators])[:batch]]
             # Keep free vectors and points near the margin; fix the others at their bound.
@@ -292,12 +340,17 @@ def linear_svm(
             keep = ((a_w > tiny) & (a_w < c - tiny)) | (np.abs(m_w - 1.0) < band)
             leaving = work[~keep]
             alpha[leaving] = np.where(alpha[leaving] > 0.5 * c, c, 0.0)
-            work = np.concatenate([work[keep], worst])
+            work = _at_least(np.concatenate([work[keep], worst]), margins, labels, min_work)
         else:
             raise RuntimeError(f"linear_svm did not converge in max_rounds={max_rounds} rounds")
 
     support = np.flatnonzero(alpha > tiny)
     norm = float(np.linalg.norm(w))
+    if norm * float(np.linalg.norm(xc, axis=1).max()) < 1e-7:
+        # w₀ = 0 up to rounding (the bias alone classifies, e.g. no signal and a small C):
+        # report it exactly, so the margin is inf and η_est = R²·|w₀|² = 0.
+        w, norm = np.zeros_like(w), 0.0
+        f0 = np.zeros(n)
     f = f0 + b
     predicted = np.where(f > 0.0, 1.0, -1.0)
     return SVMResult(
