@@ -224,3 +224,10 @@ def test_fused_detached_step_equals_differentiable_step_values_and_gradients():
         torch.testing.assert_close(got[key], ref[key], atol=1e-12, rtol=0)
     assert ref_grad.abs().sum() > 0
     torch.testing.assert_close(got_grad, ref_grad, atol=1e-12, rtol=0)
+
+    # and the fused step's own gradient against finite differences
+    def fused(leaf):
+        new = mem.step(mem.interface(leaf), dict(state.items()), link_grad=False)
+        return tuple(new[k] for k in STATE_KEYS if k != "link")
+
+    assert torch.autograd.gradcheck(fused, (xi.clone().requires_grad_(),))

@@ -287,7 +287,7 @@ def directional_weights(
     return forward, backward
 
 
-_LINK_CHUNK_BYTES = 1 << 18
+_LINK_CHUNK_BYTES = 1 << 20
 """Batch chunk of the fused link pass: about this many bytes of L per chunk, so that L_{t−1}
 and L_t of a chunk stay in the core's cache between the update and the products."""
 
@@ -316,6 +316,7 @@ class _LinkAndDirectional(torch.autograd.Function):
         # this slice itself is never written again.
         ctx.prev_link = prev_link
         ctx.mark_non_differentiable(link)
+        ctx.set_materialize_grads(False)  # no [B, N, N] zero gradient for L_t
         return link, forward, backward
 
     @staticmethod
@@ -392,6 +393,161 @@ def link_and_directional(
             )
     return _LinkAndDirectional.apply(
         w, prev_link, prev_precedence, prev_read_weights.contiguous(), out
+    )
+
+
+class _WriteAndContent(torch.autograd.Function):
+    """M_t = M + w(v − M∘e), the read keys' dot products with M_t and ‖M_t[i]‖², grads to w, e, v, k."""
+
+    @staticmethod
+    def forward(ctx, memory, w, erase, write_vector, keys):
+        w_col = w.unsqueeze(-1)
+        new = torch.addcmul(
+            memory, w_col, write_vector.unsqueeze(-2) - memory * erase.unsqueeze(-2)
+        )
+        dot = torch.bmm(keys, new.transpose(1, 2))
+        sq_norms = torch.linalg.vector_norm(new, dim=-1).square_()
+        ctx.save_for_backward(memory, new, w, erase, write_vector, keys)
+        ctx.set_materialize_grads(False)
+        return new, dot, sq_norms
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_new, grad_dot, grad_sq):
+        # M_t[i, w] = M[i, w] + w_i (v_w − M[i, w] e_w) with M = M_{t−1} detached. A gradient
+        # G on M_t gives  ∂w_i = Σ_w G[i, w](v − M∘e)[i, w],  ∂e_w = −Σ_i G[i, w] M[i, w] w_i,
+        # ∂v_w = Σ_i G[i, w] w_i; dot = k M_tᵀ gives G = Σ_r g_dot[r, i] k_r and ∂k = g_dot M_t;
+        # ‖M_t[i]‖² gives G = 2 g_sq[i] M_t[i]. Only the explicit G is formed as [B, N, W].
+        memory, new, w, erase, write_vector, keys = ctx.saved_tensors
+        gw = torch.zeros_like(w)
+        ge = torch.zeros_like(erase)
+        gv = torch.zeros_like(write_vector)
+        gk = None
+        if grad_new is not None:
+            v_minus = write_vector.unsqueeze(-2) - memory * erase.unsqueeze(-2)
+            gw = gw + (grad_new * v_minus).sum(-1)
+            gm_w = torch.bmm(w.unsqueeze(1), grad_new).squeeze(1)  # Σ_i w_i G[i, :]
+            gv = gv + gm_w
+            ge = ge - torch.bmm(w.unsqueeze(1), grad_new * memory).squeeze(1)
+        if grad_dot is not None:
+            gk = torch.bmm(grad_dot, new)
+            ke = keys * erase.unsqueeze(1)  # [B, R, W]
+            ke_m = torch.bmm(ke, memory.transpose(1, 2))  # (k∘e)·M[i]
+            kv = (keys * write_vector.unsqueeze(1)).sum(-1, keepdim=True)  # k·v
+            gw = gw + (grad_dot * (kv - ke_m)).sum(1)
+            gdw = torch.bmm(grad_dot * w.unsqueeze(1), memory)  # Σ_i g[r, i] w_i M[i, :]
+            ge = ge - (keys * gdw).sum(1)
+            gv = gv + (keys * (grad_dot * w.unsqueeze(1)).sum(-1, keepdim=True)).sum(1)
+        if grad_sq is not None:
+            gsw = (2.0 * grad_sq * w).unsqueeze(1)  # [B, 1, N]
+            mt_v = torch.bmm(new, write_vector.unsqueeze(-1)).squeeze(-1)
+            mt_m = new * memory
+            mtm_e = torch.bmm(mt_m, erase.unsqueeze(-1)).squeeze(-1)
+            gw = gw + 2.0 * grad_sq * (mt_v - mtm_e)
+            ge = ge - torch.bmm(gsw, mt_m).squeeze(1)
+            gv = gv + torch.bmm(gsw, new).squeeze(1)
+        return None, gw, ge, gv, gk
+
+
+class _ReadFromWritten(torch.autograd.Function):
+    """r = w^r M_t with M_t = M + w(v − M∘e) given, gradients to w^r, w, e, v."""
+
+    @staticmethod
+    def forward(ctx, new, memory, w, erase, write_vector, read_weights):
+        ctx.save_for_backward(new, memory, w, erase, write_vector, read_weights)
+        return torch.bmm(read_weights, new)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        # G = w^rᵀ g on M_t, pushed through M_t's formula without forming it (see above).
+        new, memory, w, erase, write_vector, rw = ctx.saved_tensors
+        g_rw = torch.bmm(grad, new.transpose(1, 2))
+        ge_m = torch.bmm(grad * erase.unsqueeze(1), memory.transpose(1, 2))  # (g∘e)·M[i]
+        gv_dot = (grad * write_vector.unsqueeze(1)).sum(-1, keepdim=True)  # g·v
+        gw = (rw * (gv_dot - ge_m)).sum(1)
+        rw_w = rw * w.unsqueeze(1)
+        ge = -(grad * torch.bmm(rw_w, memory)).sum(1)
+        gv = (grad * rw_w.sum(-1, keepdim=True)).sum(1)
+        return None, None, gw, ge, gv, g_rw
+
+
+def write_and_read_content(
+    memory: torch.Tensor,
+    w: torch.Tensor,
+    erase: torch.Tensor,
+    write_vector: torch.Tensor,
+    keys: torch.Tensor,
+    strengths: torch.Tensor,
+    eps: float | torch.Tensor = EPSILON,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """M_t (:func:`erase_and_add`) and the read content weights C(M_t, k, β), M_{t−1} detached.
+
+    Same values as ``erase_and_add`` then ``content_weights``; the backward pass sends the
+    gradients of M_t's uses straight to w^w_t, e_t, v_t and the keys, without building
+    ``[B, N, W]`` gradients of M_t step by step. ``memory`` must not require grad.
+
+    Args:
+        memory: M_{t−1}, ``[B, N, W]`` (detached).
+        w: write weighting w^w_t, ``[B, N]``.
+        erase: e_t, ``[B, W]``.
+        write_vector: v_t, ``[B, W]``.
+        keys: read keys, ``[B, R, W]``.
+        strengths: read strengths β ≥ 1, ``[B, R]``.
+        eps: the epsilon of :func:`content_weights`.
+
+    Returns:
+        ``(new_memory, content)``: M_t ``[B, N, W]`` and C(M_t, k, β) ``[B, R, N]``.
+
+    >>> m, c = write_and_read_content(torch.zeros(1, 2, 2), torch.tensor([[1.0, 0.0]]),
+    ...     torch.ones(1, 2), torch.tensor([[1.0, 0.0]]), torch.tensor([[[1.0, 0.0]]]),
+    ...     torch.ones(1, 1))
+    >>> m[0, 0], c.round(decimals=4)  # slot 0 now holds v; the key matches it (cosine 1)
+    (tensor([1., 0.]), tensor([[[0.7311, 0.2689]]]))
+    """
+    if memory.requires_grad:
+        raise ValueError(
+            "write_and_read_content needs a detached memory (got one that requires grad); "
+            "use erase_and_add and content_weights to differentiate through it"
+        )
+    new, dot, sq_norms = _WriteAndContent.apply(memory, w, erase, write_vector, keys.contiguous())
+    denom = _norms(keys, eps).unsqueeze(-1) * torch.sqrt(sq_norms + eps).unsqueeze(-2) + eps
+    content = torch.softmax(dot / denom * strengths.unsqueeze(-1), dim=-1)
+    return new, content
+
+
+def read_vectors_written(
+    new_memory: torch.Tensor,
+    memory: torch.Tensor,
+    w: torch.Tensor,
+    erase: torch.Tensor,
+    write_vector: torch.Tensor,
+    read_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Read vectors r = w^r M_t (:func:`read_vectors`) for M_t from :func:`write_and_read_content`.
+
+    The gradient w.r.t. M_t is sent to w^w_t, e_t and v_t through M_t = M_{t−1} +
+    w^w_t(v_tᵀ − M_{t−1}∘e_tᵀ), so ``new_memory`` itself is not differentiated (pass it
+    as returned; ``memory`` must be the detached M_{t−1} it was written from).
+
+    Args:
+        new_memory: M_t, ``[B, N, W]``.
+        memory: M_{t−1}, ``[B, N, W]`` (detached).
+        w: write weighting w^w_t, ``[B, N]``.
+        erase: e_t, ``[B, W]``.
+        write_vector: v_t, ``[B, W]``.
+        read_weights: w^r_t, ``[B, R, N]``.
+
+    Returns:
+        ``[B, R, W]``.
+
+    >>> zero = torch.zeros(1, 2, 2)
+    >>> read_vectors_written(torch.eye(2).unsqueeze(0), zero, torch.zeros(1, 2),
+    ...     torch.zeros(1, 2), torch.zeros(1, 2), torch.tensor([[[0.25, 0.75]]]))
+    tensor([[[0.2500, 0.7500]]])
+    """
+    return _ReadFromWritten.apply(
+        new_memory.detach(), memory, w, erase, write_vector, read_weights.contiguous()
     )
 
 

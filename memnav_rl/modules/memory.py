@@ -240,13 +240,34 @@ class DNCMemory(nn.Module):
         w = addressing.write_weighting(
             alloc, write_content, interface.allocation_gate, interface.write_gate
         )
-        memory = addressing.erase_and_add(prev_memory, w, interface.erase, interface.write_vector)
-        detached = not (
-            prev_link.requires_grad
+        fused = not link_grad and not (
+            prev_memory.requires_grad
+            or prev_link.requires_grad
             or prev_precedence.requires_grad
             or prev_read_weights.requires_grad
         )
-        if not link_grad and detached:
+        if fused:
+            memory, read_content = addressing.write_and_read_content(
+                prev_memory,
+                w,
+                interface.erase,
+                interface.write_vector,
+                interface.read_keys,
+                interface.read_strengths,
+                eps,
+            )
+        else:
+            memory = addressing.erase_and_add(
+                prev_memory, w, interface.erase, interface.write_vector
+            )
+            read_content = addressing.content_weights(
+                memory, interface.read_keys, interface.read_strengths, eps
+            )
+        if not link_grad and not (
+            prev_link.requires_grad
+            or prev_precedence.requires_grad
+            or prev_read_weights.requires_grad
+        ):
             link, forward, backward = addressing.link_and_directional(
                 prev_link, w, prev_precedence, prev_read_weights, out=link_out
             )
@@ -259,9 +280,6 @@ class DNCMemory(nn.Module):
                 prev_link, w, prev_precedence, prev_read_weights
             )
         p = addressing.precedence(prev_precedence, w)
-        read_content = addressing.content_weights(
-            memory, interface.read_keys, interface.read_strengths, eps
-        )
         read_weights = addressing.read_weighting(
             backward, read_content, forward, interface.read_modes
         )
@@ -272,7 +290,13 @@ class DNCMemory(nn.Module):
             "precedence": p,
             "read_weights": read_weights,
             "write_weights": w.unsqueeze(1),
-            "read_vectors": addressing.read_vectors(memory, read_weights),
+            "read_vectors": (
+                addressing.read_vectors_written(
+                    memory, prev_memory, w, interface.erase, interface.write_vector, read_weights
+                )
+                if fused
+                else addressing.read_vectors(memory, read_weights)
+            ),
         }
 
     def forward(self, xi: torch.Tensor, state: TensorDictBase | Mapping) -> TensorDict:
