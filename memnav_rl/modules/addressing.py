@@ -64,7 +64,11 @@ def content_weights(
     tensor([[[0.2500, 0.2500, 0.2500, 0.2500]]])
     """
     dot = torch.bmm(keys, memory.transpose(1, 2))  # [B, H, N]
-    denom = _norms(keys, eps).unsqueeze(-1) * _norms(memory, eps).unsqueeze(-2) + eps
+    if memory.requires_grad:
+        memory_norms = _norms(memory, eps)
+    else:  # no [B, N, W] temporary for a memory that needs no gradient
+        memory_norms = torch.sqrt(torch.linalg.vector_norm(memory, dim=-1).square_() + eps)
+    denom = _norms(keys, eps).unsqueeze(-1) * memory_norms.unsqueeze(-2) + eps
     similarity = dot / denom
     return torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)
 
@@ -401,13 +405,11 @@ class _WriteAndContent(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, memory, w, erase, write_vector, keys):
-        w_col = w.unsqueeze(-1)
-        new = torch.addcmul(
-            memory, w_col, write_vector.unsqueeze(-2) - memory * erase.unsqueeze(-2)
-        )
+        v_minus = write_vector.unsqueeze(-2) - memory * erase.unsqueeze(-2)  # v − M∘e
+        new = torch.addcmul(memory, w.unsqueeze(-1), v_minus)
         dot = torch.bmm(keys, new.transpose(1, 2))
         sq_norms = torch.linalg.vector_norm(new, dim=-1).square_()
-        ctx.save_for_backward(memory, new, w, erase, write_vector, keys)
+        ctx.save_for_backward(memory, new, v_minus, w, erase, write_vector, keys)
         ctx.set_materialize_grads(False)
         return new, dot, sq_norms
 
@@ -418,13 +420,12 @@ class _WriteAndContent(torch.autograd.Function):
         # G on M_t gives  ∂w_i = Σ_w G[i, w](v − M∘e)[i, w],  ∂e_w = −Σ_i G[i, w] M[i, w] w_i,
         # ∂v_w = Σ_i G[i, w] w_i; dot = k M_tᵀ gives G = Σ_r g_dot[r, i] k_r and ∂k = g_dot M_t;
         # ‖M_t[i]‖² gives G = 2 g_sq[i] M_t[i]. Only the explicit G is formed as [B, N, W].
-        memory, new, w, erase, write_vector, keys = ctx.saved_tensors
+        memory, new, v_minus, w, erase, write_vector, keys = ctx.saved_tensors
         gw = torch.zeros_like(w)
         ge = torch.zeros_like(erase)
         gv = torch.zeros_like(write_vector)
         gk = None
         if grad_new is not None:
-            v_minus = write_vector.unsqueeze(-2) - memory * erase.unsqueeze(-2)
             gw = gw + (grad_new * v_minus).sum(-1)
             gm_w = torch.bmm(w.unsqueeze(1), grad_new).squeeze(1)  # Σ_i w_i G[i, :]
             gv = gv + gm_w
@@ -440,10 +441,8 @@ class _WriteAndContent(torch.autograd.Function):
             gv = gv + (keys * (grad_dot * w.unsqueeze(1)).sum(-1, keepdim=True)).sum(1)
         if grad_sq is not None:
             gsw = (2.0 * grad_sq * w).unsqueeze(1)  # [B, 1, N]
-            mt_v = torch.bmm(new, write_vector.unsqueeze(-1)).squeeze(-1)
             mt_m = new * memory
-            mtm_e = torch.bmm(mt_m, erase.unsqueeze(-1)).squeeze(-1)
-            gw = gw + 2.0 * grad_sq * (mt_v - mtm_e)
+            gw = gw + 2.0 * grad_sq * (new * v_minus).sum(-1)
             ge = ge - torch.bmm(gsw, mt_m).squeeze(1)
             gv = gv + torch.bmm(gsw, new).squeeze(1)
         return None, gw, ge, gv, gk
