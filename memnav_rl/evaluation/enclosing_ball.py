@@ -26,6 +26,8 @@ import numpy as np
 import qpsolvers
 import threadpoolctl
 
+from memnav_rl.evaluation.proxqp import solve_dense
+
 __all__ = ["Ball", "min_enclosing_ball"]
 
 _METHODS = ("working_set", "dense")
@@ -111,19 +113,7 @@ def _solve_simplex_qp(y: np.ndarray, x0: np.ndarray | None, eps: float) -> np.nd
         lb=np.zeros(m),
         ub=None,
     )
-    solution = qpsolvers.solve_problem(
-        problem,
-        solver="proxqp",
-        initvals=x0,
-        backend="dense",
-        eps_abs=eps,
-        eps_rel=0.0,
-        max_iter=100_000,
-    )
-    p = solution.x
-    if p is None or not np.all(np.isfinite(p)):
-        raise RuntimeError(f"ProxQP returned no solution for the enclosing-ball QP on {m} points")
-    return p
+    return solve_dense(problem, x0, eps, "the enclosing-ball QP").x
 
 
 def _on_simplex(p: np.ndarray) -> np.ndarray:

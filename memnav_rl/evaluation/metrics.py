@@ -106,9 +106,15 @@ def _check_policy(policy: object) -> None:
         )
 
 
-def _make_env(
+def labelled_env(
     policy: object, maps: list[MapSpec], max_steps: int, device: torch.device, seed: int
 ) -> TransformedEnv:
+    """``GridNavEnv(maps, sampling="cycle")`` with the expert's labels and the policy's primer.
+
+    One env per map (env i runs ``maps[i]``), ``AStarExpert`` writing ``"expert_action"`` for
+    the history actually driven, then ``policy.make_tensordict_primer()`` where it has one.
+    Shared by :func:`evaluate` and the VC data set.
+    """
     base = GridNavEnv(
         maps,
         batch_size=[len(maps)],
@@ -310,7 +316,7 @@ def _run(
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for chunk in chunks:
-                env = _make_env(policy, chunk, max_steps, device, seed)
+                env = labelled_env(policy, chunk, max_steps, device, seed)
                 try:
                     if any((m, max_steps) not in _EXPERT_CACHE for m in chunk):
                         ref = _rollout_chunk(env, expert, max_steps)

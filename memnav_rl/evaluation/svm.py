@@ -27,6 +27,8 @@ import numpy as np
 import qpsolvers
 import threadpoolctl
 
+from memnav_rl.evaluation.proxqp import solve_dense
+
 __all__ = ["SVMResult", "linear_svm"]
 
 
@@ -121,17 +123,7 @@ def _solve_dual(
         lb=np.zeros(m),
         ub=np.full(m, c),
     )
-    solution = qpsolvers.solve_problem(
-        problem,
-        solver="proxqp",
-        initvals=x0,
-        backend="dense",
-        eps_abs=eps,
-        eps_rel=0.0,
-        max_iter=100_000,
-    )
-    if solution.x is None or not np.all(np.isfinite(solution.x)):
-        raise RuntimeError(f"ProxQP returned no solution for the SVM dual on {m} points")
+    solution = solve_dense(problem, x0, eps, "the SVM dual")
     return np.clip(solution.x, 0.0, c), float(solution.y[0])
 
 

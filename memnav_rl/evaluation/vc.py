@@ -22,13 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from memnav_rl.envs import GridNavEnv, MapSpec, map_set
+from memnav_rl.envs import MapSpec, map_set
 from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball
+from memnav_rl.evaluation.metrics import labelled_env
 from memnav_rl.evaluation.svm import linear_svm
-from memnav_rl.experts import AStarExpert
 
 __all__ = [
     "ACTION_NAMES",
@@ -301,19 +300,7 @@ def _drive_expert(
     Returns (features [B, T, D], actions [B, T], observations [B, T, 145], counted [B, T]),
     where ``counted`` marks the steps of each episode up to and including its last action.
     """
-    base = GridNavEnv(
-        maps,
-        batch_size=[len(maps)],
-        max_steps=max_steps,
-        device=device,
-        seed=seed,
-        sampling="cycle",
-    )
-    transforms = [AStarExpert()]
-    primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
-    if primer is not None:
-        transforms.append(primer)
-    env = TransformedEnv(base, Compose(*transforms))
+    env = labelled_env(policy, maps, max_steps, device, seed)
     batch = len(maps)
     try:
         td = env.reset()

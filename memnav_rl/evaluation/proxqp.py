@@ -1,0 +1,50 @@
+"""One dense ProxQP solve through qpsolvers, shared by the enclosing ball and the SVM (§VI).
+
+Both quadratic programs of the VC estimate are small and dense once restricted to a working
+set, so they go through the same call with the same settings: ProxSuite's dense backend, an
+absolute tolerance, no relative one, and a check of ProxQP's own status that names the
+problem.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import qpsolvers
+
+
+def solve_dense(
+    problem: qpsolvers.Problem, initvals: np.ndarray | None, eps: float, what: str
+) -> qpsolvers.Solution:
+    """Solve ``problem`` with ProxQP (dense backend) to absolute tolerance ``eps``.
+
+    Args:
+        problem: the QP (``P`` [M, M], ``q`` [M] and its constraints).
+        initvals: [M] warm start, or ``None``.
+        eps: absolute primal/dual residual tolerance.
+        what: the problem's name for the error message.
+
+    Returns:
+        The qpsolvers ``Solution`` whose ``x`` [M] is finite.
+
+    Raises:
+        RuntimeError: ProxQP found no solution (infeasible, or out of iterations) or a
+            non-finite one.
+
+    >>> import numpy as np, qpsolvers
+    >>> qp = qpsolvers.Problem(P=np.eye(2), q=-np.ones(2), lb=np.zeros(2), ub=np.full(2, 0.5))
+    >>> solve_dense(qp, None, 1e-9, "a box QP").x.round(6).tolist()
+    [0.5, 0.5]
+    """
+    solution = qpsolvers.solve_problem(
+        problem,
+        solver="proxqp",
+        initvals=initvals,
+        backend="dense",
+        eps_abs=eps,
+        eps_rel=0.0,
+        max_iter=100_000,
+    )
+    if not solution.found or solution.x is None or not np.all(np.isfinite(solution.x)):
+        m = problem.P.shape[0]
+        raise RuntimeError(f"ProxQP returned no solution for {what} on {m} points")
+    return solution
