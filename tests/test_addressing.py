@@ -210,7 +210,7 @@ def test_read_weighting_and_read_vectors():
 def test_link_and_directional_matches_unfused_values_and_gradient():
     """The fused pass gives L_t, f, b of the formulas and the same gradient w.r.t. w^w_t."""
     g = _gen(11)
-    batch, n, r = 9, 6, 2  # 9 rows: several cache chunks when the chunk is made small
+    batch, n, r = 9, 6, 2
     link = torch.rand(batch, n, n, generator=g, dtype=torch.float64) / n  # nonzero diagonal
     p = _simplex((batch, n), g, total=0.9)
     rho = _simplex((batch, r, n), g)
@@ -219,21 +219,15 @@ def test_link_and_directional_matches_unfused_values_and_gradient():
 
     f_ref, b_ref = A.directional_weights(link, w, p, rho)
     (grad_ref,) = torch.autograd.grad((f_ref * gf).sum() + (b_ref * gb).sum(), w)
-    old = A._LINK_CHUNK_BYTES
-    try:
-        for chunk_bytes in (old, 2 * n * n * 8):  # one chunk; chunks of 2 rows
-            A._LINK_CHUNK_BYTES = chunk_bytes
-            buffer = torch.full((batch, 3, n, n), float("nan"), dtype=torch.float64)
-            new, f, b = A.link_and_directional(link, w, p, rho, out=buffer[:, 1])
-            assert new.data_ptr() == buffer[:, 1].data_ptr()
-            torch.testing.assert_close(new, _link_loop(link, w.detach(), p), atol=1e-12, rtol=0)
-            assert torch.isnan(buffer[:, [0, 2]]).all()  # only its own slice is written
-            torch.testing.assert_close(f, f_ref, atol=1e-12, rtol=0)
-            torch.testing.assert_close(b, b_ref, atol=1e-12, rtol=0)
-            (grad,) = torch.autograd.grad((f * gf).sum() + (b * gb).sum(), w)
-            torch.testing.assert_close(grad, grad_ref, atol=1e-12, rtol=0)
-    finally:
-        A._LINK_CHUNK_BYTES = old
+    buffer = torch.full((batch, 3, n, n), float("nan"), dtype=torch.float64)
+    new, f, b = A.link_and_directional(link, w, p, rho, out=buffer[:, 1])
+    assert new.data_ptr() == buffer[:, 1].data_ptr()
+    torch.testing.assert_close(new, _link_loop(link, w.detach(), p), atol=1e-12, rtol=0)
+    assert torch.isnan(buffer[:, [0, 2]]).all()  # only its own slice is written
+    torch.testing.assert_close(f, f_ref, atol=1e-12, rtol=0)
+    torch.testing.assert_close(b, b_ref, atol=1e-12, rtol=0)
+    (grad,) = torch.autograd.grad((f * gf).sum() + (b * gb).sum(), w)
+    torch.testing.assert_close(grad, grad_ref, atol=1e-12, rtol=0)
     assert torch.autograd.gradcheck(
         lambda w: A.link_and_directional(link, w, p, rho)[1:], (w.detach().requires_grad_(),)
     )

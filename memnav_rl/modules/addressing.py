@@ -291,29 +291,17 @@ def directional_weights(
     return forward, backward
 
 
-_LINK_CHUNK_BYTES = 1 << 20
-"""Batch chunk of the fused link pass: about this many bytes of L per chunk, so that L_{t−1}
-and L_t of a chunk stay in the core's cache between the update and the products."""
-
-
-def _chunks(batch: int, n: int, itemsize: int) -> list[slice]:
-    size = max(1, _LINK_CHUNK_BYTES // max(1, n * n * itemsize))
-    return [slice(i, min(i + size, batch)) for i in range(0, batch, size)]
-
-
 class _LinkAndDirectional(torch.autograd.Function):
     """L_t, f = L_t ρ and b = L_tᵀ ρ with the gradient w.r.t. w^w_t only (see the caller)."""
 
     @staticmethod
     def forward(ctx, w, prev_link, prev_precedence, rho, out):
-        batch, n = w.shape
         link = torch.empty_like(prev_link) if out is None else out
         forward = rho.new_empty(rho.shape)
         backward = rho.new_empty(rho.shape)
-        for c in _chunks(batch, n, prev_link.element_size()):
-            lc = temporal_link(prev_link[c], w[c], prev_precedence[c], out=link[c])
-            torch.bmm(rho[c], lc.transpose(1, 2), out=forward[c])
-            torch.bmm(rho[c], lc, out=backward[c])
+        temporal_link(prev_link, w, prev_precedence, out=link)
+        torch.bmm(rho, link.transpose(1, 2), out=forward)
+        torch.bmm(rho, link, out=backward)
         ctx.save_for_backward(prev_precedence, rho)  # f and b are linear in w
         # Kept outside save_for_backward: L_{t−1} may be a time slice of a buffer whose
         # later slices are written afterwards (which bumps the shared version counter);
@@ -331,17 +319,14 @@ class _LinkAndDirectional(torch.autograd.Function):
         #   ∂/∂w_k Σ_j g_b,j b_j = ρ_k (p·g_b − p_k g_b,k − (L g_b)_k + d_k g_b,k) − g_b,k ((Lᵀρ)_k − d_k ρ_k)
         prev_precedence, rho = ctx.saved_tensors
         prev_link = ctx.prev_link
-        batch, num_reads, n = rho.shape
+        num_reads = rho.shape[1]
         grad_f = torch.zeros_like(rho) if grad_f is None else grad_f
         grad_b = torch.zeros_like(rho) if grad_b is None else grad_b
         # Rows [g_f; ρ]·L give [Lᵀ g_f; Lᵀ ρ]; rows [g_b; ρ]·Lᵀ give [L g_b; L ρ].
         left = torch.cat([grad_f, rho], dim=1)
         right = torch.cat([grad_b, rho], dim=1)
-        lt_prod = torch.empty_like(left)
-        l_prod = torch.empty_like(right)
-        for c in _chunks(batch, n, prev_link.element_size()):
-            torch.bmm(left[c], prev_link[c], out=lt_prod[c])
-            torch.bmm(right[c], prev_link[c].transpose(1, 2), out=l_prod[c])
+        lt_prod = torch.bmm(left, prev_link)
+        l_prod = torch.bmm(right, prev_link.transpose(1, 2))
         lt_gf, lt_rho = lt_prod[:, :num_reads], lt_prod[:, num_reads:]
         l_gb, l_rho = l_prod[:, :num_reads], l_prod[:, num_reads:]
         d = torch.diagonal(prev_link, dim1=-2, dim2=-1).unsqueeze(1)
@@ -365,9 +350,9 @@ def link_and_directional(
     For the detached-memory case: L_{t−1}, p_{t−1} and w^r_{t−1} must not require grad
     (``ValueError`` otherwise). The gradient of f and b w.r.t. the write weighting w^w_t is
     exact (the expansion of :func:`directional_weights`, done analytically in the backward
-    pass); L_t itself carries no gradient. The batch is processed in chunks small enough
-    for L_{t−1} and L_t to stay in cache, and L_t is written straight into ``out`` when
-    given, so per step the link is read once and written once forward, read once backward.
+    pass); L_t itself carries no gradient. L_t is written straight into ``out`` when given;
+    per step the link is updated in three passes and multiplied by twice forward, and
+    L_{t−1} is multiplied by twice backward, with no ``[B, N, N]`` temporary.
 
     Args:
         prev_link: L_{t−1}, ``[B, N, N]``.
