@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from memnav_rl.evaluation.paper_tables import PAPER_TABLE_II
 from memnav_rl.evaluation.vc import (
     ACTION_NAMES,
     VCDataset,
@@ -36,50 +37,9 @@ from memnav_rl.evaluation.vc import (
     estimate_vc,
     vc_table,
 )
-from memnav_rl.modules import make_policy
+from memnav_rl.modules import ARCHS, make_policy
 from memnav_rl.trainers.checkpoint import load_policy
 
-ARCHS = ("ff", "lstm", "dnc", "dnc_reg")
-
-#: The paper's Table II: model -> (radius, {action: (η_est, margin, nSV, training error %)}).
-PAPER_TABLE_II: dict[str, tuple[float, dict[str, tuple[float, float, int, float]]]] = {
-    "ff": (
-        37.2,
-        {
-            "down": (8558.6, 0.40, 340, 6.7),
-            "right": (5740.4, 0.49, 432, 9.0),
-            "up": (8016.7, 0.42, 438, 6.7),
-            "left": (7698.9, 0.42, 335, 9.0),
-        },
-    ),
-    "lstm": (
-        4.63,
-        {
-            "down": (165.1, 0.36, 39, 0.1),
-            "right": (34.8, 0.79, 24, 0.0),
-            "up": (48.4, 0.67, 30, 0.0),
-            "left": (170.1, 0.36, 38, 0.1),
-        },
-    ),
-    "dnc": (
-        9.42,
-        {
-            "down": (450.3, 0.44, 33, 0.3),
-            "right": (659.4, 0.37, 28, 0.4),
-            "up": (1221.4, 0.27, 38, 0.4),
-            "left": (386.1, 0.48, 26, 0.3),
-        },
-    ),
-    "dnc_reg": (
-        0.94,
-        {
-            "down": (14.1, 0.25, 34, 0.5),
-            "right": (11.2, 0.28, 17, 0.0),
-            "up": (11.3, 0.28, 19, 0.0),
-            "left": (11.9, 0.27, 33, 0.3),
-        },
-    ),
-}
 PAPER_COUNTS = {"down": 492, "right": 588, "up": 600, "left": 500}
 
 

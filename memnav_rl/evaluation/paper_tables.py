@@ -1,4 +1,4 @@
-"""The published numbers of paper Tables III (interpolation) and IV (extrapolation).
+"""The published numbers of paper Tables II (VC estimates), III (interpolation) and IV (extrapolation).
 
 These are Chen et al.'s (2017) reported figures, kept verbatim so that our results can be
 printed beside them; they are *not* results of this package. Units as in the paper:
@@ -12,6 +12,7 @@ __all__ = [
     "KIND_NAMES",
     "PAPER_RESULTS",
     "PAPER_SOURCE",
+    "PAPER_TABLE_II",
     "paper_table",
 ]
 
@@ -102,3 +103,44 @@ def paper_table(test_set: str) -> list[dict[str, object]]:
                 }
             )
     return rows
+
+
+#: The paper's Table II: model -> (radius, {action: (η_est, margin, nSV, training error %)}).
+PAPER_TABLE_II: dict[str, tuple[float, dict[str, tuple[float, float, int, float]]]] = {
+    "ff": (
+        37.2,
+        {
+            "down": (8558.6, 0.40, 340, 6.7),
+            "right": (5740.4, 0.49, 432, 9.0),
+            "up": (8016.7, 0.42, 438, 6.7),
+            "left": (7698.9, 0.42, 335, 9.0),
+        },
+    ),
+    "lstm": (
+        4.63,
+        {
+            "down": (165.1, 0.36, 39, 0.1),
+            "right": (34.8, 0.79, 24, 0.0),
+            "up": (48.4, 0.67, 30, 0.0),
+            "left": (170.1, 0.36, 38, 0.1),
+        },
+    ),
+    "dnc": (
+        9.42,
+        {
+            "down": (450.3, 0.44, 33, 0.3),
+            "right": (659.4, 0.37, 28, 0.4),
+            "up": (1221.4, 0.27, 38, 0.4),
+            "left": (386.1, 0.48, 26, 0.3),
+        },
+    ),
+    "dnc_reg": (
+        0.94,
+        {
+            "down": (14.1, 0.25, 34, 0.5),
+            "right": (11.2, 0.28, 17, 0.0),
+            "up": (11.3, 0.28, 19, 0.0),
+            "left": (11.9, 0.27, 33, 0.3),
+        },
+    ),
+}

@@ -120,12 +120,7 @@ def plot_metric_vs_length(
         ax.set_ylim(-2, 102)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _corridor(spec: MapSpec) -> tuple[set[tuple[int, int]], tuple[int, int]]:
@@ -236,12 +231,7 @@ def plot_trajectory(
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title or f"{KIND_NAMES[spec.kind]}, length {spec.length}", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def save_trajectory_gif(
@@ -295,3 +285,14 @@ def save_trajectory_gif(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return save_frames(frames, path, fps=fps)
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (parents created), close it; returns the path."""
+    plt = _pyplot()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
