@@ -191,11 +191,14 @@ class DNCModule(TensorDictModuleBase):
         if not bool(is_init.any()):
             return state
         if bool(is_init.all()):
-            # The large zero states (link, memory) as broadcast views of one zero: no fresh
-            # [B, N, N] buffer to fault in; the step only reads them.
+            # The large zero states (link, memory) as one zero sample broadcast over the
+            # batch: no fresh [B, N, N] buffer to fault in (the step only reads them), and
+            # each sample is still a plain matrix for the batched products.
             return {
                 k: (
-                    v.new_zeros(()).expand(v.shape) if k in _BROADCAST_ZERO else torch.zeros_like(v)
+                    v.new_zeros((1, *v.shape[1:])).expand(v.shape)
+                    if k in _BROADCAST_ZERO
+                    else torch.zeros_like(v)
                 )
                 for k, v in state.items()
             }
