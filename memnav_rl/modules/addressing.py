@@ -14,9 +14,12 @@ R read heads, one write head. Shapes use ``B`` for the (flattened) batch.
                                                                           :func:`temporal_link`
 - precedence          p_t = (1 − Σ_i w^w_t[i]) p_{t−1} + w^w_t               :func:`precedence`
 - forward / backward  f^r_t = L_t w^r_{t−1},  b^r_t = L_tᵀ w^r_{t−1}         :func:`directional_weights`
-  (L_t, f and b in one pass over the link, gradient to w^w_t only:         :func:`link_and_directional`)
 - read weighting      w^r_t = π[0] b + π[1] c + π[2] f                      :func:`read_weighting`
 - read vectors        r_t = M_tᵀ w^r_t                                       :func:`read_vectors`
+
+Fused forms for a detached M_{t−1}, L_{t−1}, p_{t−1}, w^r_{t−1} (same values, gradients
+computed analytically): :func:`link_and_directional` (L_t, f, b), :func:`write_and_read_content`
+(M_t and the read content weights), :func:`read_vectors_written` (r_t).
 """
 
 from __future__ import annotations
