@@ -68,6 +68,7 @@ def main(cfg: DictConfig) -> None:
     )
     if cfg.get("resume"):
         trainer.resume(cfg.resume)
+    frames_before = int(trainer.counters["frames"])
 
     # Algorithm 1, for every learner at once.
     with trainer:  # starts the worker processes; always shuts them down
@@ -78,8 +79,10 @@ def main(cfg: DictConfig) -> None:
     trainer.validate()  # final validation; writes last.pt (and best.pt if it is the best)
     train_s = time.perf_counter() - t0
 
-    print(f"\ntrained {trainer.counters['frames']:,} frames in {trainer.counters['updates']:,} "
-          f"updates, {train_s:.0f} s ({trainer.counters['frames'] / train_s:.0f} frames/s overall)")
+    frames_now = int(trainer.counters["frames"]) - frames_before
+    print(f"\ntrained {frames_now:,} frames ({int(trainer.counters['frames']):,} in all, "
+          f"{int(trainer.counters['updates']):,} updates) in {train_s:.0f} s "
+          f"({frames_now / train_s:.0f} frames/s overall)")
     print(f"validation: {trainer.last_validation}")
     best = run_dir / "checkpoints" / "best.pt"
     if cfg.eval.enabled:
