@@ -85,4 +85,3 @@ def eval_set(name: str, seed: int = 0) -> EvalSet:
     if name == "extrap":
         return extrapolation_set(seed)
     raise ValueError(f"eval set name must be one of {EVAL_SET_NAMES}, got {name!r}")
-
