@@ -3,30 +3,13 @@
 from __future__ import annotations
 
 import itertools
-from collections import deque
 
 import numpy as np
 import pytest
 import torch
+from reference import bfs_length
 
 from memnav_rl.experts.astar import ACTION_DELTAS, astar, path_actions
-
-
-def _bfs_length(grid: np.ndarray, start, goal) -> int | None:
-    """Independent BFS from the start: length of a shortest path, or None."""
-    h, w = grid.shape
-    seen = {tuple(start): 0}
-    queue = deque([tuple(start)])
-    while queue:
-        v = queue.popleft()
-        if v == tuple(goal):
-            return seen[v]
-        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            s = (v[0] + dr, v[1] + dc)
-            if 0 <= s[0] < h and 0 <= s[1] < w and not grid[s] and s not in seen:
-                seen[s] = seen[v] + 1
-                queue.append(s)
-    return None
 
 
 def _lexmin_by_enumeration(grid: np.ndarray, start, goal, length: int) -> list[int]:
@@ -71,7 +54,7 @@ def test_astar_matches_bfs_on_random_grids():
         h, w = int(rng.integers(1, 16)), int(rng.integers(1, 16))
         grid, start, goal = _random_case(rng, h, w, float(rng.uniform(0.0, 0.45)))
         path = astar(grid, start, goal)
-        ref = _bfs_length(grid, start, goal)
+        ref = bfs_length(grid, start, goal)
         if ref is None:
             assert path is None
             n_none += 1

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import pytest
 import torch
+from reference import bfs_length
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -17,8 +16,9 @@ from memnav_rl.experts.occupancy import update_occupancy
 
 
 def _expert_env(maps, max_steps=200, seed=0, sampling="cycle", batch=None):
-    base = GridNavEnv(maps, batch_size=[batch or len(maps)], max_steps=max_steps, seed=seed,
-                      sampling=sampling)
+    base = GridNavEnv(
+        maps, batch_size=[batch or len(maps)], max_steps=max_steps, seed=seed, sampling=sampling
+    )
     return TransformedEnv(base, AStarExpert())
 
 
@@ -44,22 +44,6 @@ def _first_episodes(maps, max_steps):
     positions = torch.stack(positions, 1).tolist()
     trails = [[tuple(p) for p in positions[b][: int(first_done[b]) + 2]] for b in range(n)]
     return trails, [float(r) if d >= 0 else None for r, d in zip(rewards, first_done)]
-
-
-def _bfs_length(grid, start, goal):
-    h, w = grid.shape
-    seen = {start: 0}
-    queue = deque([start])
-    while queue:
-        v = queue.popleft()
-        if v == goal:
-            return seen[v]
-        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            s = (v[0] + dr, v[1] + dc)
-            if 0 <= s[0] < h and 0 <= s[1] < w and not grid[s] and s not in seen:
-                seen[s] = seen[v] + 1
-                queue.append(s)
-    return None
 
 
 def _rotate(cell, shape, orientation):
@@ -95,7 +79,7 @@ def test_expert_reaches_every_goal(name, max_steps):
     for spec, trail in zip(maps, trails):
         grid, start, goal = spec.build()
         assert trail[0] == start and trail[-1] == goal
-        shortest = _bfs_length(grid, start, goal)
+        shortest = bfs_length(grid, start, goal)
         steps = len(trail) - 1
         if spec.kind == "parallel_walls":
             assert steps == shortest, spec
@@ -126,8 +110,9 @@ def test_labels_are_reference_astar_under_noisy_driver():
             assert int(td["expert_action"][b]) == path_actions(path[:2])[0]
             checked += 1
         noise = torch.rand(16, generator=gen) < 0.3
-        td["action"] = torch.where(noise, torch.randint(0, 4, (16,), generator=gen),
-                                   td["expert_action"])
+        td["action"] = torch.where(
+            noise, torch.randint(0, 4, (16,), generator=gen), td["expert_action"]
+        )
         _, td = env.step_and_maybe_reset(td)
     assert checked >= 1000
 

@@ -1,30 +1,12 @@
 """MapSpec geometry and the named map sets, checked cell by cell on the built grids."""
 
-from collections import deque
-
 import numpy as np
 import pytest
+from reference import bfs_length
 
 from memnav_rl.envs.maps import KINDS, ORIENTATIONS, MapSpec, map_set
 
 ALL_LENGTHS = (1, 2, 3, 7, 12, 19, 20, 33)
-
-
-def _bfs(grid, start, goal):
-    """Shortest 4-connected path length on free cells, or None."""
-    h, w = grid.shape
-    dist = {start: 0}
-    queue = deque([start])
-    while queue:
-        r, c = queue.popleft()
-        if (r, c) == goal:
-            return dist[(r, c)]
-        for dr, dc in ((1, 0), (0, 1), (-1, 0), (0, -1)):
-            n = (r + dr, c + dc)
-            if 0 <= n[0] < h and 0 <= n[1] < w and not grid[n] and n not in dist:
-                dist[n] = dist[(r, c)] + 1
-                queue.append(n)
-    return None
 
 
 def _walk_axis(spec):
@@ -41,9 +23,7 @@ def _walk_axis(spec):
     corridor = [
         c
         for c in cells
-        if not grid[c]
-        and grid[tuple(np.add(c, perp))]
-        and grid[tuple(np.subtract(c, perp))]
+        if not grid[c] and grid[tuple(np.add(c, perp))] and grid[tuple(np.subtract(c, perp))]
     ]
     return grid, start, goal, d, cells, corridor
 
@@ -85,7 +65,7 @@ def test_geometry_every_kind_length_orientation(kind, orientation):
         assert gap.min() == spec.margin + 1
         # a path exists; straight through for parallel walls, around for a cul-de-sac
         manhattan = abs(goal[0] - start[0]) + abs(goal[1] - start[1])
-        steps = _bfs(grid, start, goal)
+        steps = bfs_length(grid, start, goal)
         assert steps is not None
         if kind == "parallel_walls":
             assert steps == manhattan
@@ -114,7 +94,7 @@ def test_width_and_offsets_are_honoured():
     assert grid[row - 2, c0 : c0 + 5].all() and grid[row + 2, c0 : c0 + 5].all()
     assert grid[row - 2 : row + 3, c0 + 5].all()
     assert goal == (row, c0 + 5 + 4)
-    assert _bfs(grid, start, goal) is not None
+    assert bfs_length(grid, start, goal) is not None
 
 
 def test_build_returns_fresh_arrays():

@@ -1,11 +1,11 @@
 """Tests of memnav_rl.evaluation.metrics: evaluate() and EvalResult (paper §VII, Tables III-IV)."""
 
 import math
-from collections import deque
 
 import numpy as np
 import pytest
 import torch
+from reference import bfs_length
 from tensordict.nn import TensorDictModule
 
 from memnav_rl.envs import MAX_RANGE, MapSpec
@@ -38,22 +38,6 @@ def random_policy(seed: int = 0) -> TensorDictModule:
         return torch.randint(0, 4, observation.shape[:1], generator=gen)
 
     return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
-
-
-def _bfs_length(grid: np.ndarray, start, goal) -> int:
-    """Shortest 4-connected path length on the full (known) map, by breadth-first search."""
-    dist = {tuple(start): 0}
-    queue = deque([tuple(start)])
-    while queue:
-        r, c = queue.popleft()
-        if (r, c) == tuple(goal):
-            return dist[(r, c)]
-        for dr, dc in DELTAS:
-            n = (r + dr, c + dc)
-            if not grid[n] and n not in dist:
-                dist[n] = dist[(r, c)] + 1
-                queue.append(n)
-    raise AssertionError("goal unreachable")
 
 
 # ------------------------------------------------------------------ the expert itself
@@ -92,7 +76,7 @@ def test_expert_is_perfect_on_the_full_extrapolation_set():
         if spec.length not in (20, 61, 120):
             continue
         grid, start, goal = spec.build()
-        shortest = _bfs_length(grid, start, goal)
+        shortest = bfs_length(grid, start, goal)
         if spec.kind == "parallel_walls":
             assert e["expert_steps"] == shortest
         else:
@@ -306,9 +290,10 @@ def test_int32_column_actions_are_accepted():
         return _toward_goal(position, goal).to(torch.int32).unsqueeze(-1)
 
     policy = TensorDictModule(act, in_keys=["position", "goal"], out_keys=["action"])
-    assert evaluate(policy, HAND_MAPS, 200).episodes == evaluate(
-        toward_goal_policy(), HAND_MAPS, 200
-    ).episodes
+    assert (
+        evaluate(policy, HAND_MAPS, 200).episodes
+        == evaluate(toward_goal_policy(), HAND_MAPS, 200).episodes
+    )
 
 
 def test_policy_writing_bad_actions_is_rejected():

@@ -1,0 +1,28 @@
+"""Independent reference computations shared by the test modules (not part of the package)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+
+def bfs_length(grid: np.ndarray, start, goal) -> int | None:
+    """Length of a shortest 4-connected path over free cells of ``grid`` [H, W], or None.
+
+    Plain breadth-first search, written independently of the package's A* and planner.
+    """
+    h, w = grid.shape
+    start, goal = tuple(start), tuple(goal)
+    dist = {start: 0}
+    queue = deque([start])
+    while queue:
+        r, c = queue.popleft()
+        if (r, c) == goal:
+            return dist[(r, c)]
+        for dr, dc in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+            n = (r + dr, c + dc)
+            if 0 <= n[0] < h and 0 <= n[1] < w and not grid[n] and n not in dist:
+                dist[n] = dist[(r, c)] + 1
+                queue.append(n)
+    return None
