@@ -81,16 +81,20 @@ def test_recurrent_call_starts_from_the_first_steps_state():
 
 
 def test_reads_of_previous_step_feed_the_controller():
+    """h_t, c_t are torch's LSTMCell (the module's own weights) on [x_t, r_{t−1}]."""
     module = _module()
-    seen = []
-    module.controller.register_forward_hook(lambda m, inp, out: seen.append(inp[0].detach()))
     x, is_init = _sequence()
     _, nexts = _run_sequential(module, x[:, :3], is_init[:, :3])
     read_width = module.memory.num_reads * module.memory.word_size
-    assert torch.equal(seen[0][:, D:], torch.zeros(B, read_width))  # empty memory at reset
-    for t in (1, 2):
-        torch.testing.assert_close(seen[t][:, :D], x[:, t])
-        torch.testing.assert_close(seen[t][:, D:], nexts[:, t - 1]["read_vectors"].flatten(1))
+    zeros = torch.zeros(B, module.hidden_size)
+    prev_reads, prev_h, prev_c = torch.zeros(B, read_width), zeros, zeros  # reset at t = 0
+    for t in range(3):
+        with torch.no_grad():
+            h, c = module.controller(torch.cat([x[:, t], prev_reads], -1), (prev_h, prev_c))
+        torch.testing.assert_close(nexts[:, t]["controller_h"], h, atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(nexts[:, t]["controller_c"], c, atol=1e-6, rtol=1e-6)
+        prev_reads = nexts[:, t]["read_vectors"].flatten(1)
+        prev_h, prev_c = h, c
 
 
 def test_is_init_resets_state_to_zero():

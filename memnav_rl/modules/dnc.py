@@ -175,17 +175,45 @@ class DNCModule(TensorDictModuleBase):
             return state
         return {k: (v.detach() if k in MEMORY_STATE_KEYS else v) for k, v in state.items()}
 
+    def _input_projection(self, x: torch.Tensor) -> torch.Tensor:
+        """The controller gates' part that does not depend on the recurrence, for all steps.
+
+        ``x [B, T, input_size]`` → ``W_ih[:, :input_size] x_t + b_ih + b_hh``, ``[B, T, 4H]``:
+        one matrix product over the whole window instead of one per step.
+        """
+        cell = self.controller
+        bias = None if cell.bias_ih is None else cell.bias_ih + cell.bias_hh
+        return nn.functional.linear(x, cell.weight_ih[:, : self.input_size], bias)
+
+    def _recurrent_weight(self) -> torch.Tensor:
+        """``[W_ih[:, input_size:], W_hh]``, ``[4H, R·W + H]``: the gates' weight on ``[r_{t−1}, h_{t−1}]``."""
+        cell = self.controller
+        return torch.cat([cell.weight_ih[:, self.input_size :], cell.weight_hh], dim=1)
+
     def _step(
         self,
-        x: torch.Tensor,
+        x_proj: torch.Tensor,
+        recurrent_weight: torch.Tensor,
         state: dict[str, torch.Tensor],
         link_out: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """One time step: ``x [B, input_size]``, state_{t−1} → (``[h_t, r_t]``, state_t)."""
+        """One time step from the projected input ``x_proj [B, 4H]`` and state_{t−1}.
+
+        The controller is ``self.controller``'s LSTM cell on ``[x_t, r_{t−1}]`` (gates i, f,
+        g, o as in ``torch.nn.LSTMCell``), with the input part of the gates precomputed.
+        Returns (``[h_t, r_t]``, state_t).
+        """
         prev_reads = state["read_vectors"].flatten(1)
-        h, c = self.controller(
-            torch.cat([x, prev_reads], dim=-1), (state["controller_h"], state["controller_c"])
+        gates = torch.addmm(
+            x_proj, torch.cat([prev_reads, state["controller_h"]], dim=-1), recurrent_weight.t()
         )
+        in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
+        c = torch.addcmul(
+            torch.sigmoid(forget_gate) * state["controller_c"],
+            torch.sigmoid(in_gate),
+            torch.tanh(cell_gate),
+        )
+        h = torch.sigmoid(out_gate) * torch.tanh(c)
         xi = self.interface_layer(h)
         new = self.memory.step(
             self.memory.interface(xi), state, link_grad=not self.detach_memory, link_out=link_out
@@ -269,11 +297,13 @@ class DNCModule(TensorDictModuleBase):
         if self.recurrent_mode and self.detach_memory:
             n = self.memory.memory_size
             link_buffer = self._take_link_buffer((batch, steps, n, n), x)
+        x_proj = self._input_projection(x)
+        recurrent_weight = self._recurrent_weight()
         outputs, states = [], []
         for t in range(steps):
             state = self._reset(state, init[:, t])
             link_out = None if link_buffer is None else link_buffer[:, t]
-            out, new = self._step(x[:, t], state, link_out)
+            out, new = self._step(x_proj[:, t], recurrent_weight, state, link_out)
             outputs.append(out)
             states.append(new)
             state = self._carry(new)
