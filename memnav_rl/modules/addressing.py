@@ -419,6 +419,7 @@ class _WriteAndContent(torch.autograd.Function):
             gv = gv + gm_w
             ge = ge - torch.bmm(w.unsqueeze(1), grad_new * memory).squeeze(1)
         if grad_dot is not None:
+            grad_dot = grad_dot.contiguous()
             gk = torch.bmm(grad_dot, new)
             ke = keys * erase.unsqueeze(1)  # [B, R, W]
             ke_m = torch.bmm(ke, memory.transpose(1, 2))  # (k∘e)·M[i]
@@ -449,6 +450,9 @@ class _ReadFromWritten(torch.autograd.Function):
     def backward(ctx, grad):
         # G = w^rᵀ g on M_t, pushed through M_t's formula without forming it (see above).
         new, memory, w, erase, write_vector, rw = ctx.saved_tensors
+        # The incoming gradient is often a strided view (a slice of a concatenation's
+        # gradient); batched products with such operands take a path several times slower.
+        grad = grad.contiguous()
         g_rw = torch.bmm(grad, new.transpose(1, 2))
         ge_m = torch.bmm(grad * erase.unsqueeze(1), memory.transpose(1, 2))  # (g∘e)·M[i]
         gv_dot = (grad * write_vector.unsqueeze(1)).sum(-1, keepdim=True)  # g·v
