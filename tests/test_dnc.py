@@ -157,23 +157,3 @@ def test_primer_specs_match_the_state_and_follow_dtype():
     assert all(b.dtype == torch.float64 for b in module.buffers())
     td = TensorDict({"x": torch.randn(B, D, dtype=torch.float64)}, [B])
     assert module(td)["next", "dnc", "link"].dtype == torch.float64
-
-
-def test_recurrent_link_buffer_is_reused_only_once_released():
-    """A held ("next", "dnc", "link") output is never overwritten by a later call."""
-    module = _module()
-    x, is_init = _sequence()
-    with set_recurrent_mode(True):
-        first = module(TensorDict({"x": x, "is_init": is_init}, [B, T]))
-        held = first["next", "dnc", "link"]
-        snapshot = held.clone()
-        second = module(TensorDict({"x": x.flip(1), "is_init": is_init}, [B, T]))
-        assert held.data_ptr() != second["next", "dnc", "link"].data_ptr()
-        torch.testing.assert_close(held, snapshot, atol=0.0, rtol=0.0)
-        # once both outputs are dropped, a third call reuses the second call's buffer
-        # and still gives the first call's values for the first call's inputs
-        ptr = second["next", "dnc", "link"].data_ptr()
-        del first, held, second
-        third = module(TensorDict({"x": x, "is_init": is_init}, [B, T]))
-    assert third["next", "dnc", "link"].data_ptr() == ptr
-    torch.testing.assert_close(third["next", "dnc", "link"], snapshot, atol=0.0, rtol=0.0)

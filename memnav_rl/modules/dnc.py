@@ -30,12 +30,6 @@ MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
 _BROADCAST_ZERO = frozenset({"link", "memory"})
 
 
-def _is_free(tensor: torch.Tensor) -> bool:
-    """Whether the caller's reference is the only one to ``tensor``'s storage (no views)."""
-    # One count for the caller's tensor, one for the temporary storage object.
-    return torch._C._storage_Use_Count(tensor.untyped_storage()._cdata) <= 2
-
-
 class DNCModule(TensorDictModuleBase):
     """LSTM controller + DNC memory, one or T time steps per call, state in the tensordict.
 
@@ -99,10 +93,6 @@ class DNCModule(TensorDictModuleBase):
         self.interface_layer = nn.Linear(self.hidden_size, self.memory.interface_size)
         self.detach_memory = bool(detach_memory)
         self._default_recurrent_mode = default_recurrent_mode
-        # The [B, T, N, N] link output of the last recurrent call, reused by the next call
-        # once nothing else refers to it: a fresh 20 MiB buffer per call costs more in page
-        # faults than the link update itself.
-        self._link_pool: torch.Tensor | None = None
         self.state_names = MEMORY_STATE_KEYS + CONTROLLER_KEYS
         state_keys = [("dnc", k) for k in self.state_names]
         self.in_key = in_key
@@ -223,25 +213,6 @@ class DNCModule(TensorDictModuleBase):
         out = torch.cat([h, new["read_vectors"].flatten(1)], dim=-1)
         return out, new
 
-    def _take_link_buffer(self, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-        """An uninitialised ``shape`` tensor: the pooled one if nothing else holds it."""
-        pool, self._link_pool = self._link_pool, None
-        if (
-            pool is not None
-            and tuple(pool.shape) == shape
-            and pool.dtype == like.dtype
-            and pool.device == like.device
-            and _is_free(pool)
-        ):
-            return pool
-        del pool
-        return like.new_empty(shape)
-
-    def __getstate__(self) -> dict:
-        state = dict(super().__getstate__())
-        state["_link_pool"] = None
-        return state
-
     @staticmethod
     def _reset(state: dict[str, torch.Tensor], is_init: torch.Tensor) -> dict[str, torch.Tensor]:
         """Zero the state of the rows where ``is_init [B]`` is set."""
@@ -296,7 +267,7 @@ class DNCModule(TensorDictModuleBase):
         link_buffer = None
         if self.recurrent_mode and self.detach_memory:
             n = self.memory.memory_size
-            link_buffer = self._take_link_buffer((batch, steps, n, n), x)
+            link_buffer = x.new_empty(batch, steps, n, n)
         x_proj = self._input_projection(x)
         recurrent_weight = self._recurrent_weight()
         outputs, states = [], []
@@ -308,8 +279,6 @@ class DNCModule(TensorDictModuleBase):
             states.append(new)
             state = self._carry(new)
 
-        if link_buffer is not None:
-            self._link_pool = link_buffer
         shapes = self.state_shapes()
         if self.recurrent_mode:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
