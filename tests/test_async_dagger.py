@@ -9,6 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.envs import GridNavEnv, map_set
 from memnav_rl.experts import AStarExpert, ExpertPolicy
@@ -57,8 +58,29 @@ def _ff(seed=0, hidden=32):
     return make_policy("ff", hidden=hidden)
 
 
+def _expert_driven_batch(envs: int = 16, steps: int = 60, seed: int = 123) -> TensorDict:
+    """A fixed held-out set: the expert drives, so every state carries its own label."""
+    with torch.no_grad():
+        return _env(envs, seed=seed).rollout(steps, ExpertPolicy(), break_when_any_done=False)
+
+
+def _held_out_score(policy, batch: TensorDict) -> tuple[float, float]:
+    """Mean cross-entropy of the expert's label and greedy accuracy on ``batch``."""
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = policy(batch.clone())
+    label = batch["expert_action"]
+    log_p = torch.log_softmax(out["logits"], -1).gather(-1, label.unsqueeze(-1)).squeeze(-1)
+    return -log_p.mean().item(), (out["action"] == label).float().mean().item()
+
+
 def test_two_workers_lower_the_loss_raise_accuracy_and_advance_the_policy_version():
+    held_out = _expert_driven_batch()
+    assert bool(held_out["expert_reachable"].all())
     policy = _ff()
+    ce0, acc0 = _held_out_score(policy, held_out)
+    # beta = 1: the expert drives, so the workers' data come from one fixed distribution and
+    # the curves measure learning, not the drift of the states an improving policy visits
+    # (with beta = 0 and 120 updates that drift made the on-policy loss flat on some runs).
     trainer = AsyncDAgger(
         policy,
         functools.partial(_env, 8),
@@ -66,21 +88,23 @@ def test_two_workers_lower_the_loss_raise_accuracy_and_advance_the_policy_versio
         frames_per_batch=8 * 5,
         total_frames=8 * 5 * 120,
         optimizer=torch.optim.Adam(policy.parameters(), lr=3e-3),
+        beta=1.0,
         progress_bar=False,
         seed=1,
     )
     out = trainer.train()
     hist = trainer.history
     assert out["updates"] == 120 and out["frames"] == 4800
-    first, last = hist[:20], hist[-20:]
-    loss0 = statistics.mean(h["loss_objective"] for h in first)
-    loss1 = statistics.mean(h["loss_objective"] for h in last)
-    acc0 = statistics.mean(h["accuracy"] for h in first)
-    acc1 = statistics.mean(h["accuracy"] for h in last)
-    # Asynchronous collection makes the exact curve depend on timing (two workers sharing
-    # two cores with the learner): the bounds leave room for that, not for no learning.
+    assert all(h["beta"] == 1.0 for h in hist)
+    loss0 = statistics.mean(h["loss_objective"] for h in hist[:20])
+    loss1 = statistics.mean(h["loss_objective"] for h in hist[-20:])
     assert loss1 < 0.9 * loss0, (loss0, loss1)
-    assert acc1 > acc0 + 0.1, (acc0, acc1)
+    # On held-out expert states (seeded apart from the workers' envs) the learner improved:
+    # over six seeds the cross-entropy fell from 1.39 to at most 1.01 and accuracy rose by
+    # at least 0.15; an untrained or frozen learner stays at ~ln 4 = 1.386.
+    ce1, acc1 = _held_out_score(policy, held_out)
+    assert ce1 < 0.85 * ce0, (ce0, ce1)
+    assert acc1 > acc0 + 0.05, (acc0, acc1)
     # The workers acted with ever newer weights: the version stamped on their frames
     # rises with the learner's update counter and trails it by at most a few updates.
     versions = [h["policy_version"] for h in hist]
