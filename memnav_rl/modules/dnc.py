@@ -185,7 +185,7 @@ class DNCModule(TensorDictModuleBase):
         x_proj: torch.Tensor,
         recurrent_weight: torch.Tensor,
         state: dict[str, torch.Tensor],
-        link_out: torch.Tensor | None = None,
+        out: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One time step from the projected input ``x_proj [B, 4H]`` and state_{t−1}.
 
@@ -205,9 +205,10 @@ class DNCModule(TensorDictModuleBase):
         )
         h = torch.sigmoid(out_gate) * torch.tanh(c)
         xi = self.interface_layer(h)
-        new = self.memory.step(
-            self.memory.interface(xi), state, link_grad=not self.detach_memory, link_out=link_out
-        )
+        if self.detach_memory:
+            new = self.memory.truncated_step(xi, state, out=out)
+        else:
+            new = self.memory.step(self.memory.interface(xi), state, out=out)
         new["controller_h"] = h
         new["controller_c"] = c
         out = torch.cat([h, new["read_vectors"].flatten(1)], dim=-1)
@@ -262,19 +263,22 @@ class DNCModule(TensorDictModuleBase):
             init = is_init.reshape(batch, steps)
         state = self._carry(self._read_state(tensordict, batch_shape, x, batch))
 
-        # In recurrent mode with a detached memory, L_t of every step is written straight
-        # into its slice of the [B, T, N, N] output: no per-step allocation, no stacking.
-        link_buffer = None
+        # In recurrent mode with a detached memory, each step writes its memory state straight
+        # into the time slice of a [T, B, ...] buffer (contiguous per step, read as the next
+        # step's state): no per-step allocation, no stacking; returned as [B, T, ...] views.
+        buffers = {}
         if self.recurrent_mode and self.detach_memory:
-            n = self.memory.memory_size
-            link_buffer = x.new_empty(batch, steps, n, n)
+            shapes = self.memory.state_shapes()
+            buffers = {
+                k: x.new_empty(steps, batch, *shapes[k]) for k in STATE_KEYS if k != "read_vectors"
+            }
         x_proj = self._input_projection(x)
         recurrent_weight = self._recurrent_weight()
         outputs, states = [], []
         for t in range(steps):
             state = self._reset(state, init[:, t])
-            link_out = None if link_buffer is None else link_buffer[:, t]
-            out, new = self._step(x_proj[:, t], recurrent_weight, state, link_out)
+            dest = {k: v[t] for k, v in buffers.items()} or None
+            out, new = self._step(x_proj[:, t], recurrent_weight, state, dest)
             outputs.append(out)
             states.append(new)
             state = self._carry(new)
@@ -283,8 +287,8 @@ class DNCModule(TensorDictModuleBase):
         if self.recurrent_mode:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
             for name in self.state_names:
-                if name == "link" and link_buffer is not None:
-                    value = link_buffer
+                if name in buffers:
+                    value = buffers[name].transpose(0, 1)
                 else:
                     value = torch.stack([s[name] for s in states], 1)
                 tensordict.set(("next", "dnc", name), value.reshape(*batch_shape, *shapes[name]))

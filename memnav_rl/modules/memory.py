@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from memnav_rl.modules import addressing
+from memnav_rl.modules import _memory_kernel, addressing
 from memnav_rl.modules.addressing import EPSILON
 
 STATE_KEYS: tuple[str, ...] = (
@@ -201,7 +201,7 @@ class DNCMemory(nn.Module):
         interface: DNCInterface,
         state: Mapping[str, torch.Tensor],
         link_grad: bool = True,
-        link_out: torch.Tensor | None = None,
+        out: Mapping[str, torch.Tensor] | None = None,
     ) -> dict:
         """One memory time step from an already split interface; returns the new state dict.
 
@@ -211,9 +211,12 @@ class DNCMemory(nn.Module):
         this step's outputs flows through L_t. Then, if L_{t−1}, p_{t−1} and w^r_{t−1}
         are detached too, the link update and the forward/backward weightings run fused
         (:func:`~memnav_rl.modules.addressing.link_and_directional`), with the same values
-        and the same gradient w.r.t. w^w_t. ``link_out`` (``[B, N, N]``, e.g. a time slice
-        of a preallocated buffer) receives L_t: on the fused path the returned
-        ``"link"`` is ``link_out`` itself; otherwise L_t is also copied there.
+        and the same gradient w.r.t. w^w_t.
+
+        ``out`` maps state keys to destinations (e.g. time slices of preallocated
+        ``[T, B, ...]`` buffers): each receives its state_t tensor, detached. Where the step
+        can write there directly (the compiled step, the fused link) the returned tensor is
+        the destination itself; otherwise the result is copied there.
 
         Order (Graves et al. 2016, Methods): usage u_t from w^w_{t−1}, w^r_{t−1} and the
         free gates; allocation a_t; write content c^w_t on M_{t−1}; write weighting w^w_t;
@@ -226,6 +229,8 @@ class DNCMemory(nn.Module):
         ['link', 'memory', 'precedence', 'read_vectors', 'read_weights', 'usage', 'write_weights']
         """
         eps = self.epsilon
+        out = {} if out is None else out
+        link_out = out.get("link")
         prev_memory = state["memory"]
         prev_link = state["link"]
         prev_precedence = state["precedence"]
@@ -274,8 +279,6 @@ class DNCMemory(nn.Module):
         else:
             with torch.set_grad_enabled(link_grad and torch.is_grad_enabled()):
                 link = addressing.temporal_link(prev_link, w, prev_precedence)
-            if link_out is not None:
-                link_out.copy_(link.detach())
             forward, backward = addressing.directional_weights(
                 prev_link, w, prev_precedence, prev_read_weights
             )
@@ -283,7 +286,7 @@ class DNCMemory(nn.Module):
         read_weights = addressing.read_weighting(
             backward, read_content, forward, interface.read_modes
         )
-        return {
+        new = {
             "memory": memory,
             "usage": u,
             "link": link,
@@ -298,6 +301,39 @@ class DNCMemory(nn.Module):
                 else addressing.read_vectors(memory, read_weights)
             ),
         }
+        for key, dest in out.items():
+            if dest is not new[key]:
+                dest.copy_(new[key].detach())
+        return new
+
+    def truncated_step(
+        self,
+        xi: torch.Tensor,
+        state: Mapping[str, torch.Tensor],
+        out: Mapping[str, torch.Tensor] | None = None,
+    ) -> dict:
+        """One step with the paper's truncated gradient: ξ_t ``[B, interface_size]`` → state_t.
+
+        For a caller that detaches the state before the next step (no backpropagation
+        through the memory across time steps): only ``"read_vectors"`` is returned
+        differentiable (w.r.t. ξ_t), every other entry of state_t is detached. Values and
+        the read vectors' gradient are those of ``step(interface(xi), state)``. On CPU
+        float32/float64 with a detached state_{t−1} the step runs as one compiled pass
+        forward and one backward (:mod:`memnav_rl.modules._memory_kernel`); elsewhere as
+        :meth:`step` with ``link_grad=False``. ``out`` as in :meth:`step`.
+
+        >>> mem = DNCMemory(4, 2, 1)
+        >>> xi = torch.zeros(1, 16, requires_grad=True)
+        >>> new = mem.truncated_step(xi, mem.initial_state(1))
+        >>> new["read_vectors"].requires_grad, new["memory"].requires_grad
+        (True, False)
+        """
+        if _memory_kernel.supports(xi, state):
+            if xi.shape[-1] != self.interface_size or xi.dim() != 2:
+                self.interface(xi)  # raises the error naming the expected size
+            return _memory_kernel.memory_step(xi, state, float(self.epsilon), out)
+        new = self.step(self.interface(xi), state, link_grad=False, out=out)
+        return {k: (v if k == "read_vectors" else v.detach()) for k, v in new.items()}
 
     def forward(self, xi: torch.Tensor, state: TensorDictBase | Mapping) -> TensorDict:
         """Apply one step: ξ_t ``[B, interface_size]`` and state_{t−1} → state_t (TensorDict)."""

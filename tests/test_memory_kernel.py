@@ -1,0 +1,180 @@
+"""DNCMemory.truncated_step: the compiled step against the composition of tensor operations."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+
+from memnav_rl.modules import DNCMemory, DNCModule, _memory_kernel
+from memnav_rl.modules.memory import STATE_KEYS
+
+F64 = torch.float64
+
+
+def _warm_state(mem: DNCMemory, batch: int, g: torch.Generator, steps: int = 5) -> dict:
+    """A non-trivial state: a few random reference steps from the empty memory."""
+    state = mem.initial_state(batch)
+    with torch.no_grad():
+        for _ in range(steps):
+            xi = 2 * torch.randn(batch, mem.interface_size, generator=g, dtype=mem.epsilon.dtype)
+            state = mem.step(mem.interface(xi), state)
+    return dict(state.items())
+
+
+def _reference(mem, xi, state, weights):
+    """Values of ``step(interface(xi))`` and the gradient of Σ weights∘r w.r.t. ξ."""
+    leaf = xi.clone().requires_grad_()
+    new = mem.step(mem.interface(leaf), state)
+    (grad,) = torch.autograd.grad((new["read_vectors"] * weights).sum(), leaf)
+    return {k: v.detach() for k, v in new.items()}, grad
+
+
+def _kernel(mem, xi, state, weights, out=None):
+    leaf = xi.clone().requires_grad_()
+    new = mem.truncated_step(leaf, state, out=out)
+    (grad,) = torch.autograd.grad((new["read_vectors"] * weights).sum(), leaf)
+    return new, grad
+
+
+@pytest.mark.parametrize("n, w, r", [(6, 3, 2), (16, 5, 3), (9, 4, 1), (1, 1, 1)])
+def test_values_and_read_gradient_equal_the_tensor_composition(n, w, r):
+    mem = DNCMemory(n, w, r).to(F64)
+    g = torch.Generator().manual_seed(n * 100 + w * 10 + r)
+    state = _warm_state(mem, 5, g)
+    xi = 3 * torch.randn(5, mem.interface_size, generator=g, dtype=F64)
+    xi[0] = 25.0  # softplus above torch's threshold of 20, saturated gates and modes
+    weights = torch.randn(5, r, w, generator=g, dtype=F64)
+    ref, ref_grad = _reference(mem, xi, state, weights)
+    got, got_grad = _kernel(mem, xi, state, weights)
+    for key in STATE_KEYS:
+        torch.testing.assert_close(got[key], ref[key], atol=1e-12, rtol=0, msg=key)
+    assert ref_grad.abs().sum() > 0
+    torch.testing.assert_close(got_grad, ref_grad, atol=1e-12, rtol=0)
+    # only the read vectors carry a gradient
+    assert got["read_vectors"].requires_grad
+    assert not any(got[k].requires_grad for k in STATE_KEYS if k != "read_vectors")
+
+
+def test_gradcheck_of_the_compiled_step_float64():
+    mem = DNCMemory(5, 3, 2).to(F64)
+    g = torch.Generator().manual_seed(7)
+    state = _warm_state(mem, 3, g)
+    xi = torch.randn(3, mem.interface_size, generator=g, dtype=F64, requires_grad=True)
+    assert _memory_kernel.supports(xi, state)
+    assert torch.autograd.gradcheck(lambda x: mem.truncated_step(x, state)["read_vectors"], (xi,))
+
+
+def test_float32_kernel_agrees_with_the_float32_composition():
+    """Same precision, a different summation order: equal up to float32 rounding. (Against
+    a float64 run both float32 paths may differ by whole slots: a near tie in the usages
+    sorts the other way, so the comparison is at equal precision.)"""
+    mem = DNCMemory(128, 32, 2)
+    g = torch.Generator().manual_seed(3)
+    state = _warm_state(mem, 16, g)
+    xi = torch.randn(16, mem.interface_size, generator=g)
+    weights = torch.randn(16, 2, 32, generator=g)
+    ref, ref_grad = _reference(mem, xi, state, weights)
+    got, got_grad = _kernel(mem, xi, state, weights)
+    for key in STATE_KEYS:
+        torch.testing.assert_close(got[key], ref[key], atol=1e-5, rtol=1e-4, msg=key)
+    torch.testing.assert_close(got_grad, ref_grad, atol=1e-5, rtol=1e-4)
+
+
+def test_broadcast_and_strided_states_and_out_buffers_give_the_same_step():
+    mem = DNCMemory(7, 3, 2).to(F64)
+    g = torch.Generator().manual_seed(11)
+    xi = torch.randn(4, mem.interface_size, generator=g, dtype=F64)
+    weights = torch.randn(4, 2, 3, generator=g, dtype=F64)
+    # the zero state broadcast from one sample (what a reset of every row gives)
+    zeros = mem.initial_state(4)
+    broadcast = {k: v[:1].expand(v.shape) for k, v in zeros.items()}
+    ref, ref_grad = _reference(mem, xi, dict(zeros.items()), weights)
+    got, got_grad = _kernel(mem, xi, broadcast, weights)
+    for key in STATE_KEYS:
+        torch.testing.assert_close(got[key], ref[key], atol=1e-12, rtol=0)
+    torch.testing.assert_close(got_grad, ref_grad, atol=1e-12, rtol=0)
+    # a warm state given as time slices of [B, T, ...] tensors (not contiguous)
+    state = _warm_state(mem, 4, g)
+    strided = {k: torch.stack([torch.zeros_like(v), v], 1)[:, 1] for k, v in state.items()}
+    assert not strided["link"].is_contiguous()
+    ref, ref_grad = _reference(mem, xi, state, weights)
+    # destinations: time slices of [T, B, ...] buffers (contiguous: written in place) and
+    # of [B, T, ...] buffers (strided: filled by a copy)
+    direct = {k: torch.empty(2, *v.shape, dtype=F64)[1] for k, v in state.items()}
+    copied = {k: torch.empty(v.shape[0], 2, *v.shape[1:], dtype=F64)[:, 0] for k, v in state.items()}
+    for out in (direct, copied):
+        got, got_grad = _kernel(mem, xi, strided, weights, out=out)
+        for key in STATE_KEYS:
+            torch.testing.assert_close(got[key], ref[key], atol=1e-12, rtol=0)
+            torch.testing.assert_close(out[key], ref[key], atol=1e-12, rtol=0)
+        torch.testing.assert_close(got_grad, ref_grad, atol=1e-12, rtol=0)
+    assert all(got is not None for got in direct.values())
+    assert _kernel(mem, xi, strided, weights, out=direct)[0]["link"] is direct["link"]
+
+
+def test_the_fallback_path_detaches_the_same_way():
+    """Where the compiled step cannot run (a state that requires grad, a half dtype)."""
+    mem = DNCMemory(6, 3, 2).to(F64)
+    g = torch.Generator().manual_seed(5)
+    state = _warm_state(mem, 3, g)
+    needs_grad = {k: v.clone().requires_grad_() for k, v in state.items()}
+    xi = torch.randn(3, mem.interface_size, generator=g, dtype=F64)
+    assert _memory_kernel.supports(xi, state)
+    assert not _memory_kernel.supports(xi, needs_grad)
+    assert not _memory_kernel.supports(xi.to(torch.bfloat16), state)
+    weights = torch.randn(3, 2, 3, generator=g, dtype=F64)
+    got, got_grad = _kernel(mem, xi, state, weights)
+    fallback, fallback_grad = _kernel(mem, xi, needs_grad, weights)
+    for key in STATE_KEYS:
+        torch.testing.assert_close(fallback[key], got[key], atol=1e-12, rtol=0)
+        assert fallback[key].requires_grad == (key == "read_vectors")
+    torch.testing.assert_close(fallback_grad, got_grad, atol=1e-12, rtol=0)
+
+
+def test_a_wrong_interface_size_is_named():
+    mem = DNCMemory(4, 2, 1)
+    with pytest.raises(ValueError, match="interface_size=16"):
+        mem.truncated_step(torch.zeros(2, 17), dict(mem.initial_state(2).items()))
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    n=st.integers(1, 10),
+    w=st.integers(1, 5),
+    r=st.integers(1, 3),
+    scale=st.sampled_from([0.5, 3.0, 10.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_a_long_compiled_run_tracks_the_reference_run(n, w, r, scale, seed):
+    """30 steps fed back through the compiled step stay on the reference trajectory."""
+    g = torch.Generator().manual_seed(seed)
+    mem = DNCMemory(n, w, r).to(F64)
+    ref = dict(mem.initial_state(3).items())
+    got = dict(ref)
+    for _ in range(30):
+        xi = scale * torch.randn(3, mem.interface_size, generator=g, dtype=F64)
+        ref = mem.step(mem.interface(xi), ref)
+        got = mem.truncated_step(xi, got)
+        for key in STATE_KEYS:
+            torch.testing.assert_close(got[key], ref[key], atol=1e-9, rtol=0, msg=key)
+
+
+def test_the_dnc_module_runs_the_compiled_step_when_memory_is_detached(monkeypatch):
+    calls = []
+    original = _memory_kernel.memory_step
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(_memory_kernel, "memory_step", counting)
+
+    for detach, expected in ((True, 1), (False, 0)):
+        calls.clear()
+        module = DNCModule(5, 8, 6, 3, 2, detach_memory=detach)
+        td = TensorDict(
+            dnc_input=torch.randn(2, 5), is_init=torch.ones(2, 1, dtype=torch.bool), batch_size=[2]
+        )
+        module(td)
+        assert len(calls) == expected
