@@ -178,3 +178,36 @@ def test_the_dnc_module_runs_the_compiled_step_when_memory_is_detached(monkeypat
         )
         module(td)
         assert len(calls) == expected
+
+
+def test_a_recurrent_window_gives_the_same_parameter_gradients_with_and_without_it(monkeypatch):
+    """The whole DNC module over a [B, T] window, mid-window reset included."""
+    from torchrl.modules import set_recurrent_mode
+
+    torch.manual_seed(0)
+    module = DNCModule(5, 8, 6, 3, 2).to(F64)
+    batch, steps = 3, 5
+    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    is_init[1, 3] = True
+    td = TensorDict(
+        dnc_input=torch.randn(batch, steps, 5, dtype=F64), is_init=is_init, batch_size=[batch, steps]
+    )
+    results = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(_memory_kernel, "supports", lambda xi, state: False)
+        module.zero_grad()
+        with set_recurrent_mode(True):
+            out = module(td.clone())
+        out["dnc_output"].pow(2).sum().backward()
+        grads = {n: p.grad.clone() for n, p in module.named_parameters()}
+        states = {k: out["next", "dnc", k].detach().clone() for k in STATE_KEYS}
+        results.append((out["dnc_output"].detach(), states, grads))
+    (y0, s0, g0), (y1, s1, g1) = results
+    torch.testing.assert_close(y0, y1, atol=1e-12, rtol=0)
+    for key in STATE_KEYS:
+        torch.testing.assert_close(s0[key], s1[key], atol=1e-12, rtol=0)
+    assert all(g.abs().sum() > 0 for g in g1.values())
+    for name in g0:
+        torch.testing.assert_close(g0[name], g1[name], atol=1e-12, rtol=0, msg=name)
