@@ -366,6 +366,17 @@ def _oneplus_grad(x, one):  # pragma: no cover - compiled
     return _sigmoid(x, one)
 
 
+@njit(cache=True)
+def _offsets(heads, width):  # pragma: no cover - compiled
+    """Where ξ's parts start: read strengths, write key (then its strength), erase (then the
+    write vector), free gates (then the allocation and write gates), read modes."""
+    o_beta = heads * width
+    o_wkey = o_beta + heads
+    o_erase = o_wkey + width + 1
+    o_free = o_erase + 2 * width
+    return o_beta, o_wkey, o_erase, o_free, o_free + heads + 2
+
+
 @njit(cache=True, fastmath=_FAST)
 def _interface(xi, heads, width, one):  # pragma: no cover - compiled
     """Split ξ ``[B, R·W + 3W + 5R + 3]`` into its parts with their nonlinearities.
@@ -386,11 +397,7 @@ def _interface(xi, heads, width, one):  # pragma: no cover - compiled
     gate_a = np.empty(batch, dtype=dtype)
     gate_w = np.empty(batch, dtype=dtype)
     modes = np.empty((batch, heads, 3), dtype=dtype)
-    o_beta = heads * width
-    o_wkey = o_beta + heads
-    o_erase = o_wkey + width + 1
-    o_free = o_erase + 2 * width
-    o_modes = o_free + heads + 2
+    o_beta, o_wkey, o_erase, o_free, o_modes = _offsets(heads, width)
     for b in range(batch):
         x = xi[b]
         for r in range(heads):
@@ -423,11 +430,7 @@ def _interface_backward(
 ):  # pragma: no cover - compiled  # fmt: skip
     """∂ξ from the parts' gradients, through the nonlinearities of :func:`_interface`."""
     batch, heads, width = g_keys.shape
-    o_beta = heads * width
-    o_wkey = o_beta + heads
-    o_erase = o_wkey + width + 1
-    o_free = o_erase + 2 * width
-    o_modes = o_free + heads + 2
+    o_beta, o_wkey, o_erase, o_free, o_modes = _offsets(heads, width)
     for b in range(batch):
         x = xi[b]
         g = g_xi[b]
