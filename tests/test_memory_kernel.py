@@ -132,10 +132,19 @@ def test_the_fallback_path_detaches_the_same_way():
     torch.testing.assert_close(fallback_grad, got_grad, atol=1e-12, rtol=0)
 
 
-def test_a_wrong_interface_size_is_named():
+def test_a_wrong_interface_or_state_shape_is_named():
     mem = DNCMemory(4, 2, 1)
+    state = dict(mem.initial_state(2).items())
     with pytest.raises(ValueError, match="interface_size=16"):
-        mem.truncated_step(torch.zeros(2, 17), dict(mem.initial_state(2).items()))
+        mem.truncated_step(torch.zeros(2, 17), state)
+    with pytest.raises(ValueError, match=r"got shape \(2, 3, 16\)"):
+        mem.truncated_step(torch.zeros(2, 3, 16), state)
+    with pytest.raises(ValueError, match="'link' has shape"):
+        mem.truncated_step(torch.zeros(2, 16), {**state, "link": torch.zeros(2, 4, 5)})
+    with pytest.raises(ValueError, match="missing 'usage'"):
+        mem.truncated_step(torch.zeros(2, 16), {k: v for k, v in state.items() if k != "usage"})
+    with pytest.raises(ValueError, match="'memory' has shape"):  # batch of 3 against 2
+        mem.truncated_step(torch.zeros(3, 16), state)
 
 
 @settings(max_examples=6, deadline=None)

@@ -328,9 +328,14 @@ class DNCMemory(nn.Module):
         >>> new["read_vectors"].requires_grad, new["memory"].requires_grad
         (True, False)
         """
+        if xi.dim() != 2 or xi.shape[-1] != self.interface_size:
+            raise ValueError(
+                f"xi must be [B, interface_size={self.interface_size}] (word_size="
+                f"{self.word_size}, num_reads={self.num_reads}), got shape {tuple(xi.shape)}"
+            )
+        # Checked on every call: the compiled loops index without bounds checks.
+        self.check_state(state, xi.shape[0])
         if _memory_kernel.supports(xi, state):
-            if xi.shape[-1] != self.interface_size or xi.dim() != 2:
-                self.interface(xi)  # raises the error naming the expected size
             return _memory_kernel.memory_step(xi, state, float(self.epsilon), out)
         new = self.step(self.interface(xi), state, link_grad=False, out=out)
         return {k: (v if k == "read_vectors" else v.detach()) for k, v in new.items()}
