@@ -524,8 +524,8 @@ class _MemoryStep(torch.autograd.Function):
     def forward(ctx, eps, state, dest, xi):
         batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
         reads = xi.new_empty(batch, heads, width)
-        eps = np.full(1, eps, dtype=_np(xi).dtype)
         xi_np = _np(xi)
+        eps = np.full(1, eps, dtype=xi_np.dtype)
         state_np = [_np(t) for t in state]
         dest_np = [_np(t) for t in dest]
         parts, saved = _step_forward(xi_np, *state_np, eps, *dest_np, _np(reads))
