@@ -24,7 +24,7 @@ train: setup
 	$(PY) recipes/dagger_dnc.py
 
 test: setup
-	$(PY) -m pytest
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest
 
 lint: setup
 	$(VENV)/bin/ruff check memnav_rl recipes tests benchmarks

@@ -107,9 +107,12 @@ def test_two_workers_lower_the_loss_raise_accuracy_and_advance_the_policy_versio
     assert acc1 > acc0 + 0.05, (acc0, acc1)
     # The workers acted with ever newer weights: the version stamped on their frames
     # rises with the learner's update counter and trails it by at most a few updates.
+    # Timing decides which worker's batch comes next, so the bounds are on means and the
+    # median: one worker stalled by the OS can hand in a single batch of any age.
     versions = [h["policy_version"] for h in hist]
-    assert versions[-1] >= 100 and versions[-1] > versions[20] > versions[0]
-    assert max(h["policy_lag"] for h in hist[10:]) <= 6
+    assert max(versions[-10:]) >= 100
+    assert statistics.mean(versions[:10]) < statistics.mean(versions[50:60]) < statistics.mean(versions[-10:])
+    assert statistics.median(h["policy_lag"] for h in hist[10:]) <= 3
     # shutdown leaves no process behind
     assert trainer.collector is None
     assert mp.active_children() == []

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
@@ -147,7 +147,31 @@ def test_a_wrong_interface_or_state_shape_is_named():
         mem.truncated_step(torch.zeros(3, 16), state)
 
 
-@settings(max_examples=6, deadline=None)
+# Two usages closer than this may sort either way: rounding differs between the two paths
+# (about 1e-16 here), and the allocation weighting jumps where the sort order changes.
+_TIE_GAP = 1e-9
+
+
+def _orders_agree(ref_usage: torch.Tensor, got_usage: torch.Tensor) -> bool:
+    """Whether both paths sorted the slots alike; if not, the cause must be a near tie.
+
+    Args:
+        ref_usage, got_usage: u_t of the two paths, ``[B, N]`` (already checked equal to
+            within rounding). The allocation sorts them stably, ties to the lower index.
+    """
+    ref_order = torch.sort(ref_usage, dim=-1, stable=True).indices
+    got_order = torch.sort(got_usage, dim=-1, stable=True).indices
+    if torch.equal(ref_order, got_order):
+        return True
+    # Where the orders part, the slots each path put there must hold near-equal usages:
+    # anything else is a wrong sort, not a tie.
+    differ = ref_order != got_order
+    gap = (ref_usage.gather(-1, ref_order) - ref_usage.gather(-1, got_order)).abs()
+    assert bool((gap[differ] < _TIE_GAP).all()), f"orders part at a usage gap of {gap.max():.3g}"
+    return False
+
+
+@settings(max_examples=12)
 @given(
     n=st.integers(1, 10),
     w=st.integers(1, 5),
@@ -155,18 +179,45 @@ def test_a_wrong_interface_or_state_shape_is_named():
     scale=st.sampled_from([0.5, 3.0, 10.0]),
     seed=st.integers(0, 2**16),
 )
+@example(n=10, w=1, r=1, scale=10.0, seed=1)  # a near tie at step 3 (CI saw it part the runs)
 def test_a_long_compiled_run_tracks_the_reference_run(n, w, r, scale, seed):
-    """30 steps fed back through the compiled step stay on the reference trajectory."""
+    """30 steps: each compiled step equals the reference step from the same state (teacher
+    forcing), and a free-running compiled run stays on the reference trajectory until the
+    first near tie of two usages, where both sort orders are right and the runs may part."""
     g = torch.Generator().manual_seed(seed)
     mem = DNCMemory(n, w, r).to(F64)
     ref = dict(mem.initial_state(3).items())
-    got = dict(ref)
+    free = dict(ref)
+    free_on_track, checked = True, 0
     for _ in range(30):
         xi = scale * torch.randn(3, mem.interface_size, generator=g, dtype=F64)
-        ref = mem.step(mem.interface(xi), ref)
-        got = mem.truncated_step(xi, got)
-        for key in STATE_KEYS:
-            torch.testing.assert_close(got[key], ref[key], atol=1e-9, rtol=0, msg=key)
+        new_ref = mem.step(mem.interface(xi), ref)
+        forced = mem.truncated_step(xi, ref)
+        torch.testing.assert_close(forced["usage"], new_ref["usage"], atol=1e-12, rtol=0)
+        if _orders_agree(new_ref["usage"], forced["usage"]):
+            checked += 1
+            for key in STATE_KEYS:
+                torch.testing.assert_close(forced[key], new_ref[key], atol=1e-12, rtol=0, msg=key)
+        if free_on_track:
+            free = mem.truncated_step(xi, free)
+            torch.testing.assert_close(free["usage"], new_ref["usage"], atol=1e-9, rtol=0)
+            free_on_track = _orders_agree(new_ref["usage"], free["usage"])
+            if free_on_track:
+                for key in STATE_KEYS:
+                    torch.testing.assert_close(free[key], new_ref[key], atol=1e-9, rtol=0, msg=key)
+        ref = new_ref
+    # near ties are rare: most steps are compared in full
+    assert checked >= 25, checked
+
+
+def test_the_tie_check_still_catches_a_wrong_sort():
+    """A sort order that differs at a clear usage gap is a failure, not a tie."""
+    u = torch.tensor([[0.1, 0.5, 0.3]], dtype=F64)
+    assert _orders_agree(u, u + 1e-14)
+    near = torch.tensor([[0.1, 0.3 + 1e-12, 0.3]], dtype=F64)
+    assert not _orders_agree(near, torch.tensor([[0.1, 0.3, 0.3 + 1e-12]], dtype=F64))
+    with pytest.raises(AssertionError, match="usage gap"):
+        _orders_agree(u, torch.tensor([[0.1, 0.2, 0.3]], dtype=F64))
 
 
 def test_the_dnc_module_runs_the_compiled_step_when_memory_is_detached(monkeypatch):

@@ -109,10 +109,24 @@ class DNCMemory(nn.Module):
         self.num_reads = _positive_int("num_reads", num_reads)
         if not epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {epsilon!r}")
-        # A buffer, so that `.to(dtype/device)` moves it and the initial state follows.
-        self.register_buffer("epsilon", torch.tensor(float(epsilon)))
+        # The exact value stays a Python float (used in every step, so it is exact in any
+        # dtype); the buffer, made from it in float64 and cast down, carries the module's
+        # dtype and device, so that `.to(dtype/device)` moves the initial state with it.
+        self._epsilon = float(epsilon)
+        self.register_buffer("epsilon", self._epsilon_tensor(torch.get_default_dtype(), None))
         r, w = self.num_reads, self.word_size
         self._split = (r * w, r, w, 1, w, w, r, 1, 1, 3 * r)
+
+    def _epsilon_tensor(self, dtype: torch.dtype, device: torch.device | None) -> torch.Tensor:
+        return torch.tensor(self._epsilon, dtype=torch.float64, device=device).to(dtype)
+
+    def _apply(self, fn, recurse=True):
+        # A cast (float32 -> float64) must not carry the float32 rounding of epsilon along.
+        super()._apply(fn, recurse)
+        buf = self.epsilon
+        if buf.is_floating_point():
+            self.epsilon = self._epsilon_tensor(buf.dtype, buf.device)
+        return self
 
     @property
     def interface_size(self) -> int:
@@ -228,7 +242,7 @@ class DNCMemory(nn.Module):
         >>> sorted(new)
         ['link', 'memory', 'precedence', 'read_vectors', 'read_weights', 'usage', 'write_weights']
         """
-        eps = self.epsilon
+        eps = self._epsilon
         out = {} if out is None else out
         link_out = out.get("link")
         prev_memory = state["memory"]
@@ -336,7 +350,7 @@ class DNCMemory(nn.Module):
         # Checked on every call: the compiled loops index without bounds checks.
         self.check_state(state, xi.shape[0])
         if _memory_kernel.supports(xi, state):
-            return _memory_kernel.memory_step(xi, state, float(self.epsilon), out)
+            return _memory_kernel.memory_step(xi, state, self._epsilon, out)
         new = self.step(self.interface(xi), state, link_grad=False, out=out)
         return {k: (v if k == "read_vectors" else v.detach()) for k, v in new.items()}
 
