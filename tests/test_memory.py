@@ -231,3 +231,12 @@ def test_fused_detached_step_equals_differentiable_step_values_and_gradients():
         return tuple(new[k] for k in STATE_KEYS if k != "link")
 
     assert torch.autograd.gradcheck(fused, (xi.clone().requires_grad_(),))
+
+
+def test_epsilon_is_exact_in_every_dtype():
+    """Made in float64 and cast down: a cast up does not keep float32's rounding."""
+    mem = DNCMemory(4, 2, 1, epsilon=1e-6)
+    assert mem.epsilon.dtype == torch.float32
+    assert mem.epsilon.item() == torch.tensor(1e-6, dtype=torch.float32).item()
+    assert mem.to(torch.float64).epsilon.item() == 1e-6
+    assert mem.to(torch.float32).to(torch.float64).epsilon.item() == 1e-6
