@@ -8,12 +8,23 @@
 At the end the best checkpoint is evaluated on the interpolation maps and the paper-style
 table (Success %, Class. Acc %, A* Ratio per map type) is printed, with the paths of the
 checkpoints and logs.
+
+Stopping: Ctrl-C (``SIGINT``), ``SIGTERM`` or a failed worker process writes
+``checkpoints/last.pt`` with the last completed update, stops the workers, prints one line
+``resume with: python recipes/dagger_dnc.py <the same overrides> +resume=<last.pt>`` on
+stderr and exits with 130 (SIGINT), 143 (SIGTERM) or 1 (worker failure). An output folder
+that cannot be written, or a checkpoint that cannot be resumed (another optimizer, another
+architecture, NaN weights), is refused before any work with a one-line error and exit
+code 2. A changed ``optim.lr`` (or other optimizer setting) on resume is applied, and said.
 """
 
 from __future__ import annotations
 
+import shlex
+import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import hydra
 import torch
@@ -21,7 +32,26 @@ import utils  # recipes/utils.py: the builders (the script's folder is on sys.pa
 from omegaconf import DictConfig, OmegaConf
 
 from memnav_rl.objectives import DAggerLoss
-from memnav_rl.trainers import AsyncDAgger, load_policy
+from memnav_rl.trainers import AsyncDAgger, WorkerError, ensure_writable_dir, load_policy
+
+EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143, "worker": 1}
+
+
+def _fail(message: str) -> NoReturn:
+    print(f"dagger_dnc.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _resume_command(last: Path) -> str:
+    """This run's command line with ``+resume=<last>`` in place of any earlier resume."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task)
+    except ValueError:  # not started by Hydra
+        overrides = []
+    kept = [o for o in overrides if o.lstrip("+~").split("=", 1)[0] != "resume"]
+    return shlex.join(["python", sys.argv[0], *kept, f"+resume={last}"])
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_dnc")
@@ -29,6 +59,13 @@ def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter()
     torch.manual_seed(cfg.env.seed)
     run_dir = Path(cfg.logger.log_dir).absolute() / (cfg.logger.exp_name or f"dagger_{cfg.model.arch}")
+    # Fail now, not at the first validation, if the outputs cannot be written.
+    try:
+        ensure_writable_dir(run_dir / "checkpoints", "logger.log_dir")
+        if cfg.logger.backend:
+            ensure_writable_dir(run_dir / "logs", "logger.log_dir")
+    except ValueError as err:
+        _fail(str(err))
     config = OmegaConf.to_container(cfg, resolve=True)
 
     # Global shared parameters theta: the policy; J, the update counter, lives in the trainer.
@@ -67,16 +104,36 @@ def main(cfg: DictConfig) -> None:
         seed=cfg.env.seed,
     )
     if cfg.get("resume"):
-        trainer.resume(cfg.resume)
+        try:  # refused before any worker starts: another optimizer, arch, NaN weights, ...
+            ckpt = trainer.resume(cfg.resume)
+        except (ValueError, FileNotFoundError) as err:
+            _fail(f"cannot resume from +resume={cfg.resume}: {err}")
+        for change in ckpt["optimizer_changes"]:
+            print(f"resume: optimizer {change['key']} = {change['applied']!r} applied "
+                  f"(the checkpoint had {change['checkpoint']!r})")
     frames_before = int(trainer.counters["frames"])
 
     # Algorithm 1, for every learner at once.
-    with trainer:  # starts the worker processes; always shuts them down
-        for batch in trainer.collect():  # observe q_t, act u_t ~ mu_J, label mu(i_t), j_max steps
-            metrics = trainer.update(batch)  # d theta = grad H(mu_J, e_mu); update theta; J += 1
-            trainer.push_weights()  # every learner now acts with the new global theta
-            trainer.log(metrics)  # scalars, progress bar; validation + checkpoints when due
-    trainer.validate()  # final validation; writes last.pt (and best.pt if it is the best)
+    try:
+        with trainer:  # starts the workers; on SIGINT, SIGTERM or a worker failure saves last.pt
+            for batch in trainer.collect():  # observe q_t, act u_t ~ mu_J, label mu(i_t), j_max steps
+                metrics = trainer.update(batch)  # d theta = grad H(mu_J, e_mu); update theta; J += 1
+                trainer.push_weights()  # every learner now acts with the new global theta
+                trainer.log(metrics)  # scalars, progress bar; validation + checkpoints when due
+            trainer.shutdown()  # the workers are done
+            trainer.validate()  # final validation; writes last.pt (and best.pt if it is the best)
+    except (KeyboardInterrupt, WorkerError, SystemError) as err:
+        if trainer.stop_reason is None:
+            raise
+        if trainer.stop_reason == "worker":
+            print(f"\n{err}", file=sys.stderr)
+        frames = int(trainer.counters["frames"])
+        where = trainer.stop_checkpoint
+        print(f"\ndagger_dnc.py: stopped by {trainer.stop_reason} at {frames:,} frames "
+              f"({int(trainer.counters['updates']):,} updates); "
+              + (f"resume with: {_resume_command(where)}" if where else "no checkpoint written"),
+              file=sys.stderr, flush=True)
+        sys.exit(EXIT_CODES[trainer.stop_reason])
     train_s = time.perf_counter() - t0
 
     frames_now = int(trainer.counters["frames"]) - frames_before
@@ -86,8 +143,13 @@ def main(cfg: DictConfig) -> None:
     print(f"validation: {trainer.last_validation}")
     best = run_dir / "checkpoints" / "best.pt"
     if cfg.eval.enabled:
-        policy_best, _ = load_policy(best)
-        result = utils.make_evaluator(cfg.eval.set)(policy_best, label=cfg.model.arch)
+        try:
+            policy_best, _ = load_policy(best)
+            result = utils.make_evaluator(cfg.eval.set)(policy_best, label=cfg.model.arch)
+        except KeyboardInterrupt:
+            print(f"\ndagger_dnc.py: final evaluation interrupted; training is complete "
+                  f"(checkpoints in {run_dir / 'checkpoints'})", file=sys.stderr)
+            sys.exit(130)
         print(f"\n{cfg.model.arch} on the {cfg.eval.set} maps (best checkpoint):\n")
         print(result.to_markdown())
     print(f"\ncheckpoints: {run_dir / 'checkpoints'} (best.pt, last.pt)")

@@ -64,18 +64,62 @@ def make_policy(model_cfg: Mapping[str, Any]) -> torch.nn.Module:
     return _make_policy(**cfg)
 
 
-def make_optimizer(policy: torch.nn.Module, optim_cfg: Mapping[str, Any]) -> torch.optim.Optimizer:
-    """RMSProp (the paper) or Adam over the policy's parameters."""
+def l2_group(policy: torch.nn.Module, group: str = "auto") -> list[torch.nn.Parameter]:
+    """The parameters an L2 penalty (or decoupled weight decay) acts on.
+
+    ``"auto"``: the policy's own declaration (``regularized_parameters()``: the memory and
+    LSTM group of ``dnc_reg``, empty for the other archs). ``"lstm"``: the parameters of
+    the policy's LSTM layer (the ``lstm`` arch's memory), so the paper's penalty can be
+    tried on the LSTM too.
+    """
+    if group == "auto":
+        return list(getattr(policy, "regularized_parameters", list)())
+    if group == "lstm":
+        params = [p for name, p in policy.named_parameters() if ".lstm." in f".{name}"]
+        if not params:
+            raise ValueError(f"l2_group='lstm' but the policy ({getattr(policy, 'arch', '?')}) has no LSTM layer")
+        return params
+    raise ValueError(f"loss.l2_group must be 'auto' or 'lstm', got {group!r}")
+
+
+def make_optimizer(
+    policy: torch.nn.Module,
+    optim_cfg: Mapping[str, Any],
+    decay_params: Sequence[torch.nn.Parameter] = (),
+    weight_decay: float = 0.0,
+) -> torch.optim.Optimizer:
+    """RMSProp (the paper) or Adam over the policy's parameters.
+
+    With ``weight_decay > 0``, ``decay_params`` get decoupled weight decay (Adam becomes
+    AdamW on that group: θ ← θ − lr·λ·θ each step, apart from the adaptive gradient step);
+    the other parameters get none. RMSProp has no decoupled form in torch, so that
+    combination is refused.
+    """
     name = str(optim_cfg.get("name", "rmsprop")).lower()
     lr = float(optim_cfg.get("lr", 1e-4))
+    eps = float(optim_cfg.get("eps", 1e-8))
+    if name not in OPTIMIZERS:
+        raise ValueError(f"optim.name must be one of {OPTIMIZERS}, got {name!r}")
+    if weight_decay < 0:
+        raise ValueError(f"weight_decay must be >= 0, got {weight_decay!r}")
+    if weight_decay > 0:
+        if name != "adam":
+            raise ValueError(
+                f"decoupled weight decay (loss.l2_norm=decoupled) needs optim.name=adam, got {name!r}"
+            )
+        decay_ids = {id(p) for p in decay_params}
+        if not decay_ids:
+            raise ValueError("decoupled weight decay needs a non-empty parameter group")
+        groups = [
+            {"params": [p for p in policy.parameters() if id(p) in decay_ids], "weight_decay": weight_decay},
+            {"params": [p for p in policy.parameters() if id(p) not in decay_ids], "weight_decay": 0.0},
+        ]
+        return torch.optim.AdamW(groups, lr=lr, eps=eps)
     if name == "rmsprop":
         return torch.optim.RMSprop(
-            policy.parameters(), lr=lr, alpha=float(optim_cfg.get("alpha", 0.99)),
-            eps=float(optim_cfg.get("eps", 1e-8)),
+            policy.parameters(), lr=lr, alpha=float(optim_cfg.get("alpha", 0.99)), eps=eps
         )
-    if name == "adam":
-        return torch.optim.Adam(policy.parameters(), lr=lr, eps=float(optim_cfg.get("eps", 1e-8)))
-    raise ValueError(f"optim.name must be one of {OPTIMIZERS}, got {name!r}")
+    return torch.optim.Adam(policy.parameters(), lr=lr, eps=eps)
 
 
 def make_beta(beta_cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:

@@ -238,3 +238,18 @@ def test_l2_term_appears_for_dnc_reg_only(arch):
             torch.testing.assert_close(p.grad, 0.2 * p.detach())
         else:
             assert p.grad is None or p.grad.abs().sum() == 0
+
+
+@pytest.mark.parametrize(
+    "norm, scale", [("sum", lambda s, n: s), ("half_sum", lambda s, n: s / 2), ("mean", lambda s, n: s / n)]
+)
+def test_l2_normalisations_against_a_hand_sum(norm, scale):
+    """lambda * sum theta^2, its half, and the mean over the group's scalars."""
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 4)
+    policy = TensorDictModule(net, ["observation"], ["logits"])
+    loss = DAggerLoss(policy, l2_lambda=0.1, l2_params=[net.weight], l2_norm=norm)
+    hand = sum(float(w) ** 2 for w in net.weight.detach().flatten().tolist())
+    assert float(loss.l2_penalty()) == pytest.approx(0.1 * scale(hand, 12), rel=1e-6)
+    with pytest.raises(ValueError, match=r"l2_norm must be one of \('sum', 'half_sum', 'mean'\), got 'l1'"):
+        DAggerLoss(policy, l2_lambda=0.1, l2_params=[net.weight], l2_norm="l1")

@@ -30,9 +30,13 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-__all__ = ["DAggerLoss"]
+__all__ = ["L2_NORMS", "DAggerLoss"]
 
 _REDUCTIONS = ("window", "step")
+L2_NORMS = ("sum", "half_sum", "mean")
+"""How the L2 penalty over the group Θ is normalised (the paper does not say):
+``"sum"`` λ·Σθ², ``"half_sum"`` ½λ·Σθ², ``"mean"`` λ·Σθ²/|Θ| (the mean over the group's
+scalars). Decoupled weight decay is an optimizer setting, not a loss term."""
 
 
 def _regularization_of(policy: nn.Module) -> tuple[list[nn.Parameter], float]:
@@ -61,6 +65,8 @@ class DAggerLoss(LossModule):
             ``make_policy("dnc_reg")`` has: lambda = 0.1) and otherwise uses no penalty.
         l2_params: the parameters penalised; ``None`` takes the policy's declaration
             (required when ``l2_lambda > 0`` and the policy declares none).
+        l2_norm: the penalty's normalisation, one of :data:`L2_NORMS` (default
+            ``"sum"``: λ·Σθ²).
         mask_unreachable: if ``True`` (default), steps whose ``"expert_reachable"`` is
             ``False`` (no path on the expert's map, so its label is meaningless) are left
             out, along with steps masked by TorchRL's ``("collector", "mask")``.
@@ -117,11 +123,15 @@ class DAggerLoss(LossModule):
         l2_params: Iterable[nn.Parameter] | None = None,
         mask_unreachable: bool = True,
         reduction: str = "window",
+        l2_norm: str = "sum",
     ) -> None:
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        if l2_norm not in L2_NORMS:
+            raise ValueError(f"l2_norm must be one of {L2_NORMS}, got {l2_norm!r}")
         self.reduction = reduction
+        self.l2_norm = l2_norm
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
         own_params, own_coef = _regularization_of(policy)
@@ -157,12 +167,18 @@ class DAggerLoss(LossModule):
         return [by_id[i] for i in self._l2_ids]
 
     def l2_penalty(self) -> torch.Tensor:
-        """``lambda * sum_{theta in Theta_reg} ||theta||^2`` (a scalar; zero if unused)."""
+        """``lambda * sum_{theta in Theta_reg} ||theta||^2``, normalised as ``l2_norm`` says
+        (a scalar; zero if unused)."""
         params = self.l2_parameters()
         if not params:
             first = next(self.policy.parameters(), None)
             return torch.zeros((), device=None if first is None else first.device)
-        return self.l2_lambda * sum(p.pow(2).sum() for p in params)
+        total = sum(p.pow(2).sum() for p in params)
+        if self.l2_norm == "half_sum":
+            total = 0.5 * total
+        elif self.l2_norm == "mean":
+            total = total / sum(p.numel() for p in params)
+        return self.l2_lambda * total
 
     def valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Boolean ``[*B, T]`` of the steps that count (reachable expert, collector mask)."""

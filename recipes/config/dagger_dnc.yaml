@@ -33,6 +33,9 @@ loss:
   l2_lambda: 0.001         # dnc_reg only (other archs have no L2 group); null: the
                            # policy's own, the paper's 0.1, which with lambda * sum theta^2
                            # over the 212k memory/LSTM parameters stops learning here
+  l2_norm: sum             # sum: lambda sum theta^2 | half_sum: lambda/2 sum theta^2 | mean: lambda
+                           # mean theta^2 over the group | decoupled: AdamW weight decay lambda
+  l2_group: auto           # auto: the policy's own group (dnc_reg) | lstm: the LSTM layer (lstm arch)
   mask_unreachable: true
   reduction: window        # window: sum over each learner's j_max steps (Alg. 1) | step: mean
   beta:                    # expert share of the acting policy, linear in frames
