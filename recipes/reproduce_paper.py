@@ -1,0 +1,338 @@
+"""Reproduce the paper's study over seeds: train, evaluate, estimate VC, report.
+
+    python recipes/reproduce_paper.py plan --protocols fast paper       # what would run, and its cost
+    python recipes/reproduce_paper.py run --protocols fast              # run (resumes; skips what is done)
+    python recipes/reproduce_paper.py run --protocols fast --archs lstm --seeds 0 1 --budget-hours 2
+    python recipes/reproduce_paper.py report                            # docs/reproduction.md from results/
+    python recipes/reproduce_paper.py zoo                               # weights-only checkpoints, one per arch
+
+Protocols (``recipes/study.py``): ``fast`` (the front door's small default, 5 seeds),
+``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
+``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
+``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds).
+
+Each run trains with ``recipes/dagger_dnc.py`` in a subprocess, then evaluates its
+``best.pt`` (selected on training maps only) on three draws of the interpolation and
+extrapolation sets and estimates its VC dimension, writing under ``results/``. A run that
+stopped resumes from its ``last.pt``; a finished run is skipped. ``--jobs`` runs several
+side by side (each training uses ``collector.num_workers`` worker processes: on 2 cores
+one job at a time is fastest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import study
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "dagger_dnc.py"
+
+
+def _hardware() -> dict:
+    import torch
+
+    return {
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "device": "cpu",
+    }
+
+
+def _code_version() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True, text=True, check=True, timeout=10,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _write_status(run_dir: Path, status: dict) -> None:
+    tmp = run_dir / "run.json.tmp"
+    tmp.write_text(json.dumps(status, indent=1, sort_keys=True))
+    os.replace(tmp, run_dir / "run.json")
+
+
+def _train(run: study.Run, run_dir: Path, status: dict, extra: Sequence[str] = ()) -> None:
+    """Train (or continue training) with dagger_dnc.py; raises on a failed run."""
+    last = run_dir / "checkpoints" / "last.pt"
+    cmd = [
+        sys.executable, str(RECIPE), *run.overrides, *extra,
+        f"logger.log_dir={run_dir.parent}",
+        f"logger.exp_name={run_dir.name}",
+        "logger.progress_bar=false",
+        "eval.enabled=false",
+        f"hydra.run.dir={run_dir / 'hydra'}",
+        "hydra.output_subdir=null",
+    ]
+    if last.is_file():
+        cmd.append(f"+resume={last}")
+    start = time.perf_counter()
+    with open(run_dir / "train.log", "a") as log:
+        log.write(f"\n$ {' '.join(cmd)}\n")
+        log.flush()
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False)
+    status["train_wall_s"] = status.get("train_wall_s", 0.0) + time.perf_counter() - start
+    if proc.returncode != 0:
+        _write_status(run_dir, {**status, "state": "failed", "returncode": proc.returncode})
+        raise RuntimeError(f"{run.key}: training exited with {proc.returncode}; see {run_dir / 'train.log'}")
+
+
+def _evaluate(
+    run: study.Run, run_dir: Path, status: dict, max_maps: int | None = None,
+    vc_episodes: int = study.VC_EPISODES,
+) -> None:
+    """Episodes of best.pt on every draw of both test sets, then the VC estimate."""
+    import torch
+
+    from memnav_rl.evaluation import (
+        collect_vc_dataset,
+        estimate_vc,
+        eval_set,
+        evaluate,
+        write_rows_csv,
+    )
+    from memnav_rl.evaluation.results import EPISODE_FIELDS
+    from memnav_rl.trainers.checkpoint import load_checkpoint, load_policy
+
+    torch.set_num_threads(1)
+    best = run_dir / "checkpoints" / "best.pt"
+    policy, _ = load_policy(best)
+    counters = load_checkpoint(run_dir / "checkpoints" / "last.pt")["counters"]
+    status["frames"] = int(counters.get("frames", 0))
+    status["updates"] = int(counters.get("updates", 0))
+    status["best_counters"] = {k: float(v) for k, v in load_checkpoint(best)["counters"].items()
+                               if isinstance(v, (int, float))}
+    start = time.perf_counter()
+    rows = []
+    for name in study.TEST_SETS:
+        for draw in study.TEST_DRAWS:
+            test = eval_set(name, seed=draw)
+            maps = list(test.maps)[: max_maps or None]
+            result = evaluate(policy, maps, max_steps=test.max_steps)
+            extra = {"test_set": name, "draw": draw}
+            rows += [{**extra, **{k: e.get(k, "") for k in EPISODE_FIELDS}} for e in result.episodes]
+    write_rows_csv(rows, run_dir / "episodes.csv", fieldnames=["test_set", "draw", *EPISODE_FIELDS])
+    status["eval_wall_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    data = collect_vc_dataset(
+        policy, episodes=vc_episodes, map_set="train", seed=0, batch_size=min(50, vc_episodes)
+    )
+    estimate = estimate_vc(data.features, data.actions, C=1.0)
+    write_rows_csv(estimate.rows(model=run.name), run_dir / "vc.csv")
+    if run.seed == 0:  # Fig. 4 for one seed per arch: the 2-D projection, by action
+        import numpy as np
+
+        feats = data.features.double().numpy()
+        centred = feats - feats.mean(axis=0)
+        _, sing, vt = np.linalg.svd(centred, full_matrices=False)
+        proj = centred @ vt[:2].T
+        ratio = (sing[:2] ** 2) / max(float((sing**2).sum()), 1e-300)
+        pca_rows = [
+            {"pc1": f"{x:.6g}", "pc2": f"{y:.6g}", "action": int(a)}
+            for (x, y), a in zip(proj.tolist(), data.actions.tolist())
+        ]
+        write_rows_csv(pca_rows, run_dir / "pca.csv")
+        status["pca_explained"] = [float(r) for r in ratio]
+    status["vc_wall_s"] = time.perf_counter() - start
+
+
+def run_one(
+    run: study.Run, out: Path, extra: Sequence[str] = (), max_maps: int | None = None,
+    vc_episodes: int = study.VC_EPISODES,
+) -> dict:
+    """Train, evaluate and estimate one run, resuming whatever part is not done.
+
+    ``extra`` (Hydra overrides appended to the run's own), ``max_maps`` and ``vc_episodes``
+    shrink a run for tests; the study leaves them at their defaults.
+    """
+    run_dir = run.dir(out)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    status = study.read_status(run, out)
+    if status.get("state") == "done":
+        return status
+    status.update(
+        protocol=run.protocol, name=run.name, arch=run.arch, seed=run.seed,
+        overrides=list(run.overrides), variant=run.variant, planned_frames=run.frames,
+        hardware=_hardware(), code=_code_version(), state="training",
+    )
+    _write_status(run_dir, status)
+    if not status.get("trained"):
+        _train(run, run_dir, status, extra)
+        status["trained"] = True
+        _write_status(run_dir, {**status, "state": "evaluating"})
+    _evaluate(run, run_dir, status, max_maps, vc_episodes)
+    status["state"] = "done"
+    status["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    _write_status(run_dir, status)
+    return status
+
+
+def _one_subprocess(run: study.Run, args: argparse.Namespace) -> tuple[study.Run, int]:
+    out = args.out
+    cmd = [sys.executable, __file__, "one", run.protocol, run.name, str(run.seed), "--out", str(out),
+           *_shrink_flags(args)]
+    log = run.dir(out)
+    log.mkdir(parents=True, exist_ok=True)
+    with open(log / "driver.log", "a") as fh:
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    return run, proc.returncode
+
+
+def _shrink_flags(args: argparse.Namespace) -> list[str]:
+    flags = [f"--override={o}" for o in args.override]
+    if args.max_maps is not None:
+        flags.append(f"--max-maps={args.max_maps}")
+    if args.vc_episodes != study.VC_EPISODES:
+        flags.append(f"--vc-episodes={args.vc_episodes}")
+    return flags
+
+
+def cmd_plan(args: argparse.Namespace) -> list[study.Run]:
+    runs = study.plan(args.protocols, args.archs, args.seeds)
+    todo = [r for r in runs if study.read_status(r, args.out).get("state") != "done"]
+    frames = sum(r.frames for r in todo)
+    print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, {len(todo)} to do "
+          f"({frames:,} training frames)")
+    for protocol in args.protocols:
+        mine = [r for r in todo if r.protocol == protocol]
+        if mine:
+            names = sorted({r.name for r in mine})
+            print(f"  {protocol}: {len(mine)} runs ({', '.join(names)}; seeds "
+                  f"{sorted({r.seed for r in mine})})")
+    return todo
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    todo = cmd_plan(args)
+    if not todo:
+        return 0
+    deadline = time.monotonic() + args.budget_hours * 3600 if args.budget_hours else None
+    total = sum(r.cost() for r in todo)
+    failed = []
+    bar = tqdm(total=round(total / 1000), unit="kcost", desc="study", smoothing=0.0)
+    pending = list(todo)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {}
+
+        def submit_next() -> None:
+            if pending and (deadline is None or time.monotonic() < deadline):
+                run = pending.pop(0)
+                futures[pool.submit(_one_subprocess, run, args)] = run
+
+        for _ in range(args.jobs):
+            submit_next()
+        while futures:
+            done = next(as_completed(futures))
+            run, code = done.result()
+            del futures[done]
+            bar.update(round(run.cost() / 1000))
+            state = study.read_status(run, args.out)
+            if code != 0:
+                failed.append(run.key)
+            tqdm.write(f"{'done  ' if code == 0 else 'FAILED'} {run.key} "
+                       f"train {state.get('train_wall_s', 0):.0f} s, eval+vc "
+                       f"{state.get('eval_wall_s', 0) + state.get('vc_wall_s', 0):.0f} s")
+            submit_next()
+    bar.close()
+    if pending:
+        print(f"budget reached: {len(pending)} runs left; run the same command again to go on")
+    if failed:
+        print(f"failed: {', '.join(failed)} (see each run's train.log / driver.log)")
+        return 1
+    return 0
+
+
+def cmd_one(args: argparse.Namespace) -> int:
+    matches = [r for r in study.protocol_runs(args.protocol) if r.name == args.name and r.seed == args.seed]
+    if not matches:
+        print(f"error: no run {args.protocol}/{args.name}/seed{args.seed} in the study", file=sys.stderr)
+        return 2
+    run_one(matches[0], args.out, args.override, args.max_maps, args.vc_episodes)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    import study_report
+
+    path = study_report.write_report(args.out, args.doc)
+    print(f"wrote {path} and the figures under {args.out / 'figures'}")
+    return 0
+
+
+def cmd_zoo(args: argparse.Namespace) -> int:
+    import study_report
+
+    for path in study_report.write_zoo(args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--out", type=Path, default=ROOT / "results", help="results folder")
+
+    def shrink(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--override", action="append", default=[],
+                       help="extra Hydra override for every run (tests: collector.total_frames=400)")
+        p.add_argument("--max-maps", type=int, default=None, help="evaluate the first N maps only")
+        p.add_argument("--vc-episodes", type=int, default=study.VC_EPISODES)
+
+    for name in ("plan", "run"):
+        p = sub.add_parser(name)
+        common(p)
+        p.add_argument("--protocols", nargs="+", choices=study.PROTOCOLS, default=["fast"])
+        p.add_argument("--archs", nargs="+", choices=study.ARCHS, default=None)
+        p.add_argument("--seeds", nargs="+", type=int, default=None)
+        if name == "run":
+            p.add_argument("--jobs", type=int, default=1, help="runs side by side")
+            p.add_argument("--budget-hours", type=float, default=None,
+                           help="start no new run after this many hours (finish the current ones)")
+            shrink(p)
+    p = sub.add_parser("one", help="one run (used by `run`)")
+    common(p)
+    p.add_argument("protocol", choices=study.PROTOCOLS)
+    p.add_argument("name")
+    p.add_argument("seed", type=int)
+    shrink(p)
+    p = sub.add_parser("report")
+    common(p)
+    p.add_argument("--doc", type=Path, default=ROOT / "docs" / "reproduction.md")
+    p = sub.add_parser("zoo")
+    common(p)
+    args = parser.parse_args(argv)
+    if getattr(args, "jobs", 1) < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    handler = {"plan": cmd_plan, "run": cmd_run, "one": cmd_one, "report": cmd_report, "zoo": cmd_zoo}
+    result = handler[args.command](args)
+    return result if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

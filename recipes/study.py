@@ -1,0 +1,145 @@
+"""The reproduction study as data: protocols, the runs they hold, where each run writes.
+
+A *run* is one training of ``recipes/dagger_dnc.py`` (Hydra overrides), then the evaluation
+of its selected checkpoint on the paper's test sets and its VC estimate. Runs are named
+``<protocol>/<name>/seed<k>`` and write under ``results/`` in that layout:
+
+    results/<protocol>/<name>/seed<k>/
+        run.json          status, overrides, frames, wall times, hardware, code version
+        logs/scalars/     the trainer's CSV logs (validation success against frames, ...)
+        episodes.csv      one row per (test set, draw, map): the selected checkpoint's episodes
+        vc.csv            Table II rows (radius, eta_est, margin, nSV, training error per action)
+        fig4_pca.png      the features' PCA (seed 0 of each arch only)
+        checkpoints/      best.pt, last.pt (not committed; the zoo keeps weights only)
+
+``best.pt`` is selected by greedy validation on every second map of the *training* set
+(``env.val_maps=train``, ``env.val_stride=2``): no test map is ever looked at before the
+final evaluation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+ARCHS = ("ff", "lstm", "dnc", "dnc_reg")
+
+# The L2 normalisation kept for the paper protocol's lambda = 0.1 (settled by the reg_norm
+# protocol: see docs/reproduction.md, "The regularization question").
+PAPER_L2_NORM = "mean"
+L2_SWEEP = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
+NORMS = ("sum", "half_sum", "mean", "decoupled")
+
+# Evaluation: every selected checkpoint on three draws of each test set (seeds of the set
+# generator), so that no finding rests on one draw of 100 or 202 maps.
+TEST_SETS = ("interp", "extrap")
+TEST_DRAWS = (0, 1, 2)
+VC_EPISODES = 100
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One training run of the study and its evaluation."""
+
+    protocol: str
+    name: str  # arch, or arch-variant ("dnc_reg-l2=1e-02", "dnc_reg-mean")
+    arch: str
+    seed: int
+    overrides: tuple[str, ...]
+    frames: int  # planned training frames
+    variant: dict = dataclasses.field(default_factory=dict, compare=False, hash=False)
+
+    @property
+    def key(self) -> str:
+        return f"{self.protocol}/{self.name}/seed{self.seed}"
+
+    def dir(self, out: Path) -> Path:
+        return Path(out) / self.protocol / self.name / f"seed{self.seed}"
+
+    def cost(self) -> float:
+        """Relative compute (frames weighted by the arch's measured cost per frame)."""
+        per_frame = {"ff": 0.45, "lstm": 0.7, "dnc": 1.0, "dnc_reg": 1.0}[self.arch]
+        return self.frames * per_frame + 60_000  # + evaluation and VC
+
+
+def _fast(arch: str, seed: int, extra: Sequence[str] = (), name: str | None = None,
+          protocol: str = "fast", variant: dict | None = None) -> Run:
+    overrides = (f"model.arch={arch}", f"env.seed={seed}", *extra)
+    return Run(protocol, name or arch, arch, seed, overrides, 300_000, variant or {})
+
+
+def _paper(arch: str, seed: int, frames: int = 1_000_000) -> Run:
+    overrides = (
+        "preset=paper",
+        f"model.arch={arch}",
+        f"env.seed={seed}",
+        f"collector.total_frames={frames}",
+        "logger.validate_every=100000",
+        f"loss.l2_norm={PAPER_L2_NORM}",
+    )
+    return Run("paper", arch, arch, seed, overrides, frames, {"l2_norm": PAPER_L2_NORM})
+
+
+def _lam(value: float) -> str:
+    return f"{value:.0e}"
+
+
+def protocol_runs(protocol: str) -> list[Run]:
+    """Every run of ``protocol``, seeds outermost (a partial study covers every arch)."""
+    if protocol == "fast":
+        return [_fast(a, s) for s in range(5) for a in ARCHS]
+    if protocol == "paper":
+        return [_paper(a, s) for s in range(3) for a in ARCHS]
+    if protocol == "reg_norm":
+        runs = []
+        for norm in NORMS:
+            extra = ("loss.l2_lambda=0.1", f"loss.l2_norm={norm}")
+            runs.append(_fast("dnc_reg", 0, extra, f"dnc_reg-{norm}", protocol,
+                              {"l2_norm": norm, "l2_lambda": 0.1}))
+        return runs
+    if protocol in ("reg_sweep", "lstm_reg"):
+        arch = "dnc_reg" if protocol == "reg_sweep" else "lstm"
+        group = () if arch == "dnc_reg" else ("loss.l2_group=lstm",)
+        runs = []
+        for s in range(3):
+            for lam in L2_SWEEP:
+                extra = (f"loss.l2_lambda={lam}", f"loss.l2_norm={PAPER_L2_NORM}", *group)
+                runs.append(_fast(arch, s, extra, f"{arch}-l2={_lam(lam)}", protocol,
+                                  {"l2_lambda": lam, "l2_norm": PAPER_L2_NORM}))
+        return runs
+    raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+
+
+PROTOCOLS = ("fast", "paper", "reg_norm", "reg_sweep", "lstm_reg")
+
+
+def plan(
+    protocols: Iterable[str],
+    archs: Iterable[str] | None = None,
+    seeds: Iterable[int] | None = None,
+) -> list[Run]:
+    """The runs of ``protocols``, optionally only some archs and seeds."""
+    archs = None if archs is None else set(archs)
+    seeds = None if seeds is None else set(seeds)
+    bad = sorted(set(archs or ()) - set(ARCHS))
+    if bad:
+        raise ValueError(f"archs must come from {ARCHS}, got {bad}")
+    runs = []
+    for protocol in protocols:
+        for run in protocol_runs(protocol):
+            if (archs is None or run.arch in archs) and (seeds is None or run.seed in seeds):
+                runs.append(run)
+    return runs
+
+
+def read_status(run: Run, out: Path) -> dict:
+    """The run's ``run.json`` (``{}`` before it starts)."""
+    path = run.dir(out) / "run.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}  # a run killed while writing: it redoes its status
