@@ -38,7 +38,7 @@ from memnav_rl.evaluation.vc import (
     vc_table,
 )
 from memnav_rl.modules import ARCHS, make_policy
-from memnav_rl.trainers.checkpoint import load_policy
+from memnav_rl.trainers.checkpoint import ensure_writable_dir, load_policy
 
 PAPER_COUNTS = {"down": 492, "right": 588, "up": 600, "left": 500}
 
@@ -159,7 +159,7 @@ def plot_pca(datasets: dict[str, VCDataset], out: Path) -> list[Path]:
 def main(argv: Sequence[str] | None = None) -> dict[str, VCEstimate]:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    args.out.mkdir(parents=True, exist_ok=True)
+    ensure_writable_dir(args.out, "--out")  # before any work: ValueError if unwritable
     policies = load_policies(args.checkpoints, args.arch, args.seed)
     from tqdm.auto import tqdm
 

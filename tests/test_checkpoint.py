@@ -107,9 +107,9 @@ def test_mismatched_checkpoints_name_the_mismatch(tmp_path):
     with pytest.raises(ValueError, match="shape mismatches"):
         restore_checkpoint(path, make_policy("lstm", hidden=32))
     other = make_policy("lstm", hidden=16)
-    adam = torch.optim.Adam([next(other.parameters())])
+    partial = torch.optim.RMSprop([next(other.parameters())])
     with pytest.raises(ValueError, match=r"parameter groups of sizes \[\d+\], the optimizer given has \[1\]"):
-        restore_checkpoint(path, other, adam)
+        restore_checkpoint(path, other, partial)
     no_arch = save_checkpoint(tmp_path / "noarch.pt", policy, None, {"optim": {}}, {})
     with pytest.raises(ValueError, match=r"no config\['model'\]\['arch'\]"):
         load_policy(no_arch)
@@ -122,3 +122,79 @@ def test_save_rejects_unsafe_config_values(tmp_path):
     with pytest.raises(TypeError, match=r"config\.model\.fn holds a builtin_function_or_method"):
         save_checkpoint(tmp_path / "x.pt", policy, None, {"model": {"fn": len}}, {})
     assert not (tmp_path / "x.pt").exists()
+
+
+class _Foreign:
+    """A Python object: the safe loader refuses files that pickle one."""
+
+
+def test_a_file_with_python_objects_is_not_a_checkpoint_and_no_unsafe_advice_is_relayed(tmp_path):
+    path = tmp_path / "pickled.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "model": _Foreign()}, path)
+    with pytest.raises(ValueError) as info:
+        load_checkpoint(path)
+    assert str(info.value) == f"checkpoint {str(path)!r} is not a memnav_rl checkpoint"
+    # nothing of torch's message (which suggests weights_only=False) travels with it
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError) as info:
+        load_checkpoint(garbage)
+    assert "weights_only" not in str(info.value) and "could not be read" in str(info.value)
+
+
+def test_non_finite_weights_or_optimizer_state_are_refused_by_name(tmp_path):
+    policy, opt = _trained("lstm")
+    state = policy.state_dict()
+    name = next(k for k in state if state[k].is_floating_point() and state[k].numel() > 3)
+    with torch.no_grad():
+        state[name].view(-1)[[1, 3]] = torch.tensor([float("nan"), float("inf")])
+    path = save_checkpoint(tmp_path / "nan.pt", policy, opt, {"model": policy.config}, {})
+    with pytest.raises(ValueError, match=rf"non-finite values in model tensor '{name}' \(1 NaN and 1 inf"):
+        load_checkpoint(path)
+    with pytest.raises(ValueError, match=name):
+        load_policy(path)
+    fine, opt = _trained("ff")
+    first = next(iter(opt.state))
+    opt.state[first]["square_avg"].view(-1)[0] = float("inf")
+    path = save_checkpoint(tmp_path / "inf.pt", fine, opt, {"model": fine.config}, {})
+    with pytest.raises(ValueError, match=r"optimizer state 'square_avg' of parameter 0 \(0 NaN and 1 inf"):
+        restore_checkpoint(path, make_policy("ff", hidden=16))
+
+
+def test_another_kind_of_optimizer_is_refused_before_anything_changes(tmp_path):
+    policy, _ = _trained("ff")
+    adam = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    policy(TensorDict({"observation": torch.randn(2, 145)}, [2]))["logits"].sum().backward()
+    adam.step()
+    path = save_checkpoint(tmp_path / "adam.pt", policy, adam, {"model": policy.config}, {})
+    fresh = make_policy("ff", hidden=16)
+    before = {k: v.clone() for k, v in fresh.state_dict().items()}
+    rms = torch.optim.RMSprop(fresh.parameters(), lr=1e-3)
+    with pytest.raises(ValueError, match="holds the state of the optimizer Adam, but the optimizer given is RMSprop"):
+        restore_checkpoint(path, fresh, rms)
+    assert rms.state_dict()["state"] == {}
+    for k, v in fresh.state_dict().items():
+        torch.testing.assert_close(v, before[k])  # the weights were not loaded either
+    # a file written before the class was stored: the hyperparameter names tell the kind
+    old = torch.load(path, weights_only=True)
+    del old["optimizer_class"]
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match=r"hyperparameters .*'betas'.* it was saved by another kind"):
+        restore_checkpoint(tmp_path / "old.pt", fresh, rms)
+    restore_checkpoint(tmp_path / "old.pt", fresh, torch.optim.Adam(fresh.parameters(), lr=1e-3))
+
+
+def test_a_changed_learning_rate_is_applied_and_reported(tmp_path):
+    policy, opt = _trained("ff")  # RMSprop, lr 1e-2
+    path = save_checkpoint(tmp_path / "c.pt", policy, opt, {"model": policy.config}, {})
+    fresh = make_policy("ff", hidden=16)
+    new = torch.optim.RMSprop(fresh.parameters(), lr=5e-3)
+    ckpt = restore_checkpoint(path, fresh, new)
+    assert new.param_groups[0]["lr"] == 5e-3
+    assert ckpt["optimizer_changes"] == [{"group": 0, "key": "lr", "checkpoint": 1e-2, "applied": 5e-3}]
+    # the running state did come from the checkpoint
+    for p, q in zip(opt.state_dict()["state"].values(), new.state_dict()["state"].values()):
+        torch.testing.assert_close(p["square_avg"], q["square_avg"])
+    same = torch.optim.RMSprop(make_policy("ff", hidden=16).parameters(), lr=1e-2)
+    assert restore_checkpoint(path, make_policy("ff", hidden=16), same)["optimizer_changes"] == []

@@ -6,18 +6,26 @@ dicts (no pickled classes)::
 
     {"format": "memnav_rl.checkpoint", "version": 1,
      "model": policy.state_dict(), "optimizer": optimizer.state_dict() or None,
+     "optimizer_class": "RMSprop" | "Adam" | ... | None,
      "config": {"model": {"arch": ..., <make_policy kwargs>}, ...},
      "counters": {"frames": int, "updates": int, ...}}
 
 ``config["model"]`` holds the keyword arguments of :func:`memnav_rl.modules.make_policy`,
 so :func:`load_policy` can rebuild the network without the training script.
+``optimizer_class`` (absent from older files) lets :func:`restore_checkpoint` refuse an
+optimizer of another kind before any step is taken.
+
+Loading refuses a file that is not such a dictionary (without relaying torch's advice to
+load it unsafely) and a checkpoint whose weights or optimizer state hold NaN or inf,
+naming the tensor.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +35,10 @@ from torch import nn
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
+    "ensure_writable_dir",
     "load_checkpoint",
     "load_policy",
+    "remove_stale_temps",
     "restore_checkpoint",
     "save_checkpoint",
 ]
@@ -100,6 +110,7 @@ def save_checkpoint(
         "version": CHECKPOINT_VERSION,
         "model": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
         "optimizer": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer"),
+        "optimizer_class": None if optimizer is None else type(optimizer).__name__,
         "config": _plain(config, "config"),
         "counters": _plain(counters, "counters"),
     }
@@ -120,8 +131,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` (``weights_only=True``).
 
     Returns the dictionary with keys ``model``, ``optimizer``, ``config``, ``counters``
-    (plus ``format`` and ``version``). Raises ``FileNotFoundError`` for a missing file and
-    ``ValueError`` naming the problem for a corrupt, foreign or incomplete file.
+    (plus ``format``, ``version`` and, in files of this version, ``optimizer_class``).
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the problem
+    for a corrupt, foreign or incomplete file, and for NaN or inf in a weight or in the
+    optimizer state (naming the tensor).
 
     >>> import tempfile, os
     >>> bad = os.path.join(tempfile.mkdtemp(), "bad.pt")
@@ -129,13 +142,25 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     >>> load_checkpoint(bad)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    ValueError: checkpoint ... could not be read (corrupt or not a torch file): ...
+    ValueError: checkpoint ... could not be read (corrupt or not a torch file)
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint path {str(path)!r} does not exist or is not a file")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        # torch's refusal advises loading the file unsafely: that advice is not relayed.
+        if "weights only load failed" not in str(err).lower():
+            raise ValueError(
+                f"checkpoint {str(path)!r} could not be read (corrupt or not a torch file): "
+                f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            ) from err
+        if "unsupported global" in str(err).lower():  # it pickles Python objects
+            raise ValueError(f"checkpoint {str(path)!r} is not a memnav_rl checkpoint") from None
+        raise ValueError(
+            f"checkpoint {str(path)!r} could not be read (corrupt or not a torch file)"
+        ) from None
     except Exception as err:  # torch raises several types for truncated / foreign files
         raise ValueError(
             f"checkpoint {str(path)!r} could not be read (corrupt or not a torch file): "
@@ -155,7 +180,77 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             f"checkpoint {str(path)!r} has version {ckpt['version']!r}; this code reads "
             f"version {CHECKPOINT_VERSION}"
         )
+    for name, tensor in _tensors(ckpt["model"], "model", ckpt["optimizer"]):
+        if (tensor.is_floating_point() or tensor.is_complex()) and not bool(
+            torch.isfinite(tensor).all()
+        ):
+            nan = int(torch.isnan(tensor).sum())
+            inf = int(torch.isinf(tensor).sum())
+            raise ValueError(
+                f"checkpoint {str(path)!r} holds non-finite values in {name} "
+                f"({nan} NaN and {inf} inf of {tensor.numel()} entries); refusing to load it"
+            )
     return ckpt
+
+
+def _tensors(model: Any, where: str, optimizer: Any = None) -> Iterator[tuple[str, torch.Tensor]]:
+    """``(name, tensor)`` of every tensor of the model weights, then of the optimizer state."""
+    if isinstance(model, Mapping):
+        for key, value in model.items():
+            if isinstance(value, torch.Tensor):
+                yield f"{where} tensor {key!r}", value
+    if isinstance(optimizer, Mapping) and isinstance(optimizer.get("state"), Mapping):
+        for index, state in optimizer["state"].items():
+            if isinstance(state, Mapping):
+                for key, value in state.items():
+                    if isinstance(value, torch.Tensor):
+                        yield f"optimizer state {key!r} of parameter {index}", value
+
+
+def ensure_writable_dir(path: str | os.PathLike, what: str = "output folder") -> Path:
+    """Create ``path`` (and its parents) and check that a file can be written in it.
+
+    Called before long work starts (training, evaluation), so an unwritable output folder
+    fails at once instead of after the work. ``what`` names the setting in the error,
+    e.g. ``"--out"`` or ``"logger.log_dir"``. Returns the path; raises ``ValueError``
+    naming ``what``, the path and the reason.
+
+    >>> import tempfile, os
+    >>> d = ensure_writable_dir(os.path.join(tempfile.mkdtemp(), "a", "b"), "--out")
+    >>> d.is_dir()
+    True
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise ValueError(
+            f"{what} {str(path)!r} is not a writable folder ({reason}); choose another one"
+        ) from None
+    return path
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete the ``*.pt.*.tmp`` files that an interrupted :func:`save_checkpoint` left.
+
+    A save killed between writing its temporary file and renaming it (``SIGKILL``, power
+    loss) leaves ``last.pt.<random>.tmp`` beside the checkpoints; the trainer calls this
+    when it starts. Returns the removed paths.
+    """
+    folder = Path(folder)
+    removed = []
+    if folder.is_dir():
+        for tmp in folder.glob("*.pt.*.tmp"):
+            try:
+                tmp.unlink()
+                removed.append(tmp)
+            except FileNotFoundError:
+                pass
+    return removed
 
 
 def _check_state_dict(
@@ -198,11 +293,18 @@ def restore_checkpoint(
     Args:
         path: a file written by :func:`save_checkpoint`.
         policy: receives ``checkpoint["model"]`` (keys and shapes must match exactly).
-        optimizer: if given, receives ``checkpoint["optimizer"]`` (parameter groups must
-            match in number and size).
+        optimizer: if given, receives the running state of ``checkpoint["optimizer"]``
+            (moments, step counts). It must be of the checkpoint's kind (an ``Adam``
+            checkpoint is refused by an ``RMSprop``, before any step) and its parameter
+            groups must match in number and size. Its own hyperparameters (``lr``,
+            ``eps``, ...) are kept: a changed value is applied, and listed in the
+            returned ``"optimizer_changes"``.
         arch: if given, must equal ``checkpoint["config"]["model"]["arch"]``.
 
-    Returns the checkpoint dictionary (config and counters for resuming).
+    Returns the checkpoint dictionary (config and counters for resuming), with
+    ``"optimizer_changes"``: one ``{"group": i, "key": name, "checkpoint": old,
+    "applied": new}`` per hyperparameter that differs from the checkpoint's (empty
+    without an optimizer).
 
     >>> import tempfile, os, torch
     >>> net = torch.nn.Linear(3, 2)
@@ -224,11 +326,12 @@ def restore_checkpoint(
                 "was requested"
             )
     _check_state_dict(ckpt["model"], policy, source)
-    policy.load_state_dict(ckpt["model"])
+    changes: list[dict[str, Any]] = []
     if optimizer is not None:
         saved_opt = ckpt["optimizer"]
         if saved_opt is None:
             raise ValueError(f"checkpoint {source} holds no optimizer state to restore")
+        _check_optimizer_kind(ckpt, optimizer, source)
         got = [len(g["params"]) for g in saved_opt["param_groups"]]
         want = [len(g["params"]) for g in optimizer.param_groups]
         if got != want:
@@ -236,6 +339,7 @@ def restore_checkpoint(
                 f"checkpoint {source} optimizer has parameter groups of sizes {got}, the "
                 f"optimizer given has {want}"
             )
+        given = [{k: v for k, v in g.items() if k != "params"} for g in optimizer.param_groups]
         try:
             optimizer.load_state_dict(saved_opt)
         except (ValueError, KeyError, RuntimeError) as err:
@@ -243,7 +347,58 @@ def restore_checkpoint(
                 f"checkpoint {source} optimizer state does not fit the optimizer "
                 f"({type(optimizer).__name__}): {err}"
             ) from err
+        # load_state_dict also overwrote the hyperparameters: the ones asked for win.
+        for i, (group, wanted) in enumerate(zip(optimizer.param_groups, given)):
+            for key, value in wanted.items():
+                if not _same(group.get(key), value):
+                    changes.append(
+                        {"group": i, "key": key, "checkpoint": group.get(key), "applied": value}
+                    )
+                group[key] = value
+    policy.load_state_dict(ckpt["model"])
+    ckpt["optimizer_changes"] = changes
     return ckpt
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equality of two hyperparameter values (numbers, tuples, tensors)."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        try:
+            return bool(torch.equal(torch.as_tensor(a), torch.as_tensor(b)))
+        except (TypeError, RuntimeError):
+            return False
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _check_optimizer_kind(
+    ckpt: Mapping[str, Any], optimizer: torch.optim.Optimizer, source: str
+) -> None:
+    """Refuse an optimizer of another kind than the checkpoint's.
+
+    Files of this version name the class; for older files the hyperparameter names of
+    the first parameter group stand in (``betas`` for Adam, ``alpha`` for RMSprop, ...).
+    """
+    kind = type(optimizer).__name__
+    saved_kind = ckpt.get("optimizer_class")
+    if saved_kind is not None:
+        if saved_kind != kind:
+            raise ValueError(
+                f"checkpoint {source} holds the state of the optimizer {saved_kind}, but the "
+                f"optimizer given is {kind}; resume with {saved_kind} (the running averages "
+                "of one kind mean nothing to another)"
+            )
+        return
+    saved_groups = ckpt["optimizer"].get("param_groups") or [{}]
+    saved_keys = set(saved_groups[0]) - {"params"}
+    keys = set(optimizer.param_groups[0]) - {"params"}
+    if saved_keys != keys:
+        raise ValueError(
+            f"checkpoint {source} holds optimizer hyperparameters {sorted(saved_keys)}, the "
+            f"optimizer given ({kind}) has {sorted(keys)}: it was saved by another kind of "
+            "optimizer; resume with the one it was trained with"
+        )
 
 
 def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
