@@ -87,3 +87,16 @@ def test_bootstrap_drops_nan_and_degenerate_cases():
         bootstrap_interval([1.0, 2.0], [1.0])
     with pytest.raises(ValueError, match="n_resamples"):
         bootstrap_interval([1.0, 2.0], n_resamples=0)
+
+
+def test_seed_interval_against_a_hand_computed_t_interval():
+    """Three seeds 0.90, 1.00, 0.80: mean 0.9, s = 0.1, t_{0.975, 2} = 4.302653 (tables)."""
+    from memnav_rl.evaluation import seed_interval
+
+    mean, low, high = seed_interval([0.9, 1.0, 0.8])
+    half = 4.302653 * 0.1 / 3**0.5
+    assert mean == pytest.approx(0.9)
+    assert (low, high) == pytest.approx((0.9 - half, 0.9 + half), abs=1e-6)
+    assert seed_interval([0.7, float("nan")])[0] == 0.7
+    assert all(x != x for x in seed_interval([0.7])[1:])  # one seed: no interval
+    assert seed_interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)

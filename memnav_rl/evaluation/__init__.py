@@ -6,7 +6,7 @@ Fig. 5, :func:`interpolation_set` / :func:`extrapolation_set` are the paper's fi
 """
 
 # --- metrics (paper §VII) ---
-from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
+from memnav_rl.evaluation.confidence import bootstrap_interval, seed_interval, wilson_interval
 from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball  # VC (paper §VI)
 from memnav_rl.evaluation.eval_sets import (
     EXTRAP_MAX_STEPS,
@@ -57,6 +57,7 @@ __all__ = [
     "linear_svm",
     "min_enclosing_ball",
     "paper_table",
+    "seed_interval",
     "vc_table",
     "wilson_interval",
     "write_rows_csv",

@@ -3,7 +3,8 @@
 Success is a count of Bernoulli outcomes over episodes, so its interval is Wilson's score
 interval. Classification accuracy and the A* ratio are means of per-episode values whose
 steps are correlated within an episode, so their intervals come from a percentile bootstrap
-over episodes (the episode is the independent unit).
+over episodes (the episode is the independent unit). Across training seeds, where each
+seed gives one number, :func:`seed_interval` is Student's t interval of the mean.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-__all__ = ["bootstrap_interval", "wilson_interval"]
+__all__ = ["bootstrap_interval", "seed_interval", "wilson_interval"]
 
 
 def _check_confidence(confidence: float) -> None:
@@ -119,3 +120,34 @@ def bootstrap_interval(
     alpha = (1.0 - float(confidence)) / 2.0
     low, high = np.quantile(stats, [alpha, 1.0 - alpha])
     return float(low), float(high)
+
+
+def seed_interval(
+    values: Sequence[float] | np.ndarray, confidence: float = 0.95
+) -> tuple[float, float, float]:
+    """Mean over seeds and Student's t interval: ``mean ± t_{n−1} · s / √n``.
+
+    Args:
+        values: ``[n]`` one figure per training seed; NaN entries are dropped.
+        confidence: two-sided coverage.
+
+    Returns:
+        ``(mean, low, high)``; ``(m, nan, nan)`` for one value (no spread to estimate from),
+        ``(nan, nan, nan)`` for none.
+
+    >>> mean, low, high = seed_interval([1.0, 2.0, 3.0, 4.0, 5.0])  # t_{0.975,4} = 2.7764
+    >>> mean, round(low, 4), round(high, 4)  # 3 ± 2.7764 · 1.5811 / √5
+    (3.0, 1.0368, 4.9632)
+    """
+    _check_confidence(confidence)
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(v.mean())
+    if v.size == 1:
+        return mean, math.nan, math.nan
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 + confidence / 2.0, v.size - 1)) * float(v.std(ddof=1)) / math.sqrt(v.size)
+    return mean, mean - half, mean + half
