@@ -13,6 +13,7 @@ from memnav_rl.envs.lidar import (
 )
 from memnav_rl.envs.maps import KINDS, MAP_SETS, ORIENTATIONS, MapSpec, map_set
 from memnav_rl.envs.render import frame_ansi, render_frame, rollout_frames, save_frames
+from memnav_rl.envs.se2 import SE2NavEnv
 
 register_envs()
 
@@ -27,6 +28,7 @@ __all__ = [
     "GridNavEnv",
     "GridNavGymEnv",
     "MapSpec",
+    "SE2NavEnv",
     "beam_angles",
     "beam_table",
     "frame_ansi",
