@@ -157,3 +157,98 @@ def test_primer_specs_match_the_state_and_follow_dtype():
     assert all(b.dtype == torch.float64 for b in module.buffers())
     td = TensorDict({"x": torch.randn(B, D, dtype=torch.float64)}, [B])
     assert module(td)["next", "dnc", "link"].dtype == torch.float64
+
+
+# --- configurable keys, two DNCs in one model, a missing "is_init" (issue 15) -----------------
+
+
+def _pair():
+    torch.manual_seed(1)
+    a = DNCModule(D, 8, 7, 4, 2, in_key="x", out_key="ya", state_key="dnc_a")
+    torch.manual_seed(2)
+    b = DNCModule(D, 8, 5, 3, 1, in_key="x", out_key="yb", state_key=("nested", "dnc_b"))
+    return a, b
+
+
+def _run_carrying(module, x, is_init, out_keys):
+    """Step by step, carrying every ("next", ...) entry into the next step's root."""
+    outs = {k: [] for k in out_keys}
+    carried = None
+    for t in range(x.shape[1]):
+        td = TensorDict({"x": x[:, t], "is_init": is_init[:, t]}, [x.shape[0]])
+        if carried is not None:
+            td.update(carried)
+        td = module(td)
+        for k in out_keys:
+            outs[k].append(td[k])
+        carried = td["next"]
+    return {k: torch.stack(v, 1) for k, v in outs.items()}, carried
+
+
+def test_two_dncs_with_their_own_prefixes_keep_separate_states():
+    from tensordict.nn import TensorDictSequential
+
+    from memnav_rl.modules import recurrent_state_keys
+
+    a, b = _pair()
+    x, is_init = _sequence()
+    both = TensorDictSequential(a, b)
+    assert len(recurrent_state_keys(both)) == 18
+    together, carried = _run_carrying(both, x, is_init, ["ya", "yb"])
+    alone_a, carried_a = _run_carrying(a, x, is_init, ["ya"])
+    alone_b, carried_b = _run_carrying(b, x, is_init, ["yb"])
+    torch.testing.assert_close(together["ya"], alone_a["ya"], rtol=0, atol=0)
+    torch.testing.assert_close(together["yb"], alone_b["yb"], rtol=0, atol=0)
+    assert carried["dnc_a", "link"].shape == (B, 7, 7)
+    assert carried["nested", "dnc_b", "link"].shape == (B, 5, 5)
+    torch.testing.assert_close(carried["dnc_a"], carried_a["dnc_a"], rtol=0, atol=0)
+    torch.testing.assert_close(carried["nested", "dnc_b"], carried_b["nested", "dnc_b"], rtol=0, atol=0)
+    # the recurrent call of the pair equals the step-by-step outputs
+    td = TensorDict({"x": x, "is_init": is_init}, [B, T])
+    with set_recurrent_mode(True):
+        out = both(td)
+    torch.testing.assert_close(out["ya"], alone_a["ya"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out["yb"], alone_b["yb"], atol=1e-5, rtol=1e-5)
+    primer = a.make_tensordict_primer()
+    assert set(primer.primers.keys(True, True)) == set(a.state_keys)
+
+
+def test_two_dncs_under_one_prefix_are_refused():
+    from tensordict.nn import TensorDictSequential
+
+    from memnav_rl.modules import recurrent_state_keys
+
+    a = DNCModule(D, 8, 7, 4, 2, in_key="x", out_key="ya")
+    b = DNCModule(D, 8, 7, 4, 2, in_key="x", out_key="yb")
+    with pytest.raises(ValueError, match="both keep state under"):
+        recurrent_state_keys(TensorDictSequential(a, b))
+    with pytest.raises(ValueError, match="state_key"):
+        DNCModule(D, 8, 7, 4, 2, in_key=("dnc", "x"), out_key="y")
+    with pytest.raises(TypeError, match="state_key"):
+        DNCModule(D, 8, 7, 4, 2, in_key="x", out_key="y", state_key=())
+
+
+def test_renamed_is_init_key_is_the_one_read():
+    module = _module(is_init_key="first", state_key="m")
+    x, is_init = _sequence()
+    _, nexts = _run_sequential(_module(), x[:, :3], is_init[:, :3])
+    state = nexts[:, -1]
+    reset = torch.ones(B, 1, dtype=torch.bool)
+    xt = torch.randn(B, D)
+    fresh = module(TensorDict({"x": xt, "first": reset, "m": state}, [B]))
+    zero = module(TensorDict({"x": xt}, [B]))
+    torch.testing.assert_close(fresh["y"], zero["y"])
+    with pytest.raises(KeyError, match="'first'"):  # "is_init" is not its flag
+        module(TensorDict({"x": xt, "is_init": reset, "m": state}, [B]))
+
+
+def test_a_state_without_is_init_raises_naming_init_tracker():
+    module = _module()
+    x, is_init = _sequence()
+    _, nexts = _run_sequential(module, x[:, :2], is_init[:, :2])
+    td = TensorDict({"x": torch.randn(B, D), "dnc": nexts[:, -1]}, [B])
+    with pytest.raises(KeyError, match="InitTracker"):
+        module(td)
+    seq = TensorDict({"x": x, "dnc": nexts[:, -1].unsqueeze(1).expand(B, T)}, [B, T])
+    with set_recurrent_mode(True), pytest.raises(KeyError, match="is_init"):
+        module(seq)

@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.envs.transforms import Compose, TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
@@ -99,6 +99,7 @@ def test_wrong_state_shape_raises(arch):
     td = _obs(2)
     key = "recurrent_state_h" if arch == "lstm" else ("dnc", "memory")
     td[key] = torch.zeros(2, 3, 3)
+    td["is_init"] = torch.zeros(2, 1, dtype=torch.bool)
     with pytest.raises(ValueError, match="shape"):
         policy(td)
 
@@ -259,3 +260,184 @@ def test_to_float64_moves_every_parameter_buffer_and_primer(arch):
     assert out["logits"].dtype == torch.float64 and out["features"].dtype == torch.float64
     for spec in policy.make_tensordict_primer().primers.values(True, True):
         assert spec.dtype == torch.float64
+
+
+# --- TorchRL losses that need the behaviour log-prob (issue 15, point 1) --------------------
+
+
+def _tiny(arch, **kw):
+    torch.manual_seed(0)
+    extra = {"memory_size": 6, "word_size": 4, "num_reads": 1} if arch.startswith("dnc") else {}
+    return make_policy(arch, hidden=16, **{**extra, **kw})
+
+
+def test_return_log_prob_writes_the_log_prob_of_the_action_taken():
+    policy = _tiny("ff", return_log_prob=True)
+    assert policy.config["return_log_prob"] is True
+    assert make_policy(**policy.config).log_prob_keys == ["action_log_prob"]
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = policy(_obs(6))
+    by_hand = torch.log_softmax(td["logits"], -1).gather(-1, td["action"][:, None])[:, 0]
+    torch.testing.assert_close(td["action_log_prob"], by_hand)
+    assert "action_log_prob" not in _tiny("ff")(_obs(2)).keys()  # the default is unchanged
+    renamed = _tiny("ff", return_log_prob=True, action_key="act")
+    assert renamed.log_prob_keys == ["act_log_prob"]
+    with pytest.raises(TypeError, match="return_log_prob"):
+        make_policy("ff", return_log_prob=1)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "dnc"])
+def test_ppo_as_the_tutorials_write_it_runs_with_a_memory_policy(arch):
+    """Collector, GAE with a small value network, ClipPPOLoss: finite losses, and before the
+    first update the log-prob recomputed in recurrent mode equals the collected one (ratio 1)."""
+    from torchrl.modules import MLP, ValueOperator
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    policy = _tiny(arch, return_log_prob=True)
+    torch.manual_seed(1)
+    value = ValueOperator(MLP(in_features=145, out_features=1, num_cells=[8]), ["observation"])
+    env = TransformedEnv(_ToyEnv(batch=3), policy.make_tensordict_primer())
+    collector = Collector(env, policy, frames_per_batch=3 * 8, total_frames=3 * 8 * 2)
+    advantage = GAE(gamma=0.99, lmbda=0.95, value_network=value)
+    loss_module = ClipPPOLoss(policy, value)
+    optim = torch.optim.Adam(loss_module.parameters(), lr=1e-3)
+    for i, data in enumerate(collector):
+        assert data.batch_size == (3, 8) and data["is_init"][:, 1:].any()
+        with set_recurrent_mode(True):
+            advantage(data)
+            if i == 0:  # the behaviour policy is the current one: ratio exactly 1
+                with torch.no_grad():
+                    recomputed = policy.get_dist(data.clone()).log_prob(data["action"])
+                torch.testing.assert_close(recomputed, data["action_log_prob"], atol=1e-5, rtol=0)
+            for _ in range(2):
+                losses = loss_module(data)
+                total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                assert all(torch.isfinite(v).all() for v in losses.values())
+                if i == 0 and _ == 0:
+                    assert abs(float(losses["max_ratio"]) - 1) < 1e-5
+                    assert abs(float(losses["mean_ratio"]) - 1) < 1e-5
+                    assert float(losses["clip_fraction"]) == 0
+                optim.zero_grad()
+                total.backward()
+                optim.step()
+    collector.shutdown()
+
+
+# --- a missing "is_init" (issue 15, point 3) ------------------------------------------------
+
+
+@pytest.mark.parametrize("arch", ["lstm", "dnc"])
+def test_gym_env_without_init_tracker_raises_naming_the_fix(arch):
+    """torchrl's GymEnv writes no "is_init": the policy must refuse to guess (it used to
+    read "no reset" and the logits recomputed in training differed from the collected)."""
+    from torchrl.envs import GymEnv, InitTracker
+
+    import memnav_rl  # noqa: F401  (registers the Gymnasium ids)
+
+    policy = _tiny(arch)
+    env = TransformedEnv(
+        GymEnv("memnav_rl/CulDeSac-v0", categorical_action_encoding=True),
+        policy.make_tensordict_primer(),
+    )
+    env.set_seed(0)
+    with torch.no_grad(), pytest.raises(KeyError, match="InitTracker"):
+        env.rollout(3, policy)
+    fixed = TransformedEnv(
+        GymEnv("memnav_rl/CulDeSac-v0", categorical_action_encoding=True),
+        Compose(InitTracker(), policy.make_tensordict_primer()),
+    )
+    fixed.set_seed(0)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        data = fixed.rollout(60, policy, break_when_any_done=False)
+    assert data["is_init"][1:].any(), "the rollout must cross an episode boundary"
+    inputs = data.exclude("logits", "features", "action").unsqueeze(0)
+    with torch.no_grad(), set_recurrent_mode(True):
+        again = policy(inputs)
+    torch.testing.assert_close(again["logits"][0], data["logits"], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "dnc"])
+def test_missing_is_init_with_a_state_raises_and_a_bare_call_starts_from_zero(arch):
+    policy = _tiny(arch)
+    td = _obs(3)
+    for key, spec in policy.make_tensordict_primer().primers.items(True, True):
+        td.set(key, torch.zeros(3, *spec.shape))
+    with pytest.raises(KeyError, match="is_init"):
+        policy(td.clone())
+    with set_recurrent_mode(True), pytest.raises(KeyError, match="InitTracker"):
+        policy(td.clone().unsqueeze(1))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        bare = policy(_obs(3))
+        flagged = policy(td.set("is_init", torch.ones(3, 1, dtype=torch.bool)))
+    torch.testing.assert_close(bare["logits"], flagged["logits"])
+
+
+# --- renaming keys (issue 15, point 4) --------------------------------------------------------
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_every_key_can_be_renamed_and_the_numbers_stay(arch):
+    policy = _tiny(arch)
+    names = {
+        "observation_key": "obs",
+        "features_key": ("out", "psi"),
+        "logits_key": ("out", "z"),
+        "action_key": "act",
+        "hidden_key": "inner",
+        "state_key": ("mem", "a"),
+        "is_init_key": "first",
+    }
+    renamed = _tiny(arch, **names)
+    assert make_policy(**renamed.config).config == renamed.config
+    renamed.load_state_dict(policy.state_dict())
+    env = TransformedEnv(_ToyEnv(batch=3), policy.make_tensordict_primer())
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        data = env.rollout(6, policy, break_when_any_done=False)
+    # the same steps, fed step by step to the renamed policy under its own keys
+    state = None
+    for t in range(6):
+        td = TensorDict(
+            {"obs": data["observation"][:, t], "first": data["is_init"][:, t]}, [3]
+        )
+        if state is not None:
+            td.update(state)
+        out = renamed(td)
+        torch.testing.assert_close(out["out", "z"], data["logits"][:, t])
+        torch.testing.assert_close(out["out", "psi"], data["features"][:, t])
+        assert torch.equal(out["act"], data["action"][:, t])
+        state = out.get("next", None)
+        if renamed.recurrent:
+            assert all(k[0] == "mem" for k in renamed.state_keys)
+            assert not any(isinstance(k, tuple) and k[0] in ("dnc", "hidden") for k in out.keys(True))
+    primer_keys = set(renamed.make_tensordict_primer().primers.keys(True, True))
+    assert primer_keys == set(renamed.state_keys)
+
+
+def test_colliding_keys_are_refused_naming_both():
+    with pytest.raises(ValueError, match=r"features_key.*logits_key"):
+        make_policy("ff", features_key="z", logits_key="z")
+    with pytest.raises(ValueError, match=r"observation_key.*hidden_key"):
+        make_policy("lstm", observation_key=("hidden", "obs"))
+    with pytest.raises(ValueError, match="is_init_key"):
+        make_policy("dnc", state_key="m", is_init_key=("m", "first"))
+    with pytest.raises(TypeError, match="state_key"):
+        make_policy("dnc", state_key=3)
+
+
+def test_two_recurrent_policies_in_one_model_need_their_own_state_keys():
+    from tensordict.nn import TensorDictSequential
+
+    from memnav_rl.modules import recurrent_state_keys
+
+    a = _tiny("dnc", logits_key="za", features_key="fa", action_key="aa", hidden_key="ha")
+    b = _tiny("lstm", logits_key="zb", features_key="fb", action_key="ab", hidden_key="hb")
+    both = TensorDictSequential(a, b)
+    assert len(recurrent_state_keys(both)) == 9 + 2
+    clash = _tiny("dnc", logits_key="zc", features_key="fc", action_key="ac", hidden_key="hc")
+    with pytest.raises(ValueError, match=r"both keep state under \('dnc', 'memory'\)"):
+        recurrent_state_keys(TensorDictSequential(a, clash))
+    own = _tiny(
+        "dnc", logits_key="zc", features_key="fc", action_key="ac", hidden_key="hc", state_key="d2"
+    )
+    assert len(recurrent_state_keys(TensorDictSequential(a, own))) == 18

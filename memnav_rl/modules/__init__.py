@@ -7,6 +7,6 @@
 
 from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.memory import DNCMemory
-from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy
+from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy, recurrent_state_keys
 
-__all__ = ["ARCHS", "DNCMemory", "DNCModule", "MemoryPolicy", "make_policy"]
+__all__ = ["ARCHS", "DNCMemory", "DNCModule", "MemoryPolicy", "make_policy", "recurrent_state_keys"]

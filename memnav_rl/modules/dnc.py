@@ -1,8 +1,9 @@
 """The DNC core as a TorchRL recurrent module: an LSTM controller driving :class:`DNCMemory`.
 
 :class:`DNCModule` follows the conventions of ``torchrl.modules.LSTMModule``: it reads its
-state from ``("dnc", name)`` and writes the updated state to ``("next", "dnc", name)``,
-resets the state to zeros where ``"is_init"`` is set, gives a
+state from ``(state_key, name)`` (``state_key="dnc"`` by default) and writes the updated
+state to ``("next", state_key, name)``, resets the state to zeros where ``"is_init"`` is
+set (a state without ``"is_init"`` raises ``KeyError``), gives a
 :meth:`~DNCModule.make_tensordict_primer`, and runs either one step per call (sequential
 mode, for collection) or over the time dim of ``[B, T]`` data under
 ``torchrl.modules.set_recurrent_mode(True)`` (for training).
@@ -21,13 +22,45 @@ from torchrl.modules import recurrent_mode as _torchrl_recurrent_mode
 
 from memnav_rl.modules.memory import STATE_KEYS, DNCMemory, _positive_int
 
+IS_INIT_KEY = "is_init"
+"""Default key of the episode-start flag ``[*B, 1]`` bool that the recurrent modules read."""
+
 CONTROLLER_KEYS: tuple[str, ...] = ("controller_h", "controller_c")
-"""Names of the controller LSTM's state tensors under ``"dnc"`` (each ``[B, hidden]``)."""
+"""Names of the controller LSTM's state tensors under ``state_key`` (each ``[B, hidden]``)."""
 
 MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
-"""Names of the memory-state tensors under ``"dnc"``: the ones detached across time steps."""
+"""Names of the memory-state tensors under ``state_key``: the ones detached across time steps."""
 
 _BROADCAST_ZERO = frozenset({"link", "memory"})
+
+
+def _key_tuple(key: NestedKey) -> tuple[str, ...]:
+    """``"a"`` → ``("a",)``; a tuple stays as it is."""
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _check_key(name: str, key: object) -> NestedKey:
+    """A valid NestedKey (a non-empty str, or a non-empty tuple of them), else ``TypeError``."""
+    ok = (isinstance(key, str) and key) or (
+        isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key)
+    )
+    if not ok:
+        raise TypeError(
+            f"{name} must be a non-empty str or a tuple of non-empty str (a NestedKey), "
+            f"got {key!r}"
+        )
+    return key[0] if isinstance(key, tuple) and len(key) == 1 else key
+
+
+def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: NestedKey) -> KeyError:
+    """The error a recurrent module raises when it has a state but no episode-start flag."""
+    return KeyError(
+        f"{module} found its recurrent state {state_key!r} but no {is_init_key!r} entry, so it "
+        "cannot tell where episodes start (the state would leak across episodes and the "
+        "logits recomputed in training would differ from the collected ones). Add "
+        "torchrl.envs.InitTracker() to the env (env.append_transform(InitTracker())), or use "
+        f"memnav_rl.envs.GridNavEnv, which writes {is_init_key!r}."
+    )
 
 
 class DNCModule(TensorDictModuleBase):
@@ -47,6 +80,11 @@ class DNCModule(TensorDictModuleBase):
     Keyword Args:
         in_key: key of x_t, ``[*B, input_size]`` (``[*B, T, input_size]`` in recurrent mode).
         out_key: key written with ``[h_t, r_t]``, ``[*B, hidden_size + R·W]``.
+        state_key: prefix of the state entries (default ``"dnc"``): the state is read from
+            ``(*state_key, name)`` and written to ``("next", *state_key, name)``. Two DNCs in
+            one model need different prefixes (see
+            :func:`~memnav_rl.modules.recurrent_state_keys`, which detects a clash).
+        is_init_key: key of the episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
         detach_memory: if ``True`` (default, as in the paper: no backpropagation through
             the external memory across time steps), the memory-state tensors carried
             into a step (:data:`MEMORY_STATE_KEYS`: memory, usage, link, precedence,
@@ -55,11 +93,14 @@ class DNCModule(TensorDictModuleBase):
         default_recurrent_mode: the mode used outside a ``set_recurrent_mode`` context
             (default sequential).
 
-    State keys (read from ``("dnc", k)``, written to ``("next", "dnc", k)``):
+    State keys (read from ``(state_key, k)``, written to ``("next", state_key, k)``):
     ``memory [*B, N, W]``, ``usage [*B, N]``, ``link [*B, N, N]``, ``precedence [*B, N]``,
     ``read_weights [*B, R, N]``, ``write_weights [*B, 1, N]``, ``read_vectors [*B, R, W]``,
     ``controller_h``, ``controller_c`` ``[*B, hidden_size]``. A missing state reads as
-    zeros; a state of the wrong shape raises ``ValueError``.
+    zeros; a state of the wrong shape raises ``ValueError``. A state without
+    ``is_init_key`` raises ``KeyError`` naming the fix (``InitTracker``): without the flag
+    the module could not tell an episode start from a continuation. A call with neither
+    (a one-off call) starts every row from the zero state.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -81,6 +122,8 @@ class DNCModule(TensorDictModuleBase):
         *,
         in_key: NestedKey = "dnc_input",
         out_key: NestedKey = "dnc_output",
+        state_key: NestedKey = "dnc",
+        is_init_key: NestedKey = IS_INIT_KEY,
         detach_memory: bool = True,
         default_recurrent_mode: bool | None = None,
     ) -> None:
@@ -94,11 +137,27 @@ class DNCModule(TensorDictModuleBase):
         self.detach_memory = bool(detach_memory)
         self._default_recurrent_mode = default_recurrent_mode
         self.state_names = MEMORY_STATE_KEYS + CONTROLLER_KEYS
-        state_keys = [("dnc", k) for k in self.state_names]
-        self.in_key = in_key
-        self.out_key = out_key
-        self.in_keys = [in_key, "is_init", *state_keys]
-        self.out_keys = [out_key, *[("next", *k) for k in state_keys]]
+        self.in_key = _check_key("in_key", in_key)
+        self.out_key = _check_key("out_key", out_key)
+        self.state_key = _check_key("state_key", state_key)
+        self.is_init_key = _check_key("is_init_key", is_init_key)
+        prefix = _key_tuple(self.state_key)
+        self._state_entries = {name: (*prefix, name) for name in self.state_names}
+        self._next_entries = {name: ("next", *prefix, name) for name in self.state_names}
+        clash = {_key_tuple(k) for k in (self.in_key, self.out_key, self.is_init_key)}
+        if len(clash) < 3 or any(k[: len(prefix)] == prefix for k in clash):
+            raise ValueError(
+                f"in_key={self.in_key!r}, out_key={self.out_key!r}, is_init_key="
+                f"{self.is_init_key!r} and the state prefix state_key={self.state_key!r} must "
+                "all differ (and none may lie under the state prefix)"
+            )
+        self.in_keys = [self.in_key, self.is_init_key, *self._state_entries.values()]
+        self.out_keys = [self.out_key, *self._next_entries.values()]
+
+    @property
+    def state_keys(self) -> list[tuple[str, ...]]:
+        """The keys the state is read from, ``(*state_key, name)``, in :attr:`state_names` order."""
+        return list(self._state_entries.values())
 
     @property
     def output_size(self) -> int:
@@ -118,17 +177,18 @@ class DNCModule(TensorDictModuleBase):
         return shapes
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """A ``TensorDictPrimer`` that adds the zero state under ``("dnc", ...)`` at reset.
+        """A ``TensorDictPrimer`` that adds the zero state under ``state_key`` at reset.
 
         >>> sorted(DNCModule(4, 8, 5, 4, 1).make_tensordict_primer().primers["dnc"].keys())[:3]
         ['controller_c', 'controller_h', 'link']
         """
         param = self.interface_layer.weight
-        specs = {
-            k: Unbounded(shape=shape, dtype=param.dtype, device=param.device)
-            for k, shape in self.state_shapes().items()
-        }
-        return TensorDictPrimer({"dnc": Composite(specs)}, expand_specs=True)
+        specs = Composite()
+        for name, shape in self.state_shapes().items():
+            specs[self._state_entries[name]] = Unbounded(
+                shape=shape, dtype=param.dtype, device=param.device
+            )
+        return TensorDictPrimer(specs, expand_specs=True)
 
     def initial_state(self, batch: int, like: torch.Tensor) -> dict[str, torch.Tensor]:
         """Zero state for ``batch`` samples with the dtype and device of ``like``."""
@@ -144,14 +204,15 @@ class DNCModule(TensorDictModuleBase):
         state = {}
         zeros = None
         for name, shape in self.state_shapes().items():
-            value = tensordict.get(("dnc", name), None)
+            key = self._state_entries[name]
+            value = tensordict.get(key, None)
             if value is None:
                 zeros = self.initial_state(batch, x) if zeros is None else zeros
                 state[name] = zeros[name]
                 continue
             if tuple(value.shape) != (*batch_shape, *shape):
                 raise ValueError(
-                    f"state ('dnc', {name!r}) has shape {tuple(value.shape)}, expected "
+                    f"state {key!r} has shape {tuple(value.shape)}, expected "
                     f"{(*batch_shape, *shape)} (batch dims {tuple(batch_shape)} then {shape})"
                 )
             if self.recurrent_mode:
@@ -245,7 +306,11 @@ class DNCModule(TensorDictModuleBase):
                 f"{self.input_size}"
             )
         batch_shape = tensordict.batch_size
-        is_init = tensordict.get("is_init", None)
+        is_init = tensordict.get(self.is_init_key, None)
+        if is_init is None:
+            present = [k for k in self._state_entries.values() if k in tensordict.keys(True)]
+            if present:
+                raise missing_is_init_error("DNCModule", self.is_init_key, present[0])
         if self.recurrent_mode:
             if len(batch_shape) == 0:
                 raise ValueError(
@@ -291,16 +356,18 @@ class DNCModule(TensorDictModuleBase):
                     value = buffers[name].transpose(0, 1)
                 else:
                     value = torch.stack([s[name] for s in states], 1)
-                tensordict.set(("next", "dnc", name), value.reshape(*batch_shape, *shapes[name]))
+                tensordict.set(
+                    self._next_entries[name], value.reshape(*batch_shape, *shapes[name])
+                )
         else:
             tensordict.set(self.out_key, outputs[0].reshape(*batch_shape, -1))
             for name in self.state_names:
                 value = states[0][name].reshape(*batch_shape, *shapes[name])
-                tensordict.set(("next", "dnc", name), value)
+                tensordict.set(self._next_entries[name], value)
         return tensordict
 
     def extra_repr(self) -> str:
         return (
             f"input_size={self.input_size}, hidden_size={self.hidden_size}, "
-            f"detach_memory={self.detach_memory}"
+            f"state_key={self.state_key!r}, detach_memory={self.detach_memory}"
         )

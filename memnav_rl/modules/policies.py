@@ -3,7 +3,11 @@
 Every policy reads ``"observation"`` ``[*B, 145]`` (+ ``"is_init"`` and its recurrent state),
 writes ``"features"`` ``[*B, 128]`` (the last upstream layer Ψ), ``"logits"`` ``[*B, 4]``
 (the linear readout) and ``"action"`` ``[*B]`` int64, drawn from ``Categorical(logits)``
-under TorchRL's ``RANDOM`` exploration type and the argmax under ``DETERMINISTIC``.
+under TorchRL's ``RANDOM`` exploration type and the argmax under ``DETERMINISTIC``; with
+``return_log_prob=True`` also ``"action_log_prob"`` ``[*B]`` (what PPO-style losses read).
+Every key can be renamed (:func:`make_policy`'s ``*_key`` arguments);
+:func:`recurrent_state_keys` lists a model's state keys and refuses two recurrent modules
+that would share one.
 
 Architectures (hidden width H = 128, ReLU after every fully connected layer):
 
@@ -21,13 +25,20 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Categorical as CategoricalSpec
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
-from torchrl.modules import LSTMModule, ProbabilisticActor
+from torchrl.modules import GRUModule, LSTMModule, ProbabilisticActor
 
-from memnav_rl.modules.dnc import DNCModule
+from memnav_rl.modules.dnc import (
+    IS_INIT_KEY,
+    DNCModule,
+    _check_key,
+    _key_tuple,
+    missing_is_init_error,
+)
 from memnav_rl.modules.memory import _positive_int
 
 ARCHS: tuple[str, ...] = ("ff", "lstm", "dnc", "dnc_reg")
@@ -41,14 +52,80 @@ LOGITS_KEY = "logits"
 LSTM_KEYS = ("recurrent_state_h", "recurrent_state_c")
 """State keys of the ``"lstm"`` policy (``LSTMModule``'s defaults), each ``[*B, 1, H]``."""
 
+_KEY_DEFAULTS: dict[str, Any] = {
+    "observation_key": "observation",
+    "features_key": FEATURES_KEY,
+    "logits_key": LOGITS_KEY,
+    "action_key": "action",
+    "log_prob_key": None,
+    "hidden_key": "hidden",
+    "state_key": None,
+    "is_init_key": IS_INIT_KEY,
+}
+"""``make_policy``'s key arguments and their defaults (``None``: derived, see its doc)."""
+
+
+def _module_state_keys(module: nn.Module) -> list[NestedKey]:
+    """The state keys a recurrent module reads (empty for any other module)."""
+    if isinstance(module, DNCModule):
+        return list(module.state_keys)
+    if isinstance(module, LSTMModule):
+        return list(module.in_keys[1:3])
+    if isinstance(module, GRUModule):
+        return list(module.in_keys[1:2])
+    return []
+
+
+def recurrent_state_keys(module: nn.Module) -> list[NestedKey]:
+    """Every recurrent state key of ``module`` and its submodules; refuses shared keys.
+
+    Walks ``module.modules()`` for :class:`~memnav_rl.modules.DNCModule`,
+    ``torchrl.modules.LSTMModule`` and ``GRUModule`` instances and collects the keys each
+    reads its state from (the updates go to ``("next", *key)``). Two distinct recurrent
+    modules keeping state under one key would overwrite each other's state silently;
+    that raises ``ValueError`` naming both modules and the key. The same module reached
+    twice (shared weights) is counted once.
+
+    Returns:
+        The state keys, each as a tuple, in module order.
+
+    >>> from tensordict.nn import TensorDictSequential
+    >>> a = DNCModule(4, 8, 5, 4, 1, in_key="x", out_key="ya", state_key="dnc_a")
+    >>> b = DNCModule(4, 8, 5, 4, 1, in_key="x", out_key="yb", state_key="dnc_b")
+    >>> len(recurrent_state_keys(TensorDictSequential(a, b)))
+    18
+    """
+    owner: dict[tuple[str, ...], tuple[str, nn.Module]] = {}
+    seen: set[int] = set()
+    for name, sub in module.named_modules():
+        if id(sub) in seen:
+            continue
+        seen.add(id(sub))
+        for key in _module_state_keys(sub):
+            key = _key_tuple(key)
+            if key in owner and owner[key][1] is not sub:
+                raise ValueError(
+                    f"recurrent modules {owner[key][0] or 'the root'!r} "
+                    f"({type(owner[key][1]).__name__}) and {name or 'the root'!r} "
+                    f"({type(sub).__name__}) both keep state under {key!r}: each would "
+                    "overwrite the other's. Give each its own state key (DNCModule(..., "
+                    "state_key=...), make_policy(..., state_key=...), or LSTMModule's in_keys)"
+                )
+            owner[key] = (name, sub)
+    return list(owner)
+
 
 class _ObservationLayer(nn.Linear):
     """The first fully connected layer; checks the observation width before applying."""
 
+    def __init__(self, in_features: int, out_features: int, key: NestedKey = "observation"):
+        super().__init__(in_features, out_features)
+        self.key = key
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         if observation.shape[-1] != self.in_features:
             raise ValueError(
-                f"'observation' has last dim {observation.shape[-1]} (shape "
+                f"{self.key!r} has last dim {observation.shape[-1]} (shape "
                 f"{tuple(observation.shape)}), expected obs_dim={self.in_features}"
             )
         return super().forward(observation)
@@ -73,24 +150,45 @@ class _PolicyLSTMModule(_PrimerOwnedByPolicy, LSTMModule):
     """``LSTMModule`` whose primer is given by the enclosing :class:`MemoryPolicy`.
 
     It also checks the shape of an incoming state, ``[*B, 1, hidden]``, and raises
-    ``ValueError`` naming the key instead of failing inside ``nn.LSTM``; a missing
-    ``"is_init"`` reads as "no reset" (as in :class:`DNCModule`).
+    ``ValueError`` naming the key instead of failing inside ``nn.LSTM``. As in
+    :class:`DNCModule`, a state without the episode-start flag raises ``KeyError`` naming
+    the fix, and a call with neither starts from the zero state. The flag is read from
+    ``is_init_key`` (``LSTMModule`` itself only knows ``"is_init"``).
     """
+
+    def __init__(self, *args, is_init_key: NestedKey = IS_INIT_KEY, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.is_init_key = is_init_key
+        if is_init_key != IS_INIT_KEY:
+            self.in_keys = [*self.in_keys[:3], is_init_key]
 
     def forward(self, tensordict):
         hidden = self.lstm.hidden_size
+        present = []
         for key in self.in_keys[1:3]:
             value = tensordict.get(key, None)
             expected = (*tensordict.batch_size, 1, hidden)
-            if value is not None and tuple(value.shape) != expected:
-                raise ValueError(
-                    f"LSTM state {key!r} has shape {tuple(value.shape)}, expected {expected}"
-                )
-        if "is_init" in tensordict.keys():
+            if value is not None:
+                present.append(key)
+                if tuple(value.shape) != expected:
+                    raise ValueError(
+                        f"LSTM state {key!r} has shape {tuple(value.shape)}, expected {expected}"
+                    )
+        flags = tensordict.get(self.is_init_key, None)
+        if flags is None:
+            if present:
+                raise missing_is_init_error("the LSTM policy", self.is_init_key, present[0])
+            flags = torch.zeros(
+                (*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device
+            )
+        had_alias = IS_INIT_KEY in tensordict.keys()
+        if had_alias and self.is_init_key == IS_INIT_KEY:
             return super().forward(tensordict)
-        flags = torch.zeros((*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device)
-        out = super().forward(tensordict.set("is_init", flags))
-        return out.exclude("is_init", inplace=True)
+        saved = tensordict.get(IS_INIT_KEY) if had_alias else None
+        out = super().forward(tensordict.set(IS_INIT_KEY, flags))
+        if had_alias:
+            return out.set(IS_INIT_KEY, saved)
+        return out.exclude(IS_INIT_KEY, inplace=True)
 
 
 class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
@@ -135,9 +233,11 @@ class MemoryPolicy(ProbabilisticActor):
 
     Built by :func:`make_policy`; ``config`` holds the keyword arguments that rebuild it
     (``make_policy(**policy.config)``), ``arch`` its architecture name, ``recurrent``
-    whether it carries state. ``l2_lambda`` and :meth:`regularized_parameters` give the
-    L2 group (empty, λ = 0 for every arch but ``"dnc_reg"``); :meth:`penalty` is
-    ``l2_lambda · Σ_θ ‖θ‖²`` over that group.
+    whether it carries state, :attr:`state_keys` the keys of that state. ``l2_lambda`` and
+    :meth:`regularized_parameters` give the L2 group (empty, λ = 0 for every arch but
+    ``"dnc_reg"``); :meth:`penalty` is ``l2_lambda · Σ_θ ‖θ‖²`` over that group. With
+    ``return_log_prob=True`` the actor also writes the log-probability of the action it
+    took under ``log_prob_key`` (``"<action_key>_log_prob"`` by default).
     """
 
     def __init__(
@@ -150,20 +250,27 @@ class MemoryPolicy(ProbabilisticActor):
         recurrent_modules: tuple[nn.Module, ...] = (),
         regularized: tuple[nn.Module, ...] = (),
         l2_lambda: float = 0.0,
+        logits_key: NestedKey = LOGITS_KEY,
+        action_key: NestedKey = "action",
+        return_log_prob: bool = False,
+        log_prob_key: NestedKey | None = None,
     ) -> None:
+        extra = {} if log_prob_key is None else {"log_prob_key": log_prob_key}
         super().__init__(
             backbone,
-            in_keys=[LOGITS_KEY],
-            out_keys=["action"],
+            in_keys={"logits": logits_key},
+            out_keys=[action_key],
             spec=CategoricalSpec(num_actions),
             distribution_class=torch.distributions.Categorical,
-            return_log_prob=False,
+            return_log_prob=bool(return_log_prob),
+            **extra,
         )
         self.arch = arch
         self.config = dict(config)
         self.l2_lambda = float(l2_lambda)
         self._recurrent_modules = recurrent_modules
         self._regularized_modules = regularized
+        self.state_keys: list[NestedKey] = recurrent_state_keys(backbone)
 
     @property
     def recurrent(self) -> bool:
@@ -205,6 +312,16 @@ def make_policy(
     obs_dim: int = 145,
     num_actions: int = 4,
     hidden: int = 128,
+    *,
+    return_log_prob: bool = False,
+    observation_key: NestedKey = "observation",
+    features_key: NestedKey = FEATURES_KEY,
+    logits_key: NestedKey = LOGITS_KEY,
+    action_key: NestedKey = "action",
+    log_prob_key: NestedKey | None = None,
+    hidden_key: NestedKey = "hidden",
+    state_key: NestedKey | None = None,
+    is_init_key: NestedKey = IS_INIT_KEY,
     **memory_kwargs: Any,
 ) -> MemoryPolicy:
     """Build one of the paper's policies as a TorchRL actor.
@@ -214,16 +331,36 @@ def make_policy(
         obs_dim: width of ``"observation"`` (144 lidar beams + goal heading).
         num_actions: number of discrete actions.
         hidden: width H of every layer (features are ``[*B, H]``).
+
+    Keyword Args:
+        return_log_prob: also write the log-probability of the chosen action, ``[*B]``,
+            under ``log_prob_key`` (default ``False``). PPO, A2C and the other losses that
+            weight by the behaviour policy (``ClipPPOLoss``'s ``"action_log_prob"``) need it.
+        observation_key: the input, ``[*B, obs_dim]`` (default ``"observation"``).
+        features_key: the last upstream layer Ψ, ``[*B, H]`` (default ``"features"``).
+        logits_key: the readout, ``[*B, num_actions]`` (default ``"logits"``).
+        action_key: the action, ``[*B]`` int64 (default ``"action"``).
+        log_prob_key: where ``return_log_prob`` writes (default ``"<action_key>_log_prob"``,
+            ``"action_log_prob"``: the key TorchRL's PPO losses read by default).
+        hidden_key: prefix of the intermediate layers' outputs (default ``"hidden"``:
+            ``("hidden", "fc2")`` and, for the DNC, ``("hidden", "dnc")``).
+        state_key: prefix of the recurrent state. Default: the LSTM's state at the root
+            (``"recurrent_state_h"``, ``"recurrent_state_c"``, ``LSTMModule``'s own keys)
+            and the DNC's under ``"dnc"``; a key ``p`` puts either under ``(*p, name)``.
+            Two recurrent policies in one model need different ones.
+        is_init_key: the episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
         **memory_kwargs: for the DNC archs only: ``memory_size`` (N, 128), ``word_size``
             (W, 32), ``num_reads`` (R, 2), ``detach_memory`` (True) and, for ``"dnc_reg"``,
             ``l2_lambda`` (0.1).
 
     Returns:
-        A :class:`MemoryPolicy`; ``make_policy(**policy.config)`` rebuilds it.
+        A :class:`MemoryPolicy`; ``make_policy(**policy.config)`` rebuilds it (the config
+        lists the keyword arguments that differ from their defaults).
 
     Raises:
-        ValueError: for an unknown ``arch``, a non-positive size or memory kwargs that the
-            arch does not take.
+        ValueError: for an unknown ``arch``, a non-positive size, memory kwargs that the
+            arch does not take, or two keys that coincide (or lie one under the other).
+        TypeError: for a key that is not a NestedKey.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -233,12 +370,30 @@ def make_policy(
         (torch.Size([5, 128]), torch.Size([5, 4]), torch.int64)
         >>> make_policy(**policy.config).arch
         'ff'
+        >>> ppo_actor = make_policy("lstm", return_log_prob=True, observation_key="obs")
+        >>> ppo_actor.in_keys[0], ppo_actor.log_prob_keys
+        ('obs', ['action_log_prob'])
     """
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
     obs_dim = _positive_int("obs_dim", obs_dim)
     num_actions = _positive_int("num_actions", num_actions)
     hidden = _positive_int("hidden", hidden)
+    if not isinstance(return_log_prob, bool):
+        raise TypeError(f"return_log_prob must be a bool, got {return_log_prob!r}")
+    keys = {
+        "observation_key": observation_key,
+        "features_key": features_key,
+        "logits_key": logits_key,
+        "action_key": action_key,
+        "log_prob_key": log_prob_key,
+        "hidden_key": hidden_key,
+        "state_key": state_key,
+        "is_init_key": is_init_key,
+    }
+    for name, key in keys.items():
+        if key is not None or _KEY_DEFAULTS[name] is not None:
+            keys[name] = _check_key(name, key)
     dnc_keys = {"memory_size", "word_size", "num_reads", "detach_memory"}
     allowed = (
         set()
@@ -256,31 +411,71 @@ def make_policy(
         "obs_dim": obs_dim,
         "num_actions": num_actions,
         "hidden": hidden,
-        **memory_kwargs,
     }
-    first = _ObservationLayer(obs_dim, hidden)
-    readout = TensorDictModule(nn.Linear(hidden, num_actions), [FEATURES_KEY], [LOGITS_KEY])
+    if return_log_prob:
+        config["return_log_prob"] = True
+    config.update({k: v for k, v in keys.items() if v != _KEY_DEFAULTS[k]})
+    config.update(memory_kwargs)
+
+    obs_k, feat_k, logits_k = keys["observation_key"], keys["features_key"], keys["logits_key"]
+    hid = _key_tuple(keys["hidden_key"])
+    fc2_k = (*hid, "fc2")
+    dnc_out_k = (*hid, "dnc")
+    prefix = None if keys["state_key"] is None else _key_tuple(keys["state_key"])
+    if arch == "lstm":
+        state_entries = [((*prefix, k) if prefix else k) for k in LSTM_KEYS]
+    elif arch.startswith("dnc"):
+        state_entries = [prefix or ("dnc",)]
+    else:
+        state_entries = []
+    log_prob_k = keys["log_prob_key"]
+    if log_prob_k is None and return_log_prob:
+        act = _key_tuple(keys["action_key"])
+        log_prob_k = _check_key("log_prob_key", (*act[:-1], f"{act[-1]}_log_prob"))
+    _check_distinct_keys(
+        {
+            "observation_key": obs_k,
+            "features_key": feat_k,
+            "logits_key": logits_k,
+            "action_key": keys["action_key"],
+            "log_prob_key": log_prob_k if return_log_prob else None,
+            "hidden_key": keys["hidden_key"],
+            "is_init_key": keys["is_init_key"],
+            **{f"state key {i}": k for i, k in enumerate(state_entries)},
+        }
+    )
+    actor_kwargs = {
+        "num_actions": num_actions,
+        "logits_key": logits_k,
+        "action_key": keys["action_key"],
+        "return_log_prob": return_log_prob,
+        "log_prob_key": log_prob_k,
+    }
+
+    first = _ObservationLayer(obs_dim, hidden, obs_k)
+    readout = TensorDictModule(nn.Linear(hidden, num_actions), [feat_k], [logits_k])
 
     if arch == "ff":
-        body = TensorDictModule(_mlp(obs_dim, hidden, 3, first), ["observation"], [FEATURES_KEY])
+        body = TensorDictModule(_mlp(obs_dim, hidden, 3, first), [obs_k], [feat_k])
         return MemoryPolicy(
-            TensorDictSequential(body, readout), arch=arch, config=config, num_actions=num_actions
+            TensorDictSequential(body, readout), arch=arch, config=config, **actor_kwargs
         )
 
-    fc = TensorDictModule(_mlp(obs_dim, hidden, 2, first), ["observation"], [("hidden", "fc2")])
+    fc = TensorDictModule(_mlp(obs_dim, hidden, 2, first), [obs_k], [fc2_k])
     if arch == "lstm":
         lstm = _PolicyLSTMModule(
             input_size=hidden,
             hidden_size=hidden,
-            in_keys=[("hidden", "fc2"), *LSTM_KEYS, "is_init"],
-            out_keys=[FEATURES_KEY, *[("next", k) for k in LSTM_KEYS]],
+            in_keys=[fc2_k, *state_entries, IS_INIT_KEY],
+            out_keys=[feat_k, *[("next", *_key_tuple(k)) for k in state_entries]],
+            is_init_key=keys["is_init_key"],
         )
         return MemoryPolicy(
             TensorDictSequential(fc, lstm, readout),
             arch=arch,
             config=config,
-            num_actions=num_actions,
             recurrent_modules=(lstm,),
+            **actor_kwargs,
         )
 
     l2_lambda = float(memory_kwargs.get("l2_lambda", L2_LAMBDA)) if arch == "dnc_reg" else 0.0
@@ -288,12 +483,18 @@ def make_policy(
         raise ValueError(f"l2_lambda must be >= 0, got {l2_lambda!r}")
     dnc_kwargs = {k: v for k, v in memory_kwargs.items() if k in dnc_keys}
     core = _PolicyDNCModule(
-        hidden, hidden, in_key=("hidden", "fc2"), out_key=("hidden", "dnc"), **dnc_kwargs
+        hidden,
+        hidden,
+        in_key=fc2_k,
+        out_key=dnc_out_k,
+        state_key=state_entries[0],
+        is_init_key=keys["is_init_key"],
+        **dnc_kwargs,
     )
     fourth = TensorDictModule(
         nn.Sequential(nn.Linear(core.output_size, hidden), nn.ReLU()),
-        [("hidden", "dnc")],
-        [FEATURES_KEY],
+        [dnc_out_k],
+        [feat_k],
     )
     backbone = TensorDictSequential(fc, core, fourth, readout)
     # The parameters that use or update the memory and the LSTM (paper §VII-B).
@@ -302,8 +503,22 @@ def make_policy(
         backbone,
         arch=arch,
         config=config,
-        num_actions=num_actions,
         recurrent_modules=(core,),
         regularized=regularized,
         l2_lambda=l2_lambda,
+        **actor_kwargs,
     )
+
+
+def _check_distinct_keys(keys: dict[str, NestedKey | None]) -> None:
+    """Raise ``ValueError`` if two of ``keys`` coincide or one lies under the other."""
+    items = [(name, _key_tuple(k)) for name, k in keys.items() if k is not None]
+    for i, (name_a, a) in enumerate(items):
+        for name_b, b in items[i + 1 :]:
+            n = min(len(a), len(b))
+            if a[:n] == b[:n]:
+                raise ValueError(
+                    f"{name_a}={a if len(a) > 1 else a[0]!r} and "
+                    f"{name_b}={b if len(b) > 1 else b[0]!r} collide (the same entry, or one "
+                    "under the other): every key of a policy must be its own"
+                )
