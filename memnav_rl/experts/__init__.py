@@ -4,6 +4,7 @@ from memnav_rl.experts.astar import ACTION_DELTAS, astar, path_actions
 from memnav_rl.experts.expert import AStarExpert, ExpertPolicy
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN, update_occupancy
 from memnav_rl.experts.planner import UNREACHABLE_ACTION, IncrementalPlanner
+from memnav_rl.experts.se2_expert import SE2Expert, SE2ExpertPolicy
 
 __all__ = [
     "ACTION_DELTAS",
@@ -14,6 +15,8 @@ __all__ = [
     "AStarExpert",
     "ExpertPolicy",
     "IncrementalPlanner",
+    "SE2Expert",
+    "SE2ExpertPolicy",
     "astar",
     "path_actions",
     "update_occupancy",
