@@ -129,7 +129,7 @@ def main(cfg: DictConfig) -> None:
             print(f"\n{err}", file=sys.stderr)
         frames = int(trainer.counters["frames"])
         where = trainer.stop_checkpoint
-        print(f"\ndagger_dnc.py: stopped by {trainer.stop_reason} at {frames:,} frames "
+        print(f"dagger_dnc.py: stopped by {trainer.stop_reason} at {frames:,} frames "
               f"({int(trainer.counters['updates']):,} updates); "
               + (f"resume with: {_resume_command(where)}" if where else "no checkpoint written"),
               file=sys.stderr, flush=True)

@@ -21,10 +21,13 @@ accuracy against the expert of the greedy policy on a fixed set of maps).
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
@@ -42,11 +45,86 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from memnav_rl.objectives import DAggerLoss
-from memnav_rl.trainers.checkpoint import restore_checkpoint, save_checkpoint
+from memnav_rl.trainers.checkpoint import (
+    ensure_writable_dir,
+    remove_stale_temps,
+    restore_checkpoint,
+    save_checkpoint,
+)
 
-__all__ = ["AsyncDAgger", "ExpertMixing", "GreedyValidation", "LinearBeta"]
+__all__ = [
+    "AsyncDAgger",
+    "ExpertMixing",
+    "GreedyValidation",
+    "LinearBeta",
+    "TrainingInterrupted",
+    "WorkerError",
+]
 
 _MODES = ("async", "sync", "single")
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_ERROR_DIR_PREFIX = "memnav_dagger_"
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Raised in the learner when ``SIGINT`` or ``SIGTERM`` stops a training run.
+
+    A subclass of ``KeyboardInterrupt``, so ``except Exception`` does not swallow it.
+    ``signum`` is the signal's number (``signal.SIGINT`` or ``signal.SIGTERM``).
+    """
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        super().__init__(f"training stopped by {signal.Signals(self.signum).name}")
+
+
+class WorkerError(RuntimeError):
+    """A collector worker failed (raised, or died): carries its traceback when it left one."""
+
+
+class _Deferred:
+    """While active, a stop signal is only noted; it is raised when the outermost block
+    ends (so an update of ``theta`` and the counters is never cut in half)."""
+
+    def __init__(self, trainer: AsyncDAgger) -> None:
+        self.trainer = trainer
+
+    def __enter__(self) -> None:
+        self.trainer._defer_depth += 1
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        trainer = self.trainer
+        trainer._defer_depth -= 1
+        pending = trainer._pending_signal
+        if trainer._defer_depth == 0 and pending is not None and exc is None:
+            trainer._pending_signal = None
+            if not trainer._stopping:
+                raise TrainingInterrupted(pending)
+
+
+def _uninterrupted(method: Callable) -> Callable:
+    """Run ``method`` with stop signals deferred to its end."""
+
+    @functools.wraps(method)
+    def wrapper(self: AsyncDAgger, *args, **kwargs):
+        with _Deferred(self):
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
+def _remove_stale_error_dirs() -> None:
+    """Delete worker-report folders of learner processes that no longer run."""
+    for folder in Path(tempfile.gettempdir()).glob(f"{_ERROR_DIR_PREFIX}*_*"):
+        pid_text = folder.name[len(_ERROR_DIR_PREFIX) :].split("_", 1)[0]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except OSError:
+            pass  # alive under another user
 
 
 class LinearBeta:
@@ -324,6 +402,16 @@ class AsyncDAgger:
     global update counter ``J``), ``episodes``, ``successes``, ``validations``,
     ``best_success``, ``best_accuracy``.
 
+    Interruptions: inside ``with trainer:`` (and in :meth:`train`), ``SIGINT`` and
+    ``SIGTERM`` raise :class:`TrainingInterrupted` in the learner (never in the middle of
+    an update, which finishes first), and a failed worker raises :class:`WorkerError`.
+    On either, leaving the block writes ``last.pt`` (atomically) with the state of the
+    last completed update, shuts the workers down, and sets ``stop_reason``
+    (``"SIGINT"``, ``"SIGTERM"`` or ``"worker"``) and ``stop_checkpoint`` (the path
+    written, or ``None`` without ``checkpoint_dir``); the exception then propagates.
+    Worker processes ignore ``SIGINT`` (a Ctrl-C of the process group reaches the learner
+    only, which stops them). Signal handlers are installed from the main thread only.
+
     >>> import torch
     >>> from tensordict.nn import TensorDictModule
     >>> net = TensorDictModule(torch.nn.Linear(145, 4), ["observation"], ["logits"])
@@ -424,6 +512,17 @@ class AsyncDAgger:
         self._next_validation = validate_every
         self._t_start = None
         self._frames_at_start = 0
+        # stop signals and interruption saves (see the class docstring)
+        self._defer_depth = 0
+        self._pending_signal: int | None = None
+        self._signal_received: int | None = None
+        self._stopping = False
+        self._saved_handlers: dict[int, Any] = {}
+        self.stop_reason: str | None = None
+        self.stop_checkpoint: Path | None = None
+        # CSV logs: per scalar, the last step already on disk (resume skips up to it)
+        self._logged_until: dict[str, int] = {}
+        self._validated_at: int | None = None  # updates at the last validation
 
     # ----------------------------------------------------------------- set-up / teardown
     def _beta_now(self) -> float:
@@ -444,6 +543,10 @@ class AsyncDAgger:
         remaining = self._remaining_frames()
         if remaining == 0:
             return self
+        if self.checkpoint_dir is not None:
+            ensure_writable_dir(self.checkpoint_dir, "checkpoint_dir")
+            remove_stale_temps(self.checkpoint_dir)
+        _remove_stale_error_dirs()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
         if self.seed is not None:
@@ -453,7 +556,7 @@ class AsyncDAgger:
         acting = copy.deepcopy(self._learner_actor)
         for p in acting.parameters():
             p.requires_grad_(False)
-        self._error_dir = tempfile.mkdtemp(prefix="memnav_dagger_")
+        self._error_dir = tempfile.mkdtemp(prefix=f"{_ERROR_DIR_PREFIX}{os.getpid()}_")
         make_env = _EnvMaker(self.env_fn, self.policy, self._error_dir)
         common = {
             "frames_per_batch": self.frames_per_batch,
@@ -478,7 +581,16 @@ class AsyncDAgger:
             common.setdefault(
                 "weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(sync=False)}
             )
-            collector = cls([make_env] * self.num_workers, acting, **common)
+            # The workers are started with SIGINT blocked (they inherit the mask), so a
+            # Ctrl-C of the process group reaches the learner only; a stop signal arriving
+            # meanwhile is raised once the collector exists and can be shut down.
+            with _Deferred(self):
+                mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                try:
+                    collector = cls([make_env] * self.num_workers, acting, **common)
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+                self.collector = collector
         self.collector = collector
         if self.seed is not None:
             collector.set_seed(self.seed + 1000 * int(self.counters["updates"]))
@@ -505,10 +617,61 @@ class AsyncDAgger:
             self._pbar = None
 
     def __enter__(self) -> AsyncDAgger:
-        return self.start()
+        self.stop_reason, self.stop_checkpoint = None, None
+        self._signal_received, self._pending_signal, self._stopping = None, None, False
+        self._install_signal_handlers()
+        try:
+            return self.start()
+        except BaseException as err:
+            self.__exit__(type(err), err, err.__traceback__)
+            raise
 
-    def __exit__(self, *exc) -> None:
-        self.shutdown()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        """Shut the workers down; after a stop signal or a worker failure, save ``last.pt``
+        first (the exception propagates)."""
+        self._stopping = True  # further signals are ignored while cleaning up
+        try:
+            reason = None
+            if self._signal_received is not None:
+                reason = signal.Signals(self._signal_received).name
+            elif isinstance(exc, TrainingInterrupted):
+                reason = signal.Signals(exc.signum).name
+            elif isinstance(exc, KeyboardInterrupt):
+                reason = "SIGINT"
+            elif isinstance(exc, WorkerError):
+                reason = "worker"
+            if reason is not None:
+                self.stop_reason = reason
+                try:
+                    self.stop_checkpoint = self.save("last.pt")
+                finally:
+                    self.shutdown()
+            else:
+                self.shutdown()
+        finally:
+            self._restore_signal_handlers()
+            self._stopping = False
+
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread() or self._saved_handlers:
+            return
+        for signum in _STOP_SIGNALS:
+            self._saved_handlers[signum] = signal.signal(signum, self._on_signal)
+
+    def _restore_signal_handlers(self) -> None:
+        for signum, handler in self._saved_handlers.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        self._saved_handlers = {}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self._stopping:
+            return
+        if self._defer_depth > 0:
+            if self._pending_signal is None:
+                self._pending_signal = signum
+            return
+        self._signal_received = signum
+        raise TrainingInterrupted(signum)
 
     # ----------------------------------------------------------------- Algorithm 1 steps
     def collect(self) -> Iterator[TensorDictBase]:
@@ -536,12 +699,13 @@ class AsyncDAgger:
                 reports = sorted(Path(self._error_dir).glob("worker-*.txt")) if self._error_dir else []
                 if reports:
                     text = "\n".join(f"--- {p.stem} ---\n{p.read_text()}" for p in reports)
-                    raise RuntimeError(
+                    raise WorkerError(
                         f"a DAgger worker failed ({err}); its traceback:\n{text}"
                     ) from err
-                raise
+                raise WorkerError(f"a DAgger worker failed: {type(err).__name__}: {err}") from err
             yield batch
 
+    @_uninterrupted
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One update of ``theta`` from one window: d theta = grad H, then RMSProp.
 
@@ -610,12 +774,12 @@ class AsyncDAgger:
             for key in ("loss_objective", "loss_l2", "accuracy", "policy_lag", "beta"):
                 vals = [h[key] for h in window if key in h]
                 if vals:
-                    self.logger.log_scalar(f"train/{key}", sum(vals) / len(vals), step=frames)
+                    self._log_scalar(f"train/{key}", sum(vals) / len(vals), frames)
             eps = sum(h["episodes"] for h in window)
             if eps:
                 succ = sum(h["successes"] for h in window)
-                self.logger.log_scalar("train/episode_success", succ / eps, step=frames)
-            self.logger.log_scalar("train/fps", self.frames_per_second(), step=frames)
+                self._log_scalar("train/episode_success", succ / eps, frames)
+            self._log_scalar("train/fps", self.frames_per_second(), frames)
         if self._pbar is not None and updates % self.log_every == 0:
             window = self.history[-self.log_every :]
             acc = sum(h["accuracy"] for h in window) / len(window)
@@ -642,40 +806,59 @@ class AsyncDAgger:
         return (int(self.counters["frames"]) - self._frames_at_start) / max(elapsed, 1e-9)
 
     def validate(self) -> dict[str, float]:
-        """Run the validator, log it, save ``last.pt`` and (if better) ``best.pt``."""
+        """Run the validator, log it, save ``last.pt`` and (if better) ``best.pt``.
+
+        Right after a validation with no update since (the final validation of a run
+        whose last update was validated), the validator is not run again: its result is
+        returned and only ``last.pt`` is written.
+        """
         result: dict[str, float] = {}
+        if self.last_validation and self._validated_at == int(self.counters["updates"]):
+            self.save("last.pt")
+            return dict(self.last_validation)
         if self.validator is not None:
             result = {k: float(v) for k, v in self.validator(self.policy).items()}
             self.counters["validations"] += 1
             self.last_validation = result
+            self._validated_at = int(self.counters["updates"])
             frames = int(self.counters["frames"])
             if self.logger is not None:
                 for key, value in result.items():
-                    self.logger.log_scalar(f"val/{key}", value, step=frames)
+                    self._log_scalar(f"val/{key}", value, frames)
             better = (result.get("success", 0.0), result.get("accuracy", 0.0)) > (
                 self.counters["best_success"],
                 self.counters["best_accuracy"],
             )
             if better:
-                self.counters["best_success"] = result.get("success", 0.0)
-                self.counters["best_accuracy"] = result.get("accuracy", 0.0)
-                self.save("best.pt")
+                with _Deferred(self):  # the best counters and best.pt change together
+                    previous = (self.counters["best_success"], self.counters["best_accuracy"])
+                    self.counters["best_success"] = result.get("success", 0.0)
+                    self.counters["best_accuracy"] = result.get("accuracy", 0.0)
+                    try:
+                        self.save("best.pt")
+                    except BaseException:
+                        self.counters["best_success"], self.counters["best_accuracy"] = previous
+                        raise
         self.save("last.pt")
         return result
+
+    def _log_scalar(self, name: str, value: float, step: int) -> None:
+        """``logger.log_scalar``, except for steps a resumed CSV log already holds."""
+        if step <= self._logged_until.get(name, -1):
+            return
+        self.logger.log_scalar(name, value, step=step)
 
     # ----------------------------------------------------------------- whole loop
     def train(self) -> dict[str, float]:
         """Run Algorithm 1 to ``total_frames``; return the final counters and validation."""
-        try:
-            self.start()
+        with self:  # SIGINT, SIGTERM, a failed worker: last.pt is written, workers stopped
             for batch in self.collect():  # each learner's latest j_max steps
                 metrics = self.update(batch)  # accumulate d theta, asynchronous update, J += 1
                 self.push_weights()  # the global theta reaches every learner
                 self.log(metrics)
-        finally:
             self.shutdown()
-        if self.validator is not None or self.checkpoint_dir is not None:
-            self.validate()
+            if self.validator is not None or self.checkpoint_dir is not None:
+                self.validate()
         return {**self.counters, **{f"val_{k}": v for k, v in self.last_validation.items()}}
 
     # ----------------------------------------------------------------- checkpoints
@@ -694,6 +877,12 @@ class AsyncDAgger:
         """Continue from a checkpoint: weights, optimizer state and counters.
 
         Call before :meth:`start` / :meth:`train`; training goes on to ``total_frames``.
+        The optimizer must be of the checkpoint's kind (else ``ValueError``, before any
+        worker starts); its hyperparameters (``lr``, ...) are the ones it was built with,
+        and those that differ from the checkpoint's are listed in the returned
+        ``ckpt["optimizer_changes"]``. A ``CSVLogger``'s files are cut back to the rows
+        of steps up to the checkpoint's frames (rows written after it belong to the run
+        that was abandoned), and steps already on disk are not written again.
         """
         if self.collector is not None:
             raise RuntimeError("resume() must be called before start(): the workers are running")
@@ -705,4 +894,43 @@ class AsyncDAgger:
         if self.validate_every is not None:
             frames = int(self.counters["frames"])
             self._next_validation = (frames // self.validate_every + 1) * self.validate_every
+        self._logged_until = _trim_csv_logs(self.logger, int(self.counters["frames"]))
         return ckpt
+
+
+def _trim_csv_logs(logger: Any, frames: int) -> dict[str, int]:
+    """Cut a ``CSVLogger``'s scalar files back to the rows of steps <= ``frames``.
+
+    TorchRL's CSV logger appends ``step,value`` lines to ``scalars/<name>.csv``; a resumed
+    run would otherwise add a second row for the steps it repeats. Returns, per scalar
+    name, the last step left on disk. Other loggers are left alone (empty dict).
+    """
+    from torchrl.record.loggers.csv import CSVLogger
+
+    if not isinstance(logger, CSVLogger):
+        return {}
+    experiment = logger.experiment
+    root = Path(experiment.log_dir) / "scalars"
+    last: dict[str, int] = {}
+    for path in sorted(root.rglob("*.csv")) if root.is_dir() else []:
+        kept = []
+        lines = path.read_text().splitlines()
+        for line in lines:
+            try:
+                step = int(float(line.split(",", 1)[0]))
+            except ValueError:
+                continue
+            if step <= frames:
+                kept.append(line)
+                last_step = step
+        name = path.relative_to(root).with_suffix("").as_posix()
+        if kept:
+            last[name] = last_step
+        if len(kept) != len(lines):
+            handle = experiment.files.pop(str(path), None)
+            if handle is not None:
+                handle.close()
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text("".join(f"{line}\n" for line in kept))
+            os.replace(tmp, path)
+    return last
