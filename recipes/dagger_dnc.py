@@ -71,15 +71,31 @@ def main(cfg: DictConfig) -> None:
     # Global shared parameters theta: the policy; J, the update counter, lives in the trainer.
     policy = utils.make_policy(cfg.model)
     config["model"] = dict(policy.config)
-    # L2 on the memory/LSTM group exists for dnc_reg only; other archs ignore loss.l2_lambda.
-    has_l2_group = bool(getattr(policy, "regularized_parameters", list)())
+    # L2 acts on a group: dnc_reg's own memory/LSTM group (loss.l2_group=auto) or the LSTM
+    # layer (l2_group=lstm); archs without a group ignore loss.l2_lambda. l2_norm=decoupled
+    # moves the penalty from the loss into the optimizer (AdamW weight decay on the group).
+    l2_norm = str(cfg.loss.get("l2_norm", "sum"))
+    group = utils.l2_group(policy, str(cfg.loss.get("l2_group", "auto")))
+    decoupled = l2_norm == "decoupled"
     loss = DAggerLoss(
         policy,
-        l2_lambda=cfg.loss.l2_lambda if has_l2_group else None,
+        l2_lambda=cfg.loss.l2_lambda if group else None,
+        l2_params=group or None,
+        l2_norm="sum" if decoupled else l2_norm,
         mask_unreachable=cfg.loss.mask_unreachable,
         reduction=cfg.loss.reduction,
     )
-    optimizer = utils.make_optimizer(policy, cfg.optim)
+    weight_decay = 0.0
+    if decoupled and group:
+        weight_decay = float(loss.l2_lambda)  # loss.l2_lambda, or the policy's own (null)
+        loss = DAggerLoss(
+            policy,
+            l2_lambda=0.0,
+            l2_params=group,
+            mask_unreachable=cfg.loss.mask_unreachable,
+            reduction=cfg.loss.reduction,
+        )
+    optimizer = utils.make_optimizer(policy, cfg.optim, decay_params=group, weight_decay=weight_decay)
     window = cfg.collector.window
     trainer = AsyncDAgger(
         policy,

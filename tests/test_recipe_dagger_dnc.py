@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from memnav_rl.trainers import load_policy
+from memnav_rl.trainers import load_checkpoint, load_policy
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "dagger_dnc.py"
 
@@ -45,3 +45,25 @@ def test_tiny_run_writes_checkpoints_and_prints_the_paper_table(tmp_path):
     policy, config = load_policy(ckpt / "last.pt")
     assert config["model"]["arch"] == policy.config["arch"] == "lstm"
     assert "400 frames" in out.stdout.replace(",", "")
+
+
+@pytest.mark.slow
+def test_the_l2_settings_reach_the_loss_and_the_optimizer(tmp_path):
+    def run(name, *overrides):
+        cmd = [
+            sys.executable, str(RECIPE), "collector.mode=single", "collector.total_frames=40",
+            "env.envs_per_worker=4", "env.val_stride=40", "logger.progress_bar=false",
+            "logger.backend=", f"logger.log_dir={tmp_path}", f"logger.exp_name={name}",
+            "eval.enabled=false", f"hydra.run.dir={tmp_path / ('hydra_' + name)}", *overrides,
+        ]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return load_checkpoint(tmp_path / name / "checkpoints" / "last.pt")
+
+    decoupled = run("decoupled", "model.arch=dnc_reg", "loss.l2_norm=decoupled", "loss.l2_lambda=0.01")
+    assert decoupled["optimizer_class"] == "AdamW"
+    decays = sorted(g["weight_decay"] for g in decoupled["optimizer"]["param_groups"])
+    assert decays == [0.0, 0.01]
+    lstm = run("lstm", "model.arch=lstm", "loss.l2_group=lstm", "loss.l2_lambda=0.1")
+    assert lstm["optimizer_class"] == "Adam"
+    assert lstm["config"]["loss"]["l2_group"] == "lstm"
