@@ -1,0 +1,179 @@
+"""recipes/reproduce_paper.py and recipes/study_report.py: the study's grid, resume, report."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import study
+import study_report
+
+from memnav_rl.trainers import load_policy
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+TINY = [
+    "--override=collector.mode=single",
+    "--override=collector.total_frames=200",
+    "--override=env.envs_per_worker=4",
+    "--override=env.val_stride=40",
+    "--override=logger.validate_every=100",
+    "--max-maps=2",
+    "--vc-episodes=8",
+]
+
+
+def _recipe(*args: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(RECIPES / "reproduce_paper.py"), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=500, check=False)
+
+
+@pytest.mark.slow
+def test_a_tiny_grid_writes_every_artifact_skips_what_is_done_and_resumes(tmp_path):
+    out = tmp_path / "results"
+    grid = ["--protocols", "fast", "--archs", "ff", "lstm", "--seeds", "0", "--out", str(out)]
+    first = _recipe("run", *grid, *TINY)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-3000:]
+    assert "2 runs planned, 0 done, 2 to do" in first.stdout
+    for arch in ("ff", "lstm"):
+        run_dir = out / "fast" / arch / "seed0"
+        status = json.loads((run_dir / "run.json").read_text())
+        assert status["state"] == "done" and status["frames"] == 200
+        assert status["overrides"][:2] == [f"model.arch={arch}", "env.seed=0"]
+        with open(run_dir / "episodes.csv") as fh:
+            rows = list(csv.DictReader(fh))
+        # 2 test sets x 3 draws x the first 2 maps of each
+        assert len(rows) == 12
+        assert {(r["test_set"], r["draw"]) for r in rows} == {
+            (s, str(d)) for s in ("interp", "extrap") for d in (0, 1, 2)
+        }
+        with open(run_dir / "vc.csv") as fh:
+            assert [r["class"] for r in csv.DictReader(fh)] == ["down", "right", "up", "left"]
+        assert (run_dir / "pca.csv").is_file()  # seed 0 keeps Fig. 4's projection
+        assert (run_dir / "logs" / "scalars" / "val" / "success.csv").is_file()
+        assert (run_dir / "checkpoints" / "best.pt").is_file()
+
+    # A second call finds everything done and trains nothing.
+    log = out / "fast" / "ff" / "seed0" / "train.log"
+    before = log.read_text()
+    second = _recipe("run", *grid, *TINY)
+    assert second.returncode == 0 and "2 runs planned, 2 done, 0 to do" in second.stdout
+    assert log.read_text() == before
+
+    # A run that stopped before its status said "trained" continues from its last.pt.
+    status_path = out / "fast" / "ff" / "seed0" / "run.json"
+    status = json.loads(status_path.read_text())
+    status.update(state="training", trained=False)
+    status_path.write_text(json.dumps(status))
+    third = _recipe("run", *grid, *TINY)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "+resume=" in log.read_text().split("$ ")[-1]
+    assert json.loads(status_path.read_text())["state"] == "done"
+
+    # The report and the zoo from those runs.
+    doc = tmp_path / "reproduction.md"
+    report = _recipe("report", "--out", str(out), "--doc", str(doc))
+    assert report.returncode == 0, report.stderr[-3000:]
+    text = doc.read_text()
+    assert "| FF | Cul-de-sac | 1 |" in text and "| LSTM | Parallel Walls | 1 |" in text
+    assert (out / "fast" / "tables_III_IV.csv").is_file() and (out / "figures" / "fig5_fast.png").is_file()
+    zoo = _recipe("zoo", "--out", str(out))
+    assert zoo.returncode == 0, zoo.stderr[-3000:]
+    policy, config = load_policy(out / "zoo" / "fast_lstm.pt")
+    assert policy.arch == "lstm" and config["model"]["arch"] == "lstm"
+
+
+def test_an_unknown_run_is_refused_with_exit_2(tmp_path):
+    res = _recipe("one", "fast", "transformer", "0", "--out", str(tmp_path))
+    assert res.returncode == 2
+    assert "no run fast/transformer/seed0 in the study" in res.stderr
+
+
+def test_the_plan_lists_each_protocol_and_selects_archs_and_seeds():
+    runs = study.plan(["fast", "paper"], archs=["dnc"], seeds=[0, 2])
+    assert [r.key for r in runs] == ["fast/dnc/seed0", "fast/dnc/seed2", "paper/dnc/seed0", "paper/dnc/seed2"]
+    paper = runs[2]
+    assert "preset=paper" in paper.overrides and paper.frames == 1_000_000
+    assert len(study.protocol_runs("fast")) == 20 and len(study.protocol_runs("reg_sweep")) == 15
+    with pytest.raises(ValueError, match=r"archs must come from .*got \['gru'\]"):
+        study.plan(["fast"], archs=["gru"])
+
+
+# ----------------------------------------------------------------- the report, on fixtures
+def _write_run(out: Path, arch: str, seed: int, interp_cds: list[bool], extrap_cds: list[bool],
+               eta: float, radius: float) -> None:
+    """A finished run: per draw the same episodes; parallel walls all succeed."""
+    run_dir = out / "fast" / arch / f"seed{seed}"
+    run_dir.mkdir(parents=True)
+    status = {"state": "done", "protocol": "fast", "name": arch, "arch": arch, "seed": seed,
+              "frames": 300000, "train_wall_s": 100.0, "eval_wall_s": 5.0, "vc_wall_s": 1.0,
+              "overrides": [], "variant": {}, "code": "abc1234",
+              "hardware": {"cpus": 2, "processor": "x86_64", "torch": "2.13.0"}}
+    (run_dir / "run.json").write_text(json.dumps(status))
+    fields = ["test_set", "draw", "kind", "length", "success", "class_accuracy", "astar_ratio"]
+    with open(run_dir / "episodes.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for test_set, cds, length in (("interp", interp_cds, 5), ("extrap", extrap_cds, 60)):
+            for draw in (0, 1, 2):
+                for ok in cds:
+                    w.writerow(dict(test_set=test_set, draw=draw, kind="cul_de_sac", length=length,
+                                    success=ok, class_accuracy=1.0 if ok else 0.5,
+                                    astar_ratio=1.0 if ok else ""))
+                w.writerow(dict(test_set=test_set, draw=draw, kind="parallel_walls", length=length,
+                                success=True, class_accuracy=1.0, astar_ratio=1.0))
+    with open(run_dir / "vc.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["model", "radius", "class", "eta_est", "margin",
+                                           "n_support", "train_error_pct"])
+        w.writeheader()
+        for action in ("down", "right", "up", "left"):
+            w.writerow(dict(model=arch, radius=radius, **{"class": action}, eta_est=eta, margin=0.5,
+                            n_support=10, train_error_pct=1.0))
+
+
+def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp_path):
+    out = tmp_path / "results"
+    T1 = 12.706205  # t_{0.975, 1}: two seeds
+    # FF: interp cul-de-sac success 1/2 and 2/2 over the two seeds -> 50 % and 100 %
+    _write_run(out, "ff", 0, [True, False], [False, False], 900.0, 30.0)
+    _write_run(out, "ff", 1, [True, True], [False, False], 1100.0, 34.0)
+    for arch, eta in (("lstm", 100.0), ("dnc", 300.0), ("dnc_reg", 10.0)):
+        for seed in (0, 1):
+            extrap = [True, True] if arch != "dnc" else [True, False]
+            _write_run(out, arch, seed, [True, True], extrap, eta + seed, 5.0)
+    doc = study_report.write_report(out, tmp_path / "docs" / "reproduction.md")
+    text = doc.read_text()
+    half = T1 * 35.35533905932738 / 2**0.5  # s of (50, 100) is 35.355; / sqrt(2)
+    assert f"| FF | Cul-de-sac | 2 | 75.0 [{75 - half:.1f}, {75 + half:.1f}] |" in text
+    # equal seeds: a zero-width interval; the paper's numbers beside ours
+    assert "| LSTM | Parallel Walls | 2 | 100.0 [100.0, 100.0] | 100.0 [100.0, 100.0] | 1.000 [1.000, 1.000] " \
+           "| 100.0 / 100.0 / 1.000 |" in text
+    assert "| regularized DNC LSTM | 0 | 300,000 | 100.0 / 100.0 | 100.0 / 100.0 | 100.0 | 1.000 | 10.0 | 5.00 |" in text
+    # Table II: the radius over seeds and the paper's beside it
+    assert "| FF (32.00 [6.59, 57.41]; paper 37.2) | η_est | 1000.0 [-270.6, 2270.6] (paper 8558.6) |" in text
+    verdicts = {c["claim"]: c["verdict"] for c in study_report.claims(study_report.load_runs(out), "fast")}
+    assert verdicts["FF fails on cul-de-sacs (interpolation cul-de-sac success far below the memory nets)"] == "reproduced"
+    assert verdicts["The memory nets reach 100 % success on interpolation"] == "reproduced"
+    assert verdicts["The VC ranking is regularized DNC < LSTM < DNC < FF"] == "reproduced"
+    # dnc_reg and lstm tie at 100 %: best, but not alone above the others' intervals
+    assert verdicts["The regularized DNC generalizes best on extrapolation, with an A* ratio ≈ 1"] == "partly"
+    assert verdicts["The DNC overfits: about 55 % extrapolation success, below the LSTM and the regularized DNC"] == "reproduced"
+    rc = study_report.rank_correlation(study_report.load_runs(out), "fast")
+    assert rc["n"] == 8 and rc["vc_order"] == ["dnc_reg", "lstm", "dnc", "ff"]
+    assert rc["spearman"] < 0
+
+
+def test_run_metrics_average_the_draws_like_a_hand_count(tmp_path):
+    out = tmp_path / "results"
+    _write_run(out, "ff", 0, [True, False, False, False], [False], 1.0, 1.0)
+    (run,) = study_report.load_runs(out)
+    m = study_report.run_metrics(run, "interp", "cul_de_sac")
+    assert m["success"] == pytest.approx(25.0)
+    assert m["class_acc"] == pytest.approx(100 * (1.0 + 3 * 0.5) / 4)
+    assert m["astar"] == pytest.approx(1.0)  # the mean over successful episodes only
+    both = study_report.run_metrics(run, "interp", None)
+    assert both["success"] == pytest.approx(40.0)  # 2 of 5 per draw
