@@ -365,3 +365,79 @@ def test_corridor_readings_same_entering_and_leaving_every_kind_and_length(orien
         side = d[::-1]
         assert grid[tuple(deepest + side)] and grid[tuple(deepest - side)]
         assert tuple(deepest) in seen[i]
+
+
+# ---------------------------------------------------------------- dtype (issue 15, point 6)
+FLOATS = ("lidar", "goal_heading", "observation")
+
+
+@pytest.mark.parametrize("cache", [True, False])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
+def test_dtype_casts_every_float_entry_and_only_that(dtype, cache):
+    envs = [
+        GridNavEnv(MIXED, batch_size=[5], seed=2, max_steps=30, lidar_cache=cache, dtype=dt)
+        for dt in (torch.float32, dtype)
+    ]
+    assert envs[1].dtype == dtype
+    check_env_specs(GridNavEnv(MIXED, batch_size=[5], lidar_cache=cache, dtype=dtype), seed=None)
+    for key in FLOATS:
+        assert envs[1].observation_spec[key].dtype == dtype
+    assert envs[1].reward_spec.dtype == dtype
+    assert envs[1].observation_spec["position"].dtype == torch.int64
+    actions = torch.randint(4, (40, 5), generator=torch.Generator().manual_seed(1))
+    tds = [env.reset() for env in envs]
+    for t in range(40):
+        for key in FLOATS:
+            assert tds[1][key].dtype == dtype
+            # the same readings as the float32 env, rounded once to the dtype
+            assert torch.equal(tds[1][key], tds[0][key].to(dtype)), (t, key)
+        assert torch.equal(tds[1]["position"], tds[0]["position"])
+        outs = []
+        for k, env in enumerate(envs):
+            tds[k]["action"] = actions[t]
+            out, tds[k] = env.step_and_maybe_reset(tds[k])
+            outs.append(out["next"])
+        assert outs[1]["reward"].dtype == dtype
+        assert torch.equal(outs[1]["reward"], outs[0]["reward"].to(dtype))
+        assert torch.equal(outs[1]["done"], outs[0]["done"])
+
+
+def test_float64_policy_rolls_out_on_a_float64_env():
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from memnav_rl import make_policy
+
+    torch.manual_seed(0)
+    policy32 = make_policy("lstm")
+    policy64 = make_policy("lstm")
+    policy64.load_state_dict(policy32.state_dict())
+    policy64 = policy64.to(torch.float64)
+    rollouts = []
+    for policy, dtype in ((policy32, torch.float32), (policy64, torch.float64)):
+        env = GridNavEnv(MIXED, batch_size=[3], seed=4, max_steps=25, dtype=dtype)
+        env = TransformedEnv(env, policy.make_tensordict_primer())
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            rollouts.append(env.rollout(30, policy, break_when_any_done=False))
+    td32, td64 = rollouts
+    assert td64["logits"].dtype == torch.float64
+    assert td64["next", "recurrent_state_h"].dtype == torch.float64
+    # the float64 policy computes what the float32 one does, to float32 rounding
+    torch.testing.assert_close(td64["logits"], td32["logits"].double(), atol=1e-5, rtol=1e-5)
+    assert torch.equal(td64["action"], td32["action"])
+    assert torch.equal(td64["next", "position"], td32["next", "position"])
+
+
+@pytest.mark.parametrize("bad", [torch.int64, torch.bool, torch.complex64, "float64", np.float64])
+def test_dtype_must_be_a_floating_torch_dtype(bad):
+    with pytest.raises(ValueError, match=r"dtype must be one of .*float64.* got"):
+        GridNavEnv(MIXED, dtype=bad)
+
+
+def test_non_integer_arguments_are_named():
+    with pytest.raises(ValueError, match=r"max_steps must be an int >= 1 .* got 2\.5"):
+        GridNavEnv(MIXED, max_steps=2.5)
+    with pytest.raises(ValueError, match=r"max_steps must be an int >= 1 .* got '200'"):
+        GridNavEnv(MIXED, max_steps="200")
+    with pytest.raises(ValueError, match=r"seed must be None or an int, got 1\.5"):
+        GridNavEnv(MIXED, seed=1.5)

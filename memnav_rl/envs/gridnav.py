@@ -28,13 +28,16 @@ from torchrl.envs import EnvBase
 from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table, lidar_scan
 from memnav_rl.envs.maps import MapSpec, map_set
 
-__all__ = ["ACTIONS", "LIDAR_CACHE_BYTES", "GridNavEnv"]
+__all__ = ["ACTIONS", "FLOAT_DTYPES", "LIDAR_CACHE_BYTES", "GridNavEnv"]
 
 #: ``(d_row, d_col)`` of each action, in the paper's order: down, right, up, left.
 ACTIONS: tuple[tuple[int, int], ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 #: With ``lidar_cache=None`` the per-cell observation table is built when it needs at
 #: most this many bytes; otherwise the lidar is traced at every step.
 LIDAR_CACHE_BYTES: int = 128 * 2**20
+
+#: The dtypes ``GridNavEnv(dtype=...)`` accepts for its floating-point entries.
+FLOAT_DTYPES: tuple[torch.dtype, ...] = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 
 _SAMPLINGS = ("random", "cycle")
 
@@ -71,18 +74,24 @@ class GridNavEnv(EnvBase):
             gather per step), ``False`` traces the beams at every step, ``None`` caches
             when the table needs at most :data:`LIDAR_CACHE_BYTES`. Both give identical
             readings.
+        dtype: dtype of every floating-point entry (``"lidar"``, ``"goal_heading"``,
+            ``"observation"``, ``"reward"``) and of their specs, one of
+            :data:`FLOAT_DTYPES`; e.g. ``torch.float64`` for a policy moved with
+            ``.to(torch.float64)``. The values are the float32 env's, rounded once to
+            ``dtype`` (the lidar is traced in float32).
 
-    Specs (``B`` = batch size; ``H, W`` = canvas size):
+    Specs (``B`` = batch size; ``H, W`` = canvas size; float = ``dtype``, float32 by
+    default):
 
-    - observation: ``"lidar"`` ``[B, 144]`` float32 metres in ``[0, 5]``;
-      ``"goal_heading"`` ``[B, 1]`` float32 ``atan2(y - y_g, x - x_g)`` in ``[-π, π]``;
+    - observation: ``"lidar"`` ``[B, 144]`` float metres in ``[0, 5]``;
+      ``"goal_heading"`` ``[B, 1]`` float ``atan2(y - y_g, x - x_g)`` in ``[-π, π]``;
       ``"observation"`` ``[B, 145]`` lidar then heading; ``"position"``, ``"goal"``
       ``[B, 2]`` int64 ``(row, col)``; ``"obstacle_length"`` ``[B, 1]`` int64 and
       ``"cul_de_sac"`` ``[B, 1]`` bool (episode constants); ``"step_count"`` ``[B, 1]``
       int64; ``"is_init"`` ``[B, 1]`` bool, True on reset, False after a step.
     - action: ``"action"`` ``[B]`` int64, ``Categorical(4)``. Anything else (another shape,
       dtype or value) raises ``ValueError``.
-    - reward ``[B, 1]`` float32 in ``{-1, 0, 1}``; ``"done"``, ``"terminated"``,
+    - reward ``[B, 1]`` float in ``{-1, 0, 1}``; ``"done"``, ``"terminated"``,
       ``"truncated"`` ``[B, 1]`` bool.
 
     Partial resets: ``env.reset(td)`` with ``td["_reset"]`` ``[B, 1]`` bool resets only
@@ -114,6 +123,7 @@ class GridNavEnv(EnvBase):
         seed: int | None = None,
         sampling: str = "random",
         lidar_cache: bool | None = None,
+        dtype: torch.dtype = torch.float32,
     ) -> None:
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
@@ -122,9 +132,17 @@ class GridNavEnv(EnvBase):
             raise ValueError(f"sampling must be one of {_SAMPLINGS}, got {sampling!r}")
         if lidar_cache not in (None, True, False):
             raise ValueError(f"lidar_cache must be None, True or False, got {lidar_cache!r}")
+        if not isinstance(dtype, torch.dtype) or dtype not in FLOAT_DTYPES:
+            raise ValueError(
+                f"dtype must be one of {', '.join(map(str, FLOAT_DTYPES))} (a torch.dtype), "
+                f"got {dtype!r}"
+            )
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise ValueError(f"seed must be None or an int, got {seed!r}")
         super().__init__(device=device if device is not None else "cpu", batch_size=batch_size)
         self._maps = _as_maps(maps)
         self.sampling = sampling
+        self._dtype = dtype
         n_env = batch_size[0]
         self._max_steps = self._as_max_steps(max_steps, n_env)
         self._build_static(lidar_cache)
@@ -145,8 +163,12 @@ class GridNavEnv(EnvBase):
 
     # ----------------------------------------------------------------- construction
     def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
-        values = [max_steps] * n_env if isinstance(max_steps, (int, np.integer)) else max_steps
-        values = list(values)
+        if isinstance(max_steps, (int, np.integer)):
+            values = [max_steps] * n_env
+        elif isinstance(max_steps, (str, bytes)) or not hasattr(max_steps, "__iter__"):
+            values = []  # refused below, with the value named
+        else:
+            values = [v.item() if isinstance(v, torch.Tensor) else v for v in max_steps]
         if len(values) != n_env or any(
             isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in values
         ):
@@ -182,7 +204,7 @@ class GridNavEnv(EnvBase):
         self._canvas_flat = self._canvases.reshape(-1)
         self._cell_pos = as_t(np.concatenate(positions))
         self._next_cell = as_t(np.concatenate(nexts))
-        self._cell_reward = as_t(np.concatenate(rewards))
+        self._cell_reward = as_t(np.concatenate(rewards)).to(self._dtype)
         self._start_cells = as_t(
             [offsets[m] + s[0] * g.shape[1] + s[1] for m, (g, s, _) in enumerate(built)]
         )
@@ -191,12 +213,13 @@ class GridNavEnv(EnvBase):
         self._culs = as_t([s.cul_de_sac for s in self._maps]).unsqueeze(-1)
         self._beams = beam_table(device=dev)
         if lidar_cache is None:
-            lidar_cache = sum(sizes) * (NUM_BEAMS + 1) * 4 <= LIDAR_CACHE_BYTES
+            itemsize = torch.empty((), dtype=self._dtype).element_size()
+            lidar_cache = sum(sizes) * (NUM_BEAMS + 1) * itemsize <= LIDAR_CACHE_BYTES
         self._obs_table = self._observation_table(built, offsets) if lidar_cache else None
 
     def _observation_table(self, built: list, offsets: np.ndarray) -> torch.Tensor:
-        """``[number of cells, 145]`` float32: the observation at every free cell of every
-        map (rows of wall cells are zero; no robot ever stands there)."""
+        """``[number of cells, 145]`` in ``dtype``: the observation at every free cell of every
+        map (rows of wall cells are zero; no robot ever stands there), computed in float32."""
         _canonical_lidars([dataclasses.replace(s, orientation=0) for s in self._maps])
         rows = []
         for m, spec in enumerate(self._maps):
@@ -204,22 +227,26 @@ class GridNavEnv(EnvBase):
             ids = slice(int(offsets[m]), int(offsets[m]) + built[m][0].size)
             heading = _heading(self._cell_pos[ids], self._goals[m].expand(len(lidar), 2))
             rows.append(torch.cat([lidar, heading], dim=-1))
-        return torch.cat(rows)
+        return torch.cat(rows).to(self._dtype)
 
     def _make_specs(self) -> None:
         bs = self.batch_size
-        dev = self.device
+        dev, dt = self.device, self._dtype
         h, w = self.canvas_shape
         cell_high = torch.tensor([h - 1, w - 1], dtype=torch.int64)
+        # bounds in float32, then rounded to dtype as the values are (float32's pi exceeds
+        # float64's, so a float64 bound of math.pi would refuse the heading pi)
         obs_low = torch.zeros(NUM_BEAMS + 1)
         obs_high = torch.full((NUM_BEAMS + 1,), MAX_RANGE)
         obs_low[-1], obs_high[-1] = -math.pi, math.pi
+        obs_low, obs_high = obs_low.to(dt), obs_high.to(dt)
         self.observation_spec = Composite(
-            lidar=Bounded(0.0, MAX_RANGE, (*bs, NUM_BEAMS), dev, torch.float32),
-            goal_heading=Bounded(-math.pi, math.pi, (*bs, 1), dev, torch.float32),
+            lidar=Bounded(0.0, MAX_RANGE, (*bs, NUM_BEAMS), dev, dt),
+            goal_heading=Bounded(
+                obs_low[-1:].expand(*bs, 1), obs_high[-1:].expand(*bs, 1), (*bs, 1), dev, dt
+            ),
             observation=Bounded(
-                obs_low.expand(*bs, -1), obs_high.expand(*bs, -1), (*bs, NUM_BEAMS + 1), dev,
-                torch.float32,
+                obs_low.expand(*bs, -1), obs_high.expand(*bs, -1), (*bs, NUM_BEAMS + 1), dev, dt
             ),
             position=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
             goal=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
@@ -232,7 +259,7 @@ class GridNavEnv(EnvBase):
             device=dev,
         )
         self.action_spec = Categorical(len(ACTIONS), bs, dev, torch.int64)
-        self.reward_spec = Bounded(-1.0, 1.0, (*bs, 1), dev, torch.float32)
+        self.reward_spec = Bounded(-1.0, 1.0, (*bs, 1), dev, dt)
         self.full_done_spec = Composite(
             done=Categorical(2, (*bs, 1), dev, torch.bool),
             terminated=Categorical(2, (*bs, 1), dev, torch.bool),
@@ -242,6 +269,11 @@ class GridNavEnv(EnvBase):
         )
 
     # ----------------------------------------------------------------- public state
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the floating-point entries (``dtype=`` of the constructor)."""
+        return self._dtype
+
     @property
     def maps(self) -> list[MapSpec]:
         """The maps episodes are drawn from."""
@@ -278,6 +310,8 @@ class GridNavEnv(EnvBase):
             base = self._s.map_idx * (h * w)
             lidar = _trace(self._canvas_flat, base, pos, (h, w), self._beams)
             heading = _heading(pos, self._s.goal)
+            if self._dtype is not torch.float32:
+                lidar, heading = lidar.to(self._dtype), heading.to(self._dtype)
             obs = torch.cat([lidar, heading], dim=-1)
         return {
             "lidar": lidar,
