@@ -89,3 +89,20 @@ def test_rollout_frames_and_saving(tmp_path):
         save_frames(frames, tmp_path / "run.jpg")
     with pytest.raises(ValueError, match="frames"):
         save_frames([], tmp_path / "x.png")
+
+
+def test_canvas_pads_a_frame_to_a_fixed_size():
+    grid, start, goal = MapSpec("parallel_walls", 3, 90).build()
+    z = lidar_scan(torch.as_tensor(grid)[None], torch.tensor([start]))[0]
+    alone = render_frame(grid, start, goal, z, cell_px=PX)
+    canvas = (grid.shape[0] + 4, grid.shape[1] + 7)
+    img = render_frame(grid, start, goal, z, cell_px=PX, canvas=canvas)
+    assert img.shape == (canvas[0] * PX, canvas[1] * PX, 3)
+    h, w = alone.shape[:2]
+    assert np.array_equal(img[:h, :w], alone)
+    assert (img[h:] == COLORS["pad"]).all() and (img[:, w:] == COLORS["pad"]).all()
+    assert COLORS["pad"] not in {COLORS[k] for k in COLORS if k != "pad"}
+    assert np.array_equal(render_frame(grid, start, goal, z, cell_px=PX, canvas=grid.shape), alone)
+    for bad in ((grid.shape[0] - 1, grid.shape[1]), (30,), (30.0, 40), "30x40"):
+        with pytest.raises(ValueError, match="canvas"):
+            render_frame(grid, start, goal, cell_px=PX, canvas=bad)

@@ -2,7 +2,8 @@
 
 A frame shows the map (walls dark, free cells white), the path driven so far (light
 blue), the goal (green), the robot (red) and the lidar's hit points (orange dots where a
-beam ended on an obstacle closer than the range). Pixel ``(i, j)`` of a frame drawn with
+beam ended on an obstacle closer than the range); a frame padded to a larger canvas
+(``canvas=``) shows the rest in mid grey. Pixel ``(i, j)`` of a frame drawn with
 ``cell_px`` pixels per cell covers world point ``(x, y) = ((j + 0.5) / cell_px,
 (i + 0.5) / cell_px)``, so the image has row 0 at the top, as the grid.
 """
@@ -28,6 +29,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "goal": (0, 170, 0),
     "robot": (220, 30, 30),
     "hit": (255, 140, 0),
+    "pad": (128, 128, 128),
 }
 
 
@@ -47,8 +49,10 @@ def render_frame(
     lidar=None,
     path: Sequence | None = None,
     cell_px: int = 8,
+    canvas: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """One rgb frame, ``[H * cell_px, W * cell_px, 3]`` uint8.
+    """One rgb frame, ``[H * cell_px, W * cell_px, 3]`` uint8 (``[Hc * cell_px, Wc * cell_px,
+    3]`` with ``canvas=(Hc, Wc)``).
 
     Args:
         grid: ``[H, W]`` bool map (numpy or torch), ``True`` = wall.
@@ -56,6 +60,9 @@ def render_frame(
         lidar: ``[144]`` readings in metres taken at ``position`` (optional).
         path: ``(row, col)`` cells visited so far (optional), drawn under the robot.
         cell_px: pixels per cell (>= 2).
+        canvas: ``(Hc, Wc)`` cells, at least the map's size: the map is drawn at the top
+            left of a frame of that many cells, the rest filled with ``COLORS["pad"]``, so
+            that frames of maps of different sizes share one shape (as video writers need).
 
     >>> from memnav_rl.envs import MapSpec
     >>> grid, start, goal = MapSpec("cul_de_sac", 3, 0).build()
@@ -68,6 +75,17 @@ def render_frame(
     grid = _np(grid).astype(bool)
     if grid.ndim != 2:
         raise ValueError(f"grid must be [H, W], got shape {grid.shape}")
+    if canvas is not None:
+        ok = (
+            isinstance(canvas, (tuple, list))
+            and len(canvas) == 2
+            and all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) for n in canvas)
+        )
+        if not ok or canvas[0] < grid.shape[0] or canvas[1] < grid.shape[1]:
+            raise ValueError(
+                f"canvas must be None or (rows, cols) ints at least the grid's shape "
+                f"{tuple(grid.shape)}, got {canvas!r}"
+            )
     cells = np.empty((*grid.shape, 3), dtype=np.uint8)
     cells[:] = COLORS["free"]
     cells[grid] = COLORS["wall"]
@@ -91,6 +109,11 @@ def render_frame(
                 i = np.clip(np.round(y).astype(int) + dy, 0, h - 1)
                 j = np.clip(np.round(x).astype(int) + dx, 0, w - 1)
                 img[i, j] = COLORS["hit"]
+    if canvas is not None:
+        frame = np.empty((canvas[0] * cell_px, canvas[1] * cell_px, 3), dtype=np.uint8)
+        frame[:] = COLORS["pad"]
+        frame[: img.shape[0], : img.shape[1]] = img
+        img = frame
     return img
 
 
