@@ -1,7 +1,7 @@
 """memnav_rl.envs: the paper's grid world (§III, §VI-A) — maps, lidar, the batched TorchRL
 env, its Gymnasium face (registered on import) and rendering."""
 
-from memnav_rl.envs.gridnav import GridNavEnv
+from memnav_rl.envs.gridnav import FLOAT_DTYPES, GridNavEnv
 from memnav_rl.envs.gym import GYM_IDS, GridNavGymEnv, register_envs
 from memnav_rl.envs.lidar import (
     MAX_RANGE,
@@ -12,12 +12,14 @@ from memnav_rl.envs.lidar import (
     lidar_scan,
 )
 from memnav_rl.envs.maps import KINDS, MAP_SETS, ORIENTATIONS, MapSpec, map_set
-from memnav_rl.envs.render import frame_ansi, render_frame, rollout_frames, save_frames
+from memnav_rl.envs.render import COLORS, frame_ansi, render_frame, rollout_frames, save_frames
 from memnav_rl.envs.se2 import SE2NavEnv
 
 register_envs()
 
 __all__ = [
+    "COLORS",
+    "FLOAT_DTYPES",
     "GYM_IDS",
     "KINDS",
     "MAP_SETS",

@@ -1,9 +1,10 @@
 """A Gymnasium face for one grid-world env, registered on ``import memnav_rl``.
 
-Registered ids (each episode draws its map uniformly from the listed family):
+Registered ids (each episode draws its map uniformly from the listed family; the limit is
+the registered ``max_episode_steps``, enforced by Gymnasium's ``TimeLimit`` wrapper):
 
 ============================== ================================================ =========
-id                             maps                                             max_steps
+id                             maps                                             limit
 ============================== ================================================ =========
 ``memnav_rl/CulDeSac-v0``      the training family's cul-de-sacs (length 2–20)  200
 ``memnav_rl/ParallelWalls-v0`` the training family's parallel walls             200
@@ -15,8 +16,12 @@ id                             maps                                             
 Observation: the 145-vector of :class:`~memnav_rl.envs.gridnav.GridNavEnv`'s
 ``"observation"`` (144 lidar readings in metres, then the goal heading). Action:
 ``Discrete(4)`` (0 down, 1 right, 2 up, 3 left). Rewards and termination as in
-``GridNavEnv``; the episode is truncated after ``max_steps`` steps. ``info`` carries
-``position``, ``goal``, ``obstacle_length``, ``cul_de_sac`` and the ``map`` (a MapSpec).
+``GridNavEnv``. ``info`` carries ``position``, ``goal``, ``obstacle_length``,
+``cul_de_sac`` and the ``map`` (a MapSpec).
+
+Randomness follows Gymnasium's convention: every map draw comes from ``self.np_random``,
+so ``reset(seed=s)`` makes what follows reproducible and an env never seeded draws from
+fresh OS entropy (the sub-envs of an unseeded ``gymnasium.make_vec`` are independent).
 """
 
 from __future__ import annotations
@@ -28,34 +33,57 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 
-from memnav_rl.envs.gridnav import GridNavEnv
+from memnav_rl.envs.gridnav import GridNavEnv, _as_maps
 from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS
-from memnav_rl.envs.maps import KINDS, MapSpec, map_set
+from memnav_rl.envs.maps import KINDS, MapSpec
 from memnav_rl.envs.render import frame_ansi, render_frame
 
 __all__ = ["GYM_IDS", "GridNavGymEnv", "register_envs"]
 
-#: Gymnasium ids registered by :func:`register_envs`, with their constructor kwargs.
+#: Gymnasium ids registered by :func:`register_envs`, each with the keyword arguments of
+#: ``gymnasium.register``: the constructor ``kwargs`` and the ``max_episode_steps``.
 GYM_IDS: dict[str, dict] = {
-    "memnav_rl/CulDeSac-v0": {"maps": "train", "kind": "cul_de_sac", "max_steps": 200},
-    "memnav_rl/ParallelWalls-v0": {"maps": "train", "kind": "parallel_walls", "max_steps": 200},
-    "memnav_rl/GridNavTrain-v0": {"maps": "train", "max_steps": 200},
-    "memnav_rl/GridNavInterp-v0": {"maps": "interp", "max_steps": 200},
-    "memnav_rl/GridNavExtrap-v0": {"maps": "extrap", "max_steps": 500},
+    "memnav_rl/CulDeSac-v0": {
+        "kwargs": {"maps": "train", "kind": "cul_de_sac"}, "max_episode_steps": 200,
+    },
+    "memnav_rl/ParallelWalls-v0": {
+        "kwargs": {"maps": "train", "kind": "parallel_walls"}, "max_episode_steps": 200,
+    },
+    "memnav_rl/GridNavTrain-v0": {"kwargs": {"maps": "train"}, "max_episode_steps": 200},
+    "memnav_rl/GridNavInterp-v0": {"kwargs": {"maps": "interp"}, "max_episode_steps": 200},
+    "memnav_rl/GridNavExtrap-v0": {"kwargs": {"maps": "extrap"}, "max_episode_steps": 500},
 }
+
+#: The inner env's step limit when the gym face has none of its own (``max_steps=None``).
+_NO_LIMIT = 2**62
+
+
+def _check_int(name: str, value, low: int, none: bool = False) -> None:
+    if none and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        accepted = f"None or an int >= {low}" if none else f"an int >= {low}"
+        raise ValueError(f"{name} must be {accepted}, got {value!r}")
 
 
 class GridNavGymEnv(gymnasium.Env):
     """One grid-world navigation env with the Gymnasium API (``reset``/``step``/``render``).
 
     Args:
-        maps: map-set name or list of :class:`MapSpec`; each episode draws one uniformly.
+        maps: map-set name or list of :class:`MapSpec`; each episode draws one uniformly
+            (from ``np_random``: ``reset(seed=s)`` reseeds the draws).
         kind: keep only the maps of this kind (``"cul_de_sac"`` or ``"parallel_walls"``).
-        max_steps: steps after which an episode is truncated.
-        render_mode: ``None``, ``"rgb_array"`` (``[H * cell_px, W * cell_px, 3]`` uint8 of
-            the current ``H x W`` map) or ``"ansi"`` (text).
-        cell_px: pixels per cell of ``"rgb_array"`` frames.
+        max_steps: steps after which an episode is truncated; ``None``: no limit of its
+            own (the registered ids use ``None`` and Gymnasium's ``TimeLimit`` truncates).
+        render_mode: ``None``, ``"rgb_array"`` or ``"ansi"`` (text of the current map).
+            An rgb frame is ``[Hc * cell_px, Wc * cell_px, 3]`` uint8 with ``Hc x Wc`` the
+            largest map size of ``maps`` (the env's canvas), the same for every episode:
+            the current map at the top left, the rest in ``COLORS["pad"]``.
+        cell_px: pixels per cell of ``"rgb_array"`` frames (an int >= 2).
+
+    Every argument is checked here; a bad one raises ``ValueError`` naming it.
 
     >>> env = GridNavGymEnv("train", kind="cul_de_sac", render_mode="ansi")
     >>> obs, info = env.reset(seed=0)
@@ -67,12 +95,13 @@ class GridNavGymEnv(gymnasium.Env):
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array", "ansi"], "render_fps": 8}
+    _spec: EnvSpec | None = None
 
     def __init__(
         self,
         maps: Sequence[MapSpec] | str = "train",
         kind: str | None = None,
-        max_steps: int = 200,
+        max_steps: int | None = 200,
         render_mode: str | None = None,
         cell_px: int = 8,
     ) -> None:
@@ -81,14 +110,25 @@ class GridNavGymEnv(gymnasium.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
-        specs = map_set(maps) if isinstance(maps, str) else list(maps)
+        if kind is not None and kind not in KINDS:
+            raise ValueError(f"kind must be None or one of {KINDS}, got {kind!r}")
+        _check_int("max_steps", max_steps, 1, none=True)
+        _check_int("cell_px", cell_px, 2)
+        specs = _as_maps(maps)
         if kind is not None:
-            if kind not in KINDS:
-                raise ValueError(f"kind must be None or one of {KINDS}, got {kind!r}")
-            specs = [s for s in specs if isinstance(s, MapSpec) and s.kind == kind]
-        self._env = GridNavEnv(specs, batch_size=[1], max_steps=max_steps, seed=0)
+            kept = [s for s in specs if s.kind == kind]
+            if not kept:
+                raise ValueError(
+                    f"kind={kind!r} keeps none of the {len(specs)} maps of maps={maps!r}; "
+                    f"their kinds are {sorted({s.kind for s in specs})}"
+                )
+            specs = kept
+        self.max_steps = max_steps
+        limit = _NO_LIMIT if max_steps is None else int(max_steps)
+        # seed 0 only for the draw at construction: reset() reseeds from np_random
+        self._env = GridNavEnv(specs, batch_size=[1], max_steps=limit, seed=0)
         self.render_mode = render_mode
-        self.cell_px = cell_px
+        self.cell_px = int(cell_px)
         low = np.zeros(NUM_BEAMS + 1, dtype=np.float32)
         high = np.full(NUM_BEAMS + 1, MAX_RANGE, dtype=np.float32)
         low[-1], high[-1] = -np.pi, np.pi
@@ -96,6 +136,26 @@ class GridNavGymEnv(gymnasium.Env):
         self.action_space = spaces.Discrete(4)
         self._td = None
         self._path: list[tuple[int, int]] = []
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The ``EnvSpec`` ``gymnasium.make`` built this env from (``None`` otherwise)."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value: EnvSpec | None) -> None:
+        # gymnasium.make sets the spec right after construction, with the make kwargs
+        if value is not None and value.id in GYM_IDS:
+            given = (value.kwargs or {}).get("max_steps")
+            if given is not None:
+                limit = GYM_IDS[value.id]["max_episode_steps"]
+                raise ValueError(
+                    f"max_steps={given!r} given to gymnasium.make({value.id!r}): the registered "
+                    f"ids leave the step limit to Gymnasium's TimeLimit "
+                    f"(max_episode_steps={limit}), which would truncate first; pass "
+                    f"max_episode_steps={given!r} instead"
+                )
+        self._spec = value
 
     def _result(self, td) -> tuple[np.ndarray, dict]:
         self._td = td
@@ -113,10 +173,9 @@ class GridNavGymEnv(gymnasium.Env):
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict]:
-        """Start an episode on a newly drawn map (``seed`` reseeds the map draws)."""
+        """Start an episode on a map drawn with ``np_random`` (``seed`` reseeds it)."""
         super().reset(seed=seed)
-        if seed is not None:
-            self._env.set_seed(int(seed))
+        self._env.set_seed(int(self.np_random.integers(2**62)), static_seed=True)
         self._path = []
         return self._result(self._env.reset())
 
@@ -151,13 +210,20 @@ class GridNavGymEnv(gymnasium.Env):
         pos, goal = self._td["position"][0], self._td["goal"][0]
         if self.render_mode == "ansi":
             return frame_ansi(grid, pos, goal, self._path[:-1])
-        return render_frame(grid, pos, goal, self._td["lidar"][0], self._path[:-1], self.cell_px)
+        return render_frame(
+            grid, pos, goal, self._td["lidar"][0], self._path[:-1], self.cell_px,
+            canvas=self._env.canvas_shape,
+        )
 
 
 def register_envs() -> None:
     """Register :data:`GYM_IDS` with Gymnasium (idempotent)."""
-    for env_id, kwargs in GYM_IDS.items():
+    for env_id, entry in GYM_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(
-                id=env_id, entry_point="memnav_rl.envs.gym:GridNavGymEnv", kwargs=dict(kwargs)
+                id=env_id,
+                entry_point="memnav_rl.envs.gym:GridNavGymEnv",
+                # no limit of the env's own: the TimeLimit of max_episode_steps truncates
+                kwargs={**entry["kwargs"], "max_steps": None},
+                max_episode_steps=entry["max_episode_steps"],
             )
