@@ -14,11 +14,18 @@ Writes into ``--out``:
   length with every policy overlaid (extrapolation set when evaluated, else interpolation);
 - ``trajectories/``: PNG (and with ``--gif`` GIF) pictures of a few cul-de-sac episodes
   per policy, entering the U and coming back out.
+
+Each checkpoint is labelled by its architecture; when several share one, by architecture,
+run and file (``dnc_reg:<run>/best`` for ``runs/<run>/checkpoints/best.pt``), or by the
+path as given if that is still ambiguous. The same checkpoint given twice is refused.
+``--out`` is checked for writing before any evaluation, and the tables are printed
+before the files are written. Errors are one line on stderr, with exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -43,7 +50,7 @@ from memnav_rl.evaluation.plots import (
     save_trajectory_gif,
 )
 from memnav_rl.experts import ExpertPolicy
-from memnav_rl.trainers.checkpoint import load_policy
+from memnav_rl.trainers.checkpoint import ensure_writable_dir, load_policy
 
 SETS = {"interp": ("interp",), "extrap": ("extrap",), "both": ("interp", "extrap")}
 
@@ -80,15 +87,49 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _run_name(path: Path) -> str:
+    """The run a checkpoint belongs to: ``<run>`` of ``<run>/checkpoints/<file>``, else
+    the folder holding the file."""
+    parent = path.absolute().parent
+    return parent.parent.name if parent.name == "checkpoints" else parent.name
+
+
+def checkpoint_labels(paths: Sequence[Path], archs: Sequence[str]) -> list[str]:
+    """One label per checkpoint: ``arch`` when no other checkpoint shares the arch, else
+    ``arch:<run>/<file stem>``, else (still ambiguous) ``arch:<path as given>``.
+
+    Raises ``ValueError`` naming the checkpoint given twice when two labels still collide.
+
+    >>> checkpoint_labels([Path("runs/a/checkpoints/best.pt"), Path("runs/b/checkpoints/best.pt"),
+    ...                    Path("runs/a/checkpoints/best.pt").with_name("last.pt"), Path("x/ff.pt")],
+    ...                   ["dnc_reg", "dnc_reg", "dnc_reg", "ff"])
+    ['dnc_reg:a/best', 'dnc_reg:b/best', 'dnc_reg:a/last', 'ff']
+    """
+    labels = []
+    for path, arch in zip(paths, archs):
+        same = [Path(p) for p, a in zip(paths, archs) if a == arch]
+        if len(same) == 1:
+            labels.append(arch)
+            continue
+        run_labels = [f"{_run_name(p)}/{p.stem}" for p in same]
+        mine = f"{_run_name(Path(path))}/{Path(path).stem}"
+        labels.append(f"{arch}:{mine}" if run_labels.count(mine) == 1 else f"{arch}:{path}")
+    for i, label in enumerate(labels):
+        if label in labels[:i]:
+            first = labels.index(label)
+            raise ValueError(
+                f"checkpoints {str(paths[first])!r} and {str(paths[i])!r} get the same label "
+                f"{label!r} (the same file given twice?); give each checkpoint once"
+            )
+    return labels
+
+
 def load_policies(paths: Sequence[Path], expert: bool) -> dict[str, Any]:
-    """``{label: policy}``: each checkpoint labelled by its architecture (plus the file
-    name when two share one); ``"expert"`` for the expert baseline."""
-    policies: dict[str, Any] = {}
-    for path in paths:
-        policy, config = load_policy(path)
-        arch = str(config["model"]["arch"])
-        label = arch if arch not in policies else f"{arch}:{Path(path).stem}"
-        policies[label] = policy
+    """``{label: policy}``: each checkpoint labelled by :func:`checkpoint_labels` (its
+    architecture, plus its run when several share one); ``"expert"`` for the expert."""
+    loaded = [load_policy(path) for path in paths]
+    labels = checkpoint_labels(list(paths), [str(config["model"]["arch"]) for _, config in loaded])
+    policies: dict[str, Any] = {label: policy for label, (policy, _) in zip(labels, loaded)}
     if expert:
         policies["expert"] = ExpertPolicy()
     return policies
@@ -151,7 +192,8 @@ def _pictures(
     written = []
     for i in cul_de_sac_round_trips(result, count):
         e = result.episodes[i]
-        stem = f"{label.replace(':', '_')}_{set_name}_{i:03d}_cul_de_sac_L{e['length']}"
+        safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+        stem = f"{safe}_{set_name}_{i:03d}_cul_de_sac_L{e['length']}"
         title = (
             f"{label} — {set_name}, cul-de-sac L={e['length']}: "
             f"{'success' if e['success'] else 'failure'}, {e['steps']} steps "
@@ -169,14 +211,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, EvalResult]]:
     args = parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    out: Path = ensure_writable_dir(args.out, "--out")  # before any evaluation
     policies = load_policies(args.checkpoints, args.expert)
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
 
     results: dict[str, dict[str, EvalResult]] = {}
     timings: dict[str, float] = {}
     episode_rows: list[dict[str, Any]] = []
-    pictures: list[Path] = []
     for set_name in SETS[args.sets]:
         ts = eval_set(set_name, args.seed)
         maps = ts.maps[: args.maps] if args.maps else ts.maps
@@ -197,9 +237,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, EvalResult]]:
             result.label = label
             results[set_name][label] = result
             episode_rows += [{"test_set": set_name, "label": label, **e} for e in result.episodes]
-            pictures += _pictures(
-                label, set_name, result, maps, out / "trajectories", args.trajectories, args.gif
-            )
             head = result.table()
             print(
                 f"{label:>12s} {set_name}: "
@@ -211,9 +248,19 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, EvalResult]]:
                 + f"  ({timings[f'{label}/{set_name}']:.1f} s)"
             )
 
+    markdown = _markdown(results, timings)
+    print("\n" + markdown, flush=True)  # the results first, then the files
     write_rows_csv(episode_rows, out / "episodes.csv")
     write_rows_csv(_aggregate_rows(results), out / "results.csv")
-    (out / "results.md").write_text(_markdown(results, timings))
+    (out / "results.md").write_text(markdown)
+    pictures: list[Path] = []
+    for set_name in SETS[args.sets]:
+        ts = eval_set(set_name, args.seed)
+        maps = ts.maps[: args.maps] if args.maps else ts.maps
+        for label, result in results[set_name].items():
+            pictures += _pictures(
+                label, set_name, result, maps, out / "trajectories", args.trajectories, args.gif
+            )
     fig_set = "extrap" if "extrap" in results else "interp"
     plot_metric_vs_length(
         results[fig_set],
@@ -237,6 +284,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, EvalResult]]:
 if __name__ == "__main__":
     try:
         main()
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, OSError) as err:  # FileNotFoundError, PermissionError, ...
         print(f"evaluate.py: error: {err}", file=sys.stderr)
         sys.exit(2)
