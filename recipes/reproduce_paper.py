@@ -273,7 +273,10 @@ def cmd_one(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     import study_report
 
-    path = study_report.write_report(args.out, args.doc)
+    readme = args.readme
+    if readme is None and args.out.resolve() == (ROOT / "results").resolve():
+        readme = ROOT / "README.md"  # the committed study updates the README's headline
+    path = study_report.write_report(args.out, args.doc, readme)
     print(f"wrote {path} and the figures under {args.out / 'figures'}")
     return 0
 
@@ -319,6 +322,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = sub.add_parser("report")
     common(p)
     p.add_argument("--doc", type=Path, default=ROOT / "docs" / "reproduction.md")
+    p.add_argument("--readme", type=Path, default=None,
+                   help="README whose headline table is regenerated between its markers "
+                        "(default: the project's README when --out is the project's results/)")
     p = sub.add_parser("zoo")
     common(p)
     args = parser.parse_args(argv)

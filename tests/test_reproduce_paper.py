@@ -76,8 +76,13 @@ def test_a_tiny_grid_writes_every_artifact_skips_what_is_done_and_resumes(tmp_pa
 
     # The report and the zoo from those runs.
     doc = tmp_path / "reproduction.md"
-    report = _recipe("report", "--out", str(out), "--doc", str(doc))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n{study_report.HEADLINE_START}\nold\n{study_report.HEADLINE_END}\nrest\n")
+    report = _recipe("report", "--out", str(out), "--doc", str(doc), "--readme", str(readme))
     assert report.returncode == 0, report.stderr[-3000:]
+    new_readme = readme.read_text()
+    assert "old" not in new_readme and new_readme.endswith("rest\n")
+    assert "| fast | LSTM | 1 |" in new_readme and "(reproduction.md)" in new_readme
     text = doc.read_text()
     assert "| FF | Cul-de-sac | 1 |" in text and "| LSTM | Parallel Walls | 1 |" in text
     assert (out / "fast" / "tables_III_IV.csv").is_file() and (out / "figures" / "fig5_fast.png").is_file()
