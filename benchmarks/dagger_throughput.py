@@ -2,12 +2,18 @@
 
     python benchmarks/dagger_throughput.py                    # 2 workers, every arch
     python benchmarks/dagger_throughput.py --arch lstm dnc_reg --workers 2 --repeats 3
+    python benchmarks/dagger_throughput.py --keep-full-state  # every step's state stored
+    python benchmarks/dagger_throughput.py --footprint-only   # bytes per collected frame
 
 A frame is one environment step that is collected (policy acts, expert labels) *and* used
 in one learner update (recomputed logits, cross-entropy, backward, optimizer step, weight
 push). The timer starts after the first ``--warmup`` updates, so process start-up and
 first-call costs are left out; the best of ``--repeats`` runs is reported (the machine may
-be shared).
+be shared). The archs are interleaved in each repeat, so background load hits them alike.
+
+The collected windows keep only each window's start state (``WindowStateCollector``, the
+trainer's default); ``--keep-full-state`` stores every step's, as TorchRL's ``Collector``
+does. The footprint table gives the bytes per frame of one collected window both ways.
 """
 
 from __future__ import annotations
@@ -17,11 +23,13 @@ import functools
 import time
 
 import torch
+from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType
 
 from memnav_rl.envs import GridNavEnv, map_set
 from memnav_rl.experts import AStarExpert
-from memnav_rl.modules import ARCHS, make_policy
+from memnav_rl.modules import ARCHS, WindowStateCollector, make_policy
 from memnav_rl.trainers import AsyncDAgger
 
 
@@ -31,7 +39,38 @@ def _env(batch_size: int, max_steps: int = 200) -> TransformedEnv:
     )
 
 
-def measure(arch: str, workers: int, envs: int, window: int, frames: int, warmup: int, mode: str):
+def footprint(arch: str, envs: int, window: int) -> tuple[float, float]:
+    """Bytes per frame of one collected ``[envs, window]`` window: (full state, slim)."""
+    policy = make_policy(arch)
+    sizes = []
+    for cls in (Collector, WindowStateCollector):
+        env = _env(envs)
+        env.append_transform(policy.make_tensordict_primer())
+        collector = cls(
+            env,
+            policy,
+            frames_per_batch=envs * window,
+            total_frames=envs * window,
+            exploration_type=ExplorationType.RANDOM,
+        )
+        batch = next(iter(collector))
+        collector.shutdown()
+        sizes.append(
+            sum(v.numel() * v.element_size() for v in batch.values(True, True)) / batch.numel()
+        )
+    return sizes[0], sizes[1]
+
+
+def measure(
+    arch: str,
+    workers: int,
+    envs: int,
+    window: int,
+    frames: int,
+    warmup: int,
+    mode: str,
+    keep_full_state: bool = False,
+):
     """One run: (frames/s, updates/s, mean policy lag) over the timed part."""
     torch.manual_seed(0)
     policy = make_policy(arch)
@@ -45,6 +84,7 @@ def measure(arch: str, workers: int, envs: int, window: int, frames: int, warmup
         mode=mode,
         optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
         progress_bar=False,
+        keep_full_state=keep_full_state,
     )
     lags: list[float] = []
     t_start = None
@@ -74,27 +114,53 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=10, help="updates before the timer")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--mode", default="async", choices=("async", "sync", "single"))
+    parser.add_argument(
+        "--keep-full-state",
+        action="store_true",
+        help="store every step's recurrent state (TorchRL's Collector) instead of each window's start",
+    )
+    parser.add_argument("--footprint-only", action="store_true", help="only the bytes/frame table")
     args = parser.parse_args()
 
-    rows = []
+    torch.set_num_threads(1)
+    print("| arch | bytes/frame, every step's state | bytes/frame, window start only |")
+    print("|---|---|---|")
     for arch in args.arch:
-        runs = [
-            measure(arch, args.workers, args.envs, args.window, args.frames, args.warmup, args.mode)
-            for _ in range(args.repeats)
-        ]
-        fps, ups, lag = max(runs)
-        rows.append((arch, fps, ups, lag))
-        print(f"{arch}: {fps:.0f} frames/s", flush=True)
+        full, slim = footprint(arch, args.envs, args.window)
+        print(f"| {arch} | {full:,.0f} | {slim:,.0f} |", flush=True)
+    if args.footprint_only:
+        return
 
+    runs: dict[str, list[tuple[float, float, float]]] = {arch: [] for arch in args.arch}
+    for _ in range(args.repeats):
+        for arch in args.arch:
+            runs[arch].append(
+                measure(
+                    arch,
+                    args.workers,
+                    args.envs,
+                    args.window,
+                    args.frames,
+                    args.warmup,
+                    args.mode,
+                    args.keep_full_state,
+                )
+            )
+            print(f"{arch}: {runs[arch][-1][0]:.0f} frames/s", flush=True)
+    rows = [(arch, *max(r)) for arch, r in runs.items()]
+
+    storage = "every step's state" if args.keep_full_state else "window-start state only"
     print(
         f"\nAsync DAgger training throughput ({args.mode}, {args.workers} workers x "
-        f"{args.envs} envs, window {args.window}, torch {torch.__version__}, "
+        f"{args.envs} envs, window {args.window}, {storage}, torch {torch.__version__}, "
         f"1 torch thread per process; best of {args.repeats})\n"
     )
-    print("| arch | frames/s | updates/s | mean policy lag (updates) |")
-    print("|---|---|---|---|")
+    print("| arch | frames/s | × ff | updates/s | mean policy lag (updates) |")
+    print("|---|---|---|---|---|")
+    base = dict((a, f) for a, f, *_ in rows).get("ff")
     for arch, fps, ups, lag in rows:
-        print(f"| {arch} | {fps:.0f} | {ups:.1f} | {lag:.2f} |")
+        ratio = f"{fps / base:.2f}" if base else "–"
+        print(f"| {arch} | {fps:.0f} | {ratio} | {ups:.1f} | {lag:.2f} |")
 
 
 if __name__ == "__main__":

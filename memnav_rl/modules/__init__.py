@@ -8,5 +8,22 @@
 from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.memory import DNCMemory
 from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy, recurrent_state_keys
+from memnav_rl.modules.window_state import (
+    WINDOW_STATE_KEY,
+    WindowStateCollector,
+    unpack_window_state,
+    window_state_layout,
+)
 
-__all__ = ["ARCHS", "DNCMemory", "DNCModule", "MemoryPolicy", "make_policy", "recurrent_state_keys"]
+__all__ = [
+    "ARCHS",
+    "WINDOW_STATE_KEY",
+    "DNCMemory",
+    "DNCModule",
+    "MemoryPolicy",
+    "WindowStateCollector",
+    "make_policy",
+    "recurrent_state_keys",
+    "unpack_window_state",
+    "window_state_layout",
+]

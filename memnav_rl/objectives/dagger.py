@@ -13,7 +13,11 @@ instead (``T`` times smaller, which makes the L2 term relatively ``T`` times str
 
 The logits are recomputed with the *current* parameters, in TorchRL's recurrent mode, from
 the recurrent state the collector stored at the start of the window (truncated BPTT over
-the ``T`` steps; the stored state itself is data and receives no gradient). The L2 term is
+the ``T`` steps; the stored state itself is data and receives no gradient). That state is
+read from the policy's state entries (TorchRL's ``Collector`` stores them at every step),
+or unpacked from ``"window_state"``, where
+:class:`~memnav_rl.modules.WindowStateCollector` keeps only each window's start: the
+numbers are the same either way. The L2 term is
 used for the regularized DNC only (``Theta_reg`` = the parameters that use or update the
 memory and the LSTM, ``lambda = 0.1`` in the paper).
 """
@@ -29,6 +33,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
+
+from memnav_rl.modules.window_state import unpack_window_state, window_state_layout
 
 __all__ = ["L2_NORMS", "DAggerLoss"]
 
@@ -74,9 +80,12 @@ class DAggerLoss(LossModule):
             the learners — the leading batch dimensions) or ``"step"`` (mean over valid
             steps).
 
-    Input keys: ``"observation"`` and the policy's other inputs, ``"expert_action"``
-    ``[*B, T]`` int64, optionally ``"expert_reachable"`` ``[*B, T, 1]`` bool, and
-    ``("collector", "mask")`` ``[*B, T]`` bool.
+    Input keys: ``"observation"`` and the policy's other inputs (its recurrent state at the
+    window's first step, or the packed ``"window_state"`` of
+    :class:`~memnav_rl.modules.WindowStateCollector`), ``"expert_action"`` ``[*B, T]``
+    int64, optionally ``"expert_reachable"`` ``[*B, T, 1]`` bool, and
+    ``("collector", "mask")`` ``[*B, T]`` bool. A policy with two recurrent modules that
+    share a state key is refused (``ValueError``).
 
     Output (a TensorDict of scalars): ``"loss_objective"`` (the cross-entropy, nats,
     reduced as ``reduction`` says), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
@@ -134,6 +143,7 @@ class DAggerLoss(LossModule):
         self.l2_norm = l2_norm
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
+        self._window_layout = window_state_layout(policy)  # refuses shared state keys
         own_params, own_coef = _regularization_of(policy)
         coef = own_coef if l2_lambda is None else l2_lambda
         if not isinstance(coef, (int, float)) or isinstance(coef, bool) or coef < 0:
@@ -203,7 +213,7 @@ class DAggerLoss(LossModule):
             )
         valid = self.valid_mask(tensordict)
         work = tensordict.exclude(self.tensor_keys.logits, "action").copy()
-        work = self.policy(work)
+        work = self.policy(unpack_window_state(work, self._window_layout))
         logits = work.get(self.tensor_keys.logits)
         if logits.shape[:-1] != target.shape:
             raise ValueError(

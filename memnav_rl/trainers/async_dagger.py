@@ -44,6 +44,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from memnav_rl.modules.window_state import WindowStateCollector
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.trainers.checkpoint import (
     ensure_writable_dir,
@@ -397,6 +398,10 @@ class AsyncDAgger:
         num_threads: torch threads of the learner process (``None``: leave as is). One
             thread per process is fastest when workers share a few cores.
         collector_kwargs: extra keyword arguments for the TorchRL collector.
+        keep_full_state: store the recurrent state of every step in the collected windows
+            (TorchRL's ``Collector``: 172 KiB per frame for the default DNC). The default,
+            ``False``, stores only the state at each window's start, all the update reads
+            (:class:`~memnav_rl.modules.WindowStateCollector`); the numbers are the same.
 
     Counters (``trainer.counters``, saved in checkpoints): ``frames``, ``updates`` (the
     global update counter ``J``), ``episodes``, ``successes``, ``validations``,
@@ -444,6 +449,7 @@ class AsyncDAgger:
         seed: int | None = 0,
         num_threads: int | None = 1,
         collector_kwargs: Mapping[str, Any] | None = None,
+        keep_full_state: bool = False,
     ) -> None:
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
@@ -493,6 +499,7 @@ class AsyncDAgger:
             raise ValueError(f"num_threads must be a positive int or None, got {num_threads!r}")
         self.num_threads = num_threads
         self.collector_kwargs = dict(collector_kwargs or {})
+        self.keep_full_state = bool(keep_full_state)
         self.counters: dict[str, float] = {
             "frames": 0,
             "updates": 0,
@@ -565,8 +572,10 @@ class AsyncDAgger:
             "auto_register_policy_transforms": True,
         }
         common.update(self.collector_kwargs)
+        if not self.keep_full_state:
+            common.setdefault("collector_class", WindowStateCollector)
         if self.mode == "single":
-            collector = Collector(make_env, acting, **common)
+            collector = common.pop("collector_class", Collector)(make_env, acting, **common)
         else:
             cls = MultiAsyncCollector if self.mode == "async" else MultiSyncCollector
             if self.mode == "sync":

@@ -1,0 +1,258 @@
+"""Collected data that keeps only the recurrent state training reads: each window's start.
+
+A TorchRL collector stores every entry of every step, the recurrent state included, twice
+(at the root and under ``"next"``). For the DNC that is the N × N link and the N × W memory
+per step: 172 KiB per frame at the default sizes. Training reads none of it but the
+state at the first step of each ``[B, T]`` window (the recurrent call restarts from
+there, see :class:`~memnav_rl.modules.DNCModule`). :class:`WindowStateCollector` stores
+just that: the state of each env at the start of the window, flattened and split over the
+window's ``T`` steps, ``[*B, T, ceil(S / T)]`` under ``("window_state", "packed")`` for a
+state of ``S`` numbers per env, so a frame costs ``S / T`` numbers (17 KiB for the DNC at
+``T = 5``). :func:`unpack_window_state` gives the state entries back for training
+(:class:`~memnav_rl.objectives.DAggerLoss` calls it itself).
+
+To keep every step's state (for analysis), use TorchRL's ``Collector`` as usual; the
+trainer's flag is ``AsyncDAgger(..., keep_full_state=True)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.collectors import Collector
+
+from memnav_rl.modules.dnc import IS_INIT_KEY, DNCModule, _key_tuple
+from memnav_rl.modules.policies import _module_state_keys, recurrent_state_keys
+
+__all__ = [
+    "WINDOW_STATE_KEY",
+    "StateEntry",
+    "WindowStateCollector",
+    "unpack_window_state",
+    "window_state_layout",
+]
+
+WINDOW_STATE_KEY = "window_state"
+"""Root entry of the packed window-start state: ``"packed"`` ``[*B, T, C]`` (the state)
+and ``"step"`` ``[*B, T]`` int16 (each step's index in its window, checked on unpacking)."""
+
+
+class StateEntry(NamedTuple):
+    """One recurrent state entry of a policy, as :func:`window_state_layout` lists it."""
+
+    key: tuple[str, ...]
+    """Where the state is read from (the update goes to ``("next", *key)``)."""
+    shape: tuple[int, ...]
+    """Its per-env shape (without the batch dims)."""
+    reset: NestedKey | None
+    """``None`` for a :class:`~memnav_rl.modules.DNCModule` entry (the module reads only
+    the window's first step and resets on its flag itself); otherwise the module's
+    episode-start flag, where the unpacked state is zero (``LSTMModule`` and ``GRUModule``
+    read the state at every episode start inside a window, as the collector's primer
+    left it: zero)."""
+
+
+def _module_state_shapes(module: nn.Module) -> list[tuple[int, ...]]:
+    """Per-env shape of each of ``module``'s state keys, in :func:`_module_state_keys` order."""
+    if isinstance(module, DNCModule):
+        shapes = module.state_shapes()
+        return [tuple(shapes[name]) for name in module.state_names]
+    rnn = getattr(module, "lstm", None) or getattr(module, "gru", None)
+    return [(rnn.num_layers, rnn.hidden_size)] * len(_module_state_keys(module))
+
+
+def window_state_layout(policy: nn.Module) -> list[StateEntry]:
+    """The recurrent state entries of ``policy``, in the order they are packed.
+
+    Raises ``ValueError`` if two modules share a state key
+    (:func:`~memnav_rl.modules.recurrent_state_keys`).
+
+    >>> from memnav_rl.modules import make_policy
+    >>> [e.key for e in window_state_layout(make_policy("lstm"))]
+    [('recurrent_state_h',), ('recurrent_state_c',)]
+    """
+    recurrent_state_keys(policy)
+    layout: list[StateEntry] = []
+    seen: set[tuple[str, ...]] = set()
+    for module in policy.modules():
+        keys = _module_state_keys(module)
+        if not keys:
+            continue
+        reset = None if isinstance(module, DNCModule) else getattr(module, "is_init_key", IS_INIT_KEY)
+        for key, shape in zip(keys, _module_state_shapes(module)):
+            key = _key_tuple(key)
+            if key not in seen:
+                seen.add(key)
+                layout.append(StateEntry(key, shape, reset))
+    return layout
+
+
+def _state_numel(shapes: Sequence[torch.Size]) -> int:
+    return sum(math.prod(s) for s in shapes)
+
+
+class WindowStateCollector(Collector):
+    """TorchRL's ``Collector`` storing the recurrent state at each window's start only.
+
+    Takes ``Collector``'s arguments; a batch is a ``[*B, T]`` window (``T`` =
+    ``frames_per_batch / B`` steps of every env). The policy's recurrent state entries
+    (:func:`~memnav_rl.modules.recurrent_state_keys`; the root ones and their ``"next"``
+    updates) are left out of the batch and replaced by the state every env had at the
+    window's first step, packed under :data:`WINDOW_STATE_KEY` (module doc). Everything
+    else is ``Collector``'s. For a policy without state it is ``Collector``.
+
+    With several workers: ``MultiAsyncCollector(..., collector_class=WindowStateCollector)``.
+    ``split_trajs=True`` is refused (a batch must be whole windows).
+
+    Footprint per frame at the defaults (B = 16, T = 5, float32), measured with
+    ``benchmarks/dagger_throughput.py --footprint``: see ``docs/torchrl_gymnasium.md``.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        if kwargs.get("split_trajs"):
+            raise ValueError(
+                "WindowStateCollector needs whole [B, T] windows: split_trajs=True is not "
+                "supported (use torchrl's Collector to split trajectories)"
+            )
+        super().__init__(*args, **kwargs)
+        policy = getattr(self, "_wrapped_policy_uncompiled", None) or self.policy
+        layout = window_state_layout(policy) if isinstance(policy, nn.Module) else []
+        carrier = self._carrier
+        self._window_keys = [e.key for e in layout if e.key in carrier.keys(True, True)]
+        if not self._window_keys:
+            return
+        values = [carrier.get(k) for k in self._window_keys]
+        batch = carrier.batch_size
+        dtypes = {v.dtype for v in values}
+        if len(dtypes) != 1:
+            raise TypeError(
+                f"the recurrent state entries have dtypes {sorted(map(str, dtypes))}; "
+                "WindowStateCollector packs one dtype (cast the policy with .to(dtype))"
+            )
+        steps = int(self.frames_per_batch)
+        numel = _state_numel([v.shape[len(batch) :] for v in values])
+        width = -(-numel // steps)
+        self._window_steps = steps
+        self._packed = torch.zeros(*batch, steps * width, dtype=values[0].dtype)
+        drop = [*self._window_keys, *[("next", *k) for k in self._window_keys]]
+        if getattr(self, "_final_rollout", None) is not None:
+            rollout = self._final_rollout
+            names = rollout.names
+            rollout = rollout.exclude(*drop)
+            rollout.set(
+                (WINDOW_STATE_KEY, "packed"),
+                torch.zeros(*rollout.batch_size, width, dtype=values[0].dtype),
+            )
+            rollout.set(
+                (WINDOW_STATE_KEY, "step"),
+                torch.arange(steps, dtype=torch.int16).expand(rollout.batch_size).clone(),
+            )
+            rollout.names = names
+            self._final_rollout = rollout
+        self._drop = drop
+
+    def rollout(self) -> TensorDictBase | None:
+        """One window: ``Collector.rollout`` plus the packed state of its first step."""
+        if not self._window_keys:
+            return super().rollout()
+        carrier = self._carrier
+        batch = carrier.batch_size
+        offset = 0
+        for key in self._window_keys:
+            flat = carrier.get(key).reshape(*batch, -1)
+            self._packed[..., offset : offset + flat.shape[-1]].copy_(flat)
+            offset += flat.shape[-1]
+        result = super().rollout()
+        if result is None:
+            return None
+        steps = self._window_steps
+        packed = self._packed.view(*batch, steps, -1)
+        if result.get((WINDOW_STATE_KEY, "packed"), None) is not None:
+            result.get((WINDOW_STATE_KEY, "packed")).copy_(packed)
+        else:
+            result = result.exclude(*self._drop)
+            result.set((WINDOW_STATE_KEY, "packed"), packed.clone())
+            result.set(
+                (WINDOW_STATE_KEY, "step"),
+                torch.arange(steps, dtype=torch.int16).expand(result.batch_size).clone(),
+            )
+        return result
+
+
+def unpack_window_state(
+    tensordict: TensorDictBase, policy: nn.Module | Sequence[StateEntry]
+) -> TensorDictBase:
+    """Put the window-start state packed by :class:`WindowStateCollector` back in place.
+
+    Args:
+        tensordict: a ``[*B, T]`` batch with :data:`WINDOW_STATE_KEY` (returned unchanged
+            without it).
+        policy: the policy whose state was packed, or its :func:`window_state_layout`
+            (which keys, in which order; pass the layout to skip the module walk).
+
+    Returns:
+        A shallow copy of ``tensordict`` without :data:`WINDOW_STATE_KEY`, with each state
+        key set, ``[*B, T, ...]``: for a :class:`~memnav_rl.modules.DNCModule`, the
+        window-start state at every step (a stride-0 view: no memory; the module reads the
+        first step only); for another recurrent module, the window-start state zeroed
+        where its ``is_init`` flag is set (what the collector's primer stored there).
+        In recurrent mode the logits, losses and gradients equal those computed from the
+        full stored state.
+
+    Raises:
+        ValueError: if the batch is not made of whole windows (its ``"step"`` entries are
+            not ``0, 1, ..., T − 1`` along the last batch dim), or if the packed width does
+            not fit the policy's state.
+    """
+    window = tensordict.get(WINDOW_STATE_KEY, None)
+    if window is None:
+        return tensordict
+    packed = window.get("packed")
+    step = window.get("step")
+    batch = tensordict.batch_size
+    if len(batch) == 0:
+        raise ValueError("a packed window state needs a [*B, T] batch, got batch_size []")
+    steps = batch[-1]
+    expected = torch.arange(steps, dtype=step.dtype, device=step.device)
+    if not bool((step == expected).all()):
+        raise ValueError(
+            f"{WINDOW_STATE_KEY!r} holds the state of each window's first step, but this batch "
+            f"is not made of whole windows: its 'step' entries along the last dim are "
+            f"{step.reshape(-1, steps)[0].tolist()} (first row), expected 0..{steps - 1}. "
+            "Unpack before slicing or reshaping the time dim."
+        )
+    layout = window_state_layout(policy) if isinstance(policy, nn.Module) else list(policy)
+    first = packed.reshape(*batch[:-1], -1)
+    out = tensordict.exclude(WINDOW_STATE_KEY)
+    needed = _state_numel([e.shape for e in layout])
+    offset = 0
+    for key, shape, reset in layout:
+        size = math.prod(shape)
+        if offset + size > first.shape[-1]:
+            raise ValueError(
+                f"the packed window state has {first.shape[-1]} numbers per env, fewer than "
+                f"the policy's state needs ({needed}): was it collected with another policy?"
+            )
+        start = first[..., offset : offset + size].reshape(*batch[:-1], 1, *shape)
+        offset += size
+        value = start.expand(*batch, *shape)
+        if reset is not None:
+            flags = tensordict.get(reset, None)
+            if flags is not None:
+                flags = flags.reshape(*batch, *([1] * len(shape)))
+                value = torch.where(flags, torch.zeros((), dtype=value.dtype), value)
+        out.set(key, value)
+    if -(-offset // steps) != packed.shape[-1]:
+        raise ValueError(
+            f"the packed window state is {packed.shape[-1]} wide per step; the policy's state "
+            f"({offset} numbers per env over {steps} steps) needs {-(-offset // steps)}: was "
+            "it collected with another policy?"
+        )
+    return out
+
