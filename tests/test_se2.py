@@ -307,6 +307,14 @@ def test_partial_reset_leaves_the_other_envs_alone():
     after = env.pose
     assert torch.equal(after[[0, 2]], before[[0, 2]])
     assert not torch.equal(after[1], before[1]) and td["is_init"].all()
+    # only the reset env is traced again; every reading is still that of its pose
+    assert torch.equal(td["lidar"], se2_lidar_scan(env.grid, env.pose))
+
+
+def test_lidar_rejects_poses_outside_the_grid():
+    with pytest.raises(ValueError, match="inside"):
+        se2_lidar_scan(torch.zeros(1, 3, 3, dtype=torch.bool),
+                       torch.tensor([[3.5, 1.0, 0.0]], dtype=torch.float64))
 
 
 @pytest.mark.parametrize(

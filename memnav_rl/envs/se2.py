@@ -175,8 +175,7 @@ def _crossings(max_range: float) -> int:
 
 def _cast_axis(
     occupied: torch.Tensor, origin: torch.Tensor, step: torch.Tensor, cross: torch.Tensor,
-    cross_step: torch.Tensor, lines: torch.Tensor, stride: torch.Tensor, hi: int,
-    max_range: float,
+    cross_step: torch.Tensor, lines: torch.Tensor, stride: torch.Tensor, max_range: float,
 ) -> torch.Tensor:
     """Nearest occupied cell the rays enter across the grid lines of one family.
 
@@ -188,7 +187,8 @@ def _cast_axis(
     The same code, with the roles of ``x`` and ``y`` swapped, serves the horizontal lines.
 
     Args (``N`` rays = robots x beams, ``J`` lines):
-        occupied: flat padded canvas, bool.
+        occupied: flat padded canvas, float32: 0 at occupied cells, ``max_range`` at free
+            ones (every index the rays reach lies inside it).
         origin: ``[N]`` ``g / |dx|``, the distance to the first line.
         step: ``[N]`` ``1 / |dx|``, the distance between lines.
         cross: ``[N]`` ``s_y·y0 + Q`` (``Q`` keeps ``u`` positive so truncation is floor).
@@ -196,7 +196,6 @@ def _cast_axis(
         lines: ``[N, J]`` int32 flat index of each entered cell, less its ``u`` term.
         stride: ``[N]`` int32 flat stride of one step of ``floor(u)`` (``s_y`` times the
             row width for vertical lines, ``s_x`` for horizontal ones).
-        hi: the padded canvas size (indices are clamped below it).
         max_range: range in metres.
 
     Returns:
@@ -207,12 +206,14 @@ def _cast_axis(
     t = torch.addcmul(origin[:, None], j, step[:, None]).clamp_max_(max_range)
     u = torch.addcmul(cross[:, None], t, cross_step[:, None]).to(torch.int32)
     flat = u.mul_(stride[:, None]).add_(lines)
-    hit = occupied.index_select(0, flat.reshape(-1).clamp_(0, hi - 1)).view_as(t)
-    return torch.where(hit, t, max_range).amin(dim=-1)
+    # ``far`` is 0 at occupied cells and max_range at free ones, and t <= max_range: the
+    # larger of the two is t where the cell is occupied, max_range where it is free
+    far = occupied.index_select(0, flat.reshape(-1)).view_as(t)
+    return torch.maximum(t, far).amin(dim=-1)
 
 
 def _cast(
-    occupied: torch.Tensor,
+    far: torch.Tensor,
     base: torch.Tensor,
     pose: torch.Tensor,
     padded_shape: tuple[int, int],
@@ -222,8 +223,9 @@ def _cast(
 ) -> torch.Tensor:
     """Readings ``[B, K]`` of robots at ``pose`` ``[B, 3]`` on flat padded canvases.
 
-    ``occupied`` holds each robot's ``(H + 2 pad) x (W + 2 pad)`` canvas (``pad`` wall
-    cells on every side, ``pad > max_range + 1``), robot ``b``'s starting at ``base[b]``.
+    ``far`` holds each robot's ``(H + 2 pad) x (W + 2 pad)`` canvas (``pad`` wall cells on
+    every side, ``pad >= ceil(max_range) + 2``) as float32, 0 at occupied cells and
+    ``max_range`` at free ones, robot ``b``'s starting at ``base[b]``.
     """
     hp, wp = padded_shape
     b = pose.shape[0]
@@ -259,15 +261,14 @@ def _cast(
     col_const = torch.where(pos_x, pad - qi, pad + qi - 1).to(torch.int32)
     row = (cyi[..., None] + sy[..., None] * jj) * wp
     lines_h = base_k[..., None] + col_const[..., None] + row
-    hi = occupied.shape[0]
     n = b * k
     d_v = _cast_axis(
-        occupied, gap_x.reshape(n), inv_x.reshape(n), ux.reshape(n), ady.reshape(n),
-        lines_v.reshape(n, -1), (sy * wp).reshape(n), hi, max_range,
+        far, gap_x.reshape(n), inv_x.reshape(n), ux.reshape(n), ady.reshape(n),
+        lines_v.reshape(n, -1), (sy * wp).reshape(n), max_range,
     )
     d_h = _cast_axis(
-        occupied, gap_y.reshape(n), inv_y.reshape(n), uy.reshape(n), adx.reshape(n),
-        lines_h.reshape(n, -1), sx.reshape(n), hi, max_range,
+        far, gap_y.reshape(n), inv_y.reshape(n), uy.reshape(n), adx.reshape(n),
+        lines_h.reshape(n, -1), sx.reshape(n), max_range,
     )
     return torch.minimum(d_v, d_h).view(b, k)
 
@@ -325,8 +326,19 @@ def se2_lidar_scan(
     padded = torch.nn.functional.pad(grid, (pad, pad, pad, pad), value=True)
     hp, wp = h + 2 * pad, w + 2 * pad
     base = torch.arange(b, device=grid.device) * (hp * wp)
+    inside = (pose[:, 0] >= 0) & (pose[:, 0] <= w) & (pose[:, 1] >= 0) & (pose[:, 1] <= h)
+    if not bool(inside.all()):
+        raise ValueError(
+            f"pose (x, y) must lie inside the {h} x {w} grid, got {pose[~inside, :2].tolist()}"
+        )
     offsets = _beam_offsets(num_beams, grid.device)
-    return _cast(padded.reshape(-1), base, pose, (hp, wp), pad, offsets, float(max_range))
+    far = _far_table(padded.reshape(-1), float(max_range))
+    return _cast(far, base, pose, (hp, wp), pad, offsets, float(max_range))
+
+
+def _far_table(occupied: torch.Tensor, max_range: float) -> torch.Tensor:
+    """The float32 table :func:`_cast` gathers: 0 at occupied cells, ``max_range`` at free ones."""
+    return torch.where(occupied, 0.0, max_range).to(torch.float32)
 
 
 # --------------------------------------------------------------------------- validation
@@ -479,6 +491,7 @@ class SE2NavEnv(EnvBase):
         self._resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
         self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
         self._env_arange = torch.arange(n_env, device=dev)
+        self._lidar: torch.Tensor | None = None
         self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
         self._resets.zero_()
 
@@ -529,6 +542,7 @@ class SE2NavEnv(EnvBase):
         self._canvases = torch.as_tensor(canvases, device=dev)
         padded = np.pad(canvases, ((0, 0), (pad, pad), (pad, pad)), constant_values=True)
         self._occupied = torch.as_tensor(padded, device=dev).reshape(-1)
+        self._far = _far_table(self._occupied, self.max_range)
         self._map_base = torch.arange(len(built), device=dev) * (padded.shape[1] * padded.shape[2])
         start = np.array([s for _, s, _ in built], dtype=np.float64)
         goal = np.array([g for _, _, g in built], dtype=np.int64)
@@ -621,11 +635,26 @@ class SE2NavEnv(EnvBase):
         return self._pose.clone()
 
     # ----------------------------------------------------------------- dynamics
-    def _observe(self) -> dict[str, torch.Tensor]:
+    def _scan(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, K]`` lidar at the current poses; with ``rows`` (env indices) only those envs
+        are traced, the others keep their last reading (their pose has not changed)."""
+        if rows is None or self._lidar is None:
+            base = self._map_base.index_select(0, self._map_idx)
+            lidar = _cast(self._far, base, self._pose, self._padded_shape, self._pad,
+                          self._beam_offsets, self.max_range)
+        else:
+            lidar = self._lidar.clone()  # the last reading went out in a tensordict
+            if rows.numel():
+                base = self._map_base.index_select(0, self._map_idx.index_select(0, rows))
+                traced = _cast(self._far, base, self._pose.index_select(0, rows),
+                               self._padded_shape, self._pad, self._beam_offsets, self.max_range)
+                lidar.index_copy_(0, rows, traced)
+        self._lidar = lidar
+        return lidar
+
+    def _observe(self, rows: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         pose = self._pose
-        base = self._map_base.index_select(0, self._map_idx)
-        lidar = _cast(self._occupied, base, pose, self._padded_shape, self._pad,
-                      self._beam_offsets, self.max_range)
+        lidar = self._scan(rows)
         delta = self._goal_xy_env - pose[:, :2]
         dist = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
         bearing = _wrap(torch.atan2(delta[:, 1:], delta[:, :1]) - pose[:, 2:])
@@ -680,8 +709,9 @@ class SE2NavEnv(EnvBase):
             mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
         else:
             mask = mask.reshape(self.batch_size)
+        partial = tensordict is not None and tensordict.get("_reset", None) is not None
         self._assign(mask)
-        out = self._observe()
+        out = self._observe(torch.nonzero(mask).squeeze(-1) if partial else None)
         false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         out.update(is_init=~false, done=false, terminated=false, truncated=false)
         return self._pack(out)
