@@ -307,8 +307,9 @@ def test_partial_reset_leaves_the_other_envs_alone():
     after = env.pose
     assert torch.equal(after[[0, 2]], before[[0, 2]])
     assert not torch.equal(after[1], before[1]) and td["is_init"].all()
-    # only the reset env is traced again; every reading is still that of its pose
-    assert torch.equal(td["lidar"], se2_lidar_scan(env.grid, env.pose))
+    # only the reset env is traced again; every reading is still that of its pose (up to
+    # the last bit: vectorised sin/cos may round differently on batches of other sizes)
+    assert torch.allclose(td["lidar"], se2_lidar_scan(env.grid, env.pose), atol=1e-5)
 
 
 def test_lidar_rejects_poses_outside_the_grid():
