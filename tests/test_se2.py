@@ -301,12 +301,13 @@ def test_partial_reset_leaves_the_other_envs_alone():
     env = SE2NavEnv("train", batch_size=[3], seed=0, sampling="cycle")
     td = env.reset()
     td["action"] = torch.tensor([[1.0, 0.3]] * 3)
-    env.step(td)
+    td = env.step(td)["next"]
     before = env.pose
     td = env.reset(td.clone().set("_reset", torch.tensor([[False], [True], [False]])))
     after = env.pose
     assert torch.equal(after[[0, 2]], before[[0, 2]])
-    assert not torch.equal(after[1], before[1]) and td["is_init"].all()
+    assert not torch.equal(after[1], before[1])
+    assert td["is_init"].squeeze(-1).tolist() == [False, True, False]
     # only the reset env is traced again; every reading is still that of its pose (up to
     # the last bit: vectorised sin/cos may round differently on batches of other sizes)
     assert torch.allclose(td["lidar"], se2_lidar_scan(env.grid, env.pose), atol=1e-5)
