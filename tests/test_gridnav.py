@@ -441,3 +441,17 @@ def test_non_integer_arguments_are_named():
         GridNavEnv(MIXED, max_steps="200")
     with pytest.raises(ValueError, match=r"seed must be None or an int, got 1\.5"):
         GridNavEnv(MIXED, seed=1.5)
+
+
+def test_expert_labels_a_float64_env_as_a_float32_one():
+    from torchrl.envs import TransformedEnv
+
+    from memnav_rl.experts import AStarExpert
+
+    rollouts = []
+    for dtype in (torch.float32, torch.float64):
+        torch.manual_seed(0)  # the rollout's random actions
+        env = TransformedEnv(GridNavEnv(MIXED, batch_size=[5], seed=0, dtype=dtype), AStarExpert())
+        rollouts.append(env.rollout(80, break_when_any_done=False))
+    assert torch.equal(rollouts[0]["expert_action"], rollouts[1]["expert_action"])
+    assert torch.equal(rollouts[0]["next", "position"], rollouts[1]["next", "position"])
