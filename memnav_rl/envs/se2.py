@@ -253,14 +253,13 @@ def _cast(
     n_lines = _crossings(max_range)
     jj = torch.arange(1, n_lines + 1, dtype=torch.int32, device=pose.device)
     qi = int(q)
+    # the per-ray constants first ([B, K]), then one product and one sum over [B, K, J]
     # vertical lines: column cx + s_x (j + 1); row = s_y (u − Q) + (s_y − 1)/2 + pad
     row_const = torch.where(pos_y, (pad - qi) * wp, (pad + qi - 1) * wp).to(torch.int32)
-    col = cxi[..., None] + sx[..., None] * jj  # [B, K, J]
-    lines_v = base_k[..., None] + row_const[..., None] + col
+    lines_v = (sx[..., None] * jj).add_((base_k + row_const + cxi)[..., None])
     # horizontal lines: row cy + s_y (j + 1); column = s_x (u − Q) + (s_x − 1)/2 + pad
     col_const = torch.where(pos_x, pad - qi, pad + qi - 1).to(torch.int32)
-    row = (cyi[..., None] + sy[..., None] * jj) * wp
-    lines_h = base_k[..., None] + col_const[..., None] + row
+    lines_h = ((sy * wp)[..., None] * jj).add_((base_k + col_const + cyi * wp)[..., None])
     n = b * k
     d_v = _cast_axis(
         far, gap_x.reshape(n), inv_x.reshape(n), ux.reshape(n), ady.reshape(n),
