@@ -76,7 +76,7 @@ def _obs(batch=4, seed=0):
 
 def test_unknown_arch_bad_sizes_and_kwargs_raise_value_error():
     with pytest.raises(ValueError, match="arch must be one of"):
-        make_policy("gru")
+        make_policy("gtrxl")
     with pytest.raises(ValueError, match="obs_dim"):
         make_policy("ff", obs_dim=0)
     with pytest.raises(ValueError, match="memory_size"):
@@ -118,7 +118,10 @@ def test_outputs_features_logits_action(arch):
     readout = policy.module[0].module[-1].module  # the linear readout layer
     torch.testing.assert_close(td["logits"], readout(td["features"]))
     assert torch.equal(td["action"], td["logits"].argmax(-1))
-    assert (td["features"] >= 0).all() if arch != "lstm" else (td["features"].abs() <= 1).all()
+    if arch in ("lstm", "gru"):
+        assert (td["features"].abs() <= 1).all()
+    else:
+        assert (td["features"] >= 0).all()
 
 
 def test_random_exploration_samples_from_the_softmax():
@@ -441,3 +444,27 @@ def test_two_recurrent_policies_in_one_model_need_their_own_state_keys():
         "dnc", logits_key="zc", features_key="fc", action_key="ac", hidden_key="hc", state_key="d2"
     )
     assert len(recurrent_state_keys(TensorDictSequential(a, own))) == 18
+
+
+@pytest.mark.parametrize("arch", ["dnc", "dnc_reg"])
+def test_dnc_primer_gives_the_stock_primers_data_at_partial_resets(arch):
+    """The DNC's primer writes a broadcast zero at partial resets (no full-size zeros);
+    the collected data are those of torchrl's own TensorDictPrimer, bit for bit."""
+    policy = _tiny(arch)
+    ours = policy.make_tensordict_primer()
+    stock = TensorDictPrimer(ours.primers.clone(), expand_specs=True)
+    runs = []
+    for primer in (stock, ours):
+        collector = Collector(
+            TransformedEnv(_ToyEnv(batch=3), primer), policy, frames_per_batch=30, total_frames=30
+        )
+        collector.set_seed(0)
+        torch.manual_seed(0)
+        runs.append(next(iter(collector)))
+        collector.shutdown()
+    a, b = runs
+    assert a["is_init"][:, 1:].any() and not a["is_init"][:, 1:].all()  # partial resets
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+    assert (a["dnc", "link"][a["is_init"][..., 0]] == 0).all()  # zero state after a reset

@@ -52,6 +52,44 @@ def _check_key(name: str, key: object) -> NestedKey:
     return key[0] if isinstance(key, tuple) and len(key) == 1 else key
 
 
+class _ZeroStatePrimer(TensorDictPrimer):
+    """``TensorDictPrimer`` of a zero state whose partial resets write no full-size zeros.
+
+    At a partial reset the stock primer builds a full zero tensor per entry and merges it
+    with the previous state (``torch.where``); the env then merges the reset data into
+    the carried state again (``torch.where`` over the reset rows). Here the reset data is
+    one zero broadcast over the batch (no memory), so only the env's merge touches the
+    state: the same values, one pass over the N × N link instead of three. A full reset
+    (or the first) writes ordinary zero tensors, as the stock primer does.
+    """
+
+    def _reset_func(self, tensordict, tensordict_reset):
+        parent = self.parent
+        if (
+            parent is not None
+            and parent.batch_locked
+            and self.primers.shape[: len(parent.shape)] != parent.batch_size
+        ):
+            self.primers = self._expand_shape(self.primers)
+        reset = None
+        if tensordict is not None:
+            try:
+                reset = tensordict.get(self.reset_key, None)
+            except RuntimeError:  # no parent or several reset keys: reset everything
+                reset = None
+        if reset is not None and not bool(reset.any()):
+            return tensordict_reset
+        partial = reset is not None and not bool(reset.all())
+        for key, spec in self.primers.items(True, True):
+            if partial:
+                zero = torch.zeros((), dtype=spec.dtype, device=spec.device)
+                value = zero.expand(spec.shape)
+            else:
+                value = torch.zeros(spec.shape, dtype=spec.dtype, device=spec.device)
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+
 def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: NestedKey) -> KeyError:
     """The error a recurrent module raises when it has a state but no episode-start flag."""
     return KeyError(
@@ -188,7 +226,7 @@ class DNCModule(TensorDictModuleBase):
             specs[self._state_entries[name]] = Unbounded(
                 shape=shape, dtype=param.dtype, device=param.device
             )
-        return TensorDictPrimer(specs, expand_specs=True)
+        return _ZeroStatePrimer(specs, expand_specs=True)
 
     def initial_state(self, batch: int, like: torch.Tensor) -> dict[str, torch.Tensor]:
         """Zero state for ``batch`` samples with the dtype and device of ``like``."""
