@@ -1,13 +1,19 @@
 """memnav_rl.modules: the paper's policies (§IV) and the DNC memory, as TorchRL modules.
 
+Beyond the paper: the GRU, windowed-transformer and LRU cores of the ``"gru"``,
+``"transformer"`` and ``"lru"`` policies.
+
 >>> from memnav_rl.modules import make_policy
 >>> make_policy("dnc").arch
 'dnc'
 """
 
 from memnav_rl.modules.dnc import DNCModule
+from memnav_rl.modules.gru import GRUCore
+from memnav_rl.modules.lru import LinearRecurrentUnit, LRUModule, linear_scan
 from memnav_rl.modules.memory import DNCMemory
 from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy, recurrent_state_keys
+from memnav_rl.modules.transformer import WindowTransformerModule
 from memnav_rl.modules.window_state import (
     WINDOW_STATE_KEY,
     WindowStateCollector,
@@ -20,8 +26,13 @@ __all__ = [
     "WINDOW_STATE_KEY",
     "DNCMemory",
     "DNCModule",
+    "GRUCore",
+    "LRUModule",
+    "LinearRecurrentUnit",
     "MemoryPolicy",
     "WindowStateCollector",
+    "WindowTransformerModule",
+    "linear_scan",
     "make_policy",
     "recurrent_state_keys",
     "unpack_window_state",

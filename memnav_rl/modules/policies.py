@@ -17,6 +17,16 @@ Architectures (hidden width H = 128, ReLU after every fully connected layer):
   + N × W memory, R read heads, one write head) → FC H over ``[h_t, r_t]`` = features → readout.
 - ``"dnc_reg"``: ``"dnc"`` with an L2 penalty λ = 0.1 on the parameters that use or update the
   memory and the LSTM: the controller LSTM, the interface layer and the fourth FC layer.
+
+Beyond the paper (same FC H → FC H front, same H-wide features, no L2 group):
+
+- ``"gru"``: obs → FC H → FC H → GRU H (:class:`~memnav_rl.modules.gru.GRUCore`, torchrl's
+  ``GRUModule``) = features → readout.
+- ``"transformer"``: obs → FC H → FC H →
+  :class:`~memnav_rl.modules.transformer.WindowTransformerModule` (causal, over the last
+  K = ``context`` steps) → FC H = features → readout.
+- ``"lru"``: obs → FC H → FC H → :class:`~memnav_rl.modules.lru.LRUModule` (diagonal
+  complex linear recurrence, S = ``state_size``) → FC H = features → readout.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 from torchrl.modules import GRUModule, LSTMModule, ProbabilisticActor
 
+from memnav_rl.modules._recurrent_core import _RecurrentCore
 from memnav_rl.modules.dnc import (
     IS_INIT_KEY,
     DNCModule,
@@ -39,10 +50,24 @@ from memnav_rl.modules.dnc import (
     _key_tuple,
     missing_is_init_error,
 )
+from memnav_rl.modules.gru import GRU_KEYS, GRUCore
+from memnav_rl.modules.lru import LRUModule
 from memnav_rl.modules.memory import _positive_int
+from memnav_rl.modules.transformer import WindowTransformerModule
 
-ARCHS: tuple[str, ...] = ("ff", "lstm", "dnc", "dnc_reg")
-"""The accepted ``arch`` names, in the paper's order."""
+ARCHS: tuple[str, ...] = ("ff", "lstm", "dnc", "dnc_reg", "gru", "transformer", "lru")
+"""The accepted ``arch`` names: the paper's four in its order, then those beyond the paper."""
+
+_ARCH_KWARGS: dict[str, frozenset[str]] = {
+    "ff": frozenset(),
+    "lstm": frozenset(),
+    "dnc": frozenset({"memory_size", "word_size", "num_reads", "detach_memory"}),
+    "dnc_reg": frozenset({"memory_size", "word_size", "num_reads", "detach_memory", "l2_lambda"}),
+    "gru": frozenset(),
+    "transformer": frozenset({"context", "num_layers", "num_heads", "gated"}),
+    "lru": frozenset({"state_size", "r_min", "r_max", "max_phase"}),
+}
+"""The extra keyword arguments each arch takes (see :func:`make_policy`)."""
 
 L2_LAMBDA = 0.1
 """λ of the regularized DNC's L2 penalty (paper §VII-B)."""
@@ -67,7 +92,7 @@ _KEY_DEFAULTS: dict[str, Any] = {
 
 def _module_state_keys(module: nn.Module) -> list[NestedKey]:
     """The state keys a recurrent module reads (empty for any other module)."""
-    if isinstance(module, DNCModule):
+    if isinstance(module, (DNCModule, _RecurrentCore)):
         return list(module.state_keys)
     if isinstance(module, LSTMModule):
         return list(module.in_keys[1:3])
@@ -195,6 +220,18 @@ class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
     """:class:`DNCModule` whose primer is given by the enclosing :class:`MemoryPolicy`."""
 
 
+class _PolicyGRUModule(_PrimerOwnedByPolicy, GRUCore):
+    """:class:`~memnav_rl.modules.gru.GRUCore` whose primer the :class:`MemoryPolicy` gives."""
+
+
+class _PolicyTransformerModule(_PrimerOwnedByPolicy, WindowTransformerModule):
+    """:class:`~memnav_rl.modules.transformer.WindowTransformerModule`, primer by the policy."""
+
+
+class _PolicyLRUModule(_PrimerOwnedByPolicy, LRUModule):
+    """:class:`~memnav_rl.modules.lru.LRUModule` whose primer the :class:`MemoryPolicy` gives."""
+
+
 def _core_primer(module: nn.Module) -> TensorDictPrimer:
     """The primer of a recurrent core, with the dtype and device of its parameters.
 
@@ -210,7 +247,8 @@ def _core_primer(module: nn.Module) -> TensorDictPrimer:
             for key in module.in_keys[1:3]
         }
         return TensorDictPrimer(spec, expand_specs=True)
-    return DNCModule.make_tensordict_primer(module)
+    # the core's own method, behind the mixin that hides it from torchrl's module walk
+    return super(_PrimerOwnedByPolicy, module).make_tensordict_primer()
 
 
 def _mlp(
@@ -327,7 +365,8 @@ def make_policy(
     """Build one of the paper's policies as a TorchRL actor.
 
     Args:
-        arch: ``"ff"``, ``"lstm"``, ``"dnc"`` or ``"dnc_reg"``.
+        arch: ``"ff"``, ``"lstm"``, ``"dnc"``, ``"dnc_reg"`` (the paper's) or ``"gru"``,
+            ``"transformer"``, ``"lru"`` (beyond the paper; module doc).
         obs_dim: width of ``"observation"`` (144 lidar beams + goal heading).
         num_actions: number of discrete actions.
         hidden: width H of every layer (features are ``[*B, H]``).
@@ -345,13 +384,17 @@ def make_policy(
         hidden_key: prefix of the intermediate layers' outputs (default ``"hidden"``:
             ``("hidden", "fc2")`` and, for the DNC, ``("hidden", "dnc")``).
         state_key: prefix of the recurrent state. Default: the LSTM's state at the root
-            (``"recurrent_state_h"``, ``"recurrent_state_c"``, ``LSTMModule``'s own keys)
-            and the DNC's under ``"dnc"``; a key ``p`` puts either under ``(*p, name)``.
+            (``"recurrent_state_h"``, ``"recurrent_state_c"``, ``LSTMModule``'s own keys),
+            the GRU's at ``"recurrent_state"`` (``GRUModule``'s), the DNC's under ``"dnc"``,
+            the transformer's under ``"transformer"``, the LRU's under ``"lru"``; a key
+            ``p`` puts any of them under ``(*p, name)``.
             Two recurrent policies in one model need different ones.
         is_init_key: the episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
-        **memory_kwargs: for the DNC archs only: ``memory_size`` (N, 128), ``word_size``
+        **memory_kwargs: for the DNC archs: ``memory_size`` (N, 128), ``word_size``
             (W, 32), ``num_reads`` (R, 2), ``detach_memory`` (True) and, for ``"dnc_reg"``,
-            ``l2_lambda`` (0.1).
+            ``l2_lambda`` (0.1). For ``"transformer"``: ``context`` (K, 32), ``num_layers``
+            (2), ``num_heads`` (4), ``gated`` (True, GTrXL gating). For ``"lru"``:
+            ``state_size`` (S, 128), ``r_min`` (0.5), ``r_max`` (0.999), ``max_phase`` (2π).
 
     Returns:
         A :class:`MemoryPolicy`; ``make_policy(**policy.config)`` rebuilds it (the config
@@ -394,12 +437,8 @@ def make_policy(
     for name, key in keys.items():
         if key is not None or _KEY_DEFAULTS[name] is not None:
             keys[name] = _check_key(name, key)
-    dnc_keys = {"memory_size", "word_size", "num_reads", "detach_memory"}
-    allowed = (
-        set()
-        if arch in ("ff", "lstm")
-        else dnc_keys | ({"l2_lambda"} if arch == "dnc_reg" else set())
-    )
+    dnc_keys = _ARCH_KWARGS["dnc"]
+    allowed = _ARCH_KWARGS[arch]
     unknown = set(memory_kwargs) - allowed
     if unknown:
         raise ValueError(
@@ -422,10 +461,11 @@ def make_policy(
     fc2_k = (*hid, "fc2")
     dnc_out_k = (*hid, "dnc")
     prefix = None if keys["state_key"] is None else _key_tuple(keys["state_key"])
-    if arch == "lstm":
-        state_entries = [((*prefix, k) if prefix else k) for k in LSTM_KEYS]
-    elif arch.startswith("dnc"):
-        state_entries = [prefix or ("dnc",)]
+    if arch in ("lstm", "gru"):
+        names = LSTM_KEYS if arch == "lstm" else GRU_KEYS
+        state_entries = [((*prefix, k) if prefix else k) for k in names]
+    elif arch.startswith("dnc") or arch in ("transformer", "lru"):
+        state_entries = [prefix or (arch.removesuffix("_reg"),)]
     else:
         state_entries = []
     log_prob_k = keys["log_prob_key"]
@@ -478,6 +518,12 @@ def make_policy(
             **actor_kwargs,
         )
 
+    if arch in ("gru", "transformer", "lru"):
+        return _beyond_paper_policy(
+            arch, fc, readout, hidden, fc2_k, (*hid, arch), feat_k, state_entries[0],
+            keys["is_init_key"], memory_kwargs, config, actor_kwargs,
+        )
+
     l2_lambda = float(memory_kwargs.get("l2_lambda", L2_LAMBDA)) if arch == "dnc_reg" else 0.0
     if l2_lambda < 0:
         raise ValueError(f"l2_lambda must be >= 0, got {l2_lambda!r}")
@@ -506,6 +552,49 @@ def make_policy(
         recurrent_modules=(core,),
         regularized=regularized,
         l2_lambda=l2_lambda,
+        **actor_kwargs,
+    )
+
+
+def _beyond_paper_policy(
+    arch: str,
+    fc: TensorDictModule,
+    readout: TensorDictModule,
+    hidden: int,
+    fc2_k: NestedKey,
+    core_out_k: NestedKey,
+    feat_k: NestedKey,
+    state_k: NestedKey,
+    is_init_k: NestedKey,
+    memory_kwargs: dict[str, Any],
+    config: dict[str, Any],
+    actor_kwargs: dict[str, Any],
+) -> MemoryPolicy:
+    """The ``"gru"``, ``"transformer"`` and ``"lru"`` policies (module doc)."""
+    if arch == "gru":
+        core = _PolicyGRUModule(
+            hidden, hidden, in_key=fc2_k, out_key=feat_k, state_key=state_k, is_init_key=is_init_k
+        )
+        modules = (fc, core, readout)
+    else:
+        cls = _PolicyTransformerModule if arch == "transformer" else _PolicyLRUModule
+        core = cls(
+            hidden,
+            in_key=fc2_k,
+            out_key=core_out_k,
+            state_key=state_k,
+            is_init_key=is_init_k,
+            **memory_kwargs,
+        )
+        fourth = TensorDictModule(
+            nn.Sequential(nn.Linear(core.output_size, hidden), nn.ReLU()), [core_out_k], [feat_k]
+        )
+        modules = (fc, core, fourth, readout)
+    return MemoryPolicy(
+        TensorDictSequential(*modules),
+        arch=arch,
+        config=config,
+        recurrent_modules=(core,),
         **actor_kwargs,
     )
 

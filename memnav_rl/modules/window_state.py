@@ -27,6 +27,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.collectors import Collector
 
+from memnav_rl.modules._recurrent_core import _RecurrentCore
 from memnav_rl.modules.dnc import IS_INIT_KEY, DNCModule, _key_tuple
 from memnav_rl.modules.policies import _module_state_keys, recurrent_state_keys
 
@@ -43,6 +44,11 @@ WINDOW_STATE_KEY = "window_state"
 and ``"step"`` ``[*B, T]`` int16 (each step's index in its window, checked on unpacking)."""
 
 
+_WINDOW_START_CORES = (DNCModule, _RecurrentCore)
+"""Cores that read only a window's first state and reset on their flag themselves (the DNC,
+the transformer and the LRU)."""
+
+
 class StateEntry(NamedTuple):
     """One recurrent state entry of a policy, as :func:`window_state_layout` lists it."""
 
@@ -51,8 +57,8 @@ class StateEntry(NamedTuple):
     shape: tuple[int, ...]
     """Its per-env shape (without the batch dims)."""
     reset: NestedKey | None
-    """``None`` for a :class:`~memnav_rl.modules.DNCModule` entry (the module reads only
-    the window's first step and resets on its flag itself); otherwise the module's
+    """``None`` for a :class:`~memnav_rl.modules.DNCModule`, transformer or LRU entry (the
+    module reads only the window's first step and resets on its flag itself); otherwise the module's
     episode-start flag, where the unpacked state is zero (``LSTMModule`` and ``GRUModule``
     read the state at every episode start inside a window, as the collector's primer
     left it: zero)."""
@@ -60,7 +66,7 @@ class StateEntry(NamedTuple):
 
 def _module_state_shapes(module: nn.Module) -> list[tuple[int, ...]]:
     """Per-env shape of each of ``module``'s state keys, in :func:`_module_state_keys` order."""
-    if isinstance(module, DNCModule):
+    if isinstance(module, _WINDOW_START_CORES):
         shapes = module.state_shapes()
         return [tuple(shapes[name]) for name in module.state_names]
     rnn = getattr(module, "lstm", None) or getattr(module, "gru", None)
@@ -84,7 +90,11 @@ def window_state_layout(policy: nn.Module) -> list[StateEntry]:
         keys = _module_state_keys(module)
         if not keys:
             continue
-        reset = None if isinstance(module, DNCModule) else getattr(module, "is_init_key", IS_INIT_KEY)
+        reset = (
+            None
+            if isinstance(module, _WINDOW_START_CORES)
+            else getattr(module, "is_init_key", IS_INIT_KEY)
+        )
         for key, shape in zip(keys, _module_state_shapes(module)):
             key = _key_tuple(key)
             if key not in seen:

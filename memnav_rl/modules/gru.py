@@ -1,0 +1,122 @@
+"""The GRU core: torchrl's ``GRUModule`` with the conventions of the other memnav_rl cores.
+
+:class:`GRUCore` is ``torchrl.modules.GRUModule`` (one ``nn.GRU`` layer, state
+``[*B, 1, H]`` under ``"recurrent_state"``, GRUModule's own default key) that also
+
+- checks the shape of an incoming state and raises ``ValueError`` naming the key (instead
+  of failing inside ``nn.GRU``);
+- refuses a state without the episode-start flag (``KeyError`` naming ``InitTracker``, as
+  :class:`~memnav_rl.modules.DNCModule` does), and starts a bare call (neither) from zero;
+- reads the flag from ``is_init_key`` (``GRUModule`` itself only knows ``"is_init"``);
+- gives a primer in the dtype and device of its parameters (torchrl's is float32).
+
+Sequential and recurrent mode are ``GRUModule``'s: in recurrent mode it reads the state
+stored at each episode start inside the window (the zero the primer put there) and at the
+window's first step.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Unbounded
+from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.modules import GRUModule
+
+from memnav_rl.modules.dnc import IS_INIT_KEY, _check_key, _key_tuple, missing_is_init_error
+from memnav_rl.modules.memory import _positive_int
+
+GRU_KEYS: tuple[str, ...] = ("recurrent_state",)
+"""State key of the GRU core (``GRUModule``'s default), ``[*B, 1, H]``."""
+
+
+class GRUCore(GRUModule):
+    """One GRU layer as a TorchRL recurrent module, with checked state and a renamable flag.
+
+    Args:
+        input_size: width of x_t.
+        hidden_size: H, width of h_t (the output).
+
+    Keyword Args:
+        in_key: x_t ``[*B, input_size]`` (``[*B, T, input_size]`` in recurrent mode).
+        out_key: h_t ``[*B, H]``.
+        state_key: where h_{t−1} ``[*B, 1, H]`` is read (default ``"recurrent_state"``);
+            h_t is written to ``("next", *state_key)``.
+        is_init_key: episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
+        default_recurrent_mode: the mode outside ``set_recurrent_mode`` (default sequential).
+
+    >>> from tensordict import TensorDict
+    >>> gru = GRUCore(6, 4, in_key="x", out_key="y")
+    >>> td = gru(TensorDict({"x": torch.randn(3, 6), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3]))
+    >>> td["y"].shape, td["next", "recurrent_state"].shape
+    (torch.Size([3, 4]), torch.Size([3, 1, 4]))
+    """
+
+    def __init__(
+        self,
+        input_size: int,
+        hidden_size: int,
+        *,
+        in_key: NestedKey = "gru_input",
+        out_key: NestedKey = "gru_output",
+        state_key: NestedKey = GRU_KEYS[0],
+        is_init_key: NestedKey = IS_INIT_KEY,
+        default_recurrent_mode: bool | None = None,
+    ) -> None:
+        input_size = _positive_int("input_size", input_size)
+        hidden_size = _positive_int("hidden_size", hidden_size)
+        state_key = _check_key("state_key", state_key)
+        super().__init__(
+            input_size=input_size,
+            hidden_size=hidden_size,
+            in_keys=[_check_key("in_key", in_key), state_key, IS_INIT_KEY],
+            out_keys=[_check_key("out_key", out_key), ("next", *_key_tuple(state_key))],
+            default_recurrent_mode=default_recurrent_mode,
+        )
+        self.is_init_key = _check_key("is_init_key", is_init_key)
+        if self.is_init_key != IS_INIT_KEY:
+            self.in_keys = [*self.in_keys[:2], self.is_init_key]
+
+    @property
+    def state_key(self) -> NestedKey:
+        """Where h_{t−1} is read from."""
+        return self.in_keys[1]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Zeros ``[1, H]`` under the state key, in the dtype and device of the GRU's weights."""
+        weight = self.gru.weight_hh_l0
+        spec = {
+            self.state_key: Unbounded(
+                shape=(self.gru.num_layers, self.gru.hidden_size),
+                dtype=weight.dtype,
+                device=weight.device,
+            )
+        }
+        return TensorDictPrimer(spec, expand_specs=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``GRUModule.forward`` with the checks of the class doc."""
+        key = self.state_key
+        value = tensordict.get(key, None)
+        if value is not None:
+            expected = (*tensordict.batch_size, self.gru.num_layers, self.gru.hidden_size)
+            if tuple(value.shape) != expected:
+                raise ValueError(
+                    f"GRU state {key!r} has shape {tuple(value.shape)}, expected {expected}"
+                )
+        flags = tensordict.get(self.is_init_key, None)
+        if flags is None:
+            if value is not None:
+                raise missing_is_init_error("the GRU core", self.is_init_key, key)
+            flags = torch.zeros(
+                (*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device
+            )
+        had_alias = IS_INIT_KEY in tensordict.keys()
+        if had_alias and self.is_init_key == IS_INIT_KEY:
+            return super().forward(tensordict)
+        saved = tensordict.get(IS_INIT_KEY) if had_alias else None
+        out = super().forward(tensordict.set(IS_INIT_KEY, flags))
+        if had_alias:
+            return out.set(IS_INIT_KEY, saved)
+        return out.exclude(IS_INIT_KEY, inplace=True)
