@@ -1,11 +1,15 @@
 """Forward + backward time per time step of each policy (issue target: DNC within 5× LSTM).
 
+Every arch of ``ARCHS`` by default, the paper's four and those beyond it (GRU, windowed
+transformer, LRU); ``--archs`` picks some (the LSTM, the baseline, is always timed).
+
 Training-shaped work: a ``[B, T]`` batch (default B = 64, T = 5, the paper's truncated
 BPTT window) under ``set_recurrent_mode(True)``, cross-entropy on the logits, backward.
 Also times one sequential step without gradients (what a collector does per env step).
 Prints a markdown table; the figure per arch is the best of ``--repeats`` medians.
 
     python benchmarks/policy_step.py [--batch 64] [--steps 5] [--threads 2] [--repeats 3]
+        [--archs lstm gru transformer lru]
 """
 
 from __future__ import annotations
@@ -56,12 +60,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--archs", nargs="+", choices=ARCHS, default=list(ARCHS))
     args = parser.parse_args()
+    archs = [a for a in ARCHS if a in args.archs or a == "lstm"]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
     cases = {}
-    for arch in ARCHS:
+    for arch in archs:
         policy = make_policy(arch)
         data = _batch(policy, args.batch, args.steps)
         labels = torch.randint(0, 4, (args.batch, args.steps))
@@ -85,7 +91,7 @@ def main() -> None:
 
     # Interleave the archs in every repeat so that background load hits them alike;
     # keep the best repeat of each.
-    best = {arch: [float("inf")] * 4 for arch in ARCHS}
+    best = {arch: [float("inf")] * 4 for arch in archs}
     for _ in range(args.repeats):
         for arch, (train_step, collect_step) in cases.items():
             figures = (*_time(train_step, args.iters), *_time(collect_step, args.iters))

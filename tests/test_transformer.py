@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torchrl.modules import set_recurrent_mode
 
 from memnav_rl.modules import WindowTransformerModule, make_policy
-from memnav_rl.modules.transformer import GATE_BIAS, GRUGate
+from memnav_rl.modules.transformer import GATE_BIAS, GRUGate, layer_memories
 
 K = 4  # a short window, so that the tests cross it
 
@@ -70,38 +70,53 @@ def test_output_ignores_steps_before_the_last_reset_and_beyond_k_steps_back(gate
                 assert torch.equal(out[:, t], base[:, t]), (s, t)
 
 
-def test_masked_windows_equal_the_transformer_on_the_valid_steps_alone():
-    """Independent of the masks: run the blocks on just x_{max(start, t−K+1)..t} with a
-    plain causal mask and the position embeddings of those slots."""
+def test_band_layers_equal_a_naive_loop_over_each_steps_own_keys():
+    """Independent of the masks and the stored memories: each episode alone, each layer
+    query by query over its own band x_{max(start, p−m_l)..p}, distances p − j."""
     module = _module()
     x, is_init = _inputs(9, resets=[6], seed=1)
     out = _recurrent(module, x, is_init)
+    assert module.memories == (1, 2)
     with torch.no_grad():
-        for t in range(9):
-            start = max(6 if t >= 6 else 0, t - K + 1)
-            n = t - start + 1
-            h = x[:, start : t + 1] + module.position_embedding[K - n :]
-            for i, block in enumerate(module.blocks):
-                queries = 1 if i == len(module.blocks) - 1 else n
-                causal = torch.ones(n, n, dtype=torch.bool).tril()[None, n - queries :]
-                h = block(h, causal, queries)
-            torch.testing.assert_close(out[:, t], module.norm_out(h[:, -1]), atol=1e-12, rtol=1e-12)
+        for begin, end in ((0, 6), (6, 9)):
+            stream = x[:, begin:end]
+            for m, block in zip(module.memories, module.blocks):
+                rows = []
+                for p in range(stream.shape[1]):
+                    lo = max(0, p - m)
+                    n = p - lo + 1
+                    distance = torch.arange(n - 1, -1, -1)[None]
+                    allowed = torch.ones(1, 1, n, dtype=torch.bool)
+                    rows.append(block(stream[:, p : p + 1], stream[:, lo : p + 1], allowed, distance))
+                stream = torch.cat(rows, 1)
+            torch.testing.assert_close(
+                out[:, begin:end], module.norm_out(stream), atol=1e-12, rtol=1e-12
+            )
 
 
-def test_next_state_is_the_last_k_inputs_and_their_validity():
+def test_next_state_holds_each_layers_last_inputs_and_their_validity():
     module = _module()
     x, is_init = _inputs(6, resets=[4], seed=2)
     td = TensorDict({"x": x, "is_init": is_init}, [1, 6])
     with set_recurrent_mode(True), torch.no_grad():
         out = module(td)
-    window, valid = out["next", "transformer", "window"][0], out["next", "transformer", "valid"][0]
-    # step 5: the episode began at 4, so slots hold [0, 0, x4, x5]
-    assert valid[5].tolist() == [0.0, 0.0, 1.0, 1.0]
-    torch.testing.assert_close(window[5, 2:], x[0, 4:6])
-    assert bool((window[5, :2] == 0).all())
-    # step 3: x0..x3 all valid
-    assert valid[3].tolist() == [1.0] * 4
-    torch.testing.assert_close(window[3], x[0, :4])
+    state = out["next", "transformer"][0]
+    # valid: the K − 1 = 3 steps up to t; the episode began at 4
+    assert state["valid"][5].tolist() == [0.0, 1.0, 1.0]
+    assert state["valid"][4].tolist() == [0.0, 0.0, 1.0]
+    assert state["valid"][3].tolist() == [1.0, 1.0, 1.0]
+    torch.testing.assert_close(state["memory_0"][:, 0], x[0])  # layer 0 keeps x_t
+    # layer 1 keeps its inputs at t − 1, t: shifted by one step, 0 before the episode
+    torch.testing.assert_close(state["memory_1"][5, 0], state["memory_1"][4, 1])
+    torch.testing.assert_close(state["memory_1"][3, 0], state["memory_1"][2, 1])
+    assert bool((state["memory_1"][4, 0] == 0).all()) and bool(state["memory_1"][4, 1].abs().sum() > 0)
+
+
+def test_layer_memories_split_the_context_and_refuse_a_short_one():
+    assert layer_memories(32, 2) == (15, 16) and layer_memories(5, 4) == (1, 1, 1, 1)
+    assert sum(layer_memories(128, 3)) == 127
+    with pytest.raises(ValueError, match="context must exceed num_layers"):
+        layer_memories(2, 2)
 
 
 # --- modes, resets, different episode ends -------------------------------------------------
@@ -124,7 +139,8 @@ def test_sequential_equals_recurrent_with_a_mid_window_reset_and_a_carried_state
     # only the first step's stored window is read
     td = data.select("observation", "is_init").clone()
     td.update(start.unsqueeze(1).expand(3, 7).clone())
-    td["transformer", "window"][:, 1:] = 1e3
+    td["transformer", "memory_0"][:, 1:] = 1e3
+    td["transformer", "memory_1"][:, 1:] = 1e3
     with set_recurrent_mode(True):
         again = policy(td)
     torch.testing.assert_close(again["features"], rec["features"])
@@ -140,14 +156,14 @@ def test_episodes_ending_at_different_times_match_each_episode_run_alone():
     torch.testing.assert_close(rec["features"], alone, atol=1e-5, rtol=1e-5)
 
 
-def test_invalid_slots_of_a_stored_window_are_never_read():
+def test_invalid_entries_of_a_stored_memory_are_never_read():
     policy = _policy()
     data = episode_batch([[], []], 3, seed=6)
-    _, states = run_sequential(policy, episode_batch([[0], [0]], 2, seed=7))
-    start = states[:, -1]  # two valid slots of four
-    assert start["transformer", "valid"][0].tolist() == [0.0, 0.0, 1.0, 1.0]
+    _, states = run_sequential(policy, episode_batch([[0], [0]], 1, seed=7))
+    start = states[:, -1]  # one step of the episode so far
+    assert start["transformer", "valid"][0].tolist() == [0.0, 0.0, 1.0]
     poisoned = start.clone()
-    poisoned["transformer", "window"][:, :2] = 1e6
+    poisoned["transformer", "memory_1"][:, 0] = 1e6
     a, b = run_recurrent(policy, data, start), run_recurrent(policy, data, poisoned)
     torch.testing.assert_close(a["features"], b["features"])
 
@@ -183,6 +199,7 @@ def test_gradients_reach_only_the_expected_parameters():
     _, states = run_sequential(policy, episode_batch([[0]] * 2, 5, seed=8))
     start = states[:, -1].apply(lambda v: v.detach().clone().requires_grad_())
     data = episode_batch([[2], [2]], 5, seed=9)  # every row resets at step 2
+    block = "module.0.module.1.blocks.{}.attention."
 
     def grads(step, on="logits"):
         policy.zero_grad(set_to_none=True)
@@ -190,34 +207,38 @@ def test_gradients_reach_only_the_expected_parameters():
             v.grad = None
         out = run_recurrent(policy, data, start)
         out[on][:, step].sum().backward()
-        return dict(policy.named_parameters()), start["transformer", "window"].grad
+        memory = [start["transformer", f"memory_{i}"].grad for i in range(2)]
+        return {n: p.grad for n, p in policy.named_parameters()}, memory
 
     def nonzero(g):
         return g is not None and bool(g.abs().sum() > 0)
 
-    # at the reset step each query sees only itself: attention weights are 1 whatever the
-    # queries and keys, so W_q, W_k get no gradient; only the newest slot's embedding does
-    params, window_grad = grads(2)
+    # at the reset step each query sees only itself: the attention weight is 1 whatever the
+    # queries, keys and position biases, so W_q, W_k and the biases get no gradient
+    g, memory = grads(2)
     d = 16
-    for name, p in params.items():
-        if name.endswith("attention.qkv.weight"):
-            assert not nonzero(p.grad[: 2 * d]), name
-            assert nonzero(p.grad[2 * d :]), name
-    emb = params["module.0.module.1.position_embedding"].grad
-    assert not nonzero(emb[:-1]) and nonzero(emb[-1])
-    assert not nonzero(window_grad), "the carried window must not matter after a reset"
-    # two steps after the reset three slots are valid: their embeddings get gradient
-    params, _ = grads(4)
-    emb = params["module.0.module.1.position_embedding"].grad
-    assert not nonzero(emb[0]) and all(nonzero(emb[k]) for k in (1, 2, 3))
-    # before the reset the carried window is read
-    _, window_grad = grads(1)
-    assert nonzero(window_grad)
+    for i in range(2):
+        assert not nonzero(g[block.format(i) + "query.weight"])
+        assert not nonzero(g[block.format(i) + "key_value.weight"][:d])
+        assert nonzero(g[block.format(i) + "key_value.weight"][d:])  # the values
+        assert not nonzero(g[block.format(i) + "relative_bias"])
+    assert not any(nonzero(m) for m in memory), "the carried memory must not matter after a reset"
+    # one step later (steps 2, 3 valid): the top layer's distance 2 (step 1) is never used
+    g, _ = grads(3)
+    top, bottom = g[block.format(1) + "relative_bias"], g[block.format(0) + "relative_bias"]
+    assert nonzero(top[:, :2]) and not nonzero(top[:, 2]) and nonzero(bottom)
+    assert nonzero(g[block.format(1) + "query.weight"])
+    # two steps later all three distances are
+    g, _ = grads(4)
+    assert all(nonzero(g[block.format(1) + "relative_bias"][:, k]) for k in range(3))
+    # before the reset the carried memories are read
+    _, memory = grads(1)
+    assert all(nonzero(m) for m in memory)
     # a loss on the features never reaches the readout; it reaches everything else
-    params, _ = grads(4, on="features")
-    readout = [n for n in params if n.startswith("module.0.module.3.")]
-    assert readout and not any(nonzero(params[n].grad) for n in readout)
-    assert all(nonzero(params[n].grad) for n in params if n not in readout)
+    g, _ = grads(4, on="features")
+    readout = [n for n in g if n.startswith("module.0.module.3.")]
+    assert readout and not any(nonzero(g[n]) for n in readout)
+    assert all(nonzero(g[n]) for n in g if n not in readout)
 
 
 # --- TorchRL plumbing ------------------------------------------------------------------------
@@ -237,6 +258,8 @@ def test_checkpoint_round_trip_rebuilds_the_same_policy(tmp_path):
 def test_bad_arguments_raise_naming_them():
     with pytest.raises(ValueError, match="context"):
         make_policy("transformer", context=0)
+    with pytest.raises(ValueError, match="context must exceed num_layers"):
+        make_policy("transformer", context=3, num_layers=3)
     with pytest.raises(ValueError, match="num_heads"):
         make_policy("transformer", num_heads=5)
     with pytest.raises(TypeError, match="gated"):
@@ -245,7 +268,7 @@ def test_bad_arguments_raise_naming_them():
         make_policy("transformer", state_size=8)
     policy = _policy()
     td = TensorDict({"observation": torch.zeros(2, 145), "is_init": torch.zeros(2, 1, dtype=torch.bool)}, [2])
-    td["transformer", "window"] = torch.zeros(2, K + 1, 16)
+    td["transformer", "memory_0"] = torch.zeros(2, K + 1, 16)
     with pytest.raises(ValueError, match="shape"):
         policy(td)
 
