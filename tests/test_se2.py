@@ -360,3 +360,15 @@ def test_bad_actions_raise(action_mode, action, match):
     td["action"] = action
     with pytest.raises(ValueError, match=match):
         env.step(td)
+
+
+def test_partial_step_moves_only_the_stepping_envs():
+    env = SE2NavEnv([MapSpec("cul_de_sac", 4, 0)], batch_size=[2], seed=0)
+    td = env.reset()
+    start = env.pose
+    td["action"] = torch.tensor([[1.0, 0.5], [1.0, 0.5]])
+    td["_step"] = torch.tensor([[True], [False]])
+    out = env.step(td)["next"]
+    assert not torch.equal(env.pose[0], start[0]) and torch.equal(env.pose[1], start[1])
+    assert out["step_count"].squeeze(-1).tolist() == [1, 0]
+    assert out["reward"].squeeze(-1).tolist() == [0.0, 0.0]
