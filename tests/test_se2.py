@@ -125,6 +125,31 @@ def test_lidar_matches_a_fine_ray_march(spec):
     assert checked >= 0.97 * len(poses) * 144
 
 
+def _slab(grid: np.ndarray, pose, num_beams=144, max_range=5.0) -> np.ndarray:
+    """Exact reference, independent of the DDA: the ray's entry distance into every occupied
+    square (slab method, float64, the map's outside as a ring of occupied squares)."""
+    occ = np.argwhere(np.pad(grid, 1, constant_values=True)) - 1  # (row, col)
+    x0, y0, th = pose
+    ang = th + np.arange(num_beams) * (2 * math.pi / num_beams)
+    dx, dy = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx0, tx1 = (occ[:, 1] - x0) / dx, (occ[:, 1] + 1 - x0) / dx
+        ty0, ty1 = (occ[:, 0] - y0) / dy, (occ[:, 0] + 1 - y0) / dy
+    t_in = np.maximum(np.minimum(tx0, tx1), np.minimum(ty0, ty1))
+    t_out = np.minimum(np.maximum(tx0, tx1), np.maximum(ty0, ty1))
+    entered = (t_out > t_in) & (t_out > 0)
+    return np.minimum(np.where(entered, np.maximum(t_in, 0.0), np.inf).min(axis=1), max_range)
+
+
+def test_lidar_matches_an_exact_slab_test_against_every_occupied_square():
+    grid = MapSpec("cul_de_sac", 5, 270).build()[0]
+    poses = _random_free_poses(grid, 10, seed=7)
+    z = se2_lidar_scan(torch.as_tensor(grid)[None].expand(len(poses), -1, -1).contiguous(),
+                       torch.tensor(poses, dtype=torch.float64)).numpy()
+    err = max(np.abs(z[i] - _slab(grid, pose)).max() for i, pose in enumerate(poses))
+    assert err < 1e-4  # float32 coordinates
+
+
 def test_lidar_is_egocentric_a_heading_turn_shifts_the_beams():
     grid = MapSpec("cul_de_sac", 6, 270).build()[0]
     pose = _random_free_poses(grid, 1, seed=3)[0]
