@@ -9,12 +9,13 @@ Also times one sequential step without gradients (what a collector does per env 
 Prints a markdown table; the figure per arch is the best of ``--repeats`` medians.
 
     python benchmarks/policy_step.py [--batch 64] [--steps 5] [--threads 2] [--repeats 3]
-        [--archs lstm gru transformer lru]
+        [--archs lstm gru transformer lru] [--kwargs '{"transformer": {"gated": false}}']
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -61,14 +62,20 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--archs", nargs="+", choices=ARCHS, default=list(ARCHS))
+    parser.add_argument(
+        "--kwargs", type=json.loads, default={},
+        help='JSON {arch: make_policy kwargs}, e.g. \'{"transformer": {"context": 64}}\'',
+    )
     args = parser.parse_args()
+    if not isinstance(args.kwargs, dict) or set(args.kwargs) - set(ARCHS):
+        parser.error(f"--kwargs must map arch names from {ARCHS} to kwargs, got {args.kwargs!r}")
     archs = [a for a in ARCHS if a in args.archs or a == "lstm"]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
     cases = {}
     for arch in archs:
-        policy = make_policy(arch)
+        policy = make_policy(arch, **args.kwargs.get(arch, {}))
         data = _batch(policy, args.batch, args.steps)
         labels = torch.randint(0, 4, (args.batch, args.steps))
         step = data[:, 0].clone()
@@ -113,7 +120,7 @@ def main() -> None:
         f"\nB={args.batch}, T={args.steps}, recurrent mode for fwd+bwd (figures per time step);"
         f" collection = one sequential step of the whole batch without gradients;"
         f" {args.threads} thread(s), torch {torch.__version__}; best of {args.repeats} medians"
-        f" of {args.iters} calls."
+        f" of {args.iters} calls." + (f" kwargs: {json.dumps(args.kwargs)}." if args.kwargs else "")
     )
 
 

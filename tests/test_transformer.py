@@ -106,10 +106,10 @@ def test_next_state_holds_each_layers_last_inputs_and_their_validity():
     assert state["valid"][4].tolist() == [0.0, 0.0, 1.0]
     assert state["valid"][3].tolist() == [1.0, 1.0, 1.0]
     torch.testing.assert_close(state["memory_0"][:, 0], x[0])  # layer 0 keeps x_t
-    # layer 1 keeps its inputs at t − 1, t: shifted by one step, 0 before the episode
-    torch.testing.assert_close(state["memory_1"][5, 0], state["memory_1"][4, 1])
-    torch.testing.assert_close(state["memory_1"][3, 0], state["memory_1"][2, 1])
-    assert bool((state["memory_1"][4, 0] == 0).all()) and bool(state["memory_1"][4, 1].abs().sum() > 0)
+    # layer 1 keeps its inputs at t − 1, t: the window slides by one step, across the
+    # reset too (step 3's entry stays at step 4, marked invalid, and is never read)
+    for t in range(1, 6):
+        torch.testing.assert_close(state["memory_1"][t, 0], state["memory_1"][t - 1, 1])
 
 
 def test_layer_memories_split_the_context_and_refuse_a_short_one():

@@ -5,7 +5,8 @@ only. Each of the L layers is causal self-attention over a sliding band of w_l s
 query's own step and the m_l = w_l − 1 before it, Σ_l m_l = K − 1), so that the stack sees
 exactly K steps (a band of w per layer gives a receptive field of Σ(w_l − 1) + 1). The
 recurrent state is, per layer, the input stream of its last m_l steps (layer 0's are the
-inputs x themselves), the keys and values being recomputed from it:
+inputs x themselves), the keys and values being recomputed from it (a step of an
+earlier episode stays there, masked, until it slides out):
 ``("transformer", "memory_<l>")`` ``[*B, m_l, D]``, oldest first, with
 ``("transformer", "valid")`` ``[*B, K − 1]`` (1 where a step of the past K − 1 belongs to
 the current episode). ``"is_init"`` at step t masks out every step before t at every layer:
@@ -181,8 +182,9 @@ class WindowTransformerModule(_RecurrentCore):
         out_key: y_t ``[*B, D]``, the final LayerNorm of the top stream at step t.
         state_key: prefix of the state (default ``"transformer"``): ``(*state_key,
             "memory_<l>")`` ``[*B, m_l, D]`` for l = 0..L−1 (layer l's input stream of the
-            m_l steps before, oldest first, 0 where invalid) and ``(*state_key, "valid")``
-            ``[*B, K − 1]`` (the past K − 1 steps, oldest first); updates under ``("next", ...)``.
+            m_l steps before, oldest first; an entry of an invalid step is never read)
+            and ``(*state_key, "valid")`` ``[*B, K − 1]`` (the past K − 1 steps, oldest
+            first); updates under ``("next", ...)``.
         is_init_key: episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
         default_recurrent_mode: the mode outside ``set_recurrent_mode`` (default sequential).
 
@@ -279,13 +281,9 @@ class WindowTransformerModule(_RecurrentCore):
             j = torch.arange(m + steps, device=x.device)
             distance = (t + m)[:, None] - j[None, :]  # [T, m + T]
             allowed = seq_valid[:, :, past - m :] & (distance >= 0) & (distance <= m)
-            slots = t[:, None] + 1 + torch.arange(m, device=x.device)  # next memory of step t
-            keep = allowed.gather(2, slots.expand(n, steps, m))
-            new[f"memory_{layer}"] = torch.where(keep[..., None], context[:, slots], 0.0)
-            # zero the steps no query may look at (stale or foreign): a masked key must
-            # hold no inf or NaN, whose product with a zero weight would not vanish
-            looked_at = allowed.any(1).unsqueeze(-1)  # [N, m + T, 1]
-            stream = block(stream, torch.where(looked_at, context, 0.0), allowed, distance)
+            # step t's next memory: context indices t + 1 .. t + m (a strided view, no copy)
+            new[f"memory_{layer}"] = context.unfold(1, m, 1)[:, 1:].transpose(-1, -2)
+            stream = block(stream, context, allowed, distance)
         slots = t[:, None] + 1 + torch.arange(past, device=x.device)
         new[VALID_KEY] = seq_valid.gather(2, slots.expand(n, steps, past)).to(x.dtype)
         return self.norm_out(stream), new
