@@ -193,7 +193,8 @@ def _cast_axis(
         step: ``[N]`` ``1 / |dx|``, the distance between lines.
         cross: ``[N]`` ``s_y·y0 + Q`` (``Q`` keeps ``u`` positive so truncation is floor).
         cross_step: ``[N]`` ``|dy|``.
-        lines: ``[N, J]`` int32 flat index of each entered cell, less its ``u`` term.
+        lines: ``[J, N]`` int32 flat index of each entered cell, less its ``u`` term (the
+            rays run along the inner dimension, so every pass is a long vectorised loop).
         stride: ``[N]`` int32 flat stride of one step of ``floor(u)`` (``s_y`` times the
             row width for vertical lines, ``s_x`` for horizontal ones).
         max_range: range in metres.
@@ -202,14 +203,14 @@ def _cast_axis(
         ``[N]`` distance to the first occupied cell entered across these lines, or
         ``max_range``.
     """
-    j = torch.arange(lines.shape[-1], dtype=origin.dtype, device=origin.device)
-    t = torch.addcmul(origin[:, None], j, step[:, None]).clamp_max_(max_range)
-    u = torch.addcmul(cross[:, None], t, cross_step[:, None]).to(torch.int32)
-    flat = u.mul_(stride[:, None]).add_(lines)
+    j = torch.arange(lines.shape[0], dtype=origin.dtype, device=origin.device)
+    t = torch.addcmul(origin, j[:, None], step).clamp_max_(max_range)
+    u = torch.addcmul(cross, t, cross_step).to(torch.int32)
+    flat = u.mul_(stride).add_(lines)
     # ``far`` is 0 at occupied cells and max_range at free ones, and t <= max_range: the
     # larger of the two is t where the cell is occupied, max_range where it is free
     far = occupied.index_select(0, flat.reshape(-1)).view_as(t)
-    return torch.maximum(t, far).amin(dim=-1)
+    return torch.maximum(t, far).amin(dim=0)
 
 
 def _cast(
@@ -256,18 +257,20 @@ def _cast(
     # the per-ray constants first ([B, K]), then one product and one sum over [B, K, J]
     # vertical lines: column cx + s_x (j + 1); row = s_y (u − Q) + (s_y − 1)/2 + pad
     row_const = torch.where(pos_y, (pad - qi) * wp, (pad + qi - 1) * wp).to(torch.int32)
-    lines_v = (sx[..., None] * jj).add_((base_k + row_const + cxi)[..., None])
+    lines_v = (jj[:, None] * sx.reshape(1, -1)).add_((base_k + row_const + cxi).reshape(1, -1))
     # horizontal lines: row cy + s_y (j + 1); column = s_x (u − Q) + (s_x − 1)/2 + pad
     col_const = torch.where(pos_x, pad - qi, pad + qi - 1).to(torch.int32)
-    lines_h = ((sy * wp)[..., None] * jj).add_((base_k + col_const + cyi * wp)[..., None])
+    lines_h = (jj[:, None] * (sy * wp).reshape(1, -1)).add_(
+        (base_k + col_const + cyi * wp).reshape(1, -1)
+    )
     n = b * k
     d_v = _cast_axis(
         far, gap_x.reshape(n), inv_x.reshape(n), ux.reshape(n), ady.reshape(n),
-        lines_v.reshape(n, -1), (sy * wp).reshape(n), max_range,
+        lines_v, (sy * wp).reshape(n), max_range,
     )
     d_h = _cast_axis(
         far, gap_y.reshape(n), inv_y.reshape(n), uy.reshape(n), adx.reshape(n),
-        lines_h.reshape(n, -1), sx.reshape(n), max_range,
+        lines_h, sx.reshape(n), max_range,
     )
     return torch.minimum(d_v, d_h).view(b, k)
 
