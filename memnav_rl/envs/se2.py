@@ -116,17 +116,18 @@ def _disc_hits(
     ``i, j ∈ {-1, 0, 1}``, is ``hypot(e_x[j], e_y[i])`` with ``e = (f, 0, 1 − f)`` and ``f``
     the centre's offset in its cell.
     """
-    cell = torch.floor(xy)
-    frac = xy - cell
-    zero = torch.zeros_like(frac[..., :1])
-    e = torch.cat([frac, zero.expand_as(frac), 1.0 - frac], dim=-1).view(*xy.shape[:-1], 3, 2)
-    d2 = e[..., :, None, 1].square() + e[..., None, :, 0].square()  # [N, S, 3 (row), 3 (col)]
-    near = d2 < radius * radius
+    # layout [3, 3, S, N]: the 9 cells outermost, the robots innermost (long vector loops)
+    pts = xy.permute(2, 1, 0)  # [2, S, N]
+    cell = torch.floor(pts)
+    frac = pts - cell
+    e = torch.stack([frac, torch.zeros_like(frac), 1.0 - frac]).square_()  # [3, 2, S, N]
+    near = (e[:, None, 1] + e[None, :, 0]) < radius * radius  # [3 (row), 3 (col), S, N]
     ci = cell.to(torch.int64)
-    centre = base[:, None] + (ci[..., 1] + pad) * width + ci[..., 0] + pad  # [N, S]
+    centre = base + (ci[1] + pad) * width + ci[0] + pad  # [S, N]
     offsets = torch.arange(-1, 2, device=xy.device)
-    idx = centre[..., None, None] + offsets[:, None] * width + offsets[None, :]
-    return (occupied[idx] & near).flatten(-2).any(-1)
+    shift = (offsets[:, None] * width + offsets[None, :])[..., None, None]  # [3, 3, 1, 1]
+    hits = occupied[centre + shift] & near
+    return hits.flatten(0, 1).any(0).T  # [N, S]
 
 
 def disc_collides(grid: torch.Tensor, xy: torch.Tensor, radius: float) -> torch.Tensor:
