@@ -4,32 +4,45 @@ The SVM with slack penalty C,
 
     minimize_{w, b, ξ}  ½|w|² + C Σᵢ ξᵢ    subject to  yᵢ(w·xᵢ + b) ≥ 1 − ξᵢ,  ξ ≥ 0,
 
-is solved in its dual form,
+has the dual
 
     minimize_α  ½ αᵀQα − Σᵢ αᵢ    subject to  Σᵢ αᵢyᵢ = 0,  0 ≤ αᵢ ≤ C,   Q_ij = yᵢyⱼ xᵢ·xⱼ,
 
-with ProxSuite's ProxQP (through qpsolvers) by decomposition. A few Newton steps on the
-primal with a smoothed hinge (D + 1 unknowns, continuation on the smoothing width) find which
-points are support vectors, which sit at the bound αᵢ = C and which are inactive; ProxQP then
-solves the dual exactly on the working set of free and near-margin points, with every other
-αᵢ fixed at 0 or C. A fixed point is a KKT violator when αᵢ = 0 and yᵢf(xᵢ) < 1,
-or αᵢ = C and yᵢf(xᵢ) > 1; the worst violators join the working set and points that settled
-at a bound leave it, until no point violates by more than ``tol``. Then w = Σᵢ αᵢyᵢxᵢ and the
-margin is Δ = 1/|w|.
+and w = Σᵢ αᵢyᵢxᵢ at the optimum. The problem is solved as posed (C is not rescaled with X:
+the soft-margin SVM is not scale invariant), in exactly rescaled units: X = x̄ + 2ᵏ·X̃ with
+max|X̃ᵢ| in (½, 1] is the SVM of penalty C̃ = C·4ᵏ on X̃, with w̃ = 2ᵏw, b̃ = b + w·x̄ and
+α̃ = 4ᵏα. A power of two scales exactly, so X̃ holds the same problem. With D > N, X̃ is
+replaced by its N coordinates in the span of the points (from an SVD: w lies in that span,
+and the Gram matrix X̃X̃ᵀ is unchanged), so nothing costs more than O(N²D).
+
+Newton's method on the primal with a smoothed hinge (continuation on the smoothing width)
+says which points are at the bound αᵢ = C, free on their margin, or inactive; a primal
+active-set method then solves the KKT conditions exactly: for a partition, (w, b) follows
+from the free points' margins yᵢf(xᵢ) = 1 and stationarity by a null-space solve (no sum of
+αᵢyᵢxᵢ: with a large C̃ those terms are huge and cancel); a ratio test holds the first
+point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released. Should
+that cycle on a degenerate problem with C̃ <= 1e4, ProxSuite's ProxQP (through qpsolvers)
+solves the dual by decomposition instead. Either result is certified against the KKT
+conditions before it is returned.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import qpsolvers
+import scipy.linalg
 import threadpoolctl
 
 from memnav_rl.evaluation.proxqp import solve_dense
 
 __all__ = ["SVMResult", "linear_svm"]
+
+_DUAL_MAX = 1e4  # above this C̃ the dual's αᵢ ~ C̃ cancel in w = Σαᵢyᵢxᵢ: no dual fallback
+_C_RANGE = (1e-200, 1e200)  # C̃ that float64 holds with room for N·C̃ and C̃·|w|²
 
 
 @dataclass(frozen=True)
@@ -40,7 +53,8 @@ class SVMResult:
         weights: [D] float64, w₀.
         bias: b.
         margin: Δ = 1/|w₀|, in the units of x; ``inf`` when w₀ = 0 (|w₀|·max|xᵢ − x̄| below
-            1e-7: the bias alone classifies, as for uninformative data with a small C).
+            1e-7·min(1, N·C̃), C̃ = C·max|xᵢ − x̄|² up to a power of two: the bias alone
+            classifies, as for uninformative data with a small C).
         n_support: number of support vectors (αᵢ > 0).
         train_error: fraction (0..1) of training points with sign(f(xᵢ)) ≠ yᵢ, where
             f(x) > 0 predicts +1 and f(x) <= 0 predicts −1.
@@ -108,23 +122,27 @@ def _solve_dual(
     x0: np.ndarray | None,
     eps: float,
 ) -> tuple[np.ndarray, float]:
-    """Dual QP restricted to a working set, by ProxQP (qpsolvers).
+    """Dual QP restricted to a working set, by ProxQP (qpsolvers), in the units β = α/C.
 
     Minimises ½αᵀ(zzᵀ)α + linearᵀα subject to yᵀα = rhs, 0 <= α <= C, where z = yᵢxᵢ [M, D]
     are the working rows and ``linear`` [M] holds −1 plus the coupling to the fixed points.
+    ProxQP sees it divided by C in β = α/C ∈ [0, 1]: ½C·βᵀ(zzᵀ)β + linearᵀβ, yᵀβ = rhs/C,
+    so that its primal residual (in β) and dual residual (in margins yᵢf(xᵢ)) are both
+    dimensionless and ``eps`` means the same for any C.
     Returns (α [M], multiplier of the equality constraint, which is the bias at the optimum).
     """
     m = z.shape[0]
     problem = qpsolvers.Problem(
-        P=z @ z.T,
+        P=c * (z @ z.T),
         q=linear,
         A=y[None, :].copy(),
-        b=np.array([rhs]),
+        b=np.array([rhs / c]),
         lb=np.zeros(m),
-        ub=np.full(m, c),
+        ub=np.ones(m),
     )
-    solution = solve_dense(problem, x0, eps, "the SVM dual")
-    return np.clip(solution.x, 0.0, c), float(solution.y[0])
+    start = None if x0 is None else x0 / c
+    solution = solve_dense(problem, start, eps, "the SVM dual")
+    return c * np.clip(solution.x, 0.0, 1.0), float(solution.y[0])
 
 
 def _bias(f0: np.ndarray, y: np.ndarray, alpha: np.ndarray, c: float, multiplier: float) -> float:
@@ -194,18 +212,24 @@ def _smoothed_primal(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Approximate SVM by Newton's method on a smoothed hinge, h → h_min by continuation.
 
-    Minimises ½|w|² + C Σᵢ ℓ_h(1 − yᵢ x̃ᵢ·(w, b)) over (w, b), where x̃ᵢ = (xᵢ, 1) [N, D+1]
-    and ℓ_h(s) = 0 (s <= 0), s²/(2h) (0 < s < h), s − h/2 (s >= h) tends to max(0, s).
-    Returns ((w, b) [D+1], α [N]) with αᵢ = C·ℓ_h'(sᵢ) in [0, C], the dual variables of the
+    Minimises (1/C)·½|w|² + Σᵢ ℓ_h(1 − yᵢ x̃ᵢ·(w, b)) over (w, b) (the SVM objective over C,
+    so that the numbers stay of order 1 for any C), where x̃ᵢ = (xᵢ, 1) [N, R+1] and
+    ℓ_h(s) = 0 (s <= 0), s²/(2h) (0 < s < h), s − h/2 (s >= h) tends to max(0, s).
+    Returns ((w, b) [R+1], α [N]) with αᵢ = C·ℓ_h'(sᵢ) in [0, C], the dual variables of the
     smoothed problem: at its optimum w = Σαᵢyᵢxᵢ and Σαᵢyᵢ = 0.
     """
     dim = xt.shape[1]
-    reg = np.ones(dim)
+    reg = np.full(dim, 1.0 / c)
     reg[-1] = 0.0  # the bias is not regularised
+    # Newton's matrix, damped where 1/C is tiny (a large C leaves directions that no point
+    # in the quadratic zone constrains nearly flat): any positive definite matrix gives a
+    # descent direction, and the line search keeps every step a decrease.
+    damping = np.maximum(reg, 1e-6)
+    damping[-1] = 1e-12
 
     def objective(v: np.ndarray, s: np.ndarray, h: float) -> float:
         loss = np.where(s >= h, s - 0.5 * h, np.where(s > 0.0, 0.5 * s * s / h, 0.0))
-        return 0.5 * float(v[:-1] @ v[:-1]) + c * float(loss.sum())
+        return 0.5 * float(v[:-1] @ v[:-1]) / c + float(loss.sum())
 
     v = np.zeros(dim)
     s = np.ones_like(y)  # slacks 1 − yᵢx̃ᵢ·v at v = 0
@@ -213,13 +237,13 @@ def _smoothed_primal(
     while True:
         for _ in range(max_newton):
             slope = np.clip(s / h, 0.0, 1.0)  # ℓ_h'(s)
-            grad = reg * v - c * (xt.T @ (y * slope))
+            grad = reg * v - xt.T @ (y * slope)
             quad = (s > 0.0) & (s < h)
-            hess = np.diag(reg + 1e-12) + (c / h) * (xt[quad].T @ xt[quad])
+            hess = np.diag(damping) + (xt[quad].T @ xt[quad]) / h
             step = -np.linalg.solve(hess, grad)
             decrease = float(grad @ step)
             f_old = objective(v, s, h)
-            if -decrease < 1e-12 * (1.0 + f_old):
+            if not np.isfinite(decrease) or -decrease < 1e-12 * (1.0 + f_old):
                 break
             ds = -y * (xt @ step)  # slacks move linearly along the step
             t = 1.0
@@ -239,6 +263,187 @@ def _smoothed_primal(
     return v, c * np.clip(s / h, 0.0, 1.0)
 
 
+_AT_ZERO, _FREE, _AT_C = 0, 1, 2
+
+
+def _equality_solve(zh: np.ndarray, c: float, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(w, b) [R+1] and α of the free points for one partition of the points, in the primal.
+
+    With αᵢ = C on the points ``state == _AT_C``, αᵢ = 0 on ``_AT_ZERO`` and the margins of the
+    free points held at 1, the SVM's KKT conditions are linear: z_F·v = 1 and
+    Pv = C·Σ_{at C} zᵢ + Z_Fᵀα_F, where zᵢ = yᵢ(xᵢ, 1) [N, R+1], v = (w, b) and
+    P = diag(1, …, 1, 0). v is solved in the null space of Z_F, never as a sum of αᵢyᵢxᵢ:
+    with a large C those terms are huge and cancel, while v stays of order 1. Needs at
+    least one free point (else b is not determined).
+    """
+    dim = zh.shape[1]
+    diag = np.ones(dim)
+    diag[-1] = 0.0
+    g = c * zh[state == _AT_C].sum(axis=0)
+    a = zh[state == _FREE]
+    u, sing, vt = np.linalg.svd(a, full_matrices=True)
+    rank = int(np.sum(sing > sing[0] * 1e-12 * max(a.shape)))
+    v = vt[:rank].T @ ((u[:, :rank].T @ np.ones(a.shape[0])) / sing[:rank])
+    null = vt[rank:].T
+    if null.shape[1]:
+        reduced = null.T @ (diag[:, None] * null)
+        v = v + null @ np.linalg.lstsq(reduced, null.T @ (g - diag * v), rcond=None)[0]
+    alpha_free = np.linalg.lstsq(a.T, diag * v - g, rcond=None)[0]
+    return v, alpha_free
+
+
+def _active_set(
+    f: np.ndarray, y: np.ndarray, c: float, v: np.ndarray, alpha: np.ndarray, max_rounds: int
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Exact SVM on normalised features ``f`` [N, R] by a primal active-set method.
+
+    Minimises F(v) = ½|w|² + C·Σᵢ max(0, 1 − zᵢ·v) over v = (w, b), zᵢ = yᵢ(xᵢ, 1), from
+    the smoothed-primal start ``v`` [R+1], ``alpha`` [N] (its free points are held on their
+    margins first, and v jumps to the solution of that partition). Every point is below its margin (αᵢ = C), above it (αᵢ = 0) or
+    held on it (free). Each round solves the KKT conditions of that partition exactly
+    (`_equality_solve`) and walks towards their solution until the first point reaches its
+    margin, which is then held (the ratio test of a QP active-set method, so F never
+    rises); at the solution, a held point whose αᵢ left [0, C] is released to that side.
+    Returns (w [R], b, α [N]) when every held point has αᵢ in [0, C]; RuntimeError after
+    ``max_rounds`` rounds.
+    """
+    n = y.size
+    zh = y[:, None] * np.hstack([f, np.ones((n, 1))])
+    margins = zh @ v
+    state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
+    free = np.flatnonzero((alpha > 1e-6 * c) & (alpha < c * (1.0 - 1e-6)))
+    if free.size:  # hold a linearly independent subset of them (pivoted QR picks it)
+        r_factor, order = scipy.linalg.qr(zh[free].T, mode="r", pivoting=True)
+        pivots = np.abs(np.diag(r_factor))
+        rank = int(np.sum(pivots > pivots[0] * 1e-10))
+        state[free[order[:rank]]] = _FREE
+    if free.size:  # jump to the KKT solution of the start's partition
+        v = _equality_solve(zh, c, state)[0]
+        margins = zh @ v
+        held = state == _FREE
+        state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
+        state[held] = _FREE
+    else:  # put the point nearest its margin on it
+        v = v.copy()
+        first = int(np.argmin(np.abs(margins - 1.0)))
+        v[-1] += y[first] * (1.0 - margins[first])
+        margins = zh @ v
+        state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
+        state[first] = _FREE
+    released = -1  # the point just released cannot block the next step (it moves away)
+    for _ in range(max_rounds):
+        if not np.any(state == _FREE):  # move b alone until a point reaches its margin
+            slope = float(c * y[state == _AT_C].sum())
+            direction = np.zeros_like(v)
+            direction[-1] = 1.0 if slope > 0 else -1.0
+            target = None
+        else:
+            target, alpha_free = _equality_solve(zh, c, state)
+            direction = target - v
+        rate = zh @ direction
+        gap = 1.0 - margins
+        blocking = ((state == _AT_C) & (rate > 0.0)) | ((state == _AT_ZERO) & (rate < 0.0))
+        if released >= 0:
+            blocking[released] = False
+        steps = np.full(n, np.inf)
+        steps[blocking] = np.clip(gap[blocking] / rate[blocking], 0.0, None)
+        step = float(steps.min())
+        if target is not None and step >= 1.0:
+            v, margins = target, zh @ target
+            alpha = np.where(state == _AT_C, c, 0.0)
+            alpha[state == _FREE] = alpha_free
+            excess = np.where(state == _FREE, np.maximum(alpha - c, -alpha), 0.0)
+            worst = int(np.argmax(excess))
+            if excess[worst] <= 1e-9 * c:
+                return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
+            state[worst] = _AT_C if alpha[worst] > c else _AT_ZERO
+            released = worst
+            continue
+        if not np.isfinite(step):
+            raise RuntimeError("linear_svm: the active-set method found no blocking point")
+        v = v + step * direction
+        margins = zh @ v
+        state[int(np.argmin(steps))] = _FREE
+        released = -1
+    raise RuntimeError(f"linear_svm: the active-set method did not settle in {max_rounds} rounds")
+
+
+def _decomposition(
+    f: np.ndarray,
+    labels: np.ndarray,
+    c: float,
+    alpha: np.ndarray,
+    v: np.ndarray,
+    tol: float,
+    band: float,
+    batch: int,
+    eps: float,
+    max_rounds: int,
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The SVM dual on normalised features ``f`` [N, R] by decomposition with ProxQP.
+
+    ``alpha`` [N] and ``v`` = (w, b) [R+1] are the smoothed-primal start. Returns
+    (w [R], b, α [N]); raises RuntimeError when ProxQP fails or the rounds run out.
+    """
+    n = labels.size
+    z = labels[:, None] * f
+    tiny = 1e-8 * c
+    min_work = min(n, 64)  # a working set needs room to move under Σαᵢyᵢ = 0
+    # Snap to the bounds, then scale one class down so that Σαᵢyᵢ = 0: a feasible start.
+    free = (alpha > tiny) & (alpha < c - tiny)
+    alpha = _balance(np.where(free, alpha, np.where(alpha > 0.5 * c, c, 0.0)), labels)
+    margins = labels * (f @ v[:-1] + v[-1])
+    free = (alpha > tiny) & (alpha < c - tiny)
+    near = free | (np.abs(margins - 1.0) < band)
+    work = _at_least(np.flatnonzero(near), margins, labels, min_work)
+    # Points outside the working set keep αᵢ fixed at 0 or at C.
+    for _ in range(max_rounds):
+        fixed = np.ones(n, dtype=bool)
+        fixed[work] = False
+        w_fixed = alpha[fixed] @ z[fixed]
+        linear = z[work] @ w_fixed - 1.0
+        rhs = -float(alpha[fixed] @ labels[fixed])
+        alpha_work, multiplier = _solve_dual(
+            z[work], labels[work], linear, rhs, c, alpha[work], eps
+        )
+        alpha[work] = alpha_work
+        w = alpha @ z
+        f0 = f @ w
+        b = _bias(f0, labels, alpha, c, multiplier)
+        margins = labels * (f0 + b)
+        violation = _kkt_violation(alpha, margins, c)
+        violators = np.flatnonzero(fixed & (violation > tol))
+        if violators.size == 0:
+            return w, b, alpha
+        worst = violators[np.argsort(-violation[violators])[:batch]]
+        # Keep free vectors and points near the margin; fix the others at their bound.
+        a_w, m_w = alpha[work], margins[work]
+        keep = ((a_w > tiny) & (a_w < c - tiny)) | (np.abs(m_w - 1.0) < band)
+        leaving = work[~keep]
+        alpha[leaving] = np.where(alpha[leaving] > 0.5 * c, c, 0.0)
+        work = _at_least(np.concatenate([work[keep], worst]), margins, labels, min_work)
+    raise RuntimeError(f"linear_svm did not converge in max_rounds={max_rounds} rounds")
+
+
+def _normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(x̃ [N, D], mean [D], k) with x = mean + 2ᵏ·x̃ and max_i |x̃ᵢ| in (1/2, 1].
+
+    Overflow-safe: x is first scaled by a power of two to |x| < 1, so that no sum or squared
+    norm overflows; powers of two scale exactly, so x̃ holds the same problem as x.
+    k = 0 and x̃ = 0 when all points coincide.
+    """
+    peak = float(np.abs(x).max())
+    k0 = math.frexp(peak)[1] if peak > 0.0 else 0
+    xs = np.ldexp(x, -k0)
+    mean_s = xs.mean(axis=0)
+    xc = xs - mean_s
+    spread = float(np.linalg.norm(xc, axis=1).max())
+    if spread == 0.0:
+        return xc, np.ldexp(mean_s, k0), 0
+    k1 = math.frexp(spread)[1]
+    return np.ldexp(xc, -k1), np.ldexp(mean_s, k0), k0 + k1
+
+
 def linear_svm(
     X: Any,
     y: Any,
@@ -251,22 +456,33 @@ def linear_svm(
     eps_abs: float = 1e-10,
     max_rounds: int = 200,
 ) -> SVMResult:
-    """Soft-margin linear SVM on ``X`` [N, D] with labels ``y`` [N] in {−1, +1}, by ProxQP.
+    """Soft-margin linear SVM on ``X`` [N, D] with labels ``y`` [N] in {−1, +1}, exact.
+
+    The problem is solved as posed, for any scale of X (C is not rescaled with X): in the
+    exactly rescaled units X = x̄ + 2ᵏ·X̃ (max|X̃ᵢ| <= 1) it is the SVM of penalty C̃ = C·4ᵏ,
+    solved by a primal active-set method seeded by a smoothed Newton solve (the module
+    docstring says how), in the N coordinates of the points' span when D > N.
 
     Args:
-        X: [N, D] finite real array or tensor.
+        X: [N, D] finite real array or tensor, any units.
         y: [N] labels, each −1 or +1, both present.
         C: slack penalty (the paper uses C = 1), > 0.
-        tol: KKT tolerance on the margins yᵢf(xᵢ) of the points fixed at a bound.
+        tol: KKT tolerance on the margins yᵢf(xᵢ) of the points at a bound (dimensionless).
         smoothing: final width h of the smoothed hinge whose Newton solution seeds the
-            working set (points within h of the margin start as free support vectors).
-        band: points with |yᵢf(xᵢ) − 1| < band stay in the working set.
-        batch: at most this many violators join the working set per round (the worst ones).
-        eps_abs: ProxQP's absolute accuracy on the dual QP.
-        max_rounds: limit on decomposition rounds (a RuntimeError is raised beyond it).
+            active set (points within h of the margin start as free support vectors).
+        band: (dual fallback) points with |yᵢf(xᵢ) − 1| < band stay in the working set.
+        batch: (dual fallback) at most this many violators join the working set per round.
+        eps_abs: ProxQP's accuracy on the dual QP (the fallback), in the dimensionless units
+            αᵢ/C̃ and yᵢf(xᵢ), so the same for any scale of X.
+        max_rounds: limit on decomposition rounds (the active-set method may take up to
+            max(max_rounds, 4N)); a RuntimeError is raised beyond it.
 
     Returns:
         `SVMResult` with weights [D], bias, margin 1/|w|, support count and training error.
+
+    Raises:
+        ValueError: bad input, or an X whose scale puts C̃ = C·4ᵏ outside [1e-200, 1e200]
+            (float64 cannot hold that problem's duals; rescale X or change C).
 
     >>> res = linear_svm([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [4.0, 1.0]], [-1, -1, 1, 1])
     >>> (res.weights.round(6) + 0.0).tolist(), round(res.bias, 6), round(res.margin, 6), res.n_support
@@ -274,7 +490,6 @@ def linear_svm(
     """
     if isinstance(C, bool) or not isinstance(C, (int, float, np.floating)) or not 0 < C < np.inf:
         raise ValueError(f"C must be a finite number > 0, got {C!r}")
-    c = float(C)
     for name, value in (("batch", batch), ("max_rounds", max_rounds)):
         if not (isinstance(value, (int, np.integer)) and value >= 1):
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -283,74 +498,83 @@ def linear_svm(
             raise ValueError(f"{name} must be a float in (0, 1), got {value!r}")
     x = _as_matrix(X)
     labels = _as_labels(y, x.shape[0])
-    n = x.shape[0]
-    mean = x.mean(axis=0)
-    xc = x - mean  # translation changes only the bias: b = b_c − w·mean
-    z = labels[:, None] * xc
-    tiny = 1e-8 * c
-    min_work = min(n, 64)  # a working set needs room to move under Σαᵢyᵢ = 0
+    n, dim = x.shape
+    xn, mean, k = _normalise(x)
+    c = math.ldexp(float(C), 2 * k)  # C̃ = C·4ᵏ, the penalty of the problem in X̃'s units
+    if not _C_RANGE[0] <= c <= _C_RANGE[1]:
+        spread = math.ldexp(1.0, k)
+        raise ValueError(
+            f"X's scale is out of range for an SVM with C={C!r}: the points spread "
+            f"~{spread:.1e} from their mean, so the problem in unit-spread coordinates has "
+            f"penalty C·spread² ~ {c:.1e}, outside [{_C_RANGE[0]:.0e}, {_C_RANGE[1]:.0e}] "
+            "(float64 cannot hold its duals); rescale X or choose C accordingly"
+        )
+    basis = None
+    if dim > n:  # w lies in the span of the points: solve in their N coordinates
+        u, sing, basis = np.linalg.svd(xn, full_matrices=False)
+        f = u * sing
+    else:
+        f = xn
 
     with threadpoolctl.threadpool_limits(1):
-        v, alpha = _smoothed_primal(np.hstack([xc, np.ones((n, 1))]), labels, c, smoothing)
-        # Snap to the bounds, then scale one class down so that Σαᵢyᵢ = 0: a feasible start.
-        free = (alpha > tiny) & (alpha < c - tiny)
-        alpha = _balance(np.where(free, alpha, np.where(alpha > 0.5 * c, c, 0.0)), labels)
-        margins = labels * (xc @ v[:-1] + v[-1])
-        free = (alpha > tiny) & (alpha < c - tiny)
-        near = free | (np.abs(margins - 1.0) < band)
-        work = _at_least(np.flatnonzero(near), margins, labels, min_work)
-        # Decomposition: points outside the working set keep αᵢ fixed at 0 or at C.
-        for _ in range(max_rounds):
-            fixed = np.ones(n, dtype=bool)
-            fixed[work] = False
-            w_fixed = alpha[fixed] @ z[fixed]
-            linear = z[work] @ w_fixed - 1.0
-            rhs = -float(alpha[fixed] @ labels[fixed])
-            alpha_work, multiplier = _solve_dual(
-                z[work], labels[work], linear, rhs, c, alpha[work], eps_abs
+        xt = np.hstack([f, np.ones((n, 1))])
+        v, alpha = _smoothed_primal(xt, labels, c, smoothing)
+        try:
+            w, b, alpha = _active_set(f, labels, c, v, alpha, max(max_rounds, 4 * n))
+        except RuntimeError:
+            if c > _DUAL_MAX:
+                raise
+            # A degenerate partition kept cycling: the dual decomposition decides instead.
+            w, b, alpha = _decomposition(
+                f, labels, c, alpha, v, tol, band, batch, eps_abs, max_rounds
             )
-            alpha[work] = alpha_work
-            w = alpha @ z
-            f0 = xc @ w
-            b = _bias(f0, labels, alpha, c, multiplier)
-            margins = labels * (f0 + b)
-            violation = _kkt_violation(alpha, margins, c)
-            violators = np.flatnonzero(fixed & (violation > tol))
-            if violators.size == 0:
-                # The working-set QP itself must have been solved (and feasible).
-                inner = float(violation[work].max())
-                balance = abs(float(alpha @ labels))
-                if inner > 1e-5 or balance > 1e-6 * max(1.0, float(alpha.sum())):
-                    raise RuntimeError(
-                        f"linear_svm: the ProxQP working-set solution violates the KKT "
-                        f"conditions by {inner:.1e} (|Σαy| = {balance:.1e}); try eps_abs smaller"
-                    )
-                break
-            worst = violators[np.argsort(-violation[violators])[:batch]]
-            # Keep free vectors and points near the margin; fix the others at their bound.
-            a_w, m_w = alpha[work], margins[work]
-            keep = ((a_w > tiny) & (a_w < c - tiny)) | (np.abs(m_w - 1.0) < band)
-            leaving = work[~keep]
-            alpha[leaving] = np.where(alpha[leaving] > 0.5 * c, c, 0.0)
-            work = _at_least(np.concatenate([work[keep], worst]), margins, labels, min_work)
-        else:
-            raise RuntimeError(f"linear_svm did not converge in max_rounds={max_rounds} rounds")
+    _certify(f, labels, c, w, b, alpha, tol)
 
-    support = np.flatnonzero(alpha > tiny)
-    norm = float(np.linalg.norm(w))
-    if norm * float(np.linalg.norm(xc, axis=1).max()) < 1e-7:
-        # w₀ = 0 up to rounding (the bias alone classifies, e.g. no signal and a small C):
-        # report it exactly, so the margin is inf and η_est = R²·|w₀|² = 0.
-        w, norm = np.zeros_like(w), 0.0
-        f0 = np.zeros(n)
-    f = f0 + b
-    predicted = np.where(f > 0.0, 1.0, -1.0)
+    support = np.flatnonzero(alpha > 1e-8 * c)
+    w_norm = float(np.linalg.norm(w))
+    if w_norm < 1e-7 * min(1.0, c * n):
+        # w₀ = 0 up to the solver's accuracy (the bias alone classifies, e.g. no signal and
+        # a small C): report it exactly, so the margin is inf and η_est = R²·|w₀|² = 0.
+        w, w_norm = np.zeros_like(w), 0.0
+    f_all = f @ w + b
+    weights = np.ldexp(w if basis is None else w @ basis, -k)  # w = w̃ / 2ᵏ
+    predicted = np.where(f_all > 0.0, 1.0, -1.0)
     return SVMResult(
-        weights=w,
-        bias=float(b - w @ mean),
-        margin=1.0 / norm if norm > 0.0 else float("inf"),
+        weights=weights,
+        bias=float(b - weights @ mean),
+        margin=math.ldexp(1.0 / w_norm, k) if w_norm > 0.0 else float("inf"),
         n_support=int(support.size),
         train_error=float(np.mean(predicted != labels)),
         support=support.astype(np.int64),
-        dual_coef=alpha[support],
+        dual_coef=np.ldexp(alpha[support], -2 * k),  # α = α̃ / 4ᵏ
     )
+
+
+def _certify(
+    f: np.ndarray, y: np.ndarray, c: float, w: np.ndarray, b: float, alpha: np.ndarray, tol: float
+) -> None:
+    """Raise RuntimeError unless (w, b, α) meets the KKT conditions of the normalised SVM.
+
+    Checked: 0 <= α <= C̃, Σαᵢyᵢ = 0 (relative to Σαᵢ), every point's margin condition
+    within ``tol`` (free points within 1e-5), and w = Σαᵢyᵢxᵢ within the rounding of that sum.
+    """
+    margins = y * (f @ w + b)
+    violation = _kkt_violation(alpha, margins, c)
+    free = (alpha > 1e-6 * c) & (alpha < c * (1.0 - 1e-6))
+    worst_fixed = float(violation[~free].max(initial=0.0))
+    worst_free = float(violation[free].max(initial=0.0))
+    total = float(alpha.sum())
+    balance = abs(float(alpha @ y))
+    terms = float(alpha @ np.linalg.norm(f, axis=1))
+    residual = float(np.linalg.norm(w - (alpha * y) @ f))
+    if (
+        worst_fixed > tol
+        or worst_free > 1e-5
+        or balance > 1e-6 * max(c, total)
+        or residual > 1e-6 * max(1.0, float(np.linalg.norm(w))) + 1e-12 * terms
+    ):
+        raise RuntimeError(
+            f"linear_svm: the solution violates the KKT conditions (margins of bound points "
+            f"by {worst_fixed:.1e}, of free points by {worst_free:.1e}, |Σαy| = {balance:.1e}, "
+            f"|w − Σαyx| = {residual:.1e}); try eps_abs smaller"
+        )
