@@ -22,12 +22,15 @@ one job at a time is fastest).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -68,7 +71,12 @@ def _write_status(run_dir: Path, status: dict) -> None:
     os.replace(tmp, run_dir / "run.json")
 
 
-def _train(run: study.Run, run_dir: Path, status: dict, extra: Sequence[str] = ()) -> None:
+STALL_S = 900.0  # seconds without a new log line before a training is taken as hung
+
+
+def _train(
+    run: study.Run, run_dir: Path, status: dict, extra: Sequence[str] = (), stall_s: float = STALL_S
+) -> None:
     """Train (or continue training) with dagger_dnc.py; raises on a failed run."""
     last = run_dir / "checkpoints" / "last.pt"
     cmd = [
@@ -86,11 +94,43 @@ def _train(run: study.Run, run_dir: Path, status: dict, extra: Sequence[str] = (
     with open(run_dir / "train.log", "a") as log:
         log.write(f"\n$ {' '.join(cmd)}\n")
         log.flush()
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False)
+        # Its own process group, so that a stalled training is stopped with its workers.
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, process_group=0)
+        returncode = _wait_or_stop_stalled(proc, run_dir, stall_s)
     status["train_wall_s"] = status.get("train_wall_s", 0.0) + time.perf_counter() - start
-    if proc.returncode != 0:
-        _write_status(run_dir, {**status, "state": "failed", "returncode": proc.returncode})
-        raise RuntimeError(f"{run.key}: training exited with {proc.returncode}; see {run_dir / 'train.log'}")
+    if returncode != 0:
+        _write_status(run_dir, {**status, "state": "failed", "returncode": returncode})
+        raise RuntimeError(f"{run.key}: training exited with {returncode}; see {run_dir / 'train.log'}")
+
+
+def _last_progress(run_dir: Path) -> float:
+    """The newest modification time among the run's log files (its sign of life)."""
+    paths = [run_dir / "train.log", *(run_dir / "logs").rglob("*.csv")]
+    return max((p.stat().st_mtime for p in paths if p.is_file()), default=0.0)
+
+
+def _wait_or_stop_stalled(proc: subprocess.Popen, run_dir: Path, stall_s: float) -> int:
+    """Wait for ``proc``; if its logs stop moving for ``stall_s`` seconds (a collector that
+    hangs after a worker failed to start, say), stop its process group: SIGTERM first, which
+    saves ``last.pt``, then SIGKILL. Returns the exit code (negative: killed)."""
+    started = time.time()
+    while True:
+        try:
+            return proc.wait(timeout=min(10.0, stall_s))
+        except subprocess.TimeoutExpired:
+            pass
+        if time.time() - max(_last_progress(run_dir), started) > stall_s:
+            for sig, grace in ((signal.SIGTERM, 60), (signal.SIGKILL, 10)):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, sig)
+                try:
+                    proc.wait(timeout=grace)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            with open(run_dir / "train.log", "a") as log:
+                log.write(f"\n[reproduce_paper] no progress for {stall_s:.0f} s: stopped\n")
+            return proc.wait() or 1
 
 
 def _evaluate(
@@ -230,6 +270,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     failed = []
     bar = tqdm(total=round(total / 1000), unit="kcost", desc="study", smoothing=0.0)
     pending = list(todo)
+    attempts: dict[str, int] = defaultdict(int)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {}
 
@@ -244,8 +285,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             done = next(as_completed(futures))
             run, code = done.result()
             del futures[done]
-            bar.update(round(run.cost() / 1000))
             state = study.read_status(run, args.out)
+            if code != 0 and attempts[run.key] < args.retries:
+                attempts[run.key] += 1
+                tqdm.write(f"retry  {run.key} (exit {code}; attempt {attempts[run.key] + 1}, resumes from last.pt)")
+                pending.insert(0, run)
+                submit_next()
+                continue
+            bar.update(round(run.cost() / 1000))
             if code != 0:
                 failed.append(run.key)
             tqdm.write(f"{'done  ' if code == 0 else 'FAILED'} {run.key} "
@@ -310,6 +357,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.add_argument("--seeds", nargs="+", type=int, default=None)
         if name == "run":
             p.add_argument("--jobs", type=int, default=1, help="runs side by side")
+            p.add_argument("--retries", type=int, default=1,
+                           help="times a failed run is tried again (it resumes from its last.pt)")
             p.add_argument("--budget-hours", type=float, default=None,
                            help="start no new run after this many hours (finish the current ones)")
             shrink(p)

@@ -182,3 +182,22 @@ def test_run_metrics_average_the_draws_like_a_hand_count(tmp_path):
     assert m["astar"] == pytest.approx(1.0)  # the mean over successful episodes only
     both = study_report.run_metrics(run, "interp", None)
     assert both["success"] == pytest.approx(40.0)  # 2 of 5 per draw
+
+
+def test_a_training_whose_logs_stop_moving_is_stopped_with_its_process_group(tmp_path):
+    """A hung training (here: a sleeping child and grandchild) is stopped after the stall time."""
+    import time
+
+    import reproduce_paper
+
+    script = ("import subprocess, sys, time; "
+              "subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)']); time.sleep(120)")
+    (tmp_path / "train.log").write_text("started\n")
+    start = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-c", script], process_group=0)
+    code = reproduce_paper._wait_or_stop_stalled(proc, tmp_path, stall_s=2.0)
+    assert code != 0 and time.monotonic() - start < 60
+    assert "no progress for 2 s: stopped" in (tmp_path / "train.log").read_text()
+    # the grandchild went with its group
+    alive = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+    assert alive.stdout.strip() == ""
