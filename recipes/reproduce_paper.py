@@ -128,6 +128,8 @@ def _wait_or_stop_stalled(proc: subprocess.Popen, run_dir: Path, stall_s: float)
                     break
                 except subprocess.TimeoutExpired:
                     continue
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)  # workers the training left behind
             with open(run_dir / "train.log", "a") as log:
                 log.write(f"\n[reproduce_paper] no progress for {stall_s:.0f} s: stopped\n")
             return proc.wait() or 1

@@ -198,6 +198,10 @@ def test_a_training_whose_logs_stop_moving_is_stopped_with_its_process_group(tmp
     code = reproduce_paper._wait_or_stop_stalled(proc, tmp_path, stall_s=2.0)
     assert code != 0 and time.monotonic() - start < 60
     assert "no progress for 2 s: stopped" in (tmp_path / "train.log").read_text()
-    # the grandchild went with its group
-    alive = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+    # the grandchild went with its group (allow it a few seconds to be reaped)
+    for _ in range(50):
+        alive = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+        if not alive.stdout.strip():
+            break
+        time.sleep(0.1)
     assert alive.stdout.strip() == ""
