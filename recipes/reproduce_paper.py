@@ -9,7 +9,8 @@
 Protocols (``recipes/study.py``): ``fast`` (the front door's small default, 5 seeds),
 ``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
 ``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
-``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds).
+``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds), and
+``beyond`` (the fast protocol for GRU, windowed transformer and LRU, reported apart).
 
 Each run trains with ``recipes/dagger_dnc.py`` in a subprocess, then evaluates its
 ``best.pt`` (selected on training maps only) on three draws of the interpolation and
@@ -355,7 +356,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p = sub.add_parser(name)
         common(p)
         p.add_argument("--protocols", nargs="+", choices=study.PROTOCOLS, default=["fast"])
-        p.add_argument("--archs", nargs="+", choices=study.ARCHS, default=None)
+        p.add_argument("--archs", nargs="+", choices=study.ARCHS + study.BEYOND_ARCHS, default=None)
         p.add_argument("--seeds", nargs="+", type=int, default=None)
         if name == "run":
             p.add_argument("--jobs", type=int, default=1, help="runs side by side")

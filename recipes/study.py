@@ -25,6 +25,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 ARCHS = ("ff", "lstm", "dnc", "dnc_reg")
+# Beyond the paper (reported apart, never mixed into the paper's tables).
+BEYOND_ARCHS = ("gru", "transformer", "lru")
 
 # The L2 normalisation kept for the paper protocol's lambda = 0.1 (settled by the reg_norm
 # protocol: see docs/reproduction.md, "The regularization question").
@@ -60,7 +62,8 @@ class Run:
 
     def cost(self) -> float:
         """Relative compute (frames weighted by the arch's measured cost per frame)."""
-        per_frame = {"ff": 0.45, "lstm": 0.7, "dnc": 1.0, "dnc_reg": 1.0}[self.arch]
+        per_frame = {"ff": 0.45, "lstm": 0.7, "dnc": 1.0, "dnc_reg": 1.0, "gru": 0.7,
+                     "transformer": 1.5, "lru": 0.8}[self.arch]
         return self.frames * per_frame + 60_000  # + evaluation and VC
 
 
@@ -92,6 +95,8 @@ def protocol_runs(protocol: str) -> list[Run]:
         return [_fast(a, s) for s in range(5) for a in ARCHS]
     if protocol == "paper":
         return [_paper(a, s) for s in range(3) for a in ARCHS]
+    if protocol == "beyond":  # the fast protocol for the memories the paper did not have
+        return [_fast(a, s, protocol="beyond") for s in range(3) for a in BEYOND_ARCHS]
     if protocol == "reg_norm":
         runs = []
         for norm in NORMS:
@@ -112,7 +117,7 @@ def protocol_runs(protocol: str) -> list[Run]:
     raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
 
 
-PROTOCOLS = ("fast", "paper", "reg_norm", "reg_sweep", "lstm_reg")
+PROTOCOLS = ("fast", "paper", "reg_norm", "reg_sweep", "lstm_reg", "beyond")
 
 
 def plan(
@@ -123,9 +128,9 @@ def plan(
     """The runs of ``protocols``, optionally only some archs and seeds."""
     archs = None if archs is None else set(archs)
     seeds = None if seeds is None else set(seeds)
-    bad = sorted(set(archs or ()) - set(ARCHS))
+    bad = sorted(set(archs or ()) - set(ARCHS) - set(BEYOND_ARCHS))
     if bad:
-        raise ValueError(f"archs must come from {ARCHS}, got {bad}")
+        raise ValueError(f"archs must come from {ARCHS + BEYOND_ARCHS}, got {bad}")
     runs = []
     for protocol in protocols:
         for run in protocol_runs(protocol):

@@ -202,7 +202,7 @@ def _table_iii_iv(runs: Sequence[RunResult], protocol: str, test_set: str) -> st
 
 
 def _order(groups: dict) -> list[str]:
-    arch_rank = {a: i for i, a in enumerate(study.ARCHS)}
+    arch_rank = {a: i for i, a in enumerate(study.ARCHS + study.BEYOND_ARCHS)}
     return sorted(groups, key=lambda n: (arch_rank.get(n.split("-")[0], 9), n))
 
 
@@ -284,7 +284,8 @@ def _pyplot():
     return plt
 
 
-COLOURS = {"ff": "tab:gray", "lstm": "tab:blue", "dnc": "tab:orange", "dnc_reg": "tab:green"}
+COLOURS = {"ff": "tab:gray", "lstm": "tab:blue", "dnc": "tab:orange", "dnc_reg": "tab:green",
+           "gru": "tab:purple", "transformer": "tab:brown", "lru": "tab:pink"}
 
 
 def fig5(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
@@ -338,7 +339,8 @@ def fig5(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
 def fig4(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
     """The PCA of the last upstream layer (seed 0 of each arch), coloured by the expert's action."""
     chosen = [r for r in runs if r.protocol == protocol and r.pca]
-    chosen = sorted({r.name: r for r in chosen}.values(), key=lambda r: study.ARCHS.index(r.arch))
+    order = study.ARCHS + study.BEYOND_ARCHS
+    chosen = sorted({r.name: r for r in chosen}.values(), key=lambda r: order.index(r.arch))
     if not chosen:
         return None
     plt = _pyplot()
@@ -698,6 +700,16 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
                    "| claim | verdict | evidence | rule |", "|---|---|---|---|"]
             md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} | {c['rule']} |" for c in verdicts]
             md += [""]
+    if any(r.protocol == "beyond" for r in runs):
+        md += ["## Beyond the paper: GRU, windowed transformer, LRU (`beyond`, the fast protocol's settings)", "",
+               "These memories are not in the paper; they are reported here apart from its tables.", "",
+               "### Interpolation", "", _table_iii_iv(runs, "beyond", "interp"), "",
+               "### Extrapolation", "", _table_iii_iv(runs, "beyond", "extrap"), "",
+               "### Per seed", "", _per_seed_table(runs, "beyond"), "",
+               "### VC estimates", "", _table_ii(runs, "beyond"), ""]
+        path = fig5(runs, "beyond", figs / "fig5_beyond.png")
+        if path is not None:
+            md += [f"![Fig. 5 layout, beyond the paper]({_rel(path, doc)})", ""]
     md += ["## The regularization question", "",
            "The paper puts an L2 penalty with λ = 0.1 on the parameters that use or update the memory and the "
            "LSTM, without saying how it is normalised. Four readings at λ = 0.1, one seed each, on the `fast` "
