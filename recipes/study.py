@@ -31,7 +31,10 @@ BEYOND_ARCHS = ("gru", "transformer", "lru")
 # The L2 normalisation kept for the paper protocol's lambda = 0.1 (settled by the reg_norm
 # protocol: see docs/reproduction.md, "The regularization question").
 PAPER_L2_NORM = "mean"
-L2_SWEEP = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
+# Under the mean normalisation lambda = 0.1 is a light penalty (lambda / |group| per theta^2,
+# |group| ~ 212k for dnc_reg): the fast default's lambda = 1e-3 under the sum is lambda ~ 212
+# under the mean. The sweep spans four decades from the paper's 0.1 up past that.
+L2_SWEEP = (0.1, 1.0, 10.0, 100.0, 1000.0)
 NORMS = ("sum", "half_sum", "mean", "decoupled")
 
 # Evaluation: every selected checkpoint on three draws of each test set (seeds of the set
