@@ -556,6 +556,34 @@ def claims(runs: Sequence[RunResult], protocol: str) -> list[dict]:
     return out
 
 
+# Why a claim may not hold here, by claim (its first words) and protocol. Words only: every
+# figure a reason leans on is in the tables of the report.
+_REASONS = {
+    "FF fails": "–",
+    "The memory nets reach": "a budget of 300k frames (fast) or 1M (paper) against the paper's "
+                             "unstated, larger one; the learning curves show whether a net had converged",
+    "The regularized DNC generalizes": "the penalty: the fast protocol's λ = 1e-3 under Σθ² is a strong "
+                                       "penalty per parameter, the paper's λ = 0.1 is of unstated "
+                                       "normalisation; compare the reg_norm and reg_sweep tables",
+    "The DNC overfits": "our DNC is trained without gradients through the memory across steps, as the "
+                        "paper says, but on fewer frames and (fast) with Adam and a β schedule; the "
+                        "paper's figure comes from one run on one test draw",
+    "The VC ranking is": "η_est = R²·|w|² rests on 100 expert episodes and one-vs-all SVMs at C = 1; "
+                         "its spread over seeds (Table II) is as large as the gaps between archs",
+    "The VC ranking predicts": "with few seeds per arch and overlapping intervals on both axes, a rank "
+                               "correlation over runs has little power",
+}
+
+
+def _reason(claim: dict, protocol: str) -> str:
+    if claim["verdict"] == "reproduced":
+        return "–"
+    for head, text in _REASONS.items():
+        if claim["claim"].startswith(head):
+            return text
+    return "–"
+
+
 # ------------------------------------------------------------------------------ report
 def _status_lines(out: Path, runs: Sequence[RunResult]) -> list[str]:
     lines = ["| protocol | runs done | runs planned | not yet run |", "|---|---|---|---|"]
@@ -697,8 +725,10 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
         verdicts = claims(runs, protocol)
         if verdicts:
             md += ["### The paper's claims on this protocol", "",
-                   "| claim | verdict | evidence | rule |", "|---|---|---|---|"]
-            md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} | {c['rule']} |" for c in verdicts]
+                   "| claim | verdict | evidence | rule | most likely reason where it does not hold |",
+                   "|---|---|---|---|---|"]
+            md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} | {c['rule']} "
+                   f"| {_reason(c, protocol)} |" for c in verdicts]
             md += [""]
     if any(r.protocol == "beyond" for r in runs):
         md += ["## Beyond the paper: GRU, windowed transformer, LRU (`beyond`, the fast protocol's settings)", "",
