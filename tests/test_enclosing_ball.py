@@ -240,3 +240,24 @@ def test_accepts_torch_tensors():
 def test_rejects_bad_input(points, kwargs, error, match):
     with pytest.raises(error, match=match):
         min_enclosing_ball(points, **kwargs)
+
+
+def test_huge_finite_points_give_a_finite_ball():
+    # Finite features times 1e300 used to overflow |ψ|² and come back as NaN.
+    rng = np.random.default_rng(21)
+    x = rng.normal(size=(200, 16))
+    ref = min_enclosing_ball(x)
+    exact = min_enclosing_ball(np.ldexp(x, 996))  # ~1e300, a power of two: exact
+    assert exact.radius == np.ldexp(ref.radius, 996)
+    np.testing.assert_array_equal(exact.center, np.ldexp(ref.center, 996))
+    huge = min_enclosing_ball(x * 1e300)
+    assert huge.radius == pytest.approx(ref.radius * 1e300, rel=1e-12)
+    np.testing.assert_allclose(huge.center, ref.center * 1e300, rtol=0, atol=1e-12 * 1e300)
+    assert huge.contains(x * 1e300).all() and huge.gap <= 1e-9
+    tiny = min_enclosing_ball(x * 1e-300)
+    assert tiny.radius == pytest.approx(ref.radius * 1e-300, rel=1e-12)
+
+
+def test_a_radius_beyond_float64_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"radius .* exceeds float64's largest number"):
+        min_enclosing_ball([[-1.7e308, -1.7e308], [1.7e308, 1.7e308]])

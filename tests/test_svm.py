@@ -168,3 +168,113 @@ def test_predict_and_torch_input():
 def test_rejects_bad_input(x, y, kwargs, error, match):
     with pytest.raises(error, match=match):
         linear_svm(x, y, **kwargs)
+
+
+def _check_kkt_scaled(res: SVMResult, x: np.ndarray, y: np.ndarray, c: float) -> None:
+    """The KKT conditions in the units of x, with tolerances relative to the problem's terms.
+
+    A convex QP's KKT conditions certify optimality whatever solver produced the point.
+    """
+    alpha = np.zeros(len(y))
+    alpha[res.support] = res.dual_coef
+    assert np.all((alpha >= 0) & (alpha <= c * (1 + 1e-12)))
+    assert abs(alpha @ y) <= 1e-8 * alpha.sum()
+    xc = x - x.mean(axis=0)
+    terms = alpha @ np.linalg.norm(xc, axis=1)  # rounding scale of Σαᵢyᵢxᵢ
+    residual = np.linalg.norm((alpha * y) @ xc - res.weights)
+    assert residual <= 1e-6 * np.linalg.norm(res.weights) + 1e-12 * terms
+    margins = y * (x @ res.weights + res.bias)
+    assert np.all(margins[alpha <= 1e-9 * c] >= 1 - 1e-6)
+    assert np.all(margins[alpha >= c * (1 - 1e-9)] <= 1 + 1e-6)
+    free = (alpha > 1e-6 * c) & (alpha < c * (1 - 1e-6))
+    np.testing.assert_allclose(margins[free], 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e-1, 1.0, 1e2, 1e4, 1e6])
+def test_any_scale_matches_sklearn_on_the_same_problem(scale):
+    # SVM(s·X, C) is SVM(X, C·s²) with w/s, the same b and α/s²: sklearn solves the latter
+    # on unit-scale X (libsvm needs no tricks there); with C fixed the answers differ by scale.
+    x, y = _blobs(120, 4, 5.0, 12)
+    res = linear_svm(scale * x, y, C=1.0)
+    ref = SVC(kernel="linear", C=scale**2, tol=1e-9, max_iter=-1).fit(x, y)
+    w_ref = ref.coef_[0] / scale
+    assert res.margin == pytest.approx(1 / np.linalg.norm(w_ref), rel=1e-5)
+    np.testing.assert_allclose(res.weights, w_ref, rtol=1e-4, atol=1e-5 * np.abs(w_ref).max())
+    assert res.bias == pytest.approx(ref.intercept_[0], abs=1e-4)
+    assert res.n_support == ref.n_support_.sum()
+    assert res.train_error == pytest.approx(np.mean(ref.predict(x) != y))
+    _check_kkt_scaled(res, scale * x, y, 1.0)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e2, 1e4, 1e6])
+def test_gaussian_features_with_random_labels_at_real_scale(scale):
+    # The reported case: N(0, 100²) features, random labels (not separable). Before, ProxQP
+    # returned no solution after ~20 s; sklearn's libsvm needs minutes at these scales.
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=(400, 32)) * scale
+    y = np.where(rng.random(400) < 0.5, 1, -1)
+    res = linear_svm(x, y)
+    _check_kkt_scaled(res, x, y, 1.0)
+    assert 0 < res.train_error < 0.5
+    if scale == 1.0:
+        ref = _reference(x, y)
+        assert res.margin == pytest.approx(1 / np.linalg.norm(ref.coef_[0]), rel=1e-4)
+
+
+def test_wide_features_are_solved_in_the_span_of_the_points():
+    # D = 4096 > N = 50: the solve runs in the N coordinates of the points; it used to build
+    # a (D+1)² Newton matrix (33 s per SVM). Same answer as libsvm, which works on X Xᵀ.
+    rng = np.random.default_rng(14)
+    x = rng.normal(size=(50, 4096)) + 3.0
+    y = np.where(rng.random(50) < 0.4, 1, -1)
+    x[y > 0, :8] += 0.3
+    res = linear_svm(x, y, C=0.01)
+    ref = _reference(x, y, 0.01)
+    assert res.margin == pytest.approx(1 / np.linalg.norm(ref.coef_[0]), rel=1e-5)
+    np.testing.assert_allclose(res.weights, ref.coef_[0], atol=1e-5 * np.abs(ref.coef_[0]).max())
+    assert res.bias == pytest.approx(ref.intercept_[0], abs=1e-4)
+    assert res.n_support == ref.n_support_.sum()
+    _check_kkt_scaled(res, x, y, 0.01)
+    # w lies in the span of the centred points (the row space of X − x̄).
+    xc = x - x.mean(axis=0)
+    coef = np.linalg.lstsq(xc.T, res.weights, rcond=None)[0]
+    np.testing.assert_allclose(xc.T @ coef, res.weights, atol=1e-9 * np.abs(res.weights).max())
+
+
+def test_wide_features_equal_their_narrow_embedding():
+    # Points in a 6-d subspace of R^3000 give the SVM of their 6 coordinates, rotated.
+    x, y = _blobs(40, 6, 2.0, 15)
+    basis = np.linalg.qr(np.random.default_rng(16).normal(size=(3000, 6)))[0]  # [3000, 6]
+    narrow, wide = linear_svm(x, y), linear_svm(x @ basis.T, y)
+    np.testing.assert_allclose(wide.weights, basis @ narrow.weights, atol=1e-9)
+    assert wide.bias == pytest.approx(narrow.bias, abs=1e-9)
+    assert wide.margin == pytest.approx(narrow.margin, rel=1e-9)
+    np.testing.assert_array_equal(wide.support, narrow.support)
+
+
+def test_features_too_large_for_float64_name_the_scale():
+    # Finite features times 1e300 used to be reported as "X[0, 0] = nan".
+    x, y = _blobs(30, 3, 4.0, 17)
+    with pytest.raises(ValueError, match=r"X's scale is out of range.*C·spread² ~ 1e60"):
+        linear_svm(x * 1e300, y)
+    res = linear_svm(x * 2.0**300, y)  # 1e90: still solved, w in its own units
+    ref = linear_svm(x, y, C=2.0**600)
+    assert res.margin == pytest.approx(ref.margin * 2.0**300, rel=1e-9)
+
+
+def test_dual_fallback_gives_the_same_answer(monkeypatch):
+    import memnav_rl.evaluation.svm as svm
+
+    x, y = _blobs(300, 5, 1.5, 3)
+    primal = linear_svm(x, y)
+
+    def cycling(*args, **kwargs):
+        raise RuntimeError("cycled")
+
+    monkeypatch.setattr(svm, "_active_set", cycling)
+    dual = linear_svm(x, y)
+    assert dual.margin == pytest.approx(primal.margin, rel=1e-6)
+    assert dual.n_support == primal.n_support
+    _check_kkt(dual, x, y, 1.0)
+    with pytest.raises(RuntimeError, match="nearly a linear program"):
+        linear_svm(x * 1e4, y)  # C·spread² ~ 1e9: no dual fallback there

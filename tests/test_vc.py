@@ -198,3 +198,17 @@ def test_collect_rejects_a_policy_without_features_and_bad_args():
         collect_vc_dataset(make_policy("ff"), episodes=0)
     with pytest.raises(ValueError, match="map_set name"):
         collect_vc_dataset(make_policy("ff"), episodes=1, map_set="test")
+
+
+def test_huge_features_give_a_clear_error_not_nan():
+    # Finite features times 1e300 were reported as "X[0, 0] = nan"; the ball is now exact
+    # there, and the SVM names the scale (C·spread² ~ 1e600 does not fit in float64).
+    x, y = _known_margin_features(3.0)
+    with pytest.raises(ValueError, match=r"X's scale is out of range.*rescale X"):
+        estimate_vc(x * 1e300, y)
+    # 2^100 (~1e30) still works: η_est = (R/Δ)² is computed without overflowing R².
+    big = estimate_vc(np.ldexp(x, 100), y, C=2.0**-200)
+    ref = estimate_vc(x, y)
+    for row, row_ref in zip(big.classes, ref.classes):
+        assert row.eta == pytest.approx(row_ref.eta, rel=1e-6)
+        assert row.margin == pytest.approx(np.ldexp(row_ref.margin, 100), rel=1e-6)

@@ -19,6 +19,7 @@ solver only stops when no point lies beyond (1 + tol)·radius.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,8 +63,11 @@ class Ball:
     def contains(self, points: Any, rtol: float = 1e-8) -> np.ndarray:
         """[M] bool: whether each of ``points`` [M, D] lies within ``radius·(1 + rtol)``."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, self.center.shape[0])
-        distance = np.linalg.norm(pts - self.center, axis=1)
-        return distance <= self.radius * (1.0 + rtol) + 1e-300
+        # In units of a power of two near the radius, so that huge balls do not overflow.
+        exponent = math.frexp(self.radius)[1] if self.radius > 0.0 else 0
+        offset = np.ldexp(pts, -exponent) - np.ldexp(self.center, -exponent)
+        distance = np.linalg.norm(offset, axis=1)
+        return distance <= math.ldexp(self.radius, -exponent) * (1.0 + rtol) + 1e-300
 
 
 def _as_points(points: Any) -> np.ndarray:
@@ -267,10 +271,15 @@ def min_enclosing_ball(
         if not (isinstance(value, (int, np.integer)) and value >= 1):
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     pts = _as_points(points)
+    # Scale by a power of two (exact) to |ψ| < 1 first, so that no sum or squared norm
+    # overflows whatever the magnitude (finite features up to float64's largest work).
+    peak = float(np.abs(pts).max())
+    exponent = math.frexp(peak)[1] if peak > 0.0 else 0
+    unit = np.ldexp(pts, -exponent)
     # Centre on the mean and scale to unit spread: the QP is translation invariant (on the
     # simplex) and this keeps ProxQP's absolute tolerance meaningful whatever the units.
-    mean = pts.mean(axis=0)
-    y = pts - mean
+    mean = unit.mean(axis=0)
+    y = unit - mean
     scale = float(np.linalg.norm(y, axis=1).max())
     if scale == 0.0:  # all points coincide (this includes N == 1)
         return Ball(
@@ -295,10 +304,21 @@ def min_enclosing_ball(
             f"radius {radius * scale!r}·(1 + {tol}); try a smaller eps_abs"
         )
     support = np.flatnonzero(p > 0.0)
+    try:
+        radius_out = math.ldexp(radius * scale, exponent)
+        upper_out = math.ldexp(upper * scale, exponent)
+    except OverflowError:
+        radius_out = upper_out = math.inf
+    if not (math.isfinite(radius_out) and math.isfinite(upper_out)):
+        raise ValueError(
+            f"points are too large: their enclosing ball's radius ~{radius * scale:.3f}·2^"
+            f"{exponent} exceeds float64's largest number (~1.8e308), though every "
+            f"coordinate is finite (max |points| = {peak:.3e}); rescale the points"
+        )
     return Ball(
-        center=center * scale + mean,
-        radius=radius * scale,
+        center=np.ldexp(center * scale + mean, exponent),
+        radius=radius_out,
         support=support.astype(np.int64),
         weights=p[support],
-        max_distance=upper * scale,
+        max_distance=upper_out,
     )

@@ -292,6 +292,11 @@ def _equality_solve(zh: np.ndarray, c: float, state: np.ndarray) -> tuple[np.nda
     return v, alpha_free
 
 
+def _objective(zh: np.ndarray, c: float, v: np.ndarray) -> float:
+    """The SVM's primal objective ½|w|² + C·Σᵢ max(0, 1 − zᵢ·v) at v = (w, b)."""
+    return 0.5 * float(v[:-1] @ v[:-1]) + c * float(np.maximum(0.0, 1.0 - zh @ v).sum())
+
+
 def _active_set(
     f: np.ndarray, y: np.ndarray, c: float, v: np.ndarray, alpha: np.ndarray, max_rounds: int
 ) -> tuple[np.ndarray, float, np.ndarray]:
@@ -317,9 +322,13 @@ def _active_set(
         pivots = np.abs(np.diag(r_factor))
         rank = int(np.sum(pivots > pivots[0] * 1e-10))
         state[free[order[:rank]]] = _FREE
-    if free.size:  # jump to the KKT solution of the start's partition
-        v = _equality_solve(zh, c, state)[0]
-        margins = zh @ v
+    jumped = None
+    if free.size:  # jump to the KKT solution of the start's partition, if it is lower
+        target = _equality_solve(zh, c, state)[0]
+        if _objective(zh, c, target) <= _objective(zh, c, v):
+            jumped = target
+    if jumped is not None:
+        v, margins = jumped, zh @ jumped
         held = state == _FREE
         state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
         state[held] = _FREE
@@ -425,6 +434,14 @@ def _decomposition(
     raise RuntimeError(f"linear_svm did not converge in max_rounds={max_rounds} rounds")
 
 
+def _ldexp_or_inf(value: float, exponent: int) -> float:
+    """value·2^exponent, inf where that exceeds float64 (a margin wider than 1.8e308)."""
+    try:
+        return math.ldexp(value, exponent)
+    except OverflowError:
+        return math.inf
+
+
 def _normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """(x̃ [N, D], mean [D], k) with x = mean + 2ᵏ·x̃ and max_i |x̃ᵢ| in (1/2, 1].
 
@@ -500,15 +517,16 @@ def linear_svm(
     labels = _as_labels(y, x.shape[0])
     n, dim = x.shape
     xn, mean, k = _normalise(x)
-    c = math.ldexp(float(C), 2 * k)  # C̃ = C·4ᵏ, the penalty of the problem in X̃'s units
-    if not _C_RANGE[0] <= c <= _C_RANGE[1]:
-        spread = math.ldexp(1.0, k)
+    log_c = math.log10(float(C)) + 2 * k * math.log10(2.0)
+    if not math.log10(_C_RANGE[0]) <= log_c <= math.log10(_C_RANGE[1]):
         raise ValueError(
-            f"X's scale is out of range for an SVM with C={C!r}: the points spread "
-            f"~{spread:.1e} from their mean, so the problem in unit-spread coordinates has "
-            f"penalty C·spread² ~ {c:.1e}, outside [{_C_RANGE[0]:.0e}, {_C_RANGE[1]:.0e}] "
-            "(float64 cannot hold its duals); rescale X or choose C accordingly"
+            f"X's scale is out of range for an SVM with C={C!r}: the points spread up to "
+            f"~1e{k * math.log10(2.0):.0f} from their mean, so in unit-spread coordinates the "
+            f"problem has the penalty C·spread² ~ 1e{log_c:.0f}, outside "
+            f"[{_C_RANGE[0]:.0e}, {_C_RANGE[1]:.0e}] (float64 cannot hold its duals); "
+            "rescale X or choose C accordingly"
         )
+    c = math.ldexp(float(C), 2 * k)  # C̃ = C·4ᵏ, the penalty of the problem in X̃'s units
     basis = None
     if dim > n:  # w lies in the span of the points: solve in their N coordinates
         u, sing, basis = np.linalg.svd(xn, full_matrices=False)
@@ -521,16 +539,22 @@ def linear_svm(
         v, alpha = _smoothed_primal(xt, labels, c, smoothing)
         try:
             w, b, alpha = _active_set(f, labels, c, v, alpha, max(max_rounds, 4 * n))
-        except RuntimeError:
+        except RuntimeError as err:
             if c > _DUAL_MAX:
-                raise
+                raise RuntimeError(
+                    f"{err}; at this scale of X the problem (penalty C·spread² ~ {c:.1e} in "
+                    "unit-spread coordinates) is nearly a linear program with a degenerate "
+                    "vertex, where the dual cannot help (its αᵢ ~ C·spread² cancel in w); "
+                    "rescale X or use a smaller C"
+                ) from err
             # A degenerate partition kept cycling: the dual decomposition decides instead.
             w, b, alpha = _decomposition(
                 f, labels, c, alpha, v, tol, band, batch, eps_abs, max_rounds
             )
     _certify(f, labels, c, w, b, alpha, tol)
 
-    support = np.flatnonzero(alpha > 1e-8 * c)
+    # αᵢ > 0 relative to the largest α (not to C̃: with a hard margin, α ≪ C̃).
+    support = np.flatnonzero(alpha > 1e-8 * float(alpha.max()))
     w_norm = float(np.linalg.norm(w))
     if w_norm < 1e-7 * min(1.0, c * n):
         # w₀ = 0 up to the solver's accuracy (the bias alone classifies, e.g. no signal and
@@ -542,7 +566,7 @@ def linear_svm(
     return SVMResult(
         weights=weights,
         bias=float(b - weights @ mean),
-        margin=math.ldexp(1.0 / w_norm, k) if w_norm > 0.0 else float("inf"),
+        margin=_ldexp_or_inf(1.0 / w_norm, k) if w_norm > 0.0 else float("inf"),
         n_support=int(support.size),
         train_error=float(np.mean(predicted != labels)),
         support=support.astype(np.int64),

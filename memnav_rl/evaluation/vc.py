@@ -227,13 +227,17 @@ def estimate_vc(
     rows = []
     for label, name in enumerate(names):
         svm = linear_svm(x, np.where(y == label, 1, -1), C=C)
-        w_sq = float(svm.weights @ svm.weights)
+        # (R·|w₀|)², not R²·|w₀|²: with huge (or tiny) features R² or |w₀|² alone can
+        # overflow (or underflow) where their product is an ordinary number.
+        peak = float(np.abs(svm.weights).max())
+        w_norm = peak * float(np.linalg.norm(svm.weights / peak)) if peak > 0.0 else 0.0
+        r_w = ball.radius * w_norm
         rows.append(
             VCClassEstimate(
                 name=name,
                 label=label,
                 count=int(counts[label]),
-                eta=ball.radius**2 * w_sq,
+                eta=r_w * r_w,
                 margin=svm.margin,
                 n_support=svm.n_support,
                 train_error=100.0 * svm.train_error,
