@@ -71,6 +71,19 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def _check_values(args: argparse.Namespace) -> None:
+    """ValueError naming the first option whose value cannot work (before any work starts)."""
+    for name in ("episodes", "max_steps", "batch_size", "threads"):
+        value = getattr(args, name)
+        if value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value}")
+    if not (0.0 < args.C < float("inf")):
+        raise ValueError(f"--C must be a finite number > 0, got {args.C}")
+    for path in args.checkpoints:
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist or is not a file")
+
+
 def load_policies(paths: Sequence[Path], archs: Sequence[str], seed: int) -> dict[str, Any]:
     """``{label: policy}``: checkpoints labelled by architecture (+ file name on a clash),
     then untrained policies labelled ``<arch>-untrained``."""
@@ -158,6 +171,7 @@ def plot_pca(datasets: dict[str, VCDataset], out: Path) -> list[Path]:
 
 def main(argv: Sequence[str] | None = None) -> dict[str, VCEstimate]:
     args = parse_args(argv)
+    _check_values(args)
     torch.set_num_threads(args.threads)
     ensure_writable_dir(args.out, "--out")  # before any work: ValueError if unwritable
     policies = load_policies(args.checkpoints, args.arch, args.seed)
@@ -225,4 +239,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, VCEstimate]:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    try:
+        main(sys.argv[1:])
+    except (ValueError, OSError) as err:  # bad input: one line and exit 2, as evaluate.py
+        print(f"vc_estimate.py: error: {err}", file=sys.stderr)
+        sys.exit(2)

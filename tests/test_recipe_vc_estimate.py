@@ -2,6 +2,9 @@
 
 import csv
 import importlib.util
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -55,3 +58,32 @@ def test_needs_a_model():
         recipe.parse_args([])
     with pytest.raises(SystemExit):
         recipe.parse_args(["--arch", "gru"])
+
+
+def _run(args, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, str(ROOT / "recipes" / "vc_estimate.py"), *args]
+    return subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, check=False, cwd=tmp_path, env=env
+    )
+
+
+@pytest.mark.parametrize(
+    ("make_args", "message"),
+    [
+        (lambda p: [str(p / "absent.pt")], "does not exist"),
+        (lambda p: [str(p / "corrupt.pt")], "corrupt.pt"),
+        (lambda p: ["--arch", "ff", "--episodes", "0"], "--episodes must be an integer >= 1"),
+        (lambda p: ["--arch", "ff", "--C", "-1"], "--C must be a finite number > 0"),
+    ],
+    ids=["missing-checkpoint", "corrupt-checkpoint", "episodes-0", "negative-C"],
+)
+def test_bad_input_gives_one_line_and_exit_2(tmp_path, make_args, message):
+    # Before: raw tracebacks and exit 1; recipes/evaluate.py prints one line and exits 2.
+    (tmp_path / "corrupt.pt").write_bytes(b"PK\x03\x04 not a checkpoint at all")
+    result = _run([*make_args(tmp_path), "--out", str(tmp_path / "vc")], tmp_path)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vc_estimate.py: error: "), result.stderr
+    assert message in lines[0]
+    assert "Traceback" not in result.stderr
