@@ -1,8 +1,10 @@
 """Speed of the VC-dimension estimate (paper §VI, Table II) at the paper's size.
 
 Times the whole `estimate_vc` on N = 2,180 synthetic 128-d features with 4 classes (the
-paper's 492/588/600/500 actions), its parts (the enclosing ball, each one-vs-all SVM), and,
-in the same run, the naive dense ProxQP solve of the enclosing-ball QP over all N points.
+paper's 492/588/600/500 actions), its parts (the enclosing ball, each one-vs-all SVM), one
+SVM on wide features (D = 4,096, N = 50) and one on real-scale features (N(0, 100²),
+N = 2,000, D = 128, random labels), and, in the same run, the naive dense ProxQP solve of
+the enclosing-ball QP over all N points.
 The features imitate a network's last layer: ReLU of class centres plus a shared low-rank
 component and noise; two classes are aliased with others on a few percent of their samples
 (identical features, different action, as a memory-less network sees a cul-de-sac), so
@@ -105,6 +107,24 @@ def main() -> None:
             f"| SVM {row.name} vs rest | {t:.3f} | margin {row.margin:.4f}, nSV {row.n_support}, "
             f"err {row.train_error:.1f} % |"
         )
+    # Wide features (D > N): solved in the N coordinates of the points (issue 15: 33 s before).
+    rng = np.random.default_rng(args.seed)
+    wide = np.maximum(rng.normal(size=(50, 4096)), 0.0)
+    wide_y = np.where(rng.random(50) < 0.3, 1, -1)
+    t_wide, wide_svm = _best(lambda: linear_svm(wide, wide_y), args.repeats)
+    print(
+        f"| SVM, D = 4,096, N = 50 (ReLU features) | {t_wide:.3f} | margin "
+        f"{wide_svm.margin:.4f}, nSV {wide_svm.n_support} |"
+    )
+    # Real-scale features: N(0, 100²), random labels (issue 15: ProxQP failed after ~22 s).
+    big = rng.normal(size=(2000, 128)) * 100.0
+    big_y = np.where(rng.random(2000) < 0.5, 1, -1)
+    t_big, big_svm = _best(lambda: linear_svm(big, big_y), args.repeats)
+    print(
+        f"| SVM, N(0, 100²) features, N = 2,000, D = 128, random labels | {t_big:.3f} | "
+        f"margin {big_svm.margin:.4f}, nSV {big_svm.n_support}, "
+        f"err {100 * big_svm.train_error:.1f} % |"
+    )
     if not args.no_dense:
         t_dense, dense = _best(lambda: min_enclosing_ball(features, method="dense"), 1)
         print(

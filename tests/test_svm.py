@@ -262,19 +262,21 @@ def test_features_too_large_for_float64_name_the_scale():
     assert res.margin == pytest.approx(ref.margin * 2.0**300, rel=1e-9)
 
 
-def test_dual_fallback_gives_the_same_answer(monkeypatch):
+def test_dual_and_active_set_routes_give_the_same_answer(monkeypatch):
     import memnav_rl.evaluation.svm as svm
 
     x, y = _blobs(300, 5, 1.5, 3)
-    primal = linear_svm(x, y)
+    dual = linear_svm(x, y)  # C·spread² in [1, 1e4]: ProxQP's decomposition goes first
 
-    def cycling(*args, **kwargs):
-        raise RuntimeError("cycled")
+    def failing(*args, **kwargs):
+        raise RuntimeError("failed")
 
-    monkeypatch.setattr(svm, "_active_set", cycling)
-    dual = linear_svm(x, y)
-    assert dual.margin == pytest.approx(primal.margin, rel=1e-6)
-    assert dual.n_support == primal.n_support
-    _check_kkt(dual, x, y, 1.0)
+    monkeypatch.setattr(svm, "_decomposition", failing)
+    primal = linear_svm(x, y)  # the primal active set takes over
+    assert primal.margin == pytest.approx(dual.margin, rel=1e-6)
+    assert primal.n_support == dual.n_support
+    assert primal.bias == pytest.approx(dual.bias, abs=1e-6)
+    _check_kkt(primal, x, y, 1.0)
+    monkeypatch.setattr(svm, "_active_set", failing)
     with pytest.raises(RuntimeError, match="nearly a linear program"):
-        linear_svm(x * 1e4, y)  # C·spread² ~ 1e9: no dual fallback there
+        linear_svm(x * 1e4, y)  # C·spread² ~ 1e9: the dual cannot help there

@@ -20,10 +20,10 @@ says which points are at the bound αᵢ = C, free on their margin, or inactive;
 active-set method then solves the KKT conditions exactly: for a partition, (w, b) follows
 from the free points' margins yᵢf(xᵢ) = 1 and stationarity by a null-space solve (no sum of
 αᵢyᵢxᵢ: with a large C̃ those terms are huge and cancel); a ratio test holds the first
-point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released. Should
-that cycle on a degenerate problem with C̃ <= 1e4, ProxSuite's ProxQP (through qpsolvers)
-solves the dual by decomposition instead. Either result is certified against the KKT
-conditions before it is returned.
+point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released. For
+1 <= C̃ <= 1e4, where it is fastest, ProxSuite's ProxQP (through qpsolvers) first solves
+the dual by decomposition on a working set (the active set takes over if ProxQP fails).
+Either result is certified against the KKT conditions before it is returned.
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ from memnav_rl.evaluation.proxqp import solve_dense
 
 __all__ = ["SVMResult", "linear_svm"]
 
-_DUAL_MAX = 1e4  # above this C̃ the dual's αᵢ ~ C̃ cancel in w = Σαᵢyᵢxᵢ: no dual fallback
+# C̃ where ProxQP's dual decomposition goes first (fastest there; above, its αᵢ ~ C̃ cancel
+# in w = Σαᵢyᵢxᵢ); elsewhere, or when it fails, the primal active-set method solves.
+_DUAL_RANGE = (1.0, 1e4)
 _C_RANGE = (1e-200, 1e200)  # C̃ that float64 holds with room for N·C̃ and C̃·|w|²
 
 
@@ -477,8 +479,9 @@ def linear_svm(
 
     The problem is solved as posed, for any scale of X (C is not rescaled with X): in the
     exactly rescaled units X = x̄ + 2ᵏ·X̃ (max|X̃ᵢ| <= 1) it is the SVM of penalty C̃ = C·4ᵏ,
-    solved by a primal active-set method seeded by a smoothed Newton solve (the module
-    docstring says how), in the N coordinates of the points' span when D > N.
+    solved by ProxQP's dual decomposition (1 <= C̃ <= 1e4) or a primal active-set method
+    seeded by a smoothed Newton solve (the module docstring says how), in the N
+    coordinates of the points' span when D > N.
 
     Args:
         X: [N, D] finite real array or tensor, any units.
@@ -487,9 +490,9 @@ def linear_svm(
         tol: KKT tolerance on the margins yᵢf(xᵢ) of the points at a bound (dimensionless).
         smoothing: final width h of the smoothed hinge whose Newton solution seeds the
             active set (points within h of the margin start as free support vectors).
-        band: (dual fallback) points with |yᵢf(xᵢ) − 1| < band stay in the working set.
-        batch: (dual fallback) at most this many violators join the working set per round.
-        eps_abs: ProxQP's accuracy on the dual QP (the fallback), in the dimensionless units
+        band: (dual decomposition) points with |yᵢf(xᵢ) − 1| < band stay in the working set.
+        batch: (dual decomposition) at most this many violators join the working set per round.
+        eps_abs: ProxQP's accuracy on the dual QP, in the dimensionless units
             αᵢ/C̃ and yᵢf(xᵢ), so the same for any scale of X.
         max_rounds: limit on decomposition rounds (the active-set method may take up to
             max(max_rounds, 4N)); a RuntimeError is raised beyond it.
@@ -537,20 +540,30 @@ def linear_svm(
     with threadpoolctl.threadpool_limits(1):
         xt = np.hstack([f, np.ones((n, 1))])
         v, alpha = _smoothed_primal(xt, labels, c, smoothing)
-        try:
-            w, b, alpha = _active_set(f, labels, c, v, alpha, max(max_rounds, 4 * n))
-        except RuntimeError as err:
-            if c > _DUAL_MAX:
+        solved = None
+        if _DUAL_RANGE[0] <= c <= _DUAL_RANGE[1]:  # where the decomposition is fastest
+            try:
+                solved = _decomposition(
+                    f, labels, c, alpha.copy(), v, tol, band, batch, eps_abs, max_rounds
+                )
+            except RuntimeError:
+                solved = None  # ProxQP did not reach eps_abs: the active set decides
+        if solved is None:
+            try:
+                solved = _active_set(f, labels, c, v, alpha, max(max_rounds, 4 * n))
+            except RuntimeError as err:
                 raise RuntimeError(
-                    f"{err}; at this scale of X the problem (penalty C·spread² ~ {c:.1e} in "
-                    "unit-spread coordinates) is nearly a linear program with a degenerate "
-                    "vertex, where the dual cannot help (its αᵢ ~ C·spread² cancel in w); "
-                    "rescale X or use a smaller C"
+                    f"{err}; in unit-spread coordinates the problem has the penalty "
+                    f"C·spread² ~ {c:.1e}"
+                    + (
+                        ": it is nearly a linear program with a degenerate vertex, where the "
+                        "dual cannot help (its αᵢ ~ C·spread² cancel in w); rescale X or use "
+                        "a smaller C"
+                        if c > _DUAL_RANGE[1]
+                        else ""
+                    )
                 ) from err
-            # A degenerate partition kept cycling: the dual decomposition decides instead.
-            w, b, alpha = _decomposition(
-                f, labels, c, alpha, v, tol, band, batch, eps_abs, max_rounds
-            )
+        w, b, alpha = solved
     _certify(f, labels, c, w, b, alpha, tol)
 
     # αᵢ > 0 relative to the largest α (not to C̃: with a hard margin, α ≪ C̃).
