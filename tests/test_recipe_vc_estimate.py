@@ -57,7 +57,7 @@ def test_needs_a_model():
     with pytest.raises(SystemExit):
         recipe.parse_args([])
     with pytest.raises(SystemExit):
-        recipe.parse_args(["--arch", "gru"])
+        recipe.parse_args(["--arch", "no_such_arch"])  # (gru is an arch now)
 
 
 def _run(args, tmp_path):
