@@ -280,3 +280,17 @@ def test_dual_and_active_set_routes_give_the_same_answer(monkeypatch):
     monkeypatch.setattr(svm, "_active_set", failing)
     with pytest.raises(RuntimeError, match="nearly a linear program"):
         linear_svm(x * 1e4, y)  # C·spread² ~ 1e9: the dual cannot help there
+
+
+def test_points_beyond_the_margin_are_never_counted_as_support_vectors():
+    """Four points on a line, hard margin: only x = 1 and x = 3 lie on it (sklearn: 2), and
+    the two outer points have α = 0 by complementary slackness."""
+    from sklearn.svm import SVC
+
+    X = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+    y = np.array([-1, -1, 1, 1])
+    res = linear_svm(X, y, C=1.0)
+    ref = SVC(kernel="linear", C=1.0).fit(X, y)
+    assert res.n_support == int(ref.n_support_.sum()) == 2
+    assert sorted(res.support.tolist()) == sorted(ref.support_.tolist()) == [1, 2]
+    np.testing.assert_allclose(res.dual_coef, np.abs(ref.dual_coef_[0]), atol=1e-6)

@@ -566,8 +566,11 @@ def linear_svm(
         w, b, alpha = solved
     _certify(f, labels, c, w, b, alpha, tol)
 
-    # αᵢ > 0 relative to the largest α (not to C̃: with a hard margin, α ≪ C̃).
-    support = np.flatnonzero(alpha > 1e-8 * float(alpha.max()))
+    # αᵢ > 0 relative to the largest α (not to C̃: with a hard margin, α ≪ C̃), and on or
+    # inside the margin: a point beyond it has αᵢ = 0 by complementary slackness, so an αᵢ
+    # left there is the solver's residue (the free points' margins are certified to 1e-5).
+    beyond = labels * (f @ w + b) > 1.0 + 1e-5
+    support = np.flatnonzero((alpha > 1e-8 * float(alpha.max())) & ~beyond)
     w_norm = float(np.linalg.norm(w))
     if w_norm < 1e-7 * min(1.0, c * n):
         # w₀ = 0 up to the solver's accuracy (the bias alone classifies, e.g. no signal and
