@@ -101,6 +101,31 @@ def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: Nested
     )
 
 
+def forward_with_is_init(
+    forward, tensordict: TensorDictBase, is_init_key: NestedKey, has_state: bool, module: str,
+    state_key: NestedKey,
+) -> TensorDictBase:
+    """Run a torchrl recurrent module's ``forward``, which reads ``"is_init"`` only, with the
+    flag taken from ``is_init_key``.
+
+    A missing flag with a state present raises :func:`missing_is_init_error`; with neither,
+    the call starts from the zero state (all flags False). ``"is_init"`` is left as it was.
+    """
+    flags = tensordict.get(is_init_key, None)
+    if flags is None:
+        if has_state:
+            raise missing_is_init_error(module, is_init_key, state_key)
+        flags = torch.zeros((*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device)
+    had_alias = IS_INIT_KEY in tensordict.keys()
+    if had_alias and is_init_key == IS_INIT_KEY:
+        return forward(tensordict)
+    saved = tensordict.get(IS_INIT_KEY) if had_alias else None
+    out = forward(tensordict.set(IS_INIT_KEY, flags))
+    if had_alias:
+        return out.set(IS_INIT_KEY, saved)
+    return out.exclude(IS_INIT_KEY, inplace=True)
+
+
 class DNCModule(TensorDictModuleBase):
     """LSTM controller + DNC memory, one or T time steps per call, state in the tensordict.
 

@@ -17,14 +17,13 @@ window's first step.
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.modules import GRUModule
 
-from memnav_rl.modules.dnc import IS_INIT_KEY, _check_key, _key_tuple, missing_is_init_error
+from memnav_rl.modules.dnc import IS_INIT_KEY, _check_key, _key_tuple, forward_with_is_init
 from memnav_rl.modules.memory import _positive_int
 
 GRU_KEYS: tuple[str, ...] = ("recurrent_state",)
@@ -46,6 +45,7 @@ class GRUCore(GRUModule):
         is_init_key: episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
         default_recurrent_mode: the mode outside ``set_recurrent_mode`` (default sequential).
 
+    >>> import torch
     >>> from tensordict import TensorDict
     >>> gru = GRUCore(6, 4, in_key="x", out_key="y")
     >>> td = gru(TensorDict({"x": torch.randn(3, 6), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3]))
@@ -105,18 +105,6 @@ class GRUCore(GRUModule):
                 raise ValueError(
                     f"GRU state {key!r} has shape {tuple(value.shape)}, expected {expected}"
                 )
-        flags = tensordict.get(self.is_init_key, None)
-        if flags is None:
-            if value is not None:
-                raise missing_is_init_error("the GRU core", self.is_init_key, key)
-            flags = torch.zeros(
-                (*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device
-            )
-        had_alias = IS_INIT_KEY in tensordict.keys()
-        if had_alias and self.is_init_key == IS_INIT_KEY:
-            return super().forward(tensordict)
-        saved = tensordict.get(IS_INIT_KEY) if had_alias else None
-        out = super().forward(tensordict.set(IS_INIT_KEY, flags))
-        if had_alias:
-            return out.set(IS_INIT_KEY, saved)
-        return out.exclude(IS_INIT_KEY, inplace=True)
+        return forward_with_is_init(
+            super().forward, tensordict, self.is_init_key, value is not None, "the GRU core", key
+        )

@@ -48,7 +48,7 @@ from memnav_rl.modules.dnc import (
     DNCModule,
     _check_key,
     _key_tuple,
-    missing_is_init_error,
+    forward_with_is_init,
 )
 from memnav_rl.modules.gru import GRU_KEYS, GRUCore
 from memnav_rl.modules.lru import LRUModule
@@ -199,21 +199,10 @@ class _PolicyLSTMModule(_PrimerOwnedByPolicy, LSTMModule):
                     raise ValueError(
                         f"LSTM state {key!r} has shape {tuple(value.shape)}, expected {expected}"
                     )
-        flags = tensordict.get(self.is_init_key, None)
-        if flags is None:
-            if present:
-                raise missing_is_init_error("the LSTM policy", self.is_init_key, present[0])
-            flags = torch.zeros(
-                (*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device
-            )
-        had_alias = IS_INIT_KEY in tensordict.keys()
-        if had_alias and self.is_init_key == IS_INIT_KEY:
-            return super().forward(tensordict)
-        saved = tensordict.get(IS_INIT_KEY) if had_alias else None
-        out = super().forward(tensordict.set(IS_INIT_KEY, flags))
-        if had_alias:
-            return out.set(IS_INIT_KEY, saved)
-        return out.exclude(IS_INIT_KEY, inplace=True)
+        return forward_with_is_init(
+            super().forward, tensordict, self.is_init_key, bool(present), "the LSTM policy",
+            present[0] if present else None,
+        )
 
 
 class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
