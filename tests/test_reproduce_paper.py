@@ -104,8 +104,8 @@ def test_the_plan_lists_each_protocol_and_selects_archs_and_seeds():
     paper = runs[2]
     assert "preset=paper" in paper.overrides and paper.frames == 1_000_000
     assert len(study.protocol_runs("fast")) == 20 and len(study.protocol_runs("reg_sweep")) == 15
-    with pytest.raises(ValueError, match=r"archs must come from .*got \['gru'\]"):
-        study.plan(["fast"], archs=["gru"])
+    with pytest.raises(ValueError, match=r"archs must come from .*got \['no_such_arch'\]"):
+        study.plan(["fast"], archs=["no_such_arch"])
 
 
 # ----------------------------------------------------------------- the report, on fixtures
