@@ -496,7 +496,7 @@ def claims(runs: Sequence[RunResult], protocol: str) -> list[dict]:
         "claim": "The memory nets reach 100 % success on interpolation",
         "rule": "mean interp success (both map types) ≥ 99 % for LSTM, DNC and regularized DNC "
                 "(partly: ≥ 95 % for some)",
-        "evidence": ", ".join(f"{a} {si[a][0]:.1f} % {_fmt(*si[a])}" for a in mem),
+        "evidence": ", ".join(f"{a} {_fmt(*si[a])} %" for a in mem),
         "verdict": "reproduced" if not lows else ("partly" if near else "not reproduced"),
     })
     best = max(study.ARCHS, key=lambda a: s[a][0])
@@ -523,7 +523,7 @@ def claims(runs: Sequence[RunResult], protocol: str) -> list[dict]:
         "claim": "The DNC overfits: about 55 % extrapolation success, below the LSTM and the regularized DNC",
         "rule": "dnc's mean extrap cul-de-sac success below both lstm's and dnc_reg's, and within 40–70 % "
                 "(partly: below both, outside that range)",
-        "evidence": f"dnc {s['dnc'][0]:.1f} % {_fmt(*s['dnc'])}; lstm {s['lstm'][0]:.1f} %; "
+        "evidence": f"dnc {_fmt(*s['dnc'])} %; lstm {s['lstm'][0]:.1f} %; "
                     f"dnc_reg {s['dnc_reg'][0]:.1f} %",
         "verdict": ("reproduced" if dnc_low and 40 <= s["dnc"][0] <= 70 else
                     "partly" if dnc_low else "not reproduced"),
