@@ -225,6 +225,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, VCEstimate]:
         "",
     ]
     markdown = "\n".join(lines)
+    print(markdown, flush=True)  # the results first: a write that fails later loses nothing
     (args.out / "table2.md").write_text(markdown)
     rows = [row for label, est in estimates.items() for row in est.rows(label)]
     with (args.out / "table2.csv").open("w", newline="") as handle:
@@ -233,7 +234,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, VCEstimate]:
         writer.writerows(rows)
     if not args.no_plots:
         plot_pca(datasets, args.out)
-    print(markdown)
     print(f"wrote {args.out}/table2.md, table2.csv" + ("" if args.no_plots else ", fig4_pca*.png"))
     return estimates
 

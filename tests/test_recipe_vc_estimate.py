@@ -87,3 +87,15 @@ def test_bad_input_gives_one_line_and_exit_2(tmp_path, make_args, message):
     assert len(lines) == 1 and lines[0].startswith("vc_estimate.py: error: "), result.stderr
     assert message in lines[0]
     assert "Traceback" not in result.stderr
+
+
+def test_the_table_is_printed_before_a_failing_write(tmp_path, capsys):
+    # The output folder passes the up-front check, but table2.md cannot be written (a folder
+    # of that name): the estimate that took minutes must already be on the screen.
+    recipe = _recipe()
+    out = tmp_path / "vc"
+    (out / "table2.md").mkdir(parents=True)
+    with pytest.raises(IsADirectoryError):
+        recipe.main(["--arch", "ff", "--episodes", "4", "--seed", "2", "--out", str(out), "--no-plots"])
+    printed = capsys.readouterr().out
+    assert "## Ours" in printed and "| ff-untrained (" in printed
