@@ -265,6 +265,15 @@ def test_to_float64_moves_every_parameter_buffer_and_primer(arch):
         assert spec.dtype == torch.float64
 
 
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc"])
+def test_a_float64_policy_on_float32_observations_names_the_fix(arch):
+    policy = _policy(arch).to(torch.float64)
+    td = TensorDict({"observation": torch.randn(2, 145)}, [2])  # float32, as the default env
+    with pytest.raises(TypeError, match=r"torch\.float32 but the policy's parameters are "
+                       r"torch\.float64.*GridNavEnv\(\.\.\., dtype=torch\.float64\)"):
+        policy(td)
+
+
 # --- TorchRL losses that need the behaviour log-prob (issue 15, point 1) --------------------
 
 

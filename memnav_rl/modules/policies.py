@@ -27,6 +27,18 @@ Beyond the paper (same FC H → FC H front, same H-wide features, no L2 group):
   K = ``context`` steps) → FC H = features → readout.
 - ``"lru"``: obs → FC H → FC H → :class:`~memnav_rl.modules.lru.LRUModule` (diagonal
   complex linear recurrence, S = ``state_size``) → FC H = features → readout.
+
+Action heads (``make_policy(..., action=...)``, beyond the paper: issue 14's SE(2) robot):
+
+- ``"discrete"`` (default): the linear readout gives ``"logits"`` ``[*B, A]``; the action
+  is ``Categorical(logits)`` as above.
+- ``"continuous"``: the readout gives ``"loc"`` ``[*B, A]``, the tanh-squashed linear
+  readout mapped onto the box ``[action_low, action_high]``
+  (``loc = mid + half · tanh(W f + b)``), and ``"scale"`` ``[*B, A]``,
+  ``half · exp(log_std)`` with one learned, state-independent ``log_std`` per dimension.
+  The action is ``loc`` under ``DETERMINISTIC`` and a draw of ``N(loc, scale²)`` clipped
+  to the box under ``RANDOM`` (:class:`ClampedNormal`), so it always lies inside the
+  env's ``Bounded`` spec.
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import Bounded as BoundedSpec
 from torchrl.data import Categorical as CategoricalSpec
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
@@ -58,6 +71,13 @@ from memnav_rl.modules.transformer import WindowTransformerModule
 ARCHS: tuple[str, ...] = ("ff", "lstm", "dnc", "dnc_reg", "gru", "transformer", "lru")
 """The accepted ``arch`` names: the paper's four in its order, then those beyond the paper."""
 
+ACTION_HEADS: tuple[str, ...] = ("discrete", "continuous")
+"""The accepted ``action`` values of :func:`make_policy` (module doc, "Action heads")."""
+
+LOG_STD_INIT = -1.0
+"""Initial ``log_std`` of the continuous head: ``scale`` starts at ``e^-1 ≈ 0.37`` of each
+dimension's half-range."""
+
 _ARCH_KWARGS: dict[str, frozenset[str]] = {
     "ff": frozenset(),
     "lstm": frozenset(),
@@ -74,6 +94,8 @@ L2_LAMBDA = 0.1
 
 FEATURES_KEY = "features"
 LOGITS_KEY = "logits"
+LOC_KEY = "loc"
+SCALE_KEY = "scale"
 LSTM_KEYS = ("recurrent_state_h", "recurrent_state_c")
 """State keys of the ``"lstm"`` policy (``LSTMModule``'s defaults), each ``[*B, 1, H]``."""
 
@@ -81,6 +103,8 @@ _KEY_DEFAULTS: dict[str, Any] = {
     "observation_key": "observation",
     "features_key": FEATURES_KEY,
     "logits_key": LOGITS_KEY,
+    "loc_key": LOC_KEY,
+    "scale_key": SCALE_KEY,
     "action_key": "action",
     "log_prob_key": None,
     "hidden_key": "hidden",
@@ -152,6 +176,14 @@ class _ObservationLayer(nn.Linear):
             raise ValueError(
                 f"{self.key!r} has last dim {observation.shape[-1]} (shape "
                 f"{tuple(observation.shape)}), expected obs_dim={self.in_features}"
+            )
+        if observation.dtype != self.weight.dtype:
+            raise TypeError(
+                f"{self.key!r} is {observation.dtype} but the policy's parameters are "
+                f"{self.weight.dtype}: build the env with the policy's dtype "
+                f"(GridNavEnv(..., dtype={self.weight.dtype})), append TorchRL's "
+                f"DTypeCastTransform to an env built elsewhere, or cast the policy with "
+                f"policy.to({observation.dtype})"
             )
         return super().forward(observation)
 
@@ -255,9 +287,106 @@ def _mlp(
     return nn.Sequential(*mods)
 
 
+class ClampedNormal(torch.distributions.Normal):
+    """A diagonal Gaussian ``N(loc, scale²)`` over the last dim whose draws are clipped to a box.
+
+    The continuous head's distribution: ``sample()``/``rsample()`` draw from the Gaussian
+    and clip each dimension to ``[low, high]`` (the clipped draw keeps its gradient inside
+    the box); ``deterministic_sample`` (TorchRL's ``DETERMINISTIC`` exploration) and
+    ``mode`` are ``loc`` clipped the same way. ``log_prob(a)`` ``[*B]`` is the Gaussian's
+    log-density at ``a`` summed over the last dim (for a clipped draw on the boundary,
+    the density there, not the clipped mass).
+
+    >>> d = ClampedNormal(torch.tensor([0.5, 0.0]), torch.tensor([1.0, 1.0]),
+    ...                   low=torch.tensor([0.0, -1.0]), high=torch.tensor([1.0, 1.0]))
+    >>> d.deterministic_sample.tolist(), d.log_prob(torch.tensor([0.5, 0.0])).shape
+    ([0.5, 0.0], torch.Size([]))
+    """
+
+    def __init__(
+        self, loc: torch.Tensor, scale: torch.Tensor, *, low: torch.Tensor, high: torch.Tensor
+    ) -> None:
+        super().__init__(loc, scale, validate_args=False)
+        self.low = torch.as_tensor(low, dtype=self.loc.dtype, device=self.loc.device)
+        self.high = torch.as_tensor(high, dtype=self.loc.dtype, device=self.loc.device)
+
+    def _clip(self, value: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(value, self.high), self.low)
+
+    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+        return self._clip(super().sample(sample_shape))
+
+    def rsample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+        return self._clip(super().rsample(sample_shape))
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """``loc`` clipped to the box (the action under ``DETERMINISTIC``)."""
+        return self._clip(self.loc)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return self._clip(self.loc)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return super().log_prob(value).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return super().entropy().sum(-1)
+
+
+class _ContinuousHead(nn.Module):
+    """``features [*B, H] -> (loc, scale)``, each ``[*B, A]``: the tanh-squashed linear
+    readout on the box and ``half · exp(log_std)`` (module doc, "Action heads")."""
+
+    def __init__(self, hidden: int, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.linear = nn.Linear(hidden, low.numel())
+        self.log_std = nn.Parameter(torch.full((low.numel(),), LOG_STD_INIT))
+        self.register_buffer("mid", (high + low) / 2)
+        self.register_buffer("half", (high - low) / 2)
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.mid + self.half * torch.tanh(self.linear(features))
+        scale = (self.half * self.log_std.exp()).expand_as(loc)
+        return loc, scale
+
+
+def _action_box(
+    num_actions: int, low: object, high: object
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``action_low``/``action_high`` as float32 ``[A]`` tensors (default ``[-1, 1]^A``)."""
+    def as_vector(name: str, value: object, default: float) -> torch.Tensor:
+        if value is None:
+            return torch.full((num_actions,), default)
+        try:
+            vec = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name} must be a sequence of {num_actions} floats, got {value!r}") from err
+        if vec.numel() == 1:
+            vec = vec.expand(num_actions).clone()
+        if vec.numel() != num_actions or not bool(torch.isfinite(vec).all()):
+            raise ValueError(
+                f"{name} must hold {num_actions} finite floats (one per action dimension, "
+                f"num_actions={num_actions}), got {value!r}"
+            )
+        return vec
+
+    lo = as_vector("action_low", low, -1.0)
+    hi = as_vector("action_high", high, 1.0)
+    if not bool((hi > lo).all()):
+        raise ValueError(
+            f"action_high must exceed action_low in every dimension, got action_low="
+            f"{lo.tolist()} and action_high={hi.tolist()}"
+        )
+    return lo, hi
+
+
 class MemoryPolicy(ProbabilisticActor):
     """A categorical actor over a backbone that writes ``"features"`` and ``"logits"``.
 
+    With ``action="continuous"`` it is a :class:`ClampedNormal` actor over ``"loc"`` and
+    ``"scale"`` instead, with a ``Bounded`` spec on ``[action_low, action_high]``.
     Built by :func:`make_policy`; ``config`` holds the keyword arguments that rebuild it
     (``make_policy(**policy.config)``), ``arch`` its architecture name, ``recurrent``
     whether it carries state, :attr:`state_keys` the keys of that state. ``l2_lambda`` and
@@ -281,17 +410,34 @@ class MemoryPolicy(ProbabilisticActor):
         action_key: NestedKey = "action",
         return_log_prob: bool = False,
         log_prob_key: NestedKey | None = None,
+        action: str = "discrete",
+        action_box: tuple[torch.Tensor, torch.Tensor] | None = None,
+        loc_key: NestedKey = LOC_KEY,
+        scale_key: NestedKey = SCALE_KEY,
     ) -> None:
         extra = {} if log_prob_key is None else {"log_prob_key": log_prob_key}
+        if action == "continuous":
+            low, high = action_box
+            head = {
+                "in_keys": {"loc": loc_key, "scale": scale_key},
+                "spec": BoundedSpec(low, high, (num_actions,), dtype=torch.float32),
+                "distribution_class": ClampedNormal,
+                "distribution_kwargs": {"low": low, "high": high},
+            }
+        else:
+            head = {
+                "in_keys": {"logits": logits_key},
+                "spec": CategoricalSpec(num_actions),
+                "distribution_class": torch.distributions.Categorical,
+            }
         super().__init__(
             backbone,
-            in_keys={"logits": logits_key},
             out_keys=[action_key],
-            spec=CategoricalSpec(num_actions),
-            distribution_class=torch.distributions.Categorical,
             return_log_prob=bool(return_log_prob),
+            **head,
             **extra,
         )
+        self.action = action
         self.arch = arch
         self.config = dict(config)
         self.l2_lambda = float(l2_lambda)
@@ -349,6 +495,11 @@ def make_policy(
     hidden_key: NestedKey = "hidden",
     state_key: NestedKey | None = None,
     is_init_key: NestedKey = IS_INIT_KEY,
+    action: str = "discrete",
+    action_low: Any = None,
+    action_high: Any = None,
+    loc_key: NestedKey = LOC_KEY,
+    scale_key: NestedKey = SCALE_KEY,
     **memory_kwargs: Any,
 ) -> MemoryPolicy:
     """Build one of the paper's policies as a TorchRL actor.
@@ -357,7 +508,8 @@ def make_policy(
         arch: ``"ff"``, ``"lstm"``, ``"dnc"``, ``"dnc_reg"`` (the paper's) or ``"gru"``,
             ``"transformer"``, ``"lru"`` (beyond the paper; module doc).
         obs_dim: width of ``"observation"`` (144 lidar beams + goal heading).
-        num_actions: number of discrete actions.
+        num_actions: number of discrete actions (``action="discrete"``) or the action's
+            dimension A (``action="continuous"``: 2 for the SE(2) robot's ``(v, ω)``).
         hidden: width H of every layer (features are ``[*B, H]``).
 
     Keyword Args:
@@ -379,6 +531,14 @@ def make_policy(
             ``p`` puts any of them under ``(*p, name)``.
             Two recurrent policies in one model need different ones.
         is_init_key: the episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
+        action: the action head, one of :data:`ACTION_HEADS`: ``"discrete"`` (default,
+            logits and a categorical action ``[*B]`` int64) or ``"continuous"`` (``"loc"``,
+            ``"scale"`` and an action ``[*B, A]`` float32 inside
+            ``[action_low, action_high]``; module doc).
+        action_low, action_high: the continuous action's box, a float or ``A`` floats
+            each (default ``-1``, ``1``); e.g. ``(0, -w_max)``, ``(v_max, w_max)`` for
+            ``SE2NavEnv``'s spec. Refused with ``action="discrete"``.
+        loc_key, scale_key: where the continuous head writes (``"loc"``, ``"scale"``).
         **memory_kwargs: for the DNC archs: ``memory_size`` (N, 128), ``word_size``
             (W, 32), ``num_reads`` (R, 2), ``detach_memory`` (True) and, for ``"dnc_reg"``,
             ``l2_lambda`` (0.1). For ``"transformer"``: ``context`` (K, 32), ``num_layers``
@@ -408,6 +568,13 @@ def make_policy(
     """
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    if action not in ACTION_HEADS:
+        raise ValueError(f"action must be one of {ACTION_HEADS}, got {action!r}")
+    if action == "discrete" and (action_low is not None or action_high is not None):
+        raise ValueError(
+            f"action_low/action_high are for action='continuous'; got action_low={action_low!r}, "
+            f"action_high={action_high!r} with action='discrete'"
+        )
     obs_dim = _positive_int("obs_dim", obs_dim)
     num_actions = _positive_int("num_actions", num_actions)
     hidden = _positive_int("hidden", hidden)
@@ -417,6 +584,8 @@ def make_policy(
         "observation_key": observation_key,
         "features_key": features_key,
         "logits_key": logits_key,
+        "loc_key": loc_key,
+        "scale_key": scale_key,
         "action_key": action_key,
         "log_prob_key": log_prob_key,
         "hidden_key": hidden_key,
@@ -442,6 +611,10 @@ def make_policy(
     }
     if return_log_prob:
         config["return_log_prob"] = True
+    box = None
+    if action == "continuous":
+        box = _action_box(num_actions, action_low, action_high)
+        config.update(action=action, action_low=box[0].tolist(), action_high=box[1].tolist())
     config.update({k: v for k, v in keys.items() if v != _KEY_DEFAULTS[k]})
     config.update(memory_kwargs)
 
@@ -461,11 +634,16 @@ def make_policy(
     if log_prob_k is None and return_log_prob:
         act = _key_tuple(keys["action_key"])
         log_prob_k = _check_key("log_prob_key", (*act[:-1], f"{act[-1]}_log_prob"))
+    head_keys = (
+        {"loc_key": keys["loc_key"], "scale_key": keys["scale_key"]}
+        if action == "continuous"
+        else {"logits_key": logits_k}
+    )
     _check_distinct_keys(
         {
             "observation_key": obs_k,
             "features_key": feat_k,
-            "logits_key": logits_k,
+            **head_keys,
             "action_key": keys["action_key"],
             "log_prob_key": log_prob_k if return_log_prob else None,
             "hidden_key": keys["hidden_key"],
@@ -479,10 +657,19 @@ def make_policy(
         "action_key": keys["action_key"],
         "return_log_prob": return_log_prob,
         "log_prob_key": log_prob_k,
+        "action": action,
+        "action_box": box,
+        "loc_key": keys["loc_key"],
+        "scale_key": keys["scale_key"],
     }
 
     first = _ObservationLayer(obs_dim, hidden, obs_k)
-    readout = TensorDictModule(nn.Linear(hidden, num_actions), [feat_k], [logits_k])
+    if action == "continuous":
+        readout = TensorDictModule(
+            _ContinuousHead(hidden, *box), [feat_k], [keys["loc_key"], keys["scale_key"]]
+        )
+    else:
+        readout = TensorDictModule(nn.Linear(hidden, num_actions), [feat_k], [logits_k])
 
     if arch == "ff":
         body = TensorDictModule(_mlp(obs_dim, hidden, 3, first), [obs_k], [feat_k])
