@@ -12,7 +12,14 @@ from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.gru import GRUCore
 from memnav_rl.modules.lru import LinearRecurrentUnit, LRUModule, linear_scan
 from memnav_rl.modules.memory import DNCMemory
-from memnav_rl.modules.policies import ARCHS, MemoryPolicy, make_policy, recurrent_state_keys
+from memnav_rl.modules.policies import (
+    ACTION_HEADS,
+    ARCHS,
+    ClampedNormal,
+    MemoryPolicy,
+    make_policy,
+    recurrent_state_keys,
+)
 from memnav_rl.modules.transformer import WindowTransformerModule
 from memnav_rl.modules.window_state import (
     WINDOW_STATE_KEY,
@@ -22,8 +29,10 @@ from memnav_rl.modules.window_state import (
 )
 
 __all__ = [
+    "ACTION_HEADS",
     "ARCHS",
     "WINDOW_STATE_KEY",
+    "ClampedNormal",
     "DNCMemory",
     "DNCModule",
     "GRUCore",

@@ -313,11 +313,11 @@ class ClampedNormal(torch.distributions.Normal):
     def _clip(self, value: torch.Tensor) -> torch.Tensor:
         return torch.maximum(torch.minimum(value, self.high), self.low)
 
-    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
-        return self._clip(super().sample(sample_shape))
+    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        return self._clip(super().sample(torch.Size(sample_shape)))
 
-    def rsample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
-        return self._clip(super().rsample(sample_shape))
+    def rsample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        return self._clip(super().rsample(torch.Size(sample_shape)))
 
     @property
     def deterministic_sample(self) -> torch.Tensor:
@@ -343,12 +343,12 @@ class _ContinuousHead(nn.Module):
         super().__init__()
         self.linear = nn.Linear(hidden, low.numel())
         self.log_std = nn.Parameter(torch.full((low.numel(),), LOG_STD_INIT))
-        self.register_buffer("mid", (high + low) / 2)
-        self.register_buffer("half", (high - low) / 2)
+        self.register_buffer("center", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc = self.mid + self.half * torch.tanh(self.linear(features))
-        scale = (self.half * self.log_std.exp()).expand_as(loc)
+        loc = self.center + self.half_range * torch.tanh(self.linear(features))
+        scale = (self.half_range * self.log_std.exp()).expand_as(loc)
         return loc, scale
 
 
