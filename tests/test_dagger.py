@@ -256,3 +256,101 @@ def test_l2_normalisations_against_a_hand_sum(norm, scale):
 
 
 # --- slim storage: only each window's start state is collected (issue 15, point 5) ---------
+
+
+# --------------------------------------------------------------------------- continuous
+class _GaussianHead(torch.nn.Module):
+    """``observation -> (loc, scale)`` with a state-independent log-std, as the policy's head."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.linear = torch.nn.Linear(OBS, 2)
+        self.log_std = torch.nn.Parameter(torch.tensor([-0.3, 0.4]))
+
+    def forward(self, obs):
+        loc = self.linear(obs)
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def _continuous_window():
+    torch.manual_seed(3)
+    obs = torch.randn(2, 3, OBS)
+    target = torch.randn(2, 3, 2)
+    target[1, 2] = float("nan")  # an unreachable step's label need not even be finite
+    reachable = torch.tensor([[True, False, True], [True, True, False]]).unsqueeze(-1)
+    return TensorDict(
+        {"observation": obs, "expert_action": target, "expert_reachable": reachable}, [2, 3]
+    )
+
+
+@pytest.mark.parametrize("reduction", ["window", "step"])
+def test_gaussian_nll_equals_hand_computation_with_masking(reduction):
+    torch.manual_seed(0)
+    head = _GaussianHead()
+    policy = TensorDictModule(head, ["observation"], ["loc", "scale"])
+    td = _continuous_window()
+    out = DAggerLoss(policy, objective="gaussian_nll", reduction=reduction)(td)
+    loc = head.linear(td["observation"]).detach().double()
+    std = head.log_std.detach().double().exp()
+    valid = [(0, 0), (0, 2), (1, 0), (1, 1)]
+    total = 0.0
+    for b, t in valid:
+        for i in range(2):
+            a, m, s = float(td["expert_action"][b, t, i]), float(loc[b, t, i]), float(std[i])
+            # the Gaussian density written out: -log( exp(-(a-m)^2 / 2s^2) / (s sqrt(2 pi)) )
+            total += -math.log(math.exp(-((a - m) ** 2) / (2 * s * s)) / (s * math.sqrt(2 * math.pi)))
+    expected = total / (2 if reduction == "window" else len(valid))
+    assert float(out["loss_objective"]) == pytest.approx(expected, rel=1e-5)
+    assert int(out["num_valid"]) == 4
+    err = sum(abs(float(td["expert_action"][b, t, i]) - float(loc[b, t, i]))
+              for b, t in valid for i in range(2)) / 8
+    assert float(out["action_error"]) == pytest.approx(err, rel=1e-5)
+    assert math.isfinite(float(out["loss_objective"]))
+
+
+def test_gaussian_nll_gradient_of_log_std_is_one_minus_squared_z_score():
+    """d/d log s of sum [(a-m)^2/(2 s^2) + log s] is sum (1 - (a-m)^2/s^2): the scale learns
+    the residual error (zero gradient where s^2 equals the mean squared residual)."""
+    torch.manual_seed(0)
+    head = _GaussianHead()
+    policy = TensorDictModule(head, ["observation"], ["loc", "scale"])
+    td = _continuous_window()
+    out = DAggerLoss(policy, objective="gaussian_nll", reduction="step")(td)
+    out["loss_objective"].backward()
+    loc = head.linear(td["observation"]).detach()
+    std = head.log_std.detach().exp()
+    valid = torch.tensor([[True, False, True], [True, True, False]])
+    z2 = ((td["expert_action"] - loc) / std)[valid].pow(2)  # [4, 2]
+    expected = (1 - z2).sum(0) / 4
+    torch.testing.assert_close(head.log_std.grad, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_mse_equals_hand_computation_and_accuracy_counts_steps_within_tolerance():
+    loc = torch.tensor([[[0.5, 0.0], [0.9, 1.0], [0.2, -0.3]]])
+    policy = TensorDictModule(lambda x: loc.clone(), ["observation"], ["loc"])
+    target = torch.tensor([[[0.55, 0.05], [0.9, 0.7], [0.2, -0.3]]])
+    td = TensorDict({"observation": torch.zeros(1, 3, OBS), "expert_action": target}, [1, 3])
+    out = DAggerLoss(policy, objective="mse", accuracy_tolerance=0.1)(td)
+    hand = ((0.05**2 + 0.05**2) / 2 + (0.0 + 0.3**2) / 2 + 0.0) / 1  # window: sum over T, 1 learner
+    assert float(out["loss_objective"]) == pytest.approx(hand, rel=1e-5)
+    assert float(out["accuracy"]) == pytest.approx(2 / 3)  # the middle step is 0.3 rad/s off
+    per_dim = DAggerLoss(policy, objective="mse", accuracy_tolerance=[0.1, 0.5])(td)
+    assert float(per_dim["accuracy"]) == pytest.approx(1.0)
+
+
+def test_continuous_objective_errors_name_the_argument():
+    policy = TensorDictModule(torch.nn.Linear(OBS, 2), ["observation"], ["loc"])
+    with pytest.raises(ValueError, match=r"objective must be one of .*'huber'"):
+        DAggerLoss(policy, objective="huber")
+    with pytest.raises(ValueError, match=r"accuracy_tolerance .* got -1"):
+        DAggerLoss(policy, objective="mse", accuracy_tolerance=-1)
+    ints = TensorDict({"observation": torch.zeros(1, 2, OBS),
+                       "expert_action": torch.zeros(1, 2, dtype=torch.long)}, [1, 2])
+    with pytest.raises(TypeError, match="float actions"):
+        DAggerLoss(policy, objective="mse")(ints)
+    floats = TensorDict({"observation": torch.zeros(1, 2, OBS),
+                         "expert_action": torch.zeros(1, 2, 2)}, [1, 2])
+    with pytest.raises(TypeError, match="objective='gaussian_nll' or 'mse'"):
+        DAggerLoss(_ff_policy())(floats)
+    with pytest.raises(KeyError, match="'scale'"):
+        DAggerLoss(policy, objective="gaussian_nll")(floats)

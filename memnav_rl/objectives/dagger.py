@@ -20,11 +20,31 @@ or unpacked from ``"window_state"``, where
 numbers are the same either way. The L2 term is
 used for the regularized DNC only (``Theta_reg`` = the parameters that use or update the
 memory and the LSTM, ``lambda = 0.1`` in the paper).
+
+Continuous actions (beyond the paper: the SE(2) robot's ``(v, ω)``, issue 14). With
+``objective="gaussian_nll"`` the per-step term is the negative log-likelihood of the
+expert's action ``a`` ``[A]`` under the policy's diagonal Gaussian ``N(loc, scale²)``
+(``make_policy(..., action="continuous")`` writes ``"loc"`` and a state-independent,
+learned ``"scale"``):
+
+    nll_t = sum_{i<A} [ (a_i - loc_i)^2 / (2 scale_i^2) + log scale_i + log(2 pi) / 2 ]
+
+and ``objective="mse"`` uses ``mean_{i<A} (a_i - loc_i)^2`` instead. Both are reduced over
+the window exactly as the cross-entropy (``reduction``, masks). The Gaussian NLL is the
+default for continuous actions, for two reasons. It is the continuous analogue of the
+cross-entropy: both are ``-log mu_theta(a_expert | history)``, so DAgger still fits the
+*distribution* the workers sample from, and its scale learns how far the sampled actions
+stray from the expert's (the discrete policy's softmax temperature, here per action
+dimension). And it weighs the action dimensions by ``1 / scale_i^2``, an estimate of each
+one's residual error, so ``v`` in m/s and ``ω`` in rad/s need no hand-set unit weights,
+which MSE's sum of squares in raw units would impose. MSE is kept for comparison (it has
+no scale; the policy's ``"scale"`` then gets no gradient).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -36,9 +56,13 @@ from torchrl.objectives import LossModule
 
 from memnav_rl.modules.window_state import unpack_window_state, window_state_layout
 
-__all__ = ["L2_NORMS", "DAggerLoss"]
+__all__ = ["DAGGER_OBJECTIVES", "L2_NORMS", "DAggerLoss"]
 
 _REDUCTIONS = ("window", "step")
+DAGGER_OBJECTIVES = ("cross_entropy", "gaussian_nll", "mse")
+"""The per-step terms of :class:`DAggerLoss`: the paper's cross-entropy over discrete
+actions, and the Gaussian NLL or mean squared error over continuous ones (module doc)."""
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 L2_NORMS = ("sum", "half_sum", "mean")
 """How the L2 penalty over the group Θ is normalised (the paper does not say):
 ``"sum"`` λ·Σθ², ``"half_sum"`` ½λ·Σθ², ``"mean"`` λ·Σθ²/|Θ| (the mean over the group's
@@ -60,10 +84,14 @@ def _regularization_of(policy: nn.Module) -> tuple[list[nn.Parameter], float]:
 class DAggerLoss(LossModule):
     """Cross-entropy of the policy's logits against ``"expert_action"``, plus optional L2.
 
+    With ``objective="gaussian_nll"`` or ``"mse"`` the target is a continuous action and
+    the policy's ``"loc"`` (and ``"scale"``) replace the logits (module doc).
+
     Args:
         policy: a TensorDictModule writing ``"logits"`` ``[*B, T, A]`` from the window
             (recurrent policies must honour :func:`torchrl.modules.set_recurrent_mode`,
-            which this loss switches on).
+            which this loss switches on); for the continuous objectives ``"loc"``
+            ``[*B, T, A]`` and, for ``"gaussian_nll"``, ``"scale"`` ``[*B, T, A]`` (> 0).
 
     Keyword Args:
         l2_lambda: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
@@ -79,6 +107,13 @@ class DAggerLoss(LossModule):
         reduction: ``"window"`` (default: sum over each learner's ``T`` steps, mean over
             the learners — the leading batch dimensions) or ``"step"`` (mean over valid
             steps).
+        objective: one of :data:`DAGGER_OBJECTIVES`: ``"cross_entropy"`` (default, integer
+            labels ``[*B, T]``), ``"gaussian_nll"`` or ``"mse"`` (float labels
+            ``[*B, T, A]``, e.g. the SE(2) expert's ``(v, ω)``).
+        accuracy_tolerance: continuous objectives only: a step counts as correct for
+            ``"accuracy"`` when ``|loc_i - a_i| <= tol_i`` in every dimension ``i``; a
+            float or one per dimension, in the action's units (default 0.1: 0.1 m/s and
+            0.1 rad/s for the SE(2) robot).
 
     Input keys: ``"observation"`` and the policy's other inputs (its recurrent state at the
     window's first step, or the packed ``"window_state"`` of
@@ -91,7 +126,8 @@ class DAggerLoss(LossModule):
     reduced as ``reduction`` says), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
     ``"accuracy"`` (fraction of valid steps whose argmax equals the expert's action; a
     metric, detached) and ``"num_valid"`` (number of valid steps). Optimise the sum of
-    the ``"loss_*"`` entries.
+    the ``"loss_*"`` entries. The continuous objectives also write ``"action_error"``:
+    the mean ``|loc_i - a_i|`` over valid steps and action dimensions (detached).
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -116,11 +152,15 @@ class DAggerLoss(LossModule):
             expert_action: the expert's label. Defaults to ``"expert_action"``.
             expert_reachable: whether that label is meaningful. Defaults to
                 ``"expert_reachable"``.
+            loc: the continuous policy's mean action. Defaults to ``"loc"``.
+            scale: the continuous policy's standard deviation. Defaults to ``"scale"``.
         """
 
         logits: NestedKey = "logits"
         expert_action: NestedKey = "expert_action"
         expert_reachable: NestedKey = "expert_reachable"
+        loc: NestedKey = "loc"
+        scale: NestedKey = "scale"
 
     default_keys = _AcceptedKeys
 
@@ -133,10 +173,16 @@ class DAggerLoss(LossModule):
         mask_unreachable: bool = True,
         reduction: str = "window",
         l2_norm: str = "sum",
+        objective: str = "cross_entropy",
+        accuracy_tolerance: float | Sequence[float] = 0.1,
     ) -> None:
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        if objective not in DAGGER_OBJECTIVES:
+            raise ValueError(f"objective must be one of {DAGGER_OBJECTIVES}, got {objective!r}")
+        self.objective = objective
+        self.accuracy_tolerance = _check_tolerance(accuracy_tolerance)
         if l2_norm not in L2_NORMS:
             raise ValueError(f"l2_norm must be one of {L2_NORMS}, got {l2_norm!r}")
         self.reduction = reduction
@@ -167,6 +213,13 @@ class DAggerLoss(LossModule):
         self.mask_unreachable = bool(mask_unreachable)
         self.in_keys = ["observation", self.tensor_keys.expert_action]
         self.out_keys = ["loss_objective", "loss_l2", "accuracy", "num_valid"]
+        if self.continuous:
+            self.out_keys.append("action_error")
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the objective is over continuous actions (``"gaussian_nll"``, ``"mse"``)."""
+        return self.objective != "cross_entropy"
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """No value estimator: nothing to forward."""
@@ -193,54 +246,129 @@ class DAggerLoss(LossModule):
     def valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Boolean ``[*B, T]`` of the steps that count (reachable expert, collector mask)."""
         target = tensordict.get(self.tensor_keys.expert_action)
-        valid = torch.ones(target.shape, dtype=torch.bool, device=target.device)
+        shape = target.shape[:-1] if self.continuous else target.shape
+        valid = torch.ones(shape, dtype=torch.bool, device=target.device)
         if self.mask_unreachable:
             reachable = tensordict.get(self.tensor_keys.expert_reachable, default=None)
             if reachable is not None:
-                valid = valid & reachable.reshape(target.shape).bool()
+                valid = valid & reachable.reshape(shape).bool()
         for key in self._loss_mask_keys():
             mask = tensordict.get(key, default=None)
             if mask is not None:
-                valid = valid & mask.reshape(target.shape).bool()
+                valid = valid & mask.reshape(shape).bool()
         return valid
 
+    def _reduce(self, per_step: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``per_step`` ``[*B, T]`` summed over the valid steps, then divided as
+        ``reduction`` says (by the learners, or by the valid steps)."""
+        total = torch.where(valid, per_step, torch.zeros_like(per_step)).sum()
+        if self.reduction == "window":
+            learners = max(1, valid[..., 0].numel()) if valid.ndim > 0 else 1
+            return total / learners
+        return total / valid.sum().clamp_min(1)
+
+    def _continuous_terms(
+        self, work: TensorDictBase, target: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-step loss ``[*B, T]``, per-step correctness and the summed absolute error."""
+        loc = work.get(self.tensor_keys.loc, default=None)
+        if loc is None:
+            raise KeyError(
+                f"objective={self.objective!r} needs the policy to write {self.tensor_keys.loc!r} "
+                "(make_policy(..., action='continuous') does)"
+            )
+        if loc.shape != target.shape:
+            raise ValueError(
+                f"{self.tensor_keys.loc!r} of shape {tuple(loc.shape)} does not match "
+                f"{self.tensor_keys.expert_action!r} of shape {tuple(target.shape)}"
+            )
+        safe = torch.where(valid.unsqueeze(-1), target.to(loc.dtype), loc.detach())
+        diff = loc - safe
+        if self.objective == "mse":
+            per_step = diff.pow(2).mean(-1)
+        else:
+            scale = work.get(self.tensor_keys.scale, default=None)
+            if scale is None:
+                raise KeyError(
+                    f"objective='gaussian_nll' needs the policy to write "
+                    f"{self.tensor_keys.scale!r} (make_policy(..., action='continuous') does)"
+                )
+            scale = scale.expand_as(loc)
+            per_step = (
+                0.5 * (diff / scale).pow(2) + scale.log() + _HALF_LOG_2PI
+            ).sum(-1)
+        with torch.no_grad():
+            tol = torch.as_tensor(self.accuracy_tolerance, dtype=loc.dtype, device=loc.device)
+            close = (diff.abs() <= tol).all(-1) & valid
+            abs_error = torch.where(valid.unsqueeze(-1), diff.abs(), torch.zeros_like(diff)).sum()
+        return per_step, close, abs_error
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Recompute the logits on the window and return the loss terms (see class doc)."""
+        """Recompute the policy's outputs on the window and return the loss terms."""
         target = tensordict.get(self.tensor_keys.expert_action)
-        if target.dtype not in (torch.int64, torch.int32):
+        if self.continuous:
+            if not target.is_floating_point() or target.ndim < 2:
+                raise TypeError(
+                    f"objective={self.objective!r} needs {self.tensor_keys.expert_action!r} to "
+                    f"hold float actions [*B, T, A], got dtype {target.dtype} and shape "
+                    f"{tuple(target.shape)} (integer labels go with objective='cross_entropy')"
+                )
+        elif target.dtype not in (torch.int64, torch.int32):
             raise TypeError(
                 f"{self.tensor_keys.expert_action!r} must hold integer actions, got {target.dtype}"
+                " (continuous labels need objective='gaussian_nll' or 'mse')"
             )
         valid = self.valid_mask(tensordict)
-        work = tensordict.exclude(self.tensor_keys.logits, "action").copy()
+        drop = [self.tensor_keys.logits, self.tensor_keys.loc, self.tensor_keys.scale, "action"]
+        work = tensordict.exclude(*drop).copy()
         work = self.policy(unpack_window_state(work, self._window_layout))
-        logits = work.get(self.tensor_keys.logits)
-        if logits.shape[:-1] != target.shape:
-            raise ValueError(
-                f"logits of shape {tuple(logits.shape)} do not match expert_action of shape "
-                f"{tuple(target.shape)}"
-            )
-        safe_target = torch.where(valid, target, torch.zeros_like(target)).long()
-        ce = nn.functional.cross_entropy(
-            logits.flatten(0, -2), safe_target.flatten(), reduction="none"
-        ).reshape(target.shape)
         num_valid = valid.sum()
         denom = num_valid.clamp_min(1)
-        total = torch.where(valid, ce, torch.zeros_like(ce)).sum()
-        if self.reduction == "window":
-            learners = max(1, target[..., 0].numel()) if target.ndim > 0 else 1
-            loss_objective = total / learners
-        else:
-            loss_objective = total / denom
-        with torch.no_grad():
-            correct = (logits.argmax(-1) == target) & valid
+        extra = {}
+        if self.continuous:
+            per_step, correct, abs_error = self._continuous_terms(work, target, valid)
+            loss_objective = self._reduce(per_step, valid)
             accuracy = correct.sum().float() / denom
+            extra["action_error"] = abs_error / (denom * target.shape[-1])
+        else:
+            logits = work.get(self.tensor_keys.logits)
+            if logits.shape[:-1] != target.shape:
+                raise ValueError(
+                    f"logits of shape {tuple(logits.shape)} do not match expert_action of shape "
+                    f"{tuple(target.shape)}"
+                )
+            safe_target = torch.where(valid, target, torch.zeros_like(target)).long()
+            ce = nn.functional.cross_entropy(
+                logits.flatten(0, -2), safe_target.flatten(), reduction="none"
+            ).reshape(target.shape)
+            loss_objective = self._reduce(ce, valid)
+            with torch.no_grad():
+                correct = (logits.argmax(-1) == target) & valid
+                accuracy = correct.sum().float() / denom
         return TensorDict(
             {
                 "loss_objective": loss_objective,
                 "loss_l2": self.l2_penalty().to(loss_objective.device),
                 "accuracy": accuracy,
                 "num_valid": num_valid,
+                **extra,
             },
             batch_size=[],
         )
+
+
+def _check_tolerance(value: object) -> float | tuple[float, ...]:
+    """``accuracy_tolerance``: a float > 0 or a non-empty sequence of them."""
+    items = value if isinstance(value, (list, tuple)) else [value]
+    ok = bool(items) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+        for v in items
+    )
+    if not ok:
+        raise ValueError(
+            f"accuracy_tolerance must be a float > 0 or a sequence of them (one per action "
+            f"dimension), got {value!r}"
+        )
+    if isinstance(value, (list, tuple)):
+        return tuple(float(v) for v in value)
+    return float(value)
