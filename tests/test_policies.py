@@ -477,3 +477,94 @@ def test_dnc_primer_gives_the_stock_primers_data_at_partial_resets(arch):
     for key in a.keys(True, True):
         assert torch.equal(a[key], b[key]), key
     assert (a["dnc", "link"][a["is_init"][..., 0]] == 0).all()  # zero state after a reset
+
+
+# --- the continuous action head (issue 14's SE(2) robot) ---------------------------------
+
+SE2_LOW, SE2_HIGH = [0.0, -1.5], [1.0, 1.5]
+
+
+def _continuous(arch, **kw):
+    return _policy(arch, num_actions=2, action="continuous", action_low=SE2_LOW,
+                   action_high=SE2_HIGH, **kw)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_continuous_head_writes_the_squashed_mean_and_stays_in_the_box(arch):
+    kw = {"context": 4} if arch == "transformer" else {}
+    policy = _continuous(arch, **kw)
+    head = policy.module[0][-1].module  # the readout: tanh-squashed linear + log-std
+    td = _obs(batch=64)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = policy(td.clone())
+    feats = out["features"]
+    low, high = torch.tensor(SE2_LOW), torch.tensor(SE2_HIGH)
+    expected = (high + low) / 2 + (high - low) / 2 * torch.tanh(feats @ head.linear.weight.T
+                                                                 + head.linear.bias)
+    torch.testing.assert_close(out["loc"], expected)
+    torch.testing.assert_close(out["action"], out["loc"])  # deterministic mode = the mean
+    torch.testing.assert_close(out["scale"], ((high - low) / 2 * torch.exp(torch.tensor(-1.0)))
+                               .expand(64, 2))
+    with set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(1)
+        sampled = policy(td.clone())["action"]
+    assert sampled.dtype == torch.float32 and sampled.shape == (64, 2)
+    assert bool(((sampled >= low) & (sampled <= high)).all())
+    assert not torch.allclose(sampled, out["loc"])  # a draw, not the mean
+
+
+def test_continuous_draws_follow_the_gaussian_inside_the_box_and_clip_outside():
+    policy = _continuous("ff")
+    td = _obs(batch=1).expand(20000).clone()
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = policy(td)
+    loc, scale, a = out["loc"][0], out["scale"][0], out["action"]
+    # the inner part of the draws is the Gaussian's: its median is loc, and the share of
+    # draws clipped at each bound equals the Gaussian mass beyond it
+    normal = torch.distributions.Normal(loc, scale)
+    for i in range(2):
+        below = float((a[:, i] == SE2_LOW[i]).float().mean())
+        above = float((a[:, i] == SE2_HIGH[i]).float().mean())
+        assert below == pytest.approx(float(normal.cdf(torch.tensor(SE2_LOW))[i]), abs=0.01)
+        assert above == pytest.approx(1 - float(normal.cdf(torch.tensor(SE2_HIGH))[i]), abs=0.01)
+        assert float(a[:, i].median()) == pytest.approx(float(loc[i]), abs=0.02)
+
+
+def test_continuous_config_rebuilds_and_unknown_action_is_refused():
+    policy = _continuous("lstm")
+    rebuilt = make_policy(**policy.config)
+    rebuilt.load_state_dict(policy.state_dict())
+    assert policy.config["action"] == "continuous"
+    assert policy.config["action_high"] == SE2_HIGH
+    td = _obs()
+    td["is_init"] = torch.ones(4, 1, dtype=torch.bool)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.testing.assert_close(rebuilt(td.clone())["action"], policy(td.clone())["action"])
+    assert "action" not in make_policy("ff").config  # the discrete default is unchanged
+    with pytest.raises(ValueError, match=r"action must be one of \('discrete', 'continuous'\), got 'gaussian'"):
+        make_policy("ff", action="gaussian")
+    with pytest.raises(ValueError, match="action_high must exceed action_low"):
+        make_policy("ff", num_actions=2, action="continuous", action_low=[0, 1], action_high=[1, 1])
+    with pytest.raises(ValueError, match="action_low must hold 2 finite floats"):
+        make_policy("ff", num_actions=2, action="continuous", action_low=[0, 1, 2])
+    with pytest.raises(ValueError, match="action_low/action_high are for action='continuous'"):
+        make_policy("ff", action_low=[0.0])
+
+
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc", "dnc_reg"])
+def test_continuous_policy_drives_the_se2_env(arch):
+    import math
+
+    from memnav_rl import SE2Expert, SE2NavEnv
+
+    env = TransformedEnv(SE2NavEnv("train", batch_size=[3], seed=0), SE2Expert())
+    policy = _policy(arch, obs_dim=146, num_actions=2, action="continuous",
+                     action_low=[0.0, -math.pi / 2], action_high=[1.0, math.pi / 2])
+    env.append_transform(policy.make_tensordict_primer())
+    torch.manual_seed(0)
+    td = env.rollout(8, policy, break_when_any_done=False)
+    assert td["action"].shape == (3, 8, 2)
+    assert bool(env.action_spec.is_in(td["action"][:, 0]))
+    assert bool((td["next", "pose"] != td["pose"]).any())  # the robot moved
+    assert bool(policy.regularized_parameters()) == (arch == "dnc_reg")
