@@ -223,6 +223,24 @@ def test_expert_mixing_mixes_per_step_with_probability_beta():
     assert bool((out["action"][out["expert_acted"]] == 3).all())
 
 
+def test_expert_mixing_replaces_a_continuous_action_whole_and_reads_expert_key():
+    """Before the fix, a [B, 2] action drew one coin per component, mixing the expert's v
+    with the policy's omega, and "expert_acted" came out [B, 2]."""
+    net = make_policy("ff", obs_dim=145, num_actions=2, hidden=8, action="continuous",
+                      action_low=[0.0, -1.0], action_high=[1.0, 1.0])
+    mix = ExpertMixing(net, beta=0.5, expert_key="expert_vw")
+    torch.manual_seed(0)
+    td = TensorDict({"observation": torch.randn(4000, 145),
+                     "expert_vw": torch.tensor([0.25, -0.75]).expand(4000, 2).clone()}, [4000])
+    out = mix(td)
+    acted = out["expert_acted"]
+    assert acted.shape == (4000,) and out["policy_version"].shape == (4000,)
+    assert 0.46 < float(acted.float().mean()) < 0.54
+    expert_rows = (out["action"] == torch.tensor([0.25, -0.75])).all(-1)
+    assert torch.equal(expert_rows, acted)  # every row is all expert or all policy
+    assert bool(((out["action"] >= torch.tensor([0.0, -1.0])) & (out["action"] <= 1.0)).all())
+
+
 def test_greedy_validation_scores_the_expert_perfect_and_a_wall_walker_zero():
     maps = TRAIN[::8]
     val = GreedyValidation(functools.partial(_env, len(maps), maps, "cycle", 0), max_steps=100)

@@ -38,14 +38,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from memnav_rl.modules.window_state import WindowStateCollector
 from memnav_rl.objectives import DAggerLoss
+from memnav_rl.trainers.backends import CollectorBackend, make_backend
 from memnav_rl.trainers.checkpoint import (
     ensure_writable_dir,
     remove_stale_temps,
@@ -174,7 +173,9 @@ class ExpertMixing(TensorDictModuleBase):
     """The acting policy of a worker: the network, mixed with the expert with prob. ``beta``.
 
     Runs ``policy`` (so its recurrent state advances every step), then, per environment
-    and step, replaces ``"action"`` by ``"expert_action"`` with probability ``beta``. Writes
+    and step, replaces ``"action"`` by ``"expert_action"`` (``expert_key``: e.g. the SE(2)
+    expert's ``"expert_primitive"``) with probability ``beta``; a continuous action
+    ``[*B, A]`` is replaced whole. Writes
     ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
     acted, and ``"expert_acted"`` ``[*B]`` bool. ``beta`` and ``version`` are buffers, so
     they travel to the workers with the weights.
@@ -191,30 +192,35 @@ class ExpertMixing(TensorDictModuleBase):
     ([1, 2, 3], [0, 0, 0])
     """
 
-    def __init__(self, policy: TensorDictModuleBase, beta: float = 0.0) -> None:
+    def __init__(
+        self, policy: TensorDictModuleBase, beta: float = 0.0, expert_key: Any = "expert_action"
+    ) -> None:
         super().__init__()
         self.policy = policy
+        self.expert_key = expert_key
         self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
         self.register_buffer("version", torch.zeros((), dtype=torch.int64))
         in_keys = list(policy.in_keys)
-        if "expert_action" not in in_keys:
-            in_keys.append("expert_action")
+        if expert_key not in in_keys:
+            in_keys.append(expert_key)
         self.in_keys = in_keys
         self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.policy(tensordict)
         action = tensordict.get("action")
+        batch = tensordict.batch_size  # one draw per env and step, also for [*B, A] actions
         beta = float(self.beta)
         if beta > 0.0:
-            expert = tensordict.get("expert_action").to(action.dtype)
-            take = torch.rand(action.shape, device=action.device) < beta
-            action = torch.where(take, expert, action)
+            expert = tensordict.get(self.expert_key).to(action.dtype)
+            take = torch.rand(batch, device=action.device) < beta
+            wide = take.reshape(*batch, *([1] * (action.ndim - len(batch))))
+            action = torch.where(wide, expert, action)
             tensordict.set("action", action)
         else:
-            take = torch.zeros(action.shape, dtype=torch.bool, device=action.device)
+            take = torch.zeros(batch, dtype=torch.bool, device=action.device)
         tensordict.set("expert_acted", take)
-        tensordict.set("policy_version", self.version.expand(action.shape).clone())
+        tensordict.set("policy_version", self.version.expand(batch).clone())
         return tensordict
 
 
@@ -402,6 +408,12 @@ class AsyncDAgger:
             (TorchRL's ``Collector``: 172 KiB per frame for the default DNC). The default,
             ``False``, stores only the state at each window's start, all the update reads
             (:class:`~memnav_rl.modules.WindowStateCollector`); the numbers are the same.
+        backend: where the workers run: ``"local"`` (processes on this machine, the
+            default), ``"ray"`` (Ray actors) or ``"distributed"`` (torch.distributed ranks),
+            or a :class:`~memnav_rl.trainers.CollectorBackend`
+            (:mod:`memnav_rl.trainers.backends`).
+        backend_options: keyword arguments of the backend (e.g. ``{"address": "auto"}``
+            for Ray, ``{"launcher": "submitit"}`` for torch.distributed).
 
     Counters (``trainer.counters``, saved in checkpoints): ``frames``, ``updates`` (the
     global update counter ``J``), ``episodes``, ``successes``, ``validations``,
@@ -450,6 +462,8 @@ class AsyncDAgger:
         num_threads: int | None = 1,
         collector_kwargs: Mapping[str, Any] | None = None,
         keep_full_state: bool = False,
+        backend: str | CollectorBackend = "local",
+        backend_options: Mapping[str, Any] | None = None,
     ) -> None:
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
@@ -457,6 +471,12 @@ class AsyncDAgger:
             raise TypeError(f"env_fn must be callable, got {type(env_fn).__name__}")
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        backend = make_backend(backend, **dict(backend_options or {}))
+        if backend.remote and mode == "single":
+            raise ValueError(
+                f"mode='single' runs in this process, so it needs backend='local', "
+                f"got backend={backend.name!r} (use mode='async' or 'sync')"
+            )
         for name, value in (("frames_per_batch", frames_per_batch), ("total_frames", total_frames)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -500,6 +520,7 @@ class AsyncDAgger:
         self.num_threads = num_threads
         self.collector_kwargs = dict(collector_kwargs or {})
         self.keep_full_state = bool(keep_full_state)
+        self.backend = backend
         self.counters: dict[str, float] = {
             "frames": 0,
             "updates": 0,
@@ -512,7 +533,10 @@ class AsyncDAgger:
         self.history: list[dict[str, float]] = []
         self.last_validation: dict[str, float] = {}
         # The acting copy is separate from the learner: the workers receive it whole.
-        self._learner_actor = ExpertMixing(policy, beta=self._beta_now())
+        keys = getattr(self.loss_module, "tensor_keys", None)  # the label the loss fits
+        self._learner_actor = ExpertMixing(
+            policy, beta=self._beta_now(), expert_key=getattr(keys, "expert_action", "expert_action")
+        )
         self.collector = None
         self._error_dir: str | None = None
         self._pbar = None
@@ -564,7 +588,9 @@ class AsyncDAgger:
         for p in acting.parameters():
             p.requires_grad_(False)
         self._error_dir = tempfile.mkdtemp(prefix=f"{_ERROR_DIR_PREFIX}{os.getpid()}_")
-        make_env = _EnvMaker(self.env_fn, self.policy, self._error_dir)
+        # a worker's traceback file is read here: only where workers share this /tmp
+        reports = getattr(self.backend, "shares_tmp", True)
+        make_env = _EnvMaker(self.env_fn, self.policy, self._error_dir if reports else None)
         common = {
             "frames_per_batch": self.frames_per_batch,
             "total_frames": remaining,
@@ -574,35 +600,30 @@ class AsyncDAgger:
         common.update(self.collector_kwargs)
         if not self.keep_full_state:
             common.setdefault("collector_class", WindowStateCollector)
-        if self.mode == "single":
-            collector = common.pop("collector_class", Collector)(make_env, acting, **common)
-        else:
-            cls = MultiAsyncCollector if self.mode == "async" else MultiSyncCollector
-            if self.mode == "sync":
-                common["frames_per_batch"] = self.frames_per_batch * self.num_workers
-                common["total_frames"] = (
-                    math.ceil(remaining / common["frames_per_batch"]) * common["frames_per_batch"]
-                )
-            if self.num_threads is not None:
-                common.setdefault("num_threads", self.num_threads)
-            # Non-blocking push: the shared buffer is written in place, then each worker
-            # applies it between its steps; a dead worker cannot stall the learner.
-            common.setdefault(
-                "weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(sync=False)}
+        if self.mode == "sync":
+            common["frames_per_batch"] = self.frames_per_batch * self.num_workers
+            common["total_frames"] = (
+                math.ceil(remaining / common["frames_per_batch"]) * common["frames_per_batch"]
             )
-            # The workers are started with SIGINT blocked (they inherit the mask), so a
-            # Ctrl-C of the process group reaches the learner only; a stop signal arriving
-            # meanwhile is raised once the collector exists and can be shut down.
-            with _Deferred(self):
-                mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-                try:
-                    collector = cls([make_env] * self.num_workers, acting, **common)
-                finally:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-                self.collector = collector
-        self.collector = collector
-        if self.seed is not None:
-            collector.set_seed(self.seed + 1000 * int(self.counters["updates"]))
+        # The workers are started with SIGINT blocked (they inherit the mask), so a
+        # Ctrl-C of the process group reaches the learner only; a stop signal arriving
+        # meanwhile is raised once the collector exists and can be shut down.
+        with _Deferred(self):
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                collector = self.backend.make_collector(
+                    make_env,
+                    acting,
+                    num_workers=self.num_workers,
+                    mode=self.mode,
+                    seed=None if self.seed is None
+                    else self.seed + 1000 * int(self.counters["updates"]),
+                    num_threads=self.num_threads,
+                    collector_kwargs=common,
+                )
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            self.collector = collector
         self._t_start = time.perf_counter()
         self._frames_at_start = int(self.counters["frames"])
         if self.progress_bar:
@@ -617,7 +638,7 @@ class AsyncDAgger:
         """Stop the workers (always safe to call), close the progress bar."""
         collector, self.collector = self.collector, None
         if collector is not None:
-            collector.shutdown(raise_on_error=False)
+            self.backend.shutdown(collector)
         if self._error_dir is not None:
             shutil.rmtree(self._error_dir, ignore_errors=True)
             self._error_dir = None
@@ -766,7 +787,8 @@ class AsyncDAgger:
         if self.collector is not None:
             from tensordict import TensorDict
 
-            self.collector.update_policy_weights_(TensorDict.from_module(self._learner_actor).data)
+            weights = TensorDict.from_module(self._learner_actor).data
+            self.backend.push_weights(self.collector, weights)
 
     def log(self, metrics: Mapping[str, float]) -> dict[str, float] | None:
         """Record the update's scalars; validate and checkpoint when due.
