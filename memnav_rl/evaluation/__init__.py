@@ -3,6 +3,8 @@
 Metrics: :func:`evaluate` scores a policy on a test set (success, classification
 accuracy, A* ratio), :class:`EvalResult` aggregates the episodes as in Tables III–IV and
 Fig. 5, :func:`interpolation_set` / :func:`extrapolation_set` are the paper's fixed sets.
+:func:`evaluate_se2` and :class:`SE2EvalResult` are the same for the SE(2) robot (success,
+collision rate, path-length ratio against the expert, time to goal, per length).
 """
 
 # --- metrics (paper §VII) ---
@@ -24,6 +26,14 @@ from memnav_rl.evaluation.results import (
     comparison_markdown,
     write_rows_csv,
 )
+from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (issue 14, beyond the paper)
+    SE2_MAX_STEPS,
+    SE2EvalResult,
+    SE2Validation,
+    evaluate_se2,
+    se2_eval_set,
+    se2_labelled_env,
+)
 from memnav_rl.evaluation.svm import SVMResult, linear_svm  # VC estimate (paper §VI)
 from memnav_rl.evaluation.vc import (
     VCClassEstimate,
@@ -38,9 +48,12 @@ __all__ = [
     "EXTRAP_MAX_STEPS",
     "INTERP_MAX_STEPS",
     "PAPER_RESULTS",
+    "SE2_MAX_STEPS",
     "Ball",
     "EvalResult",
     "EvalSet",
+    "SE2EvalResult",
+    "SE2Validation",
     "SVMResult",
     "Trajectory",
     "VCClassEstimate",
@@ -52,11 +65,14 @@ __all__ = [
     "estimate_vc",
     "eval_set",
     "evaluate",
+    "evaluate_se2",
     "extrapolation_set",
     "interpolation_set",
     "linear_svm",
     "min_enclosing_ball",
     "paper_table",
+    "se2_eval_set",
+    "se2_labelled_env",
     "seed_interval",
     "vc_table",
     "wilson_interval",

@@ -1,0 +1,492 @@
+"""Evaluation of a policy on the SE(2) robot (issue 14): success, collisions, path and time.
+
+The SE(2) counterpart of :func:`~memnav_rl.evaluation.evaluate`. :func:`evaluate_se2`
+drives a policy greedily (TorchRL's ``DETERMINISTIC`` exploration: the argmax primitive, or
+the mean ``(v, ω)``) once on every map of a test set, inside
+``TransformedEnv(SE2NavEnv(maps, sampling="cycle"), SE2Expert())``, so that every step of
+the policy's own trajectory carries the expert's label for that history. The test sets
+are the grid env's (:func:`se2_eval_set`: the same ``MapSpec``\\ s as
+:func:`~memnav_rl.evaluation.eval_set`) with step limits that fit the SE(2) expert's
+episodes (:data:`SE2_MAX_STEPS`). Per episode:
+
+- ``success``: the goal was reached (terminal reward +1); ``collision``: the disc touched
+  an occupied cell (terminal reward −1); ``truncated``: neither within ``max_steps``.
+- ``steps``: actions until the episode ended; ``time_to_goal``: ``steps · dt`` seconds for
+  a successful episode (NaN otherwise).
+- ``path_length``: metres along the polyline through the robot's poses, one vertex per
+  step (each chord is within ``1 − sinc(ω dt / 2)`` of its arc: under 2.6 % for a 45° step).
+- ``expert_path_length``, ``expert_steps``, ``expert_success``: the same for the expert
+  itself (:class:`~memnav_rl.experts.SE2ExpertPolicy`) on the same map.
+- ``path_ratio``: ``path_length / expert_path_length`` when both succeed (NaN
+  otherwise), the SE(2) reading of the paper's A* ratio.
+- ``agreement``: the share of the policy's steps whose action matches the expert's label
+  for that history: the same primitive, or, for continuous actions, ``(v, ω)`` within
+  ``tolerance`` in both components. ``action_error``: the mean ``|a − a_expert|`` over
+  steps and components (continuous only; NaN for primitives).
+
+:class:`SE2EvalResult` aggregates the episodes per map type (as Tables III–IV) and per
+obstacle length (as Fig. 5). :class:`SE2Validation` is the cheap version used during
+training (no expert reference run): success and agreement on fixed maps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
+from memnav_rl.evaluation.confidence import wilson_interval
+from memnav_rl.evaluation.eval_sets import EVAL_SET_NAMES, EvalSet
+from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
+
+__all__ = [
+    "SE2_MAX_STEPS",
+    "SE2EvalResult",
+    "SE2Validation",
+    "evaluate_se2",
+    "se2_eval_set",
+    "se2_labelled_env",
+]
+
+#: Step limits of the SE(2) test sets. The expert's longest episodes take 125 steps on
+#: interp and 730 on extrap (docs/se2.md): about 3 and 2 times the grid limits of 200 and
+#: 500 leave the same kind of slack.
+SE2_MAX_STEPS: dict[str, int] = {"interp": 400, "extrap": 1500}
+#: Default tolerance of the continuous agreement, in m/s and rad/s.
+AGREEMENT_TOLERANCE = 0.1
+
+_ACTIONS = ("primitives", "continuous")
+_LABEL_KEYS = {"primitives": "expert_primitive", "continuous": "expert_action"}
+# Expert reference runs already made: (map, max_steps, action, env kwargs) -> (steps, ok, path).
+_EXPERT_CACHE: dict[tuple, tuple[int, bool, float]] = {}
+
+
+def se2_eval_set(name: str, seed: int = 0) -> EvalSet:
+    """A grid test set's maps (``"interp"``, ``"extrap"``) with the SE(2) step limit.
+
+    >>> s = se2_eval_set("interp")
+    >>> len(s), s.max_steps
+    (100, 400)
+    """
+    if name not in EVAL_SET_NAMES:
+        raise ValueError(f"se2 eval set name must be one of {EVAL_SET_NAMES}, got {name!r}")
+    return EvalSet(name, tuple(map_set(name, seed)), SE2_MAX_STEPS[name], int(seed))
+
+
+def _check_action(action: object) -> str:
+    if action not in _ACTIONS:
+        raise ValueError(f"action must be one of {_ACTIONS}, got {action!r}")
+    return str(action)
+
+
+def _check_maps(maps: object) -> list[MapSpec]:
+    if isinstance(maps, (str, bytes)) or not isinstance(maps, Sequence) or not maps:
+        raise ValueError(
+            f"maps must be a non-empty sequence of MapSpec (e.g. se2_eval_set('interp').maps), "
+            f"got {maps!r:.80}"
+        )
+    bad = [i for i, m in enumerate(maps) if not isinstance(m, MapSpec)]
+    if bad:
+        raise ValueError(f"maps must hold MapSpec only; item {bad[0]} is {type(maps[bad[0]]).__name__}")
+    return list(maps)
+
+
+def _check_positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+def se2_labelled_env(
+    maps: Sequence[MapSpec],
+    action: str = "primitives",
+    max_steps: int = 400,
+    policy: object = None,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> TransformedEnv:
+    """One env per map (env ``i`` runs ``maps[i]``), the SE(2) expert's labels and the
+    policy's primer (``policy.make_tensordict_primer()``, when it has one)."""
+    base = SE2NavEnv(
+        list(maps), batch_size=[len(maps)], max_steps=max_steps, seed=seed, sampling="cycle",
+        action=action, **dict(env_kwargs or {}),
+    )
+    transforms: list[Any] = [SE2Expert()]
+    make_primer = getattr(policy, "make_tensordict_primer", None)
+    if callable(make_primer):
+        primer = make_primer()
+        if primer is not None:
+            transforms.append(primer)
+    return TransformedEnv(base, Compose(*transforms))
+
+
+@dataclass
+class _Rollout:
+    success: np.ndarray
+    collision: np.ndarray
+    steps: np.ndarray
+    agree: np.ndarray
+    abs_error: np.ndarray
+    path: np.ndarray
+
+
+def _rollout(
+    env: TransformedEnv,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    action: str,
+    max_steps: int,
+    tolerance: float,
+) -> _Rollout:
+    """The first episode of every env of ``env``; arrays ``[B]``."""
+    batch = env.batch_size[0]
+    label_key = _LABEL_KEYS[action]
+    td = env.reset()
+    active = torch.ones(batch, dtype=torch.bool)
+    success = torch.zeros(batch, dtype=torch.bool)
+    collision = torch.zeros(batch, dtype=torch.bool)
+    steps = torch.zeros(batch, dtype=torch.long)
+    agree = torch.zeros(batch, dtype=torch.long)
+    abs_error = torch.zeros(batch, dtype=torch.float64)
+    path = torch.zeros(batch, dtype=torch.float64)
+    xy = td.get("pose")[:, :2].double()
+    for _ in range(max_steps):
+        td = policy(td)
+        act = td.get("action", None)
+        if act is None:
+            raise ValueError(f"policy did not write 'action' (keys: {sorted(map(str, td.keys()))})")
+        label = td.get(label_key)
+        if action == "primitives":
+            if act.shape != (batch,) or act.dtype.is_floating_point:
+                raise ValueError(
+                    f"with action='primitives' the policy's 'action' must be [{batch}] int64, "
+                    f"got {act.dtype} {tuple(act.shape)}"
+                )
+            act = act.long()
+            match = act == label
+        else:
+            if act.shape != (batch, 2) or not act.dtype.is_floating_point:
+                raise ValueError(
+                    f"with action='continuous' the policy's 'action' must be [{batch}, 2] float, "
+                    f"got {act.dtype} {tuple(act.shape)}"
+                )
+            diff = (act.detach().double() - label.double()).abs()
+            match = (diff <= tolerance).all(-1)
+            abs_error += torch.where(active, diff.mean(-1), torch.zeros_like(abs_error))
+        td.set("action", act.detach())
+        td.set("_step", active.clone())
+        td = env.step(td)
+        nxt = td.get("next")
+        done = nxt.get("done").reshape(batch)
+        terminated = nxt.get("terminated").reshape(batch)
+        reward = nxt.get("reward").reshape(batch)
+        new_xy = nxt.get("pose")[:, :2].double()
+        path += torch.where(active, torch.linalg.vector_norm(new_xy - xy, dim=-1), 0.0)
+        xy = new_xy
+        steps += active.long()
+        agree += (active & match).long()
+        ended = active & done
+        success |= ended & terminated & (reward > 0)
+        collision |= ended & terminated & (reward < 0)
+        active = active & ~done
+        if not bool(active.any()):
+            break
+        td = step_mdp(td, exclude_done=False)
+    return _Rollout(
+        success.numpy(), collision.numpy(), steps.numpy(), agree.numpy(), abs_error.numpy(),
+        path.numpy(),
+    )
+
+
+def _freeze(kwargs: Mapping[str, Any] | None) -> tuple:
+    return tuple(sorted((k, repr(v)) for k, v in dict(kwargs or {}).items()))
+
+
+class SE2Validation:
+    """Greedy success rate and agreement with the SE(2) expert on fixed maps.
+
+    The ``validator`` of :class:`~memnav_rl.trainers.AsyncDAgger` for ``SE2NavEnv``: each
+    map is driven once; ``"accuracy"`` is the agreement of :func:`evaluate_se2` (same
+    primitive, or ``(v, ω)`` within ``tolerance``) over all steps driven.
+
+    Returns ``{"success", "accuracy", "collision", "episodes"}`` (fractions, and a count).
+
+    >>> from memnav_rl.experts import SE2ExpertPolicy
+    >>> val = SE2Validation([MapSpec("cul_de_sac", 4, 0)], action="primitives", max_steps=200)
+    >>> val(SE2ExpertPolicy("primitives"))
+    {'success': 1.0, 'accuracy': 1.0, 'collision': 0.0, 'episodes': 1.0}
+    """
+
+    def __init__(
+        self,
+        maps: Sequence[MapSpec],
+        action: str = "primitives",
+        max_steps: int = 400,
+        env_kwargs: Mapping[str, Any] | None = None,
+        tolerance: float = AGREEMENT_TOLERANCE,
+        seed: int = 0,
+    ) -> None:
+        self.maps = _check_maps(maps)
+        self.action = _check_action(action)
+        self.max_steps = _check_positive_int("max_steps", max_steps)
+        self.env_kwargs = dict(env_kwargs or {})
+        self.tolerance = float(tolerance)
+        self.seed = int(seed)
+
+    def __call__(self, policy: Callable[[TensorDictBase], TensorDictBase]) -> dict[str, float]:
+        env = se2_labelled_env(self.maps, self.action, self.max_steps, policy, self.seed,
+                               self.env_kwargs)
+        was_training = getattr(policy, "training", None)
+        if isinstance(policy, torch.nn.Module):
+            policy.eval()
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                run = _rollout(env, policy, self.action, self.max_steps, self.tolerance)
+        finally:
+            env.close()
+            if isinstance(policy, torch.nn.Module) and was_training is not None:
+                policy.train(was_training)
+        return {
+            "success": float(run.success.mean()),
+            "accuracy": float(run.agree.sum() / max(int(run.steps.sum()), 1)),
+            "collision": float(run.collision.mean()),
+            "episodes": float(len(self.maps)),
+        }
+
+
+def evaluate_se2(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    maps: Sequence[MapSpec],
+    max_steps: int,
+    *,
+    action: str = "primitives",
+    env_kwargs: Mapping[str, Any] | None = None,
+    batch_size: int | None = None,
+    tolerance: float = AGREEMENT_TOLERANCE,
+    seed: int = 0,
+    label: str | None = None,
+) -> SE2EvalResult:
+    """Run the greedy policy once on every map and score it against the SE(2) expert.
+
+    Args:
+        policy: a TensorDictModule reading ``"observation"`` ``[B, 146]`` (and its
+            recurrent keys, primed from ``policy.make_tensordict_primer()``) and writing
+            ``"action"``: ``[B]`` int64 primitives or ``[B, 2]`` float ``(v, ω)``.
+        maps: the test maps (e.g. ``se2_eval_set("interp").maps``).
+        max_steps: step limit per episode (:data:`SE2_MAX_STEPS`).
+
+    Keyword Args:
+        action: the env's action interface, ``"primitives"`` or ``"continuous"``.
+        env_kwargs: further ``SE2NavEnv`` arguments (``dt``, ``v_max``, ``robot_radius``...).
+        batch_size: envs run together (default: all maps at once).
+        tolerance: continuous agreement tolerance, m/s and rad/s.
+        seed: env seed.
+        label: stored on the result.
+
+    Returns:
+        An :class:`SE2EvalResult`, one row per map in the order of ``maps``.
+
+    >>> from memnav_rl.experts import SE2ExpertPolicy
+    >>> maps = [MapSpec("cul_de_sac", 3, 0), MapSpec("parallel_walls", 3, 90)]
+    >>> r = evaluate_se2(SE2ExpertPolicy("continuous"), maps, 200, action="continuous")
+    >>> [(e["success"], e["path_ratio"], e["agreement"]) for e in r.episodes]
+    [(True, 1.0, 1.0), (True, 1.0, 1.0)]
+    """
+    if not callable(policy):
+        raise TypeError(f"policy must be callable on a TensorDict, got {type(policy).__name__}")
+    action = _check_action(action)
+    maps = _check_maps(maps)
+    max_steps = _check_positive_int("max_steps", max_steps)
+    batch_size = len(maps) if batch_size is None else _check_positive_int("batch_size", batch_size)
+    env_kwargs = dict(env_kwargs or {})
+    dt = float(env_kwargs.get("dt", 0.5))
+    frozen = _freeze(env_kwargs)
+    parts: list[_Rollout] = []
+    was_training = policy.training if isinstance(policy, torch.nn.Module) else None
+    if was_training is not None:
+        policy.eval()
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for start in range(0, len(maps), batch_size):
+                chunk = maps[start : start + batch_size]
+                keys = [(m, max_steps, action, frozen) for m in chunk]
+                if any(k not in _EXPERT_CACHE for k in keys):
+                    env = se2_labelled_env(chunk, action, max_steps, None, seed, env_kwargs)
+                    try:
+                        ref = _rollout(env, SE2ExpertPolicy(action), action, max_steps, tolerance)
+                    finally:
+                        env.close()
+                    for k, n, ok, length in zip(keys, ref.steps, ref.success, ref.path):
+                        _EXPERT_CACHE[k] = (int(n), bool(ok), float(length))
+                env = se2_labelled_env(chunk, action, max_steps, policy, seed, env_kwargs)
+                try:
+                    parts.append(_rollout(env, policy, action, max_steps, tolerance))
+                finally:
+                    env.close()
+    finally:
+        if was_training is not None:
+            policy.train(was_training)
+    run = _Rollout(*(np.concatenate([getattr(p, f) for p in parts]) for f in _Rollout.__annotations__))
+    episodes = []
+    for i, spec in enumerate(maps):
+        steps = int(run.steps[i])
+        expert_steps, expert_ok, expert_path = _EXPERT_CACHE[(spec, max_steps, action, frozen)]
+        success, collision = bool(run.success[i]), bool(run.collision[i])
+        episodes.append(
+            {
+                "index": i,
+                "kind": spec.kind,
+                "length": spec.length,
+                "orientation": spec.orientation,
+                "success": success,
+                "collision": collision,
+                "truncated": not (success or collision),
+                "steps": steps,
+                "time_to_goal": steps * dt if success else math.nan,
+                "path_length": float(run.path[i]),
+                "expert_steps": expert_steps,
+                "expert_success": expert_ok,
+                "expert_path_length": expert_path,
+                "path_ratio": float(run.path[i]) / expert_path
+                if success and expert_ok and expert_path > 0
+                else math.nan,
+                "agreement": int(run.agree[i]) / steps if steps else math.nan,
+                "action_error": float(run.abs_error[i]) / steps
+                if action == "continuous" and steps
+                else math.nan,
+            }
+        )
+    return SE2EvalResult(episodes, max_steps=max_steps, action=action, dt=dt, label=label)
+
+
+def _nanmean(values: Sequence[float]) -> float:
+    vals = [v for v in values if not math.isnan(v)]
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(rows)
+    wins = sum(r["success"] for r in rows)
+    low, high = wilson_interval(wins, n) if n else (math.nan, math.nan)
+    return {
+        "episodes": n,
+        "success": wins / n if n else math.nan,
+        "success_ci": (low, high),
+        "collision": sum(r["collision"] for r in rows) / n if n else math.nan,
+        "truncated": sum(r["truncated"] for r in rows) / n if n else math.nan,
+        "path_ratio": _nanmean([r["path_ratio"] for r in rows]),
+        "time_to_goal": _nanmean([r["time_to_goal"] for r in rows]),
+        "agreement": _nanmean([r["agreement"] for r in rows]),
+        "action_error": _nanmean([r["action_error"] for r in rows]),
+    }
+
+
+_KIND_NAMES = {"parallel_walls": "Parallel Walls", "cul_de_sac": "Cul-de-sac"}
+
+
+@dataclass
+class SE2EvalResult:
+    """The episodes of one :func:`evaluate_se2` run and their aggregates.
+
+    Attributes:
+        episodes: one dict per map (module doc for the fields).
+        max_steps: the step limit used.
+        action: ``"primitives"`` or ``"continuous"``.
+        dt: seconds per step (for ``time_to_goal``).
+        label: free text (the arch), used in tables.
+
+    Aggregates (:meth:`summary`, :meth:`table`, :meth:`by_length`) give ``success``,
+    ``collision`` and ``truncated`` as fractions of episodes (``success_ci``: the 95 %
+    Wilson interval), ``path_ratio`` and ``time_to_goal`` (seconds) as means over the
+    successful episodes, ``agreement`` and ``action_error`` as means over episodes.
+    """
+
+    episodes: list[dict[str, Any]]
+    max_steps: int
+    action: str
+    dt: float = 0.5
+    label: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def summary(self, kind: str | None = None) -> dict[str, Any]:
+        """The aggregates over every episode (or those of one map ``kind``)."""
+        rows = [e for e in self.episodes if kind is None or e["kind"] == kind]
+        return _summary(rows)
+
+    def table(self) -> list[dict[str, Any]]:
+        """One row per map kind present, then ``"all"`` (``{"kind": ..., **summary}``)."""
+        kinds = [k for k in _KIND_NAMES if any(e["kind"] == k for e in self.episodes)]
+        return [{"kind": k, **self.summary(k)} for k in kinds] + [
+            {"kind": "all", **self.summary()}
+        ]
+
+    def by_length(self, kind: str | None = None) -> list[dict[str, Any]]:
+        """One row per obstacle length (ascending): ``{"length": L, **summary}``."""
+        rows = [e for e in self.episodes if kind is None or e["kind"] == kind]
+        lengths = sorted({e["length"] for e in rows})
+        return [{"length": n, **_summary([e for e in rows if e["length"] == n])} for n in lengths]
+
+    def to_markdown(self) -> str:
+        """The per-kind table as Markdown."""
+        head = "| Map type | Episodes | Success % | Collision % | Path ratio | Time to goal (s) | Agreement % |"
+        lines = [head, "|---|---|---|---|---|---|---|"]
+        for row in self.table():
+            name = _KIND_NAMES.get(row["kind"], "All")
+            lo, hi = row["success_ci"]
+            lines.append(
+                f"| {name} | {row['episodes']} | {100 * row['success']:.1f} "
+                f"[{100 * lo:.0f}, {100 * hi:.0f}] | {100 * row['collision']:.1f} | "
+                f"{_fmt(row['path_ratio'], 3)} | {_fmt(row['time_to_goal'], 1)} | "
+                f"{_fmt(100 * row['agreement'], 1)} |"
+            )
+        return "\n".join(lines)
+
+    def to_json(self, path: str | os.PathLike) -> Path:
+        """Write the episodes and settings as JSON (NaN as ``null``); returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+        def clean(v: Any) -> Any:
+            if isinstance(v, float) and math.isnan(v):
+                return None
+            if isinstance(v, (np.bool_, np.integer, np.floating)):
+                return v.item()
+            return v
+
+        data = {
+            "max_steps": self.max_steps,
+            "action": self.action,
+            "dt": self.dt,
+            "label": self.label,
+            "extra": self.extra,
+            "episodes": [{k: clean(v) for k, v in e.items()} for e in self.episodes],
+        }
+        path.write_text(json.dumps(data, indent=1))
+        return path
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike) -> SE2EvalResult:
+        """Read a result written by :meth:`to_json`."""
+        data = json.loads(Path(path).read_text())
+        episodes = [
+            {k: (math.nan if v is None else v) for k, v in e.items()} for e in data["episodes"]
+        ]
+        return cls(episodes, data["max_steps"], data["action"], data["dt"], data["label"],
+                   data.get("extra") or {})
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "–" if math.isnan(value) else f"{value:.{digits}f}"

@@ -1,0 +1,157 @@
+"""Tests for memnav_rl.evaluation.se2_eval: SE(2) success, collisions, path ratio, time."""
+
+import math
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import TransformedEnv
+
+from memnav_rl.envs import MapSpec, SE2NavEnv
+from memnav_rl.evaluation import (
+    SE2_MAX_STEPS,
+    SE2EvalResult,
+    SE2Validation,
+    eval_set,
+    evaluate_se2,
+    se2_eval_set,
+)
+from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
+
+MAPS = [MapSpec("cul_de_sac", 4, 0), MapSpec("parallel_walls", 4, 90), MapSpec("cul_de_sac", 6, 180)]
+CULS = [MAPS[0], MAPS[2]]  # driving straight ahead ends in the U's closed end
+
+
+def _constant(action):
+    """A policy that always writes ``action`` (a primitive index or a (v, w) pair)."""
+    value = torch.as_tensor(action)
+
+    def act(obs):
+        return value.expand(obs.shape[0], *value.shape).clone()
+
+    return TensorDictModule(act, ["observation"], ["action"])
+
+
+def _manual(maps, action, policy_fn, max_steps):
+    """An independent loop: drive each map alone, summing chords and counting agreement."""
+    out = []
+    for spec in maps:
+        env = TransformedEnv(SE2NavEnv([spec], batch_size=[1], max_steps=max_steps, seed=0,
+                                       action=action), SE2Expert())
+        td = env.reset()
+        xy = td["pose"][0, :2].double()
+        path, agree, steps, reward = 0.0, 0, 0, 0.0
+        label_key = "expert_primitive" if action == "primitives" else "expert_action"
+        while True:
+            a = policy_fn(td)
+            agree += int(bool(torch.equal(a, td[label_key])))
+            td["action"] = a
+            nxt = env.step(td)["next"]
+            steps += 1
+            path += float(torch.linalg.vector_norm(nxt["pose"][0, :2].double() - xy))
+            xy = nxt["pose"][0, :2].double()
+            if bool(nxt["done"].any()):
+                reward = float(nxt["reward"])
+                break
+            td = nxt
+        out.append({"path": path, "agree": agree, "steps": steps, "reward": reward})
+    return out
+
+
+def test_the_sets_are_the_grid_sets_maps_with_se2_step_limits():
+    for name in ("interp", "extrap"):
+        s = se2_eval_set(name)
+        assert s.maps == eval_set(name).maps
+        assert s.max_steps == SE2_MAX_STEPS[name]
+    with pytest.raises(ValueError, match=r"se2 eval set name must be one of .* got 'train'"):
+        se2_eval_set("train")
+
+
+@pytest.mark.parametrize("action", ["primitives", "continuous"])
+def test_the_expert_scores_full_success_ratio_one_and_its_own_path(action):
+    result = evaluate_se2(SE2ExpertPolicy(action), MAPS, 300, action=action, label="expert")
+    hand = _manual(MAPS, action, lambda td: td["expert_primitive" if action == "primitives"
+                                                 else "expert_action"].clone(), 300)
+    for ep, ref in zip(result.episodes, hand):
+        assert ep["success"] and not ep["collision"] and not ep["truncated"]
+        assert ep["steps"] == ref["steps"] == ep["expert_steps"]
+        assert ep["path_length"] == pytest.approx(ref["path"], rel=1e-9)
+        assert ep["expert_path_length"] == pytest.approx(ref["path"], rel=1e-9)
+        assert ep["path_ratio"] == 1.0 and ep["agreement"] == 1.0
+        assert ep["time_to_goal"] == pytest.approx(0.5 * ref["steps"])
+    assert result.summary()["success"] == 1.0
+    assert result.label == "expert"
+
+
+def test_a_straight_driver_collides_and_its_path_is_half_a_metre_per_moving_step():
+    result = evaluate_se2(_constant(0), CULS, 300, action="primitives")
+    hand = _manual(CULS, "primitives", lambda td: torch.tensor([0]), 300)
+    for ep, ref in zip(result.episodes, hand):
+        assert ref["reward"] == -1.0
+        assert ep["collision"] and not ep["success"] and ep["steps"] == ref["steps"]
+        # straight at 1 m/s for 0.5 s; the colliding step leaves the robot where it was
+        assert ep["path_length"] == pytest.approx(0.5 * (ep["steps"] - 1))
+        assert math.isnan(ep["path_ratio"]) and math.isnan(ep["time_to_goal"])
+        assert ep["agreement"] == pytest.approx(ref["agree"] / ref["steps"])
+    assert result.summary()["collision"] == 1.0
+
+
+def test_turning_in_place_times_out_without_moving():
+    result = evaluate_se2(_constant([0.0, 1.0]), MAPS[:1], 40, action="continuous")
+    ep = result.episodes[0]
+    assert ep["truncated"] and ep["steps"] == 40 and ep["path_length"] == pytest.approx(0, abs=1e-9)
+    hand = _manual(MAPS[:1], "continuous", lambda td: torch.tensor([[0.0, 1.0]]), 40)[0]
+    assert ep["agreement"] == pytest.approx(hand["agree"] / 40)
+    # |a - a_expert| averaged over steps and both components, from the manual loop's labels
+    assert ep["action_error"] > 0
+
+
+def test_aggregates_per_kind_and_length_match_a_hand_count():
+    episodes = [
+        {"kind": "cul_de_sac", "length": 3, "success": True, "collision": False, "truncated": False,
+         "path_ratio": 1.2, "time_to_goal": 10.0, "agreement": 0.5, "action_error": math.nan},
+        {"kind": "cul_de_sac", "length": 3, "success": False, "collision": True, "truncated": False,
+         "path_ratio": math.nan, "time_to_goal": math.nan, "agreement": 0.25, "action_error": math.nan},
+        {"kind": "parallel_walls", "length": 5, "success": True, "collision": False,
+         "truncated": False, "path_ratio": 1.0, "time_to_goal": 4.0, "agreement": 1.0,
+         "action_error": math.nan},
+    ]
+    result = SE2EvalResult(episodes, max_steps=400, action="primitives")
+    rows = {r["kind"]: r for r in result.table()}
+    assert rows["cul_de_sac"]["success"] == 0.5 and rows["cul_de_sac"]["collision"] == 0.5
+    assert rows["cul_de_sac"]["path_ratio"] == 1.2 and rows["cul_de_sac"]["agreement"] == 0.375
+    assert rows["all"]["success"] == pytest.approx(2 / 3)
+    assert rows["all"]["time_to_goal"] == 7.0
+    lengths = result.by_length()
+    assert [r["length"] for r in lengths] == [3, 5] and lengths[1]["success"] == 1.0
+    md = result.to_markdown()
+    assert "| Cul-de-sac | 2 | 50.0 [" in md and "| All | 3 |" in md
+
+
+def test_json_round_trip_keeps_nan(tmp_path):
+    result = evaluate_se2(_constant(0), MAPS[:1], 50, action="primitives", label="straight")
+    back = SE2EvalResult.from_json(result.to_json(tmp_path / "r.json"))
+    assert back.label == "straight" and back.max_steps == 50
+    assert math.isnan(back.episodes[0]["path_ratio"])
+    assert back.episodes[0]["steps"] == result.episodes[0]["steps"]
+
+
+def test_validation_scores_expert_and_straight_driver():
+    val = SE2Validation(MAPS, action="primitives", max_steps=300)
+    assert val(SE2ExpertPolicy("primitives")) == {
+        "success": 1.0, "accuracy": 1.0, "collision": 0.0, "episodes": 3.0
+    }
+    # straight ahead: into the closed end of both U's, through the parallel walls' gap
+    straight = val(_constant(0))
+    assert straight["success"] == pytest.approx(1 / 3) and straight["collision"] == pytest.approx(2 / 3)
+
+
+def test_bad_arguments_name_the_argument():
+    with pytest.raises(ValueError, match=r"action must be one of \('primitives', 'continuous'\), got 'grid'"):
+        evaluate_se2(_constant(0), MAPS, 10, action="grid")
+    with pytest.raises(ValueError, match="maps must be a non-empty sequence"):
+        evaluate_se2(_constant(0), "interp", 10)
+    with pytest.raises(ValueError, match="max_steps must be an int >= 1, got 0"):
+        evaluate_se2(_constant(0), MAPS, 0)
+    with pytest.raises(ValueError, match=r"'action' must be \[1, 2\] float"):
+        evaluate_se2(_constant(0), MAPS[:1], 10, action="continuous")
