@@ -1,4 +1,5 @@
-"""memnav_rl.trainers: asynchronous DAgger (paper §V, Algorithm 1) and checkpoints."""
+"""memnav_rl.trainers: asynchronous DAgger (paper §V, Algorithm 1), its worker backends
+(local processes, Ray, torch.distributed) and checkpoints."""
 
 from memnav_rl.trainers.async_dagger import (
     AsyncDAgger,
@@ -7,6 +8,16 @@ from memnav_rl.trainers.async_dagger import (
     LinearBeta,
     TrainingInterrupted,
     WorkerError,
+)
+from memnav_rl.trainers.backends import (
+    BACKENDS,
+    LAUNCHERS,
+    CollectorBackend,
+    DistributedBackend,
+    LocalBackend,
+    RayBackend,
+    make_backend,
+    require_ray,
 )
 from memnav_rl.trainers.checkpoint import (
     ensure_writable_dir,
@@ -18,16 +29,24 @@ from memnav_rl.trainers.checkpoint import (
 )
 
 __all__ = [
+    "BACKENDS",
+    "LAUNCHERS",
     "AsyncDAgger",
+    "CollectorBackend",
+    "DistributedBackend",
     "ExpertMixing",
     "GreedyValidation",
     "LinearBeta",
+    "LocalBackend",
+    "RayBackend",
     "TrainingInterrupted",
     "WorkerError",
     "ensure_writable_dir",
     "load_checkpoint",
     "load_policy",
+    "make_backend",
     "remove_stale_temps",
+    "require_ray",
     "restore_checkpoint",
     "save_checkpoint",
 ]
