@@ -4,6 +4,8 @@
     python recipes/dagger_dnc.py model.arch=lstm          # ff | lstm | dnc | dnc_reg
     python recipes/dagger_dnc.py preset=paper             # the paper's settings (long)
     python recipes/dagger_dnc.py +resume=runs/dagger_dnc_reg/checkpoints/last.pt
+    python recipes/dagger_dnc.py env=se2                  # the SE(2) robot, motion primitives
+    python recipes/dagger_dnc.py env=se2 env.action=continuous   # (v, omega), Gaussian NLL
 
 At the end the best checkpoint is evaluated on the interpolation maps and the paper-style
 table (Success %, Class. Acc %, A* Ratio per map type) is printed, with the paths of the
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import NoReturn
 
 import hydra
+import se2_utils  # recipes/se2_utils.py: the env=se2 builders
 import torch
 import utils  # recipes/utils.py: the builders (the script's folder is on sys.path)
 from omegaconf import DictConfig, OmegaConf
@@ -67,9 +70,10 @@ def main(cfg: DictConfig) -> None:
     except ValueError as err:
         _fail(str(err))
     config = OmegaConf.to_container(cfg, resolve=True)
+    se2 = cfg.env.get("name", "grid") == "se2"  # env=se2: SE2NavEnv + SE2Expert
 
     # Global shared parameters theta: the policy; J, the update counter, lives in the trainer.
-    policy = utils.make_policy(cfg.model)
+    policy = utils.make_policy({**cfg.model, **se2_utils.policy_kwargs(cfg.env)} if se2 else cfg.model)
     config["model"] = dict(policy.config)
     # L2 acts on a group: dnc_reg's own memory/LSTM group (loss.l2_group=auto) or the LSTM
     # layer (l2_group=lstm); archs without a group ignore loss.l2_lambda. l2_norm=decoupled
@@ -77,6 +81,7 @@ def main(cfg: DictConfig) -> None:
     l2_norm = str(cfg.loss.get("l2_norm", "sum"))
     group = utils.l2_group(policy, str(cfg.loss.get("l2_group", "auto")))
     decoupled = l2_norm == "decoupled"
+    objective = se2_utils.loss_kwargs(cfg.env, cfg.loss) if se2 else {}
     loss = DAggerLoss(
         policy,
         l2_lambda=cfg.loss.l2_lambda if group else None,
@@ -84,6 +89,7 @@ def main(cfg: DictConfig) -> None:
         l2_norm="sum" if decoupled else l2_norm,
         mask_unreachable=cfg.loss.mask_unreachable,
         reduction=cfg.loss.reduction,
+        **objective,
     )
     weight_decay = 0.0
     if decoupled and group:
@@ -94,12 +100,16 @@ def main(cfg: DictConfig) -> None:
             l2_params=group,
             mask_unreachable=cfg.loss.mask_unreachable,
             reduction=cfg.loss.reduction,
+            **objective,
         )
+    if se2:  # the label the loss fits (and the expert mixing copies)
+        loss.set_keys(expert_action=se2_utils.label_key(cfg.env))
     optimizer = utils.make_optimizer(policy, cfg.optim, decay_params=group, weight_decay=weight_decay)
     window = cfg.collector.window
     trainer = AsyncDAgger(
         policy,
-        utils.make_env(cfg.env.train_maps, cfg.env.envs_per_worker, cfg.env.max_steps),
+        se2_utils.make_env(cfg.env) if se2
+        else utils.make_env(cfg.env.train_maps, cfg.env.envs_per_worker, cfg.env.max_steps),
         num_workers=cfg.collector.num_workers,
         frames_per_batch=cfg.env.envs_per_worker * window,  # B learners x j_max steps
         total_frames=cfg.collector.total_frames,
@@ -108,7 +118,7 @@ def main(cfg: DictConfig) -> None:
         optimizer=optimizer,
         beta=utils.make_beta(cfg.loss.beta),
         max_grad_norm=cfg.optim.max_grad_norm,
-        validator=utils.make_validator(
+        validator=se2_utils.make_validator(cfg.env) if se2 else utils.make_validator(
             utils.maps_from(cfg.env.val_maps, cfg.env.val_stride), cfg.env.val_max_steps
         ),
         validate_every=cfg.logger.validate_every,
@@ -161,13 +171,19 @@ def main(cfg: DictConfig) -> None:
     if cfg.eval.enabled:
         try:
             policy_best, _ = load_policy(best)
-            result = utils.make_evaluator(cfg.eval.set)(policy_best, label=cfg.model.arch)
+            evaluator = (
+                se2_utils.make_evaluator(cfg.env, cfg.eval.set, cfg.env.get("eval_kind"))
+                if se2 else utils.make_evaluator(cfg.eval.set)
+            )
+            result = evaluator(policy_best, label=cfg.model.arch)
         except KeyboardInterrupt:
             print(f"\ndagger_dnc.py: final evaluation interrupted; training is complete "
                   f"(checkpoints in {run_dir / 'checkpoints'})", file=sys.stderr)
             sys.exit(130)
         print(f"\n{cfg.model.arch} on the {cfg.eval.set} maps (best checkpoint):\n")
         print(result.to_markdown())
+        if se2:
+            print(f"\nepisodes:    {result.to_json(run_dir / f'eval_{cfg.eval.set}.json')}")
     print(f"\ncheckpoints: {run_dir / 'checkpoints'} (best.pt, last.pt)")
     print(f"logs:        {run_dir / 'logs'}")
     print(f"total time:  {time.perf_counter() - t0:.0f} s")

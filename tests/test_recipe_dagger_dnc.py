@@ -67,3 +67,32 @@ def test_the_l2_settings_reach_the_loss_and_the_optimizer(tmp_path):
     lstm = run("lstm", "model.arch=lstm", "loss.l2_group=lstm", "loss.l2_lambda=0.1")
     assert lstm["optimizer_class"] == "Adam"
     assert lstm["config"]["loss"]["l2_group"] == "lstm"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("action", ["primitives", "continuous"])
+def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action):
+    import json
+
+    cmd = [
+        sys.executable, str(RECIPE), "env=se2", f"env.action={action}", "model.arch=lstm",
+        "collector.mode=single", "collector.total_frames=400", "env.envs_per_worker=8",
+        "env.val_stride=20", "env.eval_kind=cul_de_sac", "logger.validate_every=200",
+        "logger.progress_bar=false", f"logger.log_dir={tmp_path}", "logger.exp_name=se2",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = [line for line in out.stdout.splitlines() if re.match(r"\| (Cul-de-sac|All) \|", line)]
+    assert len(rows) == 2, out.stdout  # eval_kind=cul_de_sac: the 50 interp cul-de-sacs
+    assert rows[0].split("|")[2].strip() == "50"
+    data = json.loads((tmp_path / "se2" / "eval_interp.json").read_text())
+    assert data["action"] == action and len(data["episodes"]) == 50
+    assert {e["kind"] for e in data["episodes"]} == {"cul_de_sac"}
+    policy, config = load_policy(tmp_path / "se2" / "checkpoints" / "best.pt")
+    assert config["env"]["name"] == "se2" and policy.config["obs_dim"] == 146
+    if action == "continuous":
+        assert policy.config["action"] == "continuous" and policy.config["num_actions"] == 2
+        assert policy.config["action_high"] == pytest.approx([1.0, 1.5707963])
+    else:
+        assert "action" not in policy.config and policy.config["num_actions"] == 7

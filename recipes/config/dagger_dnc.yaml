@@ -3,16 +3,8 @@
 # settings (RMSProp lr 1e-4, L2 lambda 0.1, no expert mixing, a long run).
 defaults:
   - _self_
+  - env: grid              # grid (the paper's, config/env/grid.yaml) | se2 (the SE(2) robot)
   - preset: null
-
-env:
-  train_maps: train        # paper Table I: lengths 2..20 even, 4 orientations, both kinds
-  envs_per_worker: 16      # B learners per worker process (32 learners in all)
-  max_steps: 200           # step limit of a training episode
-  val_maps: train          # greedy validation on a fixed set of maps
-  val_stride: 2            # every 2nd map of that set (40 maps)
-  val_max_steps: 200
-  seed: 0
 
 collector:
   mode: async              # async (MultiAsyncCollector) | sync | single (one process)
@@ -38,6 +30,7 @@ loss:
   l2_group: auto           # auto: the policy's own group (dnc_reg) | lstm: the LSTM layer (lstm arch)
   mask_unreachable: true
   reduction: window        # window: sum over each learner's j_max steps (Alg. 1) | step: mean
+  continuous: gaussian_nll  # env=se2 env.action=continuous: gaussian_nll | mse
   beta:                    # expert share of the acting policy, linear in frames
     start: 1.0             # the expert drives first, so episodes reach the U's far end
     end: 0.0               # ... then only the policy acts (the paper's beta = 0)

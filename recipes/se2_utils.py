@@ -1,0 +1,127 @@
+"""Builders of the DAgger recipe for ``env=se2``: the SE(2) robot of issue 14.
+
+The counterparts of ``recipes/utils.py``'s grid builders: a picklable worker env
+(``SE2NavEnv`` + ``SE2Expert``), the policy's action head and sizes, the loss's label and
+objective, the validator and the final evaluator. Each takes the ``env`` config section
+(``recipes/config/env/se2.yaml``).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from torchrl.envs import EnvBase, TransformedEnv
+
+from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
+from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
+from memnav_rl.evaluation import SE2Validation, evaluate_se2, se2_eval_set
+from memnav_rl.experts import SE2Expert
+
+ACTIONS = ("primitives", "continuous")
+KINDS = ("cul_de_sac", "parallel_walls")
+#: The ``env`` keys passed to ``SE2NavEnv`` as they are.
+ENV_KEYS = ("dt", "v_max", "w_max", "robot_radius", "goal_radius", "start_heading")
+
+
+def action_of(env_cfg: Mapping[str, Any]) -> str:
+    """``env.action``, checked: ``"primitives"`` or ``"continuous"``."""
+    action = str(env_cfg.get("action", "primitives"))
+    if action not in ACTIONS:
+        raise ValueError(f"env.action must be one of {ACTIONS}, got {action!r}")
+    return action
+
+
+def env_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``SE2NavEnv`` keyword arguments of ``env_cfg`` (those set, not null)."""
+    return {k: env_cfg[k] for k in ENV_KEYS if env_cfg.get(k) is not None}
+
+
+def maps_of(name: str, kind: str | None = None, stride: int = 1) -> list[MapSpec]:
+    """A map set by name, optionally one ``kind`` only, every ``stride``-th map."""
+    if kind is not None and kind not in KINDS:
+        raise ValueError(f"the map kind must be one of {KINDS} or null, got {kind!r}")
+    if not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"stride must be a positive int, got {stride!r}")
+    maps = [m for m in map_set(name) if kind is None or m.kind == kind]
+    return maps[::stride]
+
+
+def _build_env(maps: list[MapSpec], batch_size: int, max_steps: int, action: str,
+               seed: int | None, kwargs: dict[str, Any]) -> EnvBase:
+    env = SE2NavEnv(maps, batch_size=[batch_size], max_steps=max_steps, action=action,
+                    seed=seed, **kwargs)
+    return TransformedEnv(env, SE2Expert())
+
+
+def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
+    """A picklable factory of one worker's env: ``SE2NavEnv`` on the training maps + expert.
+
+    >>> env = make_env({"train_maps": "train", "envs_per_worker": 2, "max_steps": 50})()
+    >>> sorted(k for k in env.reset().keys() if k.startswith("expert"))
+    ['expert_action', 'expert_primitive', 'expert_reachable']
+    """
+    maps = maps_of(str(env_cfg.get("train_maps", "train")), env_cfg.get("train_kind"))
+    return functools.partial(
+        _build_env, maps, int(env_cfg.get("envs_per_worker", 16)),
+        int(env_cfg.get("max_steps", 400)), action_of(env_cfg), None, env_kwargs(env_cfg),
+    )
+
+
+def policy_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``make_policy`` arguments the env fixes: the observation width and the action head.
+
+    Primitives: ``num_actions`` = the number of primitives (a categorical head).
+    Continuous: a 2-d ``(v, ω)`` head on the env's box ``[0, v_max] x [−w_max, w_max]``.
+    """
+    probe = SE2NavEnv([MapSpec("cul_de_sac", 2, 0)], batch_size=[1], **env_kwargs(env_cfg))
+    obs_dim = int(probe.observation_spec["observation"].shape[-1])
+    if action_of(env_cfg) == "primitives":
+        return {"obs_dim": obs_dim, "num_actions": len(DEFAULT_PRIMITIVES)}
+    return {
+        "obs_dim": obs_dim,
+        "num_actions": 2,
+        "action": "continuous",
+        "action_low": [0.0, -probe.w_max],
+        "action_high": [probe.v_max, probe.w_max],
+    }
+
+
+def loss_kwargs(env_cfg: Mapping[str, Any], loss_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``DAggerLoss`` arguments for the env's action: the objective (cross-entropy on the
+    primitives, ``loss.continuous`` on ``(v, ω)``)."""
+    if action_of(env_cfg) == "primitives":
+        return {"objective": "cross_entropy"}
+    return {"objective": str(loss_cfg.get("continuous") or "gaussian_nll")}
+
+
+def label_key(env_cfg: Mapping[str, Any]) -> str:
+    """The expert label the loss fits and the mixing copies."""
+    return "expert_primitive" if action_of(env_cfg) == "primitives" else "expert_action"
+
+
+def make_validator(env_cfg: Mapping[str, Any]) -> SE2Validation:
+    """Greedy success and agreement on ``env.val_maps`` (of ``env.train_kind``), stride
+    ``env.val_stride``, each map once."""
+    maps = maps_of(str(env_cfg.get("val_maps", "train")), env_cfg.get("train_kind"),
+                   int(env_cfg.get("val_stride", 1)))
+    return SE2Validation(maps, action_of(env_cfg), int(env_cfg.get("val_max_steps", 400)),
+                         env_kwargs(env_cfg))
+
+
+def make_evaluator(env_cfg: Mapping[str, Any], set_name: str = "interp",
+                   kind: str | None = None) -> Callable[..., Any]:
+    """``policy -> SE2EvalResult`` on a test set's maps (of one ``kind``, or all)."""
+    test = se2_eval_set(set_name)
+    maps: Sequence[MapSpec] = [m for m in test.maps if kind is None or m.kind == kind]
+    if not maps:
+        raise ValueError(f"eval kind {kind!r} leaves no map of set {set_name!r}")
+    action, kwargs = action_of(env_cfg), env_kwargs(env_cfg)
+
+    def run(policy: torch.nn.Module, label: str | None = None):
+        return evaluate_se2(policy, list(maps), test.max_steps, action=action,
+                            env_kwargs=kwargs, label=label)
+
+    return run

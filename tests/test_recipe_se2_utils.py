@@ -1,0 +1,44 @@
+"""recipes/se2_utils.py: the env=se2 builders of the DAgger recipe."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import se2_utils
+
+from memnav_rl.envs import map_set
+
+
+def test_policy_and_loss_follow_the_action_interface():
+    prim = {"action": "primitives"}
+    cont = {"action": "continuous", "v_max": 0.8, "w_max": 1.0}
+    assert se2_utils.policy_kwargs(prim) == {"obs_dim": 146, "num_actions": 7}
+    kw = se2_utils.policy_kwargs(cont)
+    assert kw["action"] == "continuous" and kw["action_low"] == [0.0, -1.0]
+    assert kw["action_high"] == [0.8, 1.0]
+    assert se2_utils.loss_kwargs(prim, {}) == {"objective": "cross_entropy"}
+    assert se2_utils.loss_kwargs(cont, {"continuous": "mse"}) == {"objective": "mse"}
+    assert se2_utils.loss_kwargs(cont, {}) == {"objective": "gaussian_nll"}
+    assert se2_utils.label_key(prim) == "expert_primitive"
+    assert se2_utils.label_key(cont) == "expert_action"
+
+
+def test_maps_filter_by_kind_and_stride_and_the_env_uses_them():
+    culs = se2_utils.maps_of("train", "cul_de_sac")
+    assert culs == [m for m in map_set("train") if m.kind == "cul_de_sac"] and len(culs) == 40
+    assert se2_utils.maps_of("train", None, 20) == map_set("train")[::20]
+    env = se2_utils.make_env({"train_kind": "cul_de_sac", "envs_per_worker": 3, "v_max": 0.5})()
+    assert env.base_env.v_max == 0.5 and env.batch_size == (3,)
+    assert {m.kind for m in env.base_env.maps} == {"cul_de_sac"}
+    assert sorted(se2_utils.env_kwargs({"dt": 0.25, "v_max": None, "seed": 3})) == ["dt"]
+
+
+def test_bad_settings_name_the_key():
+    with pytest.raises(ValueError, match=r"env.action must be one of .*'grid'"):
+        se2_utils.action_of({"action": "grid"})
+    with pytest.raises(ValueError, match="map kind must be one of"):
+        se2_utils.maps_of("train", "u_turn")
+    with pytest.raises(ValueError, match="eval kind 'u_turn' leaves no map of set 'interp'"):
+        se2_utils.make_evaluator({}, "interp", kind="u_turn")
