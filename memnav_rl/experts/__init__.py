@@ -5,6 +5,7 @@ from memnav_rl.experts.expert import AStarExpert, ExpertPolicy
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN, update_occupancy
 from memnav_rl.experts.planner import UNREACHABLE_ACTION, IncrementalPlanner
 from memnav_rl.experts.se2_expert import SE2Expert, SE2ExpertPolicy
+from memnav_rl.experts.wavefront import WavefrontPlanner, wavefront_distance
 
 __all__ = [
     "ACTION_DELTAS",
@@ -17,7 +18,9 @@ __all__ = [
     "IncrementalPlanner",
     "SE2Expert",
     "SE2ExpertPolicy",
+    "WavefrontPlanner",
     "astar",
     "path_actions",
     "update_occupancy",
+    "wavefront_distance",
 ]

@@ -25,11 +25,13 @@ from torchrl.data import Binary, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
 from memnav_rl.experts.planner import IncrementalPlanner
+from memnav_rl.experts.wavefront import WavefrontPlanner
 
 __all__ = ["AStarExpert", "ExpertPolicy"]
 
 _IN_KEYS = ["lidar", "position", "goal"]
 _OUT_KEYS = ["expert_action", "expert_reachable"]
+_PLANNERS = ("auto", "numba", "torch")
 
 
 class AStarExpert(Transform):
@@ -49,9 +51,17 @@ class AStarExpert(Transform):
     Each env's map is cleared when that env resets (``"_reset"`` partial resets included)
     and is updated only for the envs that step (``"_step"``). Both keys are registered in
     the observation spec. The parent must be a :class:`~memnav_rl.envs.GridNavEnv` (or
-    expose ``canvas_shape``, ``maps`` and ``map_index`` the same way). Work per step is a
-    compiled batch loop that searches only when a newly seen obstacle blocks the plan (see
-    :mod:`memnav_rl.experts.planner`).
+    expose ``canvas_shape``, ``maps`` and ``map_index`` the same way). Work per step
+    searches only when a newly seen obstacle blocks the plan.
+
+    Args:
+        planner: ``"numba"``: the compiled CPU batch loop of
+            :class:`~memnav_rl.experts.planner.IncrementalPlanner` (numpy state; the
+            inputs are copied to the host and the labels back); ``"torch"``:
+            :class:`~memnav_rl.experts.wavefront.WavefrontPlanner`, batched tensor ops on
+            the env's device, nothing of the batch leaves it; ``"auto"`` (default): numba
+            when the env is on the CPU, torch on any other device. Both give the same
+            labels.
 
     >>> from torchrl.envs import TransformedEnv
     >>> from memnav_rl.envs import GridNavEnv, MapSpec
@@ -64,10 +74,14 @@ class AStarExpert(Transform):
     1.0
     """
 
-    def __init__(self) -> None:
+    def __init__(self, planner: str = "auto") -> None:
+        if not isinstance(planner, str) or planner not in _PLANNERS:
+            raise ValueError(f"planner must be one of {_PLANNERS}, got {planner!r}")
         super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
-        self._planner: IncrementalPlanner | None = None
+        self.planner_kind = planner
+        self._planner: IncrementalPlanner | WavefrontPlanner | None = None
         self._shapes: np.ndarray | None = None
+        self._shapes_t: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -81,7 +95,7 @@ class AStarExpert(Transform):
 
     # ------------------------------------------------------------------ state
     @property
-    def planner(self) -> IncrementalPlanner:
+    def planner(self) -> IncrementalPlanner | WavefrontPlanner:
         """The per-env maps and plans (created on the first reset)."""
         if self._planner is None:
             raise RuntimeError("AStarExpert has no state yet: reset its env first")
@@ -90,12 +104,16 @@ class AStarExpert(Transform):
     def planning_grid(self, index: int) -> np.ndarray:
         """Env ``index``'s current map as the expert plans on it: ``[H, W]`` bool over the
         canvas, ``True`` = occupied or outside the env's map; unknown cells are free."""
-        return self.planner.planning_grid(index)
+        grid = self.planner.planning_grid(index)
+        return grid.cpu().numpy() if isinstance(grid, torch.Tensor) else grid
 
     @property
     def occupancy(self) -> torch.Tensor:
         """``[B, H, W]`` uint8 copy of the maps: 0 unknown, 1 free, 2 occupied."""
-        return torch.from_numpy(self.planner.occupancy.copy())
+        occupancy = self.planner.occupancy
+        if isinstance(occupancy, torch.Tensor):
+            return occupancy.clone()
+        return torch.from_numpy(occupancy.copy())
 
     def _base_env(self):
         parent = self.parent
@@ -112,9 +130,22 @@ class AStarExpert(Transform):
 
     def _ensure_planner(self, batch_size: int):
         base = self._base_env()
-        if self._planner is None or self._planner.batch_size != batch_size:
-            self._planner = IncrementalPlanner(batch_size, base.canvas_shape)
+        device = torch.device(base.device if base.device is not None else "cpu")
+        kind = self.planner_kind
+        if kind == "auto":
+            kind = "numba" if device.type == "cpu" else "torch"
+        cls = WavefrontPlanner if kind == "torch" else IncrementalPlanner
+        if (
+            not isinstance(self._planner, cls)
+            or self._planner.batch_size != batch_size
+            or (cls is WavefrontPlanner and self._planner.device != device)
+        ):
+            if cls is WavefrontPlanner:
+                self._planner = WavefrontPlanner(batch_size, base.canvas_shape, device=device)
+            else:
+                self._planner = IncrementalPlanner(batch_size, base.canvas_shape)
             self._shapes = np.array([m.shape for m in base.maps], dtype=np.int64)
+            self._shapes_t = torch.as_tensor(self._shapes, device=device)
         return base
 
     # ------------------------------------------------------------------ labelling
@@ -123,13 +154,22 @@ class AStarExpert(Transform):
         data: TensorDictBase,
         reset: torch.Tensor | None,
         active: torch.Tensor | None,
-        extent: np.ndarray | None,
+        extent: np.ndarray | torch.Tensor | None,
     ) -> TensorDictBase:
         missing = [k for k in _IN_KEYS if k not in data.keys()]
         if missing:
             raise KeyError(f"AStarExpert needs {_IN_KEYS} in the env's output, missing {missing}")
         lidar, position, goal = (data.get(k) for k in _IN_KEYS)
         n = self.planner.batch_size
+        if isinstance(self.planner, WavefrontPlanner):  # on the env's device throughout
+            action, reachable = self.planner.observe(
+                lidar, position, goal if reset is not None else None, extent,
+                reset=None if reset is None else reset.reshape(n),
+                active=None if active is None else active.reshape(n),
+            )
+            data.set("expert_action", action.clone())
+            data.set("expert_reachable", reachable.unsqueeze(-1).clone())
+            return data
         action, reachable = self.planner.observe(
             lidar.detach().cpu().numpy(),
             position.detach().cpu().numpy(),
@@ -154,6 +194,12 @@ class AStarExpert(Transform):
         n = int(tensordict_reset.batch_size[0])
         base = self._ensure_planner(n)
         mask = None if tensordict is None else tensordict.get("_reset", None)
+        if isinstance(self.planner, WavefrontPlanner):
+            if mask is None:
+                mask = torch.ones(n, dtype=torch.bool, device=self.planner.device)
+            shapes = self._shapes_t[base.map_index]
+            extent = torch.cat([torch.zeros_like(shapes), shapes], dim=-1)
+            return self._label(tensordict_reset, mask, None, extent)
         if mask is None:
             mask = torch.ones(n, dtype=torch.bool)
         extent = np.zeros((n, 4), dtype=np.int64)
