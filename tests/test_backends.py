@@ -164,9 +164,10 @@ def _check_resumed_run(trainer, seen, start, updates=40):
     hist = trainer.history
     assert trainer.counters["updates"] == start + updates
     assert [h["updates"] for h in hist] == list(range(start + 1, start + updates + 1))
-    # the resumed weights and version reached both workers: the first window of each is
-    # stamped with the checkpoint's update counter, none with an older one
-    assert seen[0]["versions"] == [start] and seen[1]["versions"] == [start]
+    # the resumed weights and version reached the workers: the first window is stamped
+    # with the checkpoint's update counter, and none with an older one (the first two
+    # windows may come from one worker, the second then acted by the first update)
+    assert seen[0]["versions"] == [start]
     assert min(min(s["versions"]) for s in seen) == start
     # the weights pushed after each update reach the workers: the stamped version rises
     # with the learner's counter and trails it by about one window per other worker
