@@ -1,6 +1,7 @@
 # Two commands on a fresh machine (see README):
 #   make train   set up .venv and run recipes/dagger_dnc.py on its small default
-#   make test    set up .venv and run the whole test suite
+#   make test    set up .venv and run the whole test suite (the Ray backend's tests included:
+#                setup installs the optional ray extra)
 # TORCH_SPEC picks the torch build; the default takes the CPU wheel where one lies on disk
 # and an ordinary PyPI build elsewhere. An existing torch in the venv is kept.
 PYTHON ?= python3
@@ -15,7 +16,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[recipes,dev,bench]"
+	$(PY) -m pip install --quiet -e ".[recipes,dev,bench,ray]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -35,7 +35,13 @@ import utils  # recipes/utils.py: the builders (the script's folder is on sys.pa
 from omegaconf import DictConfig, OmegaConf
 
 from memnav_rl.objectives import DAggerLoss
-from memnav_rl.trainers import AsyncDAgger, WorkerError, ensure_writable_dir, load_policy
+from memnav_rl.trainers import (
+    AsyncDAgger,
+    WorkerError,
+    ensure_writable_dir,
+    load_policy,
+    make_backend,
+)
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143, "worker": 1}
 
@@ -55,6 +61,17 @@ def _resume_command(last: Path) -> str:
         overrides = []
     kept = [o for o in overrides if o.lstrip("+~").split("=", 1)[0] != "resume"]
     return shlex.join(["python", sys.argv[0], *kept, f"+resume={last}"])
+
+
+def _backend_options(collector: DictConfig) -> dict:
+    """The options of ``collector.backend``'s section (``collector.ray``, ``.distributed``)."""
+    name = collector.get("backend", "local")
+    section = OmegaConf.to_container(collector.get(name) or {}, resolve=True) if name in (
+        "ray", "distributed") else {}
+    if name == "distributed" and "slurm" in section:
+        slurm = section.pop("slurm")
+        section["slurm_kwargs"] = slurm or None
+    return section
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_dnc")
@@ -106,6 +123,10 @@ def main(cfg: DictConfig) -> None:
         loss.set_keys(expert_action=se2_utils.label_key(cfg.env))
     optimizer = utils.make_optimizer(policy, cfg.optim, decay_params=group, weight_decay=weight_decay)
     window = cfg.collector.window
+    try:  # an unknown backend, or ray not installed: one line, before any work
+        backend = make_backend(cfg.collector.get("backend", "local"), **_backend_options(cfg.collector))
+    except (ValueError, ImportError) as err:
+        _fail(f"collector.backend: {err}")
     trainer = AsyncDAgger(
         policy,
         se2_utils.make_env(cfg.env) if se2
@@ -114,6 +135,7 @@ def main(cfg: DictConfig) -> None:
         frames_per_batch=cfg.env.envs_per_worker * window,  # B learners x j_max steps
         total_frames=cfg.collector.total_frames,
         mode=cfg.collector.mode,
+        backend=backend,
         loss_module=loss,
         optimizer=optimizer,
         beta=utils.make_beta(cfg.loss.beta),

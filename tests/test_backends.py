@@ -353,3 +353,41 @@ def test_distributed_a_killed_rank_raises_worker_error_naming_it_and_nothing_is_
     with pytest.raises(WorkerError, match="env broke on purpose in a remote worker"):
         failing.train()
     assert _descendants() == []
+
+
+# ------------------------------------------------------------------ the recipe
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "dagger_dnc.py"
+
+
+def _recipe(tmp_path, *overrides, name="run"):
+    import subprocess
+
+    cmd = [
+        sys.executable, str(RECIPE), "model.arch=lstm", "model.hidden=16",
+        "collector.total_frames=400", "env.envs_per_worker=4", "env.val_stride=40",
+        "logger.progress_bar=false", "logger.backend=", f"logger.log_dir={tmp_path}",
+        f"logger.exp_name={name}", "eval.enabled=false",
+        f"hydra.run.dir={tmp_path / ('hydra_' + name)}", *overrides,
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+
+
+def test_the_recipe_refuses_an_unknown_backend_in_one_line(tmp_path):
+    out = _recipe(tmp_path, "collector.backend=mpi")
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert out.stderr.strip().splitlines() == [
+        "dagger_dnc.py: error: collector.backend: backend must be one of "
+        "('local', 'ray', 'distributed'), got 'mpi'"
+    ]
+
+
+@needs_ray
+@pytest.mark.slow
+def test_the_recipe_trains_on_ray_with_collector_backend_ray(tmp_path):
+    # the actors import the recipe's own utils module (its folder reaches them on PYTHONPATH)
+    out = _recipe(tmp_path, "collector.backend=ray", "collector.ray.num_cpus=2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert saved["counters"]["frames"] == 400 and saved["counters"]["updates"] == 20
+    assert saved["config"]["collector"]["backend"] == "ray"
+    assert _descendants() == []

@@ -8,9 +8,19 @@ defaults:
 
 collector:
   mode: async              # async (MultiAsyncCollector) | sync | single (one process)
+  backend: local           # where the workers run (docs/scaling.md): local (processes here) |
+                           # ray (Ray actors) | distributed (torch.distributed ranks)
   num_workers: 2
   window: 5                # j_max: steps per learner per update (truncated BPTT 5, FF batch 5)
   total_frames: 300000
+  ray:                     # backend=ray (pip install memnav_rl[ray])
+    address: null          # null: start a local Ray instance | auto, host:6379: join a cluster
+    num_cpus: null         # CPUs of a local instance (null: all)
+    cpus_per_worker: 1     # CPUs each actor reserves
+  distributed:             # backend=distributed
+    launcher: mp           # mp (processes here) | submitit (SLURM jobs) | submitit_delayed
+    tcp_port: null         # rank 0's port (null: a free one for mp, 10003 for SLURM)
+    slurm: {}              # submitit executor parameters: timeout_min, slurm_partition, ...
 
 model:
   arch: dnc_reg            # ff | lstm | dnc | dnc_reg
