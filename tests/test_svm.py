@@ -282,6 +282,68 @@ def test_dual_and_active_set_routes_give_the_same_answer(monkeypatch):
         linear_svm(x * 1e4, y)  # C·spread² ~ 1e9: the dual cannot help there
 
 
+def _repeated(n, dim, distinct, seed, signal=0.0):
+    """n rows drawn from `distinct` Gaussian rows, labels random or, with ``signal``, leaning
+    on the first feature: the VC data sets repeat a feature wherever the history repeats."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(distinct, dim))
+    x = base[rng.integers(0, distinct, n)]
+    return x, np.where(signal * x[:, 0] + rng.normal(size=n) > 0.0, 1, -1)
+
+
+def test_repeated_points_at_a_large_scale_are_solved():
+    # C·spread² ~ 7e7 with 50 distinct rows in 1000: the copies of a point reach their margin
+    # together, a degenerate vertex at each step, where the active set cycled (RuntimeError
+    # after 4000 rounds, 17 s). Merged into one point of weight m·C each, it settles.
+    x, y = _repeated(1000, 32, 50, 1)
+    res = linear_svm(x * 1e3, y)
+    _check_kkt_scaled(res, x * 1e3, y, 1.0)
+    copies = [np.flatnonzero((x == x[i]).all(axis=1) & (y == y[i])) for i in res.support[:5]]
+    for group in copies:  # the copies of a support vector share its α equally
+        assert set(group) <= set(res.support.tolist())
+
+
+def test_merged_active_set_equals_the_dual_and_sklearn_on_repeated_points(monkeypatch):
+    import memnav_rl.evaluation.svm as svm
+
+    x, y = _repeated(300, 4, 40, 2, signal=2.0)
+    dual = linear_svm(x, y)
+    ref = _reference(x, y)
+
+    def failing(*args, **kwargs):
+        raise RuntimeError("failed")
+
+    monkeypatch.setattr(svm, "_decomposition", failing)
+    primal = linear_svm(x, y)  # the merged primal active set
+    for res in (dual, primal):
+        assert res.margin == pytest.approx(1 / np.linalg.norm(ref.coef_[0]), rel=1e-5)
+        np.testing.assert_allclose(res.weights, ref.coef_[0], atol=1e-5)
+    assert primal.bias == pytest.approx(dual.bias, abs=1e-6)
+    _check_kkt(primal, x, y, 1.0)
+
+
+def test_a_degenerate_bias_only_optimum_by_hand(monkeypatch):
+    """Random labels on 40 distinct rows in 4-d with C = 16 (unit spread): the optimum is w = 0
+    and b = the majority's sign, where F = ½|w|² + C·Σ hinge = 2C·(minority count). A whole
+    class then sits on its margin, more held points than coordinates, and the least-norm
+    multipliers leave [0, C]: the active set cycled there (RuntimeError after 1200 rounds)."""
+    import memnav_rl.evaluation.svm as svm
+
+    def failing(*args, **kwargs):
+        raise RuntimeError("failed")
+
+    monkeypatch.setattr(svm, "_decomposition", failing)  # the primal active set decides
+    x, y = _repeated(300, 4, 40, 2)
+    x = x / np.sqrt(np.mean(np.sum((x - x.mean(0)) ** 2, axis=1)))  # unit spread: C̃ = C
+    c = 16.0
+    res = linear_svm(x, y, C=c)
+    assert res.margin == float("inf") and np.all(res.weights == 0.0)
+    majority = 1.0 if (y > 0).sum() > (y < 0).sum() else -1.0
+    assert res.bias == pytest.approx(majority, abs=1e-9)
+    hinge = np.maximum(0.0, 1.0 - y * res.bias).sum()
+    assert c * hinge == pytest.approx(2 * c * min((y > 0).sum(), (y < 0).sum()), rel=1e-9)
+
+
 def test_points_beyond_the_margin_are_never_counted_as_support_vectors():
     """Four points on a line, hard margin: only x = 1 and x = 3 lie on it (sklearn: 2), and
     the two outer points have α = 0 by complementary slackness."""

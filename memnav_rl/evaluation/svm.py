@@ -20,7 +20,11 @@ says which points are at the bound αᵢ = C, free on their margin, or inactive;
 active-set method then solves the KKT conditions exactly: for a partition, (w, b) follows
 from the free points' margins yᵢf(xᵢ) = 1 and stationarity by a null-space solve (no sum of
 αᵢyᵢxᵢ: with a large C̃ those terms are huge and cancel); a ratio test holds the first
-point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released. For
+point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released.
+Degenerate vertices, where it used to cycle, are handled three ways: repeated (xᵢ, yᵢ)
+pairs are merged into one point of penalty m·C̃; with more held points than coordinates
+the multipliers come from a bounded least-squares solve (they are not unique there); and
+ties go to the smallest index (Bland's rule). For
 1 <= C̃ <= 1e4, where it is fastest, ProxSuite's ProxQP (through qpsolvers) first solves
 the dual by decomposition on a working set (the active set takes over if ProxQP fails).
 Either result is certified against the KKT conditions before it is returned.
@@ -35,6 +39,7 @@ from typing import Any
 import numpy as np
 import qpsolvers
 import scipy.linalg
+import scipy.optimize
 import threadpoolctl
 
 from memnav_rl.evaluation.proxqp import solve_dense
@@ -268,7 +273,9 @@ def _smoothed_primal(
 _AT_ZERO, _FREE, _AT_C = 0, 1, 2
 
 
-def _equality_solve(zh: np.ndarray, c: float, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _equality_solve(
+    zh: np.ndarray, c: float | np.ndarray, state: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(w, b) [R+1] and α of the free points for one partition of the points, in the primal.
 
     With αᵢ = C on the points ``state == _AT_C``, αᵢ = 0 on ``_AT_ZERO`` and the margins of the
@@ -276,12 +283,13 @@ def _equality_solve(zh: np.ndarray, c: float, state: np.ndarray) -> tuple[np.nda
     Pv = C·Σ_{at C} zᵢ + Z_Fᵀα_F, where zᵢ = yᵢ(xᵢ, 1) [N, R+1], v = (w, b) and
     P = diag(1, …, 1, 0). v is solved in the null space of Z_F, never as a sum of αᵢyᵢxᵢ:
     with a large C those terms are huge and cancel, while v stays of order 1. Needs at
-    least one free point (else b is not determined).
+    least one free point (else b is not determined). ``c`` is C, or [N] one Cᵢ per point.
     """
     dim = zh.shape[1]
     diag = np.ones(dim)
     diag[-1] = 0.0
-    g = c * zh[state == _AT_C].sum(axis=0)
+    at_c = state == _AT_C
+    g = (np.broadcast_to(c, state.shape)[at_c, None] * zh[at_c]).sum(axis=0)
     a = zh[state == _FREE]
     u, sing, vt = np.linalg.svd(a, full_matrices=True)
     rank = int(np.sum(sing > sing[0] * 1e-12 * max(a.shape)))
@@ -294,13 +302,42 @@ def _equality_solve(zh: np.ndarray, c: float, state: np.ndarray) -> tuple[np.nda
     return v, alpha_free
 
 
-def _objective(zh: np.ndarray, c: float, v: np.ndarray) -> float:
-    """The SVM's primal objective ½|w|² + C·Σᵢ max(0, 1 − zᵢ·v) at v = (w, b)."""
-    return 0.5 * float(v[:-1] @ v[:-1]) + c * float(np.maximum(0.0, 1.0 - zh @ v).sum())
+def _bounded_multipliers(
+    zh: np.ndarray, c: np.ndarray, state: np.ndarray, v: np.ndarray
+) -> np.ndarray | None:
+    """α of the held points within [0, Cᵢ] that meets the KKT conditions at v, or None.
+
+    Solves Z_Fᵀα_F = Pv − Σ_{at C} Cᵢzᵢ by bounded least squares (shapes as
+    `_equality_solve`; ``c`` [N]); None when its residual is above rounding, i.e. no such α
+    exists and a held point must be released.
+    """
+    free, at_c = state == _FREE, state == _AT_C
+    diag = np.ones(zh.shape[1])
+    diag[-1] = 0.0
+    g = (c[at_c, None] * zh[at_c]).sum(axis=0)
+    rhs = diag * v - g
+    scale = float(np.linalg.norm(v) + np.linalg.norm(g) + (c[free, None] * np.abs(zh[free])).sum())
+    result = scipy.optimize.lsq_linear(
+        zh[free].T, rhs, bounds=(np.zeros(int(free.sum())), c[free]), tol=1e-14
+    )
+    if not np.all(np.isfinite(result.x)):
+        return None
+    residual = float(np.linalg.norm(zh[free].T @ result.x - rhs))
+    return result.x if residual <= 1e-12 * scale else None
+
+
+def _objective(zh: np.ndarray, c: float | np.ndarray, v: np.ndarray) -> float:
+    """The SVM's primal objective ½|w|² + Σᵢ Cᵢ·max(0, 1 − zᵢ·v) at v = (w, b)."""
+    return 0.5 * float(v[:-1] @ v[:-1]) + float((c * np.maximum(0.0, 1.0 - zh @ v)).sum())
 
 
 def _active_set(
-    f: np.ndarray, y: np.ndarray, c: float, v: np.ndarray, alpha: np.ndarray, max_rounds: int
+    f: np.ndarray,
+    y: np.ndarray,
+    c: float | np.ndarray,
+    v: np.ndarray,
+    alpha: np.ndarray,
+    max_rounds: int,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """Exact SVM on normalised features ``f`` [N, R] by a primal active-set method.
 
@@ -312,9 +349,14 @@ def _active_set(
     margin, which is then held (the ratio test of a QP active-set method, so F never
     rises); at the solution, a held point whose αᵢ left [0, C] is released to that side.
     Returns (w [R], b, α [N]) when every held point has αᵢ in [0, C]; RuntimeError after
-    ``max_rounds`` rounds.
+    ``max_rounds`` rounds. ``c`` is C, or [N] one Cᵢ per point (αᵢ in [0, Cᵢ]).
+
+    Anti-cycling: at a degenerate vertex (a step of length 0) the release goes to the point
+    of smallest index whose αᵢ left its bounds, and the ratio test's ties to the smallest
+    index (Bland's rule), so no partition comes back.
     """
     n = y.size
+    c = np.broadcast_to(np.asarray(c, dtype=np.float64), (n,))
     zh = y[:, None] * np.hstack([f, np.ones((n, 1))])
     margins = zh @ v
     state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
@@ -342,9 +384,10 @@ def _active_set(
         state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
         state[first] = _FREE
     released = -1  # the point just released cannot block the next step (it moves away)
+    degenerate = False  # the last ratio-test step had length 0
     for _ in range(max_rounds):
         if not np.any(state == _FREE):  # move b alone until a point reaches its margin
-            slope = float(c * y[state == _AT_C].sum())
+            slope = float((c * y)[state == _AT_C].sum())
             direction = np.zeros_like(v)
             direction[-1] = 1.0 if slope > 0 else -1.0
             target = None
@@ -364,19 +407,55 @@ def _active_set(
             alpha = np.where(state == _AT_C, c, 0.0)
             alpha[state == _FREE] = alpha_free
             excess = np.where(state == _FREE, np.maximum(alpha - c, -alpha), 0.0)
-            worst = int(np.argmax(excess))
-            if excess[worst] <= 1e-9 * c:
+            outside = excess > 1e-9 * c
+            if outside.any() and (state == _FREE).sum() >= zh.shape[1]:
+                # more points held than v has coordinates: their α is not unique, and the
+                # least-norm one may leave [0, C] where another one does not (a degenerate
+                # vertex, e.g. w = 0 with a whole class on its margin)
+                bounded = _bounded_multipliers(zh, c, state, v)
+                if bounded is not None:
+                    alpha[state == _FREE] = bounded
+                    return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
+            if not outside.any():
                 return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
-            state[worst] = _AT_C if alpha[worst] > c else _AT_ZERO
+            # the worst point, or after a step of length 0 the first one (Bland's rule)
+            worst = int(np.argmax(outside)) if degenerate else int(np.argmax(excess))
+            state[worst] = _AT_C if alpha[worst] > c[worst] else _AT_ZERO
             released = worst
+            degenerate = False
             continue
         if not np.isfinite(step):
             raise RuntimeError("linear_svm: the active-set method found no blocking point")
         v = v + step * direction
         margins = zh @ v
-        state[int(np.argmin(steps))] = _FREE
+        state[int(np.argmin(steps))] = _FREE  # argmin: the smallest index among ties
         released = -1
+        degenerate = step <= 0.0
     raise RuntimeError(f"linear_svm: the active-set method did not settle in {max_rounds} rounds")
+
+
+def _active_set_merged(
+    f: np.ndarray, y: np.ndarray, c: float, v: np.ndarray, alpha: np.ndarray, max_rounds: int
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """`_active_set` on the distinct (xᵢ, yᵢ) pairs, each weighted by its count mᵤ.
+
+    m copies of one labelled point enter the primal as one point with Cᵤ = m·C, exactly; kept
+    apart they reach their margins together, a degenerate vertex at every step (the VC
+    data sets repeat features wherever the robot's history repeats). The solution's αᵤ in
+    [0, mᵤC] is shared equally by the copies, αᵢ = αᵤ/mᵤ in [0, C]. Shapes as `_active_set`.
+    """
+    keys = np.hstack([f, y[:, None]])
+    _, first, inverse, counts = np.unique(
+        keys, axis=0, return_index=True, return_inverse=True, return_counts=True
+    )
+    inverse = inverse.reshape(-1)
+    if first.size == y.size:
+        return _active_set(f, y, c, v, alpha, max_rounds)
+    merged_alpha = np.bincount(inverse, weights=alpha, minlength=first.size)
+    w, b, alpha_u = _active_set(
+        f[first], y[first], c * counts.astype(np.float64), v, merged_alpha, max_rounds
+    )
+    return w, b, alpha_u[inverse] / counts[inverse]
 
 
 def _decomposition(
@@ -550,7 +629,7 @@ def linear_svm(
                 solved = None  # ProxQP did not reach eps_abs: the active set decides
         if solved is None:
             try:
-                solved = _active_set(f, labels, c, v, alpha, max(max_rounds, 4 * n))
+                solved = _active_set_merged(f, labels, c, v, alpha, max(max_rounds, 4 * n))
             except RuntimeError as err:
                 raise RuntimeError(
                     f"{err}; in unit-spread coordinates the problem has the penalty "
