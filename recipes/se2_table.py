@@ -1,0 +1,157 @@
+"""The SE(2) table of docs/se2.md: short ``env=se2`` DAgger runs of FF, LSTM and DNC on
+cul-de-sacs, each evaluated on the interpolation set's cul-de-sacs (issue 14, "done when").
+
+    python recipes/se2_table.py                          # 3 archs x 3 seeds, then the table
+    python recipes/se2_table.py --seeds 0 --archs ff lstm
+    python recipes/se2_table.py --report-only            # the table from the runs on disk
+    python recipes/se2_table.py --docs docs/se2.md       # also rewrite the table in the page
+
+Each run is ``recipes/dagger_dnc.py env=se2`` with the overrides printed before it starts
+(:func:`run_overrides`), under ``--out/<arch>_seed<seed>``; its final evaluation writes
+``eval_interp.json`` there (:class:`~memnav_rl.evaluation.SE2EvalResult`). A run whose
+JSON exists is not repeated. The table gives, per arch, the mean over seeds and each
+seed's figure: success, collision and time-out rates, the path-length ratio against the
+expert's own path and the time to goal (over successful episodes), and the agreement
+with the expert on the policy's own trajectories. The page's table lies between the
+markers ``<!-- se2-table:start -->`` and ``<!-- se2-table:end -->``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RECIPE = REPO / "recipes" / "dagger_dnc.py"
+sys.path.insert(0, str(REPO))
+
+from memnav_rl.evaluation import SE2EvalResult  # noqa: E402
+
+ARCHS = ("ff", "lstm", "dnc")
+START, END = "<!-- se2-table:start -->", "<!-- se2-table:end -->"
+
+
+def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path) -> list[str]:
+    """The recipe's overrides of one run: SE(2) cul-de-sacs, a short budget, beta 1 -> 0
+    over the first half, validation on every 4th training cul-de-sac."""
+    return [
+        "env=se2",
+        f"env.action={action}",
+        "env.train_kind=cul_de_sac",
+        "env.eval_kind=cul_de_sac",
+        "env.envs_per_worker=8",
+        "env.val_stride=4",
+        f"env.seed={seed}",
+        f"model.arch={arch}",
+        f"collector.total_frames={frames}",
+        f"loss.beta.frames={frames // 2}",
+        "optim.lr=2e-3",
+        f"logger.validate_every={frames // 2}",
+        "logger.progress_bar=false",
+        f"logger.log_dir={out}",
+        f"logger.exp_name={arch}_seed{seed}",
+        "eval.set=interp",
+        f"hydra.run.dir={out / f'{arch}_seed{seed}' / 'hydra'}",
+    ]
+
+
+def _run(arch: str, seed: int, frames: int, action: str, out: Path) -> None:
+    cmd = [sys.executable, str(RECIPE), *run_overrides(arch, seed, frames, action, out)]
+    print(f"$ {shlex.join(cmd)}", flush=True)
+    t0 = time.perf_counter()
+    log = out / f"{arch}_seed{seed}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as handle:
+        done = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, check=False,
+                              env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    if done.returncode != 0:
+        raise SystemExit(f"se2_table.py: the {arch} seed {seed} run failed (exit "
+                         f"{done.returncode}); see {log}")
+    print(f"  done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def _fmt(values: list[float], scale: float, digits: int) -> str:
+    vals = [v for v in values if not math.isnan(v)]
+    if not vals:
+        return "–"
+    mean = sum(vals) / len(vals)
+    each = ", ".join("–" if math.isnan(v) else f"{scale * v:.{digits}f}" for v in values)
+    return f"{scale * mean:.{digits}f} ({each})" if len(values) > 1 else f"{scale * mean:.{digits}f}"
+
+
+def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str) -> str:
+    """The Markdown table of the runs found under ``out``."""
+    head = ("| Arch | Seeds | Success % | Collision % | Time-out % | Path ratio | "
+            "Time to goal (s) | Agreement % |")
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    n = 0
+    for arch in archs:
+        found = [(s, out / f"{arch}_seed{s}" / "eval_interp.json") for s in seeds]
+        results = [(s, SE2EvalResult.from_json(p)) for s, p in found if p.is_file()]
+        if not results:
+            continue
+        n = len(results[0][1])
+        rows = [r.summary() for _, r in results]
+
+        def col(key: str, rows: list[dict] = rows) -> list[float]:
+            return [row[key] for row in rows]
+
+        lines.append(
+            f"| {arch.upper() if arch != 'lstm' else 'LSTM'} | "
+            f"{', '.join(str(s) for s, _ in results)} | "
+            f"{_fmt(col('success'), 100, 1)} | {_fmt(col('collision'), 100, 1)} | "
+            f"{_fmt(col('truncated'), 100, 1)} | {_fmt(col('path_ratio'), 1, 2)} | "
+            f"{_fmt(col('time_to_goal'), 1, 1)} | {_fmt(col('agreement'), 100, 1)} |"
+        )
+    note = (
+        f"\n\n{n} interp cul-de-sacs per run, greedy, {action} actions; {frames:,} training "
+        f"frames per run; mean over seeds, each seed's figure in brackets. Generated by "
+        f"`python recipes/se2_table.py --seeds {' '.join(map(str, seeds))} --frames {frames}"
+        f"{'' if action == 'primitives' else ' --action ' + action}`."
+    )
+    return "\n".join(lines) + note
+
+
+def _write_docs(path: Path, text: str) -> None:
+    page = path.read_text()
+    if START not in page or END not in page:
+        raise SystemExit(f"se2_table.py: {path} has no {START} ... {END} markers")
+    head, rest = page.split(START, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{START}\n{text}\n{END}{tail}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--archs", nargs="+", default=list(ARCHS), choices=["ff", "lstm", "dnc", "dnc_reg"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=30000, help="training frames per run")
+    parser.add_argument("--action", default="primitives", choices=["primitives", "continuous"])
+    parser.add_argument("--out", type=Path, default=REPO / "results" / "se2")
+    parser.add_argument("--report-only", action="store_true", help="no training: the table only")
+    parser.add_argument("--docs", type=Path, default=None, help="rewrite the table in this page")
+    args = parser.parse_args(argv)
+    if args.frames < 160:
+        parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
+    out = args.out.absolute()
+    if not args.report_only:
+        for seed in args.seeds:
+            for arch in args.archs:
+                if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
+                    _run(arch, seed, args.frames, args.action, out)
+    text = table(out, args.archs, args.seeds, args.frames, args.action)
+    (out / "table.md").write_text(text + "\n")
+    print(text)
+    if args.docs is not None:
+        _write_docs(args.docs, text)
+        print(f"\nwrote the table into {args.docs}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""recipes/se2_table.py: the SE(2) table from the runs' evaluation files, and the page rewrite."""
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import se2_table
+
+from memnav_rl.evaluation import SE2EvalResult
+
+
+def _episode(success, collision, ratio=math.nan, time=math.nan, agreement=0.5):
+    return {"kind": "cul_de_sac", "length": 3, "success": success, "collision": collision,
+            "truncated": not (success or collision), "path_ratio": ratio, "time_to_goal": time,
+            "agreement": agreement, "action_error": math.nan}
+
+
+def _write(out, arch, seed, episodes):
+    SE2EvalResult(episodes, 400, "primitives", label=arch).to_json(
+        out / f"{arch}_seed{seed}" / "eval_interp.json")
+
+
+def test_the_table_averages_seeds_and_lists_each(tmp_path):
+    _write(tmp_path, "ff", 0, [_episode(False, True), _episode(False, False)])
+    _write(tmp_path, "ff", 1, [_episode(True, False, 1.5, 20.0), _episode(False, True)])
+    _write(tmp_path, "lstm", 0, [_episode(True, False, 1.1, 10.0, 1.0), _episode(True, False, 1.3, 30.0, 1.0)])
+    text = se2_table.table(tmp_path, ["ff", "lstm", "dnc"], [0, 1], 1000, "primitives")
+    rows = {line.split("|")[1].strip(): line.split("|") for line in text.splitlines()
+            if line.startswith("| FF") or line.startswith("| LSTM")}
+    assert rows["FF"][2].strip() == "0, 1"
+    assert rows["FF"][3].strip() == "25.0 (0.0, 50.0)"  # success: seed 0 none, seed 1 half
+    assert rows["FF"][4].strip() == "50.0 (50.0, 50.0)"  # one collision of two each
+    assert rows["FF"][5].strip() == "25.0 (50.0, 0.0)"  # time-outs
+    assert rows["FF"][6].strip() == "1.50 (–, 1.50)"  # seed 0 has no successful episode
+    assert rows["LSTM"][3].strip() == "100.0" and rows["LSTM"][6].strip() == "1.20"
+    assert rows["LSTM"][7].strip() == "20.0" and rows["LSTM"][8].strip() == "100.0"
+    assert "| DNC" not in text  # no run on disk
+    assert "2 interp cul-de-sacs per run" in text and "--seeds 0 1 --frames 1000" in text
+
+
+def test_the_page_is_rewritten_between_its_markers_only(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text(f"before\n{se2_table.START}\nold\n{se2_table.END}\nafter\n")
+    se2_table._write_docs(page, "new table")
+    assert page.read_text() == f"before\n{se2_table.START}\nnew table\n{se2_table.END}\nafter\n"
+    bare = tmp_path / "bare.md"
+    bare.write_text("no markers")
+    with pytest.raises(SystemExit, match="has no"):
+        se2_table._write_docs(bare, "x")
+
+
+def test_report_only_writes_table_md_and_refuses_tiny_budgets(tmp_path, capsys):
+    _write(tmp_path, "ff", 0, [_episode(False, True)])
+    se2_table.main(["--report-only", "--out", str(tmp_path), "--seeds", "0", "--archs", "ff"])
+    assert "| FF | 0 | 0.0 | 100.0 |" in (tmp_path / "table.md").read_text()
+    with pytest.raises(SystemExit):
+        se2_table.main(["--frames", "10", "--out", str(tmp_path)])
+    assert "--frames must be >= 160" in capsys.readouterr().err
