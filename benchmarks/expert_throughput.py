@@ -9,7 +9,12 @@ expert that maps with the same occupancy update but runs the pure-Python referen
 :func:`~memnav_rl.experts.astar.astar` for every env at every step (on a smaller batch,
 scaled to steps/s).
 
-Usage: ``python benchmarks/expert_throughput.py [--batch 256] [--steps 300] [--processes 2]``
+``--planner numba torch`` times both planners of the expert in one run (rows side by
+side); ``--device cuda`` runs the env, the lidar, the torch planner and the driver on
+that device (the multi-process and naive rows are CPU-only and skipped there).
+
+Usage: ``python benchmarks/expert_throughput.py [--batch 256] [--steps 300] [--processes 2]
+[--planner numba torch] [--device cpu]``
 """
 
 from __future__ import annotations
@@ -29,23 +34,30 @@ from memnav_rl.experts.occupancy import OCCUPIED
 
 def _driver(td, gen, label_key):
     n = td.batch_size[0]
-    noise = torch.rand(n, generator=gen) < 0.3
-    rand = torch.randint(0, 4, (n,), generator=gen)
+    noise = torch.rand(n, generator=gen, device=gen.device) < 0.3
+    rand = torch.randint(0, 4, (n,), generator=gen, device=gen.device)
     td["action"] = torch.where(noise, rand, td[label_key]) if label_key else rand
     return td
 
 
 def _time_env(env, steps, label_key, seed=0, warmup=10):
     """``(wall-clock, process-CPU-time)`` labelled steps/s of ``steps`` batched steps."""
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device=env.device).manual_seed(seed)
     td = env.reset()
     for _ in range(warmup):
         _, td = env.step_and_maybe_reset(_driver(td, gen, label_key))
+    _sync(env.device)
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _, td = env.step_and_maybe_reset(_driver(td, gen, label_key))
+    _sync(env.device)
     n = steps * env.batch_size[0]
     return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def _best(runs):
@@ -96,13 +108,17 @@ def _time_naive(maps, batch, steps, seed=0):
     return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
-def _expert_rate(maps: str, batch: int, steps: int, repeats: int, seed: int = 0):
+def _expert_rate(
+    maps: str, batch: int, steps: int, repeats: int, seed: int = 0, device: str = "cpu",
+    planner: str = "numba",
+):
     """Best ``(wall, cpu)`` labelled steps/s of one env + expert, and BFS per labelled step."""
     torch.set_num_threads(1)
-    env = TransformedEnv(GridNavEnv(maps, batch_size=[batch], seed=seed), AStarExpert())
+    env = TransformedEnv(GridNavEnv(maps, batch_size=[batch], seed=seed, device=device),
+                         AStarExpert(planner=planner))
     best = _best([_time_env(env, steps, "expert_action", seed=seed) for _ in range(repeats)])
     labelled = (steps + 10) * repeats * batch
-    return best, env.transform.planner.num_searches.sum() / labelled
+    return best, float(env.transform.planner.num_searches.sum()) / labelled
 
 
 def _worker(args):
@@ -119,42 +135,58 @@ def main() -> None:
                         help="worker processes sharing the batch in the multi-process row")
     parser.add_argument("--naive-batch", type=int, default=256)
     parser.add_argument("--naive-steps", type=int, default=10)
+    parser.add_argument("--device", default="cpu", help="env, lidar and expert device")
+    parser.add_argument("--planner", nargs="+", choices=("numba", "torch"), default=["numba"],
+                        help="the expert's planner(s) to time, one row each")
     args = parser.parse_args()
+    on_cpu = torch.device(args.device).type == "cpu"
     # One torch thread per process: at these tensor sizes intra-op threads only add overhead;
     # the second core is used by a second process, as a multi-process collector does.
     torch.set_num_threads(1)
     rows = []
 
-    base = GridNavEnv(args.maps, batch_size=[args.batch], seed=0)
+    base = GridNavEnv(args.maps, batch_size=[args.batch], seed=0, device=args.device)
     best = _best([_time_env(base, args.steps, None) for _ in range(args.repeats)])
     rows.append(("GridNavEnv alone (random driver, no labels), 1 process", args.batch, best))
 
-    best, search_rate = _expert_rate(args.maps, args.batch, args.steps, args.repeats)
-    rows.append(("GridNavEnv + AStarExpert, 1 process", args.batch, best))
+    search_rates = {}
+    for planner in args.planner:
+        best, search_rates[planner] = _expert_rate(
+            args.maps, args.batch, args.steps, args.repeats, device=args.device, planner=planner
+        )
+        rows.append((f"GridNavEnv + AStarExpert({planner} planner), 1 process", args.batch, best))
+    expert_row = rows[1]
 
-    if args.processes > 1:
+    if args.processes > 1 and on_cpu and "numba" in args.planner:
         share = args.batch // args.processes
         ctx = mp.get_context("spawn")
         with ctx.Pool(args.processes) as pool:
             out = pool.map(_worker, [(args.maps, share, args.steps, args.repeats, i)
                                      for i in range(args.processes)])
         total = (sum(o[0][0] for o in out), sum(o[0][1] for o in out))
-        rows.append((f"GridNavEnv + AStarExpert, {args.processes} processes x B={share}",
+        rows.append((f"GridNavEnv + AStarExpert(numba planner), {args.processes} processes "
+                     f"x B={share}",
                      share * args.processes, total))
 
-    naive = _best([_time_naive(args.maps, args.naive_batch, args.naive_steps) for _ in range(2)])
-    rows.append(("GridNavEnv + naive expert (reference A* every step), 1 process",
-                 args.naive_batch, naive))
+    naive = None
+    if on_cpu:
+        naive = _best([_time_naive(args.maps, args.naive_batch, args.naive_steps)
+                       for _ in range(2)])
+        rows.append(("GridNavEnv + naive expert (reference A* every step), 1 process",
+                     args.naive_batch, naive))
 
-    print(f"maps={args.maps!r}, driver: 30% random actions else the label, one torch thread "
-          f"per process, best of {args.repeats}\n")
+    print(f"maps={args.maps!r}, device={args.device}, driver: 30% random actions else the "
+          f"label, one torch thread per process, best of {args.repeats}\n")
     print("| setting | B | steps/s (wall clock) | steps/s (process CPU time) |")
     print("|---|---:|---:|---:|")
     for name, batch, (wall, cpu) in rows:
         print(f"| {name} | {batch} | {wall:,.0f} | {cpu:,.0f} |")
-    print(f"\nBFS searches per labelled step (lazy replanning): {search_rate:.3f}")
-    print(f"speed-up over the naive expert, 1 process: {rows[1][2][0] / naive[0]:,.0f}x (wall), "
-          f"{rows[1][2][1] / naive[1]:,.0f}x (CPU time)")
+    for planner, rate in search_rates.items():
+        print(f"\nBFS searches per labelled step (lazy replanning, {planner}): {rate:.3f}")
+    if naive is not None:
+        print(f"speed-up over the naive expert, 1 process, {args.planner[0]} planner: "
+              f"{expert_row[2][0] / naive[0]:,.0f}x (wall), "
+              f"{expert_row[2][1] / naive[1]:,.0f}x (CPU time)")
     print("CPU-time figures divide by the CPU seconds each process used, so they are robust "
           "to other load on the machine; the multi-process row sums its workers.")
 

@@ -58,6 +58,7 @@ from memnav_rl.experts.planner import UNREACHABLE_ACTION
 __all__ = ["WavefrontPlanner", "wavefront_distance"]
 
 _UNSEEN = -1  # distance of a cell the wavefront did not reach
+_OUTSIDE = 3  # map state of a cell outside the env's extent (planner-internal)
 _CHECK_EVERY = 8  # wavefront iterations between two convergence checks (one host sync each)
 #: ``(d_row, d_col)`` per action, the paper's order down, right, up, left.
 _DELTAS = ((1, 0), (0, 1), (-1, 0), (0, -1))
@@ -109,7 +110,10 @@ def wavefront_distance(free: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return dist
     goal = goal.to(free.device, torch.int64)
     envs = torch.arange(m, device=free.device)
-    front = torch.zeros_like(free)
+    # the front on a canvas with a blocked border, so that its shifts are plain views
+    border = torch.zeros(m, free.shape[1] + 2, free.shape[2] + 2, dtype=torch.bool,
+                         device=free.device)
+    front = border[:, 1:-1, 1:-1]
     front[envs, goal[:, 0], goal[:, 1]] = free[envs, goal[:, 0], goal[:, 1]]
     dist.masked_fill_(front, 0)
     todo = free & ~front  # free cells not reached yet
@@ -117,13 +121,13 @@ def wavefront_distance(free: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     while True:
         for _ in range(_CHECK_EVERY):
             k += 1
-            grown = (
-                _shift(front, -1, 0, False) | _shift(front, 1, 0, False)
-                | _shift(front, 0, -1, False) | _shift(front, 0, 1, False)
-            )
-            front = grown & todo
-            todo &= ~front
-            dist.masked_fill_(front, k)
+            grown = border[:, 2:, 1:-1] | border[:, :-2, 1:-1]
+            grown |= border[:, 1:-1, 2:]
+            grown |= border[:, 1:-1, :-2]
+            grown &= todo
+            todo ^= grown
+            dist.masked_fill_(grown, k)
+            front.copy_(grown)
         if not bool(front.any()):
             return dist
 
@@ -142,9 +146,10 @@ class WavefrontPlanner:
             :func:`~memnav_rl.envs.lidar.beam_table`).
         device: where every tensor of the state lives (default CPU).
 
-    State (tensors on ``device``): ``occupancy [B, H, W]`` uint8 (0 unknown, 1 free,
-    2 occupied), ``distance [B, H, W]`` (int16, or int32 on canvases of 32,767 cells or
-    more; -1 where the last search did not reach), ``num_searches [B]`` int64.
+    State (tensors on ``device``): :attr:`occupancy` ``[B, H, W]`` uint8 (0 unknown,
+    1 free, 2 occupied; a copy), ``distance [B, H, W]`` (int16, or int32 on canvases of
+    32,767 cells or more; -1 where the last search did not reach), ``num_searches [B]``
+    int64.
 
     >>> from memnav_rl.envs.lidar import lidar_scan
     >>> grid = torch.zeros(1, 6, 7, dtype=torch.bool)
@@ -181,14 +186,24 @@ class WavefrontPlanner:
         d_row, d_col, entry, n_valid, max_range = table_arrays(table)
         self._num_beams = entry.shape[0]
         self._cmp = torch.float32 if dev.type == "mps" else torch.float64
-        self._d_row = torch.as_tensor(d_row, device=dev)
-        self._d_col = torch.as_tensor(d_col, device=dev)
         self._entry = torch.as_tensor(entry, device=dev).to(self._cmp)
         k = entry.shape[1]
         self._valid = torch.as_tensor(np.arange(k) < n_valid[:, None], device=dev)
+        self._n_valid = torch.as_tensor(n_valid, device=dev)
         self._max_range = max_range
+        # The maps live on a canvas padded by the beams' reach, the cells outside an env's
+        # extent holding _OUTSIDE: one gather then gives a beam cell's state and whether it
+        # is inside the map, with no bounds arithmetic. One spare cell at the very end
+        # takes the masked-out writes.
+        self._pad = pad = int(max(np.abs(d_row).max(), np.abs(d_col).max(), 1))
+        self._padded = (h + 2 * pad, w + 2 * pad)
+        cells = self._padded[0] * self._padded[1]
+        self._maps = torch.full((n * cells + 1,), _OUTSIDE, dtype=torch.uint8, device=dev)
+        self._spare = n * cells
+        self._env_base = torch.arange(n, device=dev) * cells
+        self._beam_offset = torch.as_tensor(d_row * self._padded[1] + d_col, device=dev)
+        self._interior()[:] = UNKNOWN  # until the first reset, the whole canvas is the map
         small = torch.int16 if h * w < torch.iinfo(torch.int16).max else torch.int32
-        self.occupancy = torch.zeros(n, h, w, dtype=torch.uint8, device=dev)
         self.distance = torch.full((n, h, w), _UNSEEN, dtype=small, device=dev)
         self._plan_idx = torch.full((n, h, w), -1, dtype=small, device=dev)
         self._plan_len = torch.zeros(n, dtype=torch.int64, device=dev)
@@ -200,12 +215,25 @@ class WavefrontPlanner:
         self._extent = torch.tensor([0, 0, h, w], dtype=torch.int64, device=dev).repeat(n, 1)
         self._seen = torch.zeros(n, dtype=torch.bool, device=dev)
         self._all_seen = False
-        self._envs = torch.arange(n, device=dev)
-        # flat offset of each action's successor cell, and its (d_row, d_col)
-        self._step_flat = torch.tensor([dr * w + dc for dr, dc in _DELTAS], device=dev)
         self._step_rc = torch.tensor(_DELTAS, dtype=torch.int64, device=dev)
         self.action = torch.full((n,), UNREACHABLE_ACTION, dtype=torch.int64, device=dev)
         self.reachable = torch.zeros(n, dtype=torch.bool, device=dev)
+
+    # ------------------------------------------------------------------ maps
+    def _interior(self) -> torch.Tensor:
+        """``[B, H, W]`` view of the padded maps over the canvas (uint8; 3 = outside)."""
+        ph, pw = self._padded
+        h, w = self.canvas_shape
+        pad = self._pad
+        maps = self._maps[: self._spare].view(self.batch_size, ph, pw)
+        return maps[:, pad : pad + h, pad : pad + w]
+
+    @property
+    def occupancy(self) -> torch.Tensor:
+        """``[B, H, W]`` uint8 copy of the maps on the canvas: 0 unknown (and outside the
+        env's extent, never written, as in the numba planner), 1 free, 2 occupied."""
+        inner = self._interior()
+        return torch.where(inner == _OUTSIDE, UNKNOWN, inner)
 
     # ------------------------------------------------------------------ inputs
     def _as(self, x: object, dtype: torch.dtype, name: str) -> torch.Tensor:
@@ -322,14 +350,25 @@ class WavefrontPlanner:
             self._all_seen = bool(self._seen.all())
 
     def _clear(self, mask: torch.Tensor) -> None:
-        """Forget map, scans, field and plan of the envs in ``mask`` ``[B]``."""
-        m3 = mask[:, None, None]
-        self.occupancy.masked_fill_(m3, UNKNOWN)
-        self._scanned.masked_fill_(m3, False)
-        self._plan_idx.masked_fill_(m3, -1)
-        self._plan_len.masked_fill_(mask, 0)
-        self._plan_lo.masked_fill_(mask, 0)
-        self._has_field.masked_fill_(mask, False)
+        """Forget map, scans, field and plan of the envs in ``mask`` ``[B]``; their map is
+        unknown inside their extent and outside elsewhere."""
+        envs = mask.nonzero().squeeze(1)
+        if not envs.numel():
+            return
+        ph, pw = self._padded
+        pad = self._pad
+        e = self._extent[envs]
+        rr = torch.arange(ph, device=self.device)[None, :, None] - pad
+        cc = torch.arange(pw, device=self.device)[None, None, :] - pad
+        box = ((rr >= e[:, 0, None, None]) & (rr < (e[:, 0] + e[:, 2])[:, None, None])
+               & (cc >= e[:, 1, None, None]) & (cc < (e[:, 1] + e[:, 3])[:, None, None]))
+        maps = self._maps[: self._spare].view(self.batch_size, ph, pw)
+        maps[envs] = torch.where(box, UNKNOWN, _OUTSIDE).to(torch.uint8)
+        self._scanned[envs] = False
+        self._plan_idx[envs] = -1
+        self._plan_len[envs] = 0
+        self._plan_lo[envs] = 0
+        self._has_field[envs] = False
 
     # ------------------------------------------------------------------ one observation
     def _update(self, scans: torch.Tensor, r: torch.Tensor, c: torch.Tensor, act: torch.Tensor):
@@ -343,14 +382,19 @@ class WavefrontPlanner:
         was = scanned.gather(1, flat_pos).squeeze(1)
         do = act & ~was
         scanned.scatter_(1, flat_pos, (was | do)[:, None])
-        new_cells, new_ok = self._map_scan(scans, r, c, do, flat_pos)
-        # new obstacles on the plan: ahead of the robot they block it, behind it they cut it
-        i = plan_flat.gather(1, new_cells).long()
-        on_plan = new_ok & (i >= 0) & (j >= 0)[:, None]
-        ahead = (on_plan & (i >= j[:, None])).any(1)
-        cut = torch.where(on_plan & (i < j[:, None]), i + 1, 0).amax(1)
-        self._plan_lo = torch.maximum(self._plan_lo, cut)
-        need = act & ((j < 0) | ahead)
+        envs = do.nonzero().squeeze(1)
+        if envs.numel():
+            new_cells, marked = self._map_scan(scans[envs], r[envs], c[envs], envs)
+            # new obstacles on the plan: ahead of the robot they block it, behind it they
+            # cut it (its part up to them can no longer be used)
+            i = plan_flat[envs].gather(1, new_cells).long()
+            js = j[envs, None]
+            on_plan = marked & (i >= 0) & (js >= 0)
+            blocked = (on_plan & (i >= js)).any(1)
+            cut = torch.where(on_plan & (i < js), i + 1, 0).amax(1)
+            self._plan_lo[envs] = torch.maximum(self._plan_lo[envs], cut)
+            j[envs] = torch.where(blocked, -1, js.squeeze(1))
+        need = act & (j < 0)
         j = torch.where(need, 0, j)
         replan = need.nonzero().squeeze(1)
         if replan.numel():
@@ -368,48 +412,46 @@ class WavefrontPlanner:
         self.reachable.copy_(torch.where(act, length > 0, self.reachable))
 
     def _map_scan(
-        self, scans: torch.Tensor, r: torch.Tensor, c: torch.Tensor, do: torch.Tensor,
-        flat_pos: torch.Tensor,
+        self, scans: torch.Tensor, r: torch.Tensor, c: torch.Tensor, envs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Apply the scans of the envs in ``do`` ``[B]`` to their maps.
+        """Apply the scans ``[m, num_beams]`` taken at ``(r, c)`` ``[m]`` to the maps of
+        ``envs`` ``[m]``.
 
-        Returns ``(cells [B, num_beams] int64, marked [B, num_beams] bool)``: the flat cell
-        each beam marked occupied where ``marked`` (a cell may appear twice).
+        Returns ``(cells [m, num_beams] int64, marked [m, num_beams] bool)``: the canvas
+        cell ``row * W + col`` each beam marked occupied, where ``marked`` (a cell may
+        appear twice).
         """
-        n = self.batch_size
-        h, w = self.canvas_shape
-        occ = self.occupancy.view(n, h * w)
-        here = occ.gather(1, flat_pos)
-        occ.scatter_(1, flat_pos, torch.where(do[:, None] & (here == UNKNOWN), FREE, here))
-        e = self._extent[:, :, None, None]
-        rows = r[:, None, None] + self._d_row  # [B, num_beams, K]
-        cols = c[:, None, None] + self._d_col
-        inside = (rows >= e[:, 0]) & (rows < e[:, 0] + e[:, 2]) & (cols >= e[:, 1]) & (
-            cols < e[:, 1] + e[:, 3])
-        cells = (rows.clamp(0, h - 1) * w + cols.clamp(0, w - 1)).view(n, -1)
-        reading = scans.to(self._cmp)[:, :, None]  # [B, num_beams, 1]
+        maps = self._maps
+        spare = self._spare
+        pw = self._padded[1]
+        pad = self._pad
+        here = self._env_base[envs] + (r + pad) * pw + (c + pad)  # [m] flat padded cells
+        state = maps[here]
+        maps[torch.where(state == UNKNOWN, here, spare)] = FREE
+        cells = here[:, None, None] + self._beam_offset  # [m, num_beams, K]
+        state = maps.take(cells)
+        inside = state != _OUTSIDE
+        reading = scans.to(self._cmp)[:, :, None]
         valid = self._valid
         before = valid & (self._entry < reading - _TOL)  # entered before the reading
         # pass 1: those cells are free, up to the first one outside the map
-        reached = (~inside).cumsum(-1) == 0
-        free = (before & reached & do[:, None, None]).view(n, -1)
-        hit = torch.zeros(n, h * w + 1, dtype=torch.bool, device=self.device)
-        hit.scatter_(1, torch.where(free, cells, h * w), True)
-        occ.copy_(torch.where(hit[:, :-1] & (occ == UNKNOWN), FREE, occ))
+        free = before & ((~inside).cumsum(-1) == 0) & (state == UNKNOWN)
+        maps[torch.where(free, cells, spare)] = FREE
         # pass 2: the hit cell, where it is unambiguous
-        n_before = before.sum(-1)
-        has_hit = (n_before < valid.sum(-1)) & ~(before & ~inside).any(-1)
+        has_hit = (before.sum(-1) < self._n_valid) & ~(before & ~inside).any(-1)
         has_hit &= reading[..., 0] < self._max_range - _TOL
         tie = valid & (self._entry >= reading - _TOL) & (self._entry <= reading + _TOL)
-        state = occ.gather(1, cells).view_as(tie)
-        explained = (tie & (~inside | (state == OCCUPIED))).any(-1)
-        cand = tie & inside & (state == UNKNOWN)
-        marked = do[:, None] & has_hit & ~explained & (cand.sum(-1) == 1)
-        cell = torch.where(marked, (cells.view_as(tie) * cand).sum(-1), 0)  # the one candidate
-        hit.zero_()
-        hit.scatter_(1, torch.where(marked, cell, h * w), True)
-        occ.masked_fill_(hit[:, :-1], OCCUPIED)
-        return cell, marked
+        state = maps.take(cells)
+        explained = (tie & (state >= OCCUPIED)).any(-1)  # occupied, or outside the map
+        cand = tie & (state == UNKNOWN)
+        marked = has_hit & ~explained & (cand.sum(-1) == 1)
+        cell = torch.where(marked, (cells * cand).sum(-1), spare)  # the one candidate
+        maps[cell] = OCCUPIED
+        maps[spare] = _OUTSIDE
+        local = cell - self._env_base[envs, None]
+        h_w = self.canvas_shape[1]
+        canvas_cell = (local // pw - pad) * h_w + (local % pw - pad)
+        return torch.where(marked, canvas_cell, 0), marked
 
     # ------------------------------------------------------------------ replanning
     def _replan(self, envs: torch.Tensor, start: torch.Tensor) -> None:
@@ -420,24 +462,20 @@ class WavefrontPlanner:
         has_field = self._has_field[envs]
         d0 = dist.view(m, h * w).gather(1, start[:, None]).squeeze(1)
         d0 = torch.where(has_field, d0, _UNSEEN)
-        chain, blocked = self._read_out(dist, start, d0, self.occupancy[envs])
+        inner = self._interior()
+        chain, blocked = self._read_out(dist, start, d0, inner[envs] == OCCUPIED)
         search = ~has_field | ((d0 >= 0) & blocked)
         which = search.nonzero().squeeze(1)
         if which.numel():
             ids = envs[which]
-            e = self._extent[ids]
-            rr = torch.arange(h, device=self.device)[None, :, None]
-            cc = torch.arange(w, device=self.device)[None, None, :]
-            box = ((rr >= e[:, 0, None, None]) & (rr < (e[:, 0] + e[:, 2])[:, None, None])
-                   & (cc >= e[:, 1, None, None]) & (cc < (e[:, 1] + e[:, 3])[:, None, None]))
-            field = wavefront_distance((self.occupancy[ids] != OCCUPIED) & box, self._goal[ids])
+            field = wavefront_distance(inner[ids] < OCCUPIED, self._goal[ids])
             self.distance[ids] = field.to(self.distance.dtype)
             self._has_field[ids] = True
             self.num_searches[ids] += 1
             fresh = field.long()
             d1 = fresh.view(-1, h * w).gather(1, start[which, None]).squeeze(1)
             chain1, _ = self._read_out(fresh, start[which], d1, None)
-            # pad whichever is shorter with the goal-side fixed point (never read: t > d)
+            # pad the shorter one by repeating its last cell (never read: beyond the goal)
             width = max(chain.shape[1], chain1.shape[1])
             chain = torch.cat([chain, chain[:, -1:].expand(m, width - chain.shape[1])], 1)
             chain1 = torch.cat([chain1, chain1[:, -1:].expand(-1, width - chain1.shape[1])], 1)
@@ -453,7 +491,8 @@ class WavefrontPlanner:
         self._plan_lo[envs] = 0
 
     def _read_out(
-        self, dist: torch.Tensor, start: torch.Tensor, d0: torch.Tensor, occ: torch.Tensor | None
+        self, dist: torch.Tensor, start: torch.Tensor, d0: torch.Tensor,
+        obstacle: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Greedy paths on the fields ``dist`` ``[m, H, W]`` from the flat cells ``start``.
 
@@ -461,7 +500,8 @@ class WavefrontPlanner:
         goal. ``chain[:, t]`` is the cell after ``t`` moves (the goal repeats after it
         is reached), for ``t`` up to the longest ``d0`` ``[m]`` (the start's distance, -1:
         no path). Returns ``(chain [m, T] int64, blocked [m] bool)``, ``blocked`` where a
-        cell of the path after the start is occupied on ``occ`` (``None``: not checked).
+        cell of the path after the start is an ``obstacle`` ``[m, H, W]`` bool (``None``:
+        not checked).
         """
         m = dist.shape[0]
         h, w = self.canvas_shape
@@ -479,11 +519,11 @@ class WavefrontPlanner:
             chain = torch.cat([chain, jump.gather(1, chain)], 1)
             if chain.shape[1] < longest + 1:
                 jump = jump.gather(1, jump)
-        if occ is None:
+        if obstacle is None:
             return chain, torch.zeros(m, dtype=torch.bool, device=self.device)
         steps = torch.arange(chain.shape[1], device=self.device)
         ahead = (steps[None, :] >= 1) & (steps[None, :] <= d0[:, None])
-        blocked = ((occ.view(m, h * w).gather(1, chain) == OCCUPIED) & ahead).any(1)
+        blocked = (obstacle.reshape(m, h * w).gather(1, chain) & ahead).any(1)
         return chain, blocked
 
     # ------------------------------------------------------------------ views
@@ -495,7 +535,4 @@ class WavefrontPlanner:
             0 <= index < self.batch_size
         ):
             raise ValueError(f"index must be an int in [0, {self.batch_size}), got {index!r}")
-        r0, c0, h, w = (int(x) for x in self._extent[index].tolist())
-        grid = torch.ones(self.canvas_shape, dtype=torch.bool, device=self.device)
-        grid[r0 : r0 + h, c0 : c0 + w] = self.occupancy[index, r0 : r0 + h, c0 : c0 + w] == OCCUPIED
-        return grid
+        return self._interior()[index] >= OCCUPIED
