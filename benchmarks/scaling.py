@@ -1,0 +1,150 @@
+"""Asynchronous DAgger's frames/s against the number of workers, per backend (markdown table).
+
+    python benchmarks/scaling.py                        # 1 and 2 local, 2 Ray, 2 distributed
+    python benchmarks/scaling.py --arch dnc_reg --frames 4000 --repeats 2
+    python benchmarks/scaling.py --runs local:1 local:4 ray:4 distributed:4
+    python benchmarks/scaling.py --before-timing "CMD" --after-timing "CMD"
+
+A frame is one environment step collected by a worker (policy acts, expert labels) and
+used in one learner update (the trainer's whole loop: update, weight push, bookkeeping).
+The timer starts after ``--warmup`` updates, so the start of the workers (a Ray instance,
+a torch.distributed process group) and first calls are left out. ``--before-timing`` /
+``--after-timing`` run a shell command right before / after each timed part (e.g. to pause
+other work on a shared machine). The runs are interleaved in each repeat and the best of
+``--repeats`` is reported; the last column is each run's share of the local backend's
+frames/s at the same number of workers. The Ray rows need ``pip install memnav_rl[ray]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import subprocess
+import time
+
+import torch
+from torchrl.envs import TransformedEnv
+
+from memnav_rl.envs import GridNavEnv, map_set
+from memnav_rl.experts import AStarExpert
+from memnav_rl.modules import ARCHS, make_policy
+from memnav_rl.trainers import BACKENDS, AsyncDAgger
+
+DEFAULT_RUNS = ("local:1", "local:2", "ray:2", "distributed:2")
+
+
+def _env(batch_size: int, max_steps: int = 200) -> TransformedEnv:
+    return TransformedEnv(
+        GridNavEnv(map_set("train"), batch_size=[batch_size], max_steps=max_steps), AStarExpert()
+    )
+
+
+def _parse_run(text: str) -> tuple[str, int]:
+    backend, _, workers = text.partition(":")
+    if backend not in BACKENDS or not workers.isdigit() or int(workers) < 1:
+        raise argparse.ArgumentTypeError(
+            f"a run is BACKEND:WORKERS with BACKEND in {BACKENDS}, got {text!r}"
+        )
+    return backend, int(workers)
+
+
+def _hook(command: str | None) -> None:
+    if command:
+        subprocess.run(command, shell=True, check=False, stdout=subprocess.DEVNULL)
+
+
+def measure(
+    backend: str,
+    workers: int,
+    *,
+    arch: str,
+    envs: int,
+    window: int,
+    frames: int,
+    warmup: int,
+    before: str | None = None,
+    after: str | None = None,
+) -> tuple[float, float]:
+    """One run: (frames/s, mean policy lag in updates) over its timed part."""
+    torch.manual_seed(0)
+    policy = make_policy(arch)
+    fpb = envs * window
+    options = {"num_cpus": max(os.cpu_count() or 1, workers)} if backend == "ray" else {}
+    trainer = AsyncDAgger(
+        policy,
+        functools.partial(_env, envs),
+        num_workers=workers,
+        frames_per_batch=fpb,
+        total_frames=fpb * warmup + frames,
+        mode="async",
+        optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
+        progress_bar=False,
+        backend=backend,
+        backend_options=options,
+    )
+    lags: list[float] = []
+    t_start, timed = None, 0
+    try:
+        with trainer:
+            for batch in trainer.collect():
+                metrics = trainer.update(batch)
+                trainer.push_weights()
+                if trainer.counters["updates"] == warmup:
+                    _hook(before)
+                    t_start = time.perf_counter()
+                elif t_start is not None:
+                    timed += batch.numel()
+                    lags.append(metrics.get("policy_lag", 0.0))
+            elapsed = time.perf_counter() - t_start
+            _hook(after)
+            t_start = None
+    finally:
+        if t_start is not None:
+            _hook(after)
+    return timed / elapsed, sum(lags) / max(len(lags), 1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", type=_parse_run,
+                        default=[_parse_run(r) for r in DEFAULT_RUNS],
+                        help="BACKEND:WORKERS, e.g. local:2 ray:2 distributed:2")
+    parser.add_argument("--arch", default="lstm", choices=ARCHS)
+    parser.add_argument("--envs", type=int, default=16, help="environments per worker (B)")
+    parser.add_argument("--window", type=int, default=5, help="j_max: steps per update (T)")
+    parser.add_argument("--frames", type=int, default=4000, help="timed frames per run")
+    parser.add_argument("--warmup", type=int, default=10, help="updates before the timer")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--before-timing", default=None, help="shell command before each timed part")
+    parser.add_argument("--after-timing", default=None, help="shell command after each timed part")
+    args = parser.parse_args()
+
+    torch.set_num_threads(1)
+    results: dict[tuple[str, int], list[tuple[float, float]]] = {r: [] for r in args.runs}
+    for _ in range(args.repeats):
+        for backend, workers in args.runs:
+            fps, lag = measure(
+                backend, workers, arch=args.arch, envs=args.envs, window=args.window,
+                frames=args.frames, warmup=args.warmup,
+                before=args.before_timing, after=args.after_timing,
+            )
+            results[(backend, workers)].append((fps, lag))
+            print(f"{backend}:{workers}: {fps:.0f} frames/s", flush=True)
+
+    best = {run: max(r) for run, r in results.items()}
+    print(
+        f"\nAsync DAgger scaling ({args.arch}, {args.envs} envs x window {args.window} per "
+        f"worker, {os.cpu_count()} CPU cores, torch {torch.__version__}, 1 torch thread per "
+        f"process; best of {args.repeats})\n"
+    )
+    print("| backend | workers | frames/s | mean policy lag (updates) | × local, same workers |")
+    print("|---|---|---|---|---|")
+    for (backend, workers), (fps, lag) in best.items():
+        local = best.get(("local", workers))
+        share = f"{fps / local[0]:.2f}" if local else "–"
+        print(f"| {backend} | {workers} | {fps:.0f} | {lag:.2f} | {share} |")
+
+
+if __name__ == "__main__":
+    main()
