@@ -15,12 +15,14 @@ Algorithm 1's learner threads, ``B`` environments each) are built by a *backend*
   machine) or ``"submitit"`` (SLURM jobs). Weights go through TorchRL's
   ``DistributedWeightSyncScheme``.
 
-On the two remote backends the learner's weights reach each worker right after the
-update, before the worker starts its next ``[B, T]`` window (``update_after_each_batch``
-for Ray, ``update_interval=1`` for torch.distributed): a worker that is collecting when an
-update lands gets it before its next window, so a window is acted by one version (the
-``"policy_version"`` stamped on its frames, whose lag behind the learner is logged as on the
-local backend).
+On the two remote backends the learner's weights are sent after each update to the worker
+whose window was just handed over, before it is released for its next ``[B, T]`` window
+(``update_after_each_batch`` for Ray, ``update_interval=1`` for torch.distributed): a
+worker that is collecting when an update lands gets it with its next window. Ray applies
+them before the window starts (an actor runs one call at a time, so a window is acted by
+one version); torch.distributed's receiver thread applies them as they arrive, possibly a
+few steps into the window. The ``"policy_version"`` stamped on the frames and its lag
+behind the learner are logged as on the local backend.
 
 Faults: a worker that dies raises in the learner on every backend (the trainer turns it
 into :class:`~memnav_rl.trainers.WorkerError` and saves ``last.pt``); none restarts a
