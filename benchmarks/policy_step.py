@@ -10,6 +10,10 @@ Prints a markdown table; the figure per arch is the best of ``--repeats`` median
 
     python benchmarks/policy_step.py [--batch 64] [--steps 5] [--threads 2] [--repeats 3]
         [--archs lstm gru transformer lru] [--kwargs '{"transformer": {"gated": false}}']
+        [--device cuda]
+
+``--device`` runs policies and data there (default cpu); on CUDA every timed call ends
+with a synchronisation, so the figures include the kernels' run time.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from torchrl.modules import set_recurrent_mode
 from memnav_rl.modules import ARCHS, make_policy
 
 
-def _batch(policy, batch: int, steps: int, seed: int = 0) -> TensorDict:
+def _batch(policy, batch: int, steps: int, seed: int = 0, device: str = "cpu") -> TensorDict:
     """A ``[batch, steps]`` tensordict with observations, resets and a zero start state."""
     g = torch.Generator().manual_seed(seed)
     td = TensorDict(
@@ -40,15 +44,17 @@ def _batch(policy, batch: int, steps: int, seed: int = 0) -> TensorDict:
     primer = policy.make_tensordict_primer()
     for key, spec in primer.primers.items(True, True):
         td.set(key, torch.zeros(batch, steps, *spec.shape, dtype=spec.dtype))
-    return td
+    return td.to(device)
 
 
-def _time(fn, iters: int) -> tuple[float, float]:
+def _time(fn, iters: int, device: torch.device) -> tuple[float, float]:
     """Median wall-clock and median process CPU time of ``fn``, in seconds."""
     wall, cpu = [], []
     for _ in range(iters):
         w0, c0 = time.perf_counter(), time.process_time()
         fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         wall.append(time.perf_counter() - w0)
         cpu.append(time.process_time() - c0)
     return statistics.median(wall), statistics.median(cpu)
@@ -66,7 +72,9 @@ def main() -> None:
         "--kwargs", type=json.loads, default={},
         help='JSON {arch: make_policy kwargs}, e.g. \'{"transformer": {"context": 64}}\'',
     )
+    parser.add_argument("--device", default="cpu", help="where policies and data live")
     args = parser.parse_args()
+    device = torch.device(args.device)
     if not isinstance(args.kwargs, dict) or set(args.kwargs) - set(ARCHS):
         parser.error(f"--kwargs must map arch names from {ARCHS} to kwargs, got {args.kwargs!r}")
     archs = [a for a in ARCHS if a in args.archs or a == "lstm"]
@@ -75,9 +83,9 @@ def main() -> None:
 
     cases = {}
     for arch in archs:
-        policy = make_policy(arch, **args.kwargs.get(arch, {}))
-        data = _batch(policy, args.batch, args.steps)
-        labels = torch.randint(0, 4, (args.batch, args.steps))
+        policy = make_policy(arch, **args.kwargs.get(arch, {})).to(device)
+        data = _batch(policy, args.batch, args.steps, device=args.device)
+        labels = torch.randint(0, 4, (args.batch, args.steps)).to(device)
         step = data[:, 0].clone()
 
         def train_step(policy=policy, data=data, labels=labels):
@@ -101,7 +109,8 @@ def main() -> None:
     best = {arch: [float("inf")] * 4 for arch in archs}
     for _ in range(args.repeats):
         for arch, (train_step, collect_step) in cases.items():
-            figures = (*_time(train_step, args.iters), *_time(collect_step, args.iters))
+            figures = (*_time(train_step, args.iters, device),
+                       *_time(collect_step, args.iters, device))
             best[arch] = [min(a, b) for a, b in zip(best[arch], figures)]
 
     per_step = {a: (v[0] / args.steps, v[1] / args.steps, v[2]) for a, v in best.items()}
@@ -119,7 +128,8 @@ def main() -> None:
     print(
         f"\nB={args.batch}, T={args.steps}, recurrent mode for fwd+bwd (figures per time step);"
         f" collection = one sequential step of the whole batch without gradients;"
-        f" {args.threads} thread(s), torch {torch.__version__}; best of {args.repeats} medians"
+        f" {args.threads} thread(s), device {args.device}, torch {torch.__version__};"
+        f" best of {args.repeats} medians"
         f" of {args.iters} calls." + (f" kwargs: {json.dumps(args.kwargs)}." if args.kwargs else "")
     )
 

@@ -19,11 +19,13 @@ One observation, for all envs at once:
 1. *Mapping.* The scan is inverted through the beam table as in
    :func:`~memnav_rl.experts.occupancy.update_occupancy` (frees before hits; a hit marked
    only when exactly one cell of the beam's tie set is unknown and none is already an
-   obstacle or outside the map), as ``[B, num_beams, K]`` gathers and one scatter per pass.
-   The marks of one scan do not depend on the order of its beams (a beam whose tie set
+   obstacle or outside the map), as ``[m, num_beams, K]`` gathers and one scatter per
+   pass, ``m`` the envs on a cell not yet scanned in the episode (a scan is a function of
+   the cell). The maps sit on a canvas padded by the beams' reach, with the cells outside
+   each env's extent marked, so a beam cell's state and whether it is inside the map are
+   one gather. The marks of one scan do not depend on the order of its beams (a beam whose tie set
    holds a cell another beam marks is ambiguous or explained either way), so the batched
-   pass marks exactly the cells of the sequential one. A cell already scanned in the
-   episode is not mapped again.
+   pass marks exactly the cells of the sequential one.
 2. *Plan check.* The plan is stored as a ``[B, H, W]`` index field (the position of each
    cell along the path, -1 off it). The robot is on its plan if its cell's index is at
    least the plan's usable start; a new obstacle whose index is at least the robot's
@@ -38,15 +40,17 @@ One observation, for all envs at once:
 
 Host synchronisation: the labels and the maps never leave the device. To size the work,
 each call reads a few scalars back: whether any position is outside its map, how many envs
-replan and how many of them search, the longest path to read out, and every 8 wavefront
-iterations whether the wavefront is still moving. That is a few bytes per step, whatever
-``B``.
+map a scan, how many replan and how many of them search, the longest path to read out, and
+every 8 wavefront iterations whether the wavefront is still moving (and, on reset calls,
+whether the goals and boxes are valid). That is a few bytes per step, whatever ``B``.
 
 Where the device has no float64 (Apple's ``mps``), the readings are compared with the
 table in float32; on every other device in float64, as the numba kernels do.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import torch
@@ -186,10 +190,6 @@ class WavefrontPlanner:
         d_row, d_col, entry, n_valid, max_range = table_arrays(table)
         self._num_beams = entry.shape[0]
         self._cmp = torch.float32 if dev.type == "mps" else torch.float64
-        self._entry = torch.as_tensor(entry, device=dev).to(self._cmp)
-        k = entry.shape[1]
-        self._valid = torch.as_tensor(np.arange(k) < n_valid[:, None], device=dev)
-        self._n_valid = torch.as_tensor(n_valid, device=dev)
         self._max_range = max_range
         # The maps live on a canvas padded by the beams' reach, the cells outside an env's
         # extent holding _OUTSIDE: one gather then gives a beam cell's state and whether it
@@ -201,7 +201,20 @@ class WavefrontPlanner:
         self._maps = torch.full((n * cells + 1,), _OUTSIDE, dtype=torch.uint8, device=dev)
         self._spare = n * cells
         self._env_base = torch.arange(n, device=dev) * cells
-        self._beam_offset = torch.as_tensor(d_row * self._padded[1] + d_col, device=dev)
+        # Beams in two groups by the number of cells they enter (most enter 5-7 cells, the
+        # four diagonals 12), each padded only to its own longest beam: less work per scan.
+        offset = d_row * self._padded[1] + d_col
+        short = int(np.quantile(n_valid, 0.9, method="higher"))
+        self._groups = []
+        for beams in (np.flatnonzero(n_valid <= short), np.flatnonzero(n_valid > short)):
+            if beams.size:
+                k = int(n_valid[beams].max())
+                as_t = functools.partial(torch.as_tensor, device=dev)
+                self._groups.append((
+                    as_t(beams), as_t(offset[beams, :k]),
+                    as_t(entry[beams, :k]).to(self._cmp),
+                    as_t(np.arange(k) < n_valid[beams, None]), as_t(n_valid[beams]),
+                ))
         self._interior()[:] = UNKNOWN  # until the first reset, the whole canvas is the map
         small = torch.int16 if h * w < torch.iinfo(torch.int16).max else torch.int32
         self.distance = torch.full((n, h, w), _UNSEEN, dtype=small, device=dev)
@@ -418,8 +431,8 @@ class WavefrontPlanner:
         ``envs`` ``[m]``.
 
         Returns ``(cells [m, num_beams] int64, marked [m, num_beams] bool)``: the canvas
-        cell ``row * W + col`` each beam marked occupied, where ``marked`` (a cell may
-        appear twice).
+        cell ``row * W + col`` each beam marked occupied, where ``marked`` (beams in group
+        order; a cell may appear twice).
         """
         maps = self._maps
         spare = self._spare
@@ -428,24 +441,31 @@ class WavefrontPlanner:
         here = self._env_base[envs] + (r + pad) * pw + (c + pad)  # [m] flat padded cells
         state = maps[here]
         maps[torch.where(state == UNKNOWN, here, spare)] = FREE
-        cells = here[:, None, None] + self._beam_offset  # [m, num_beams, K]
-        state = maps.take(cells)
-        inside = state != _OUTSIDE
-        reading = scans.to(self._cmp)[:, :, None]
-        valid = self._valid
-        before = valid & (self._entry < reading - _TOL)  # entered before the reading
-        # pass 1: those cells are free, up to the first one outside the map
-        free = before & ((~inside).cumsum(-1) == 0) & (state == UNKNOWN)
-        maps[torch.where(free, cells, spare)] = FREE
-        # pass 2: the hit cell, where it is unambiguous
-        has_hit = (before.sum(-1) < self._n_valid) & ~(before & ~inside).any(-1)
-        has_hit &= reading[..., 0] < self._max_range - _TOL
-        tie = valid & (self._entry >= reading - _TOL) & (self._entry <= reading + _TOL)
-        state = maps.take(cells)
-        explained = (tie & (state >= OCCUPIED)).any(-1)  # occupied, or outside the map
-        cand = tie & (state == UNKNOWN)
-        marked = has_hit & ~explained & (cand.sum(-1) == 1)
-        cell = torch.where(marked, (cells * cand).sum(-1), spare)  # the one candidate
+        # pass 1, every beam: cells entered before the reading are free, up to the first
+        # one outside the map
+        beams = []
+        for index, offset, entry, valid, n_valid in self._groups:
+            cells = here[:, None, None] + offset  # [m, beams of the group, K]
+            state = maps.take(cells)
+            inside = state != _OUTSIDE
+            reading = scans[:, index].to(self._cmp)[:, :, None]
+            before = valid & (entry < reading - _TOL)
+            free = before & ((~inside).cumsum(-1) == 0) & (state == UNKNOWN)
+            maps[torch.where(free, cells, spare)] = FREE
+            has_hit = (before.sum(-1) < n_valid) & ~(before & ~inside).any(-1)
+            has_hit &= reading[..., 0] < self._max_range - _TOL
+            tie = valid & (entry >= reading - _TOL) & (entry <= reading + _TOL)
+            beams.append((cells, has_hit, tie))
+        # pass 2, on the map after every free of the scan: the hit cell, where unambiguous
+        found = []
+        for cells, has_hit, tie in beams:
+            state = maps.take(cells)
+            explained = (tie & (state >= OCCUPIED)).any(-1)  # occupied, or outside the map
+            cand = tie & (state == UNKNOWN)
+            marked = has_hit & ~explained & (cand.sum(-1) == 1)
+            found.append((marked, torch.where(marked, (cells * cand).sum(-1), spare)))
+        marked = torch.cat([f[0] for f in found], 1)
+        cell = torch.cat([f[1] for f in found], 1)  # the one candidate, or the spare cell
         maps[cell] = OCCUPIED
         maps[spare] = _OUTSIDE
         local = cell - self._env_base[envs, None]
