@@ -505,7 +505,7 @@ class WavefrontPlanner:
         steps = torch.arange(chain.shape[1], device=self.device)
         on = steps[None, :] <= d0[:, None]  # the path's cells, d0 + 1 of them (none: -1)
         rows = torch.full((m, h * w + 1), -1, dtype=self._plan_idx.dtype, device=self.device)
-        rows.scatter_(1, torch.where(on, chain, h * w), steps.to(rows.dtype).expand(m, -1))
+        rows.scatter_(1, torch.where(on, chain, h * w), steps.to(rows.dtype).expand(m, -1).contiguous())
         self._plan_idx[envs] = rows[:, :-1].view(m, h, w)
         self._plan_len[envs] = d0 + 1
         self._plan_lo[envs] = 0
