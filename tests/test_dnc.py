@@ -252,3 +252,47 @@ def test_a_state_without_is_init_raises_naming_init_tracker():
     seq = TensorDict({"x": x, "dnc": nexts[:, -1].unsqueeze(1).expand(B, T)}, [B, T])
     with set_recurrent_mode(True), pytest.raises(KeyError, match="is_init"):
         module(seq)
+
+
+def _where_reset(state, rows):
+    """The reference reset: every state tensor zeroed on ``rows`` by ``torch.where``."""
+    mask = torch.zeros(B, dtype=torch.bool)
+    mask[rows] = True
+    return {k: torch.where(mask.view(-1, *([1] * (v.dim() - 1))), 0.0, v) for k, v in state.items()}
+
+
+def test_a_partial_reset_keeps_the_link_and_memory_whose_reset_rows_are_zero_already():
+    """The collector's primer leaves zeros on the rows that start an episode: the reset then
+    copies neither the N × N link nor the memory, with the values of torch.where."""
+    module = _module()
+    x, is_init = _sequence()
+    _, nexts = _run_sequential(module, x[:, :3], is_init[:, :3])
+    state = {k: v.clone() for k, v in nexts[:, -1].items()}
+    assert all(state[k][0].abs().sum() > 0 for k in ("link", "memory"))
+    is_init = torch.tensor([True, False, False])
+    zeroed = _where_reset(state, [0])
+    got = module._reset(zeroed, is_init)
+    assert got["link"] is zeroed["link"] and got["memory"] is zeroed["memory"]
+    # a state whose reset row is not zero yet is zeroed there, as torch.where does
+    got = module._reset(state, is_init)
+    for key in MEMORY_STATE_KEYS + CONTROLLER_KEYS:
+        assert torch.equal(got[key], zeroed[key]), key
+    assert got["link"] is not state["link"] and state["link"][0].abs().sum() > 0
+
+
+def test_a_partial_reset_of_a_state_with_gradient_gives_torch_wheres_gradient():
+    module = _module(detach_memory=False)
+    g = torch.Generator().manual_seed(4)
+    state = {
+        k: torch.randn(B, *s, generator=g, dtype=torch.float64).requires_grad_()
+        for k, s in module.state_shapes().items()
+    }
+    weights = {k: torch.randn(v.shape, generator=g, dtype=torch.float64) for k, v in state.items()}
+    is_init = torch.tensor([False, True, False])
+    for key in ("link", "memory", "usage", "controller_h"):
+        got = module._reset(state, is_init)[key]
+        ref = _where_reset(state, [1])[key]
+        assert torch.equal(got, ref)
+        (g_got,) = torch.autograd.grad((got * weights[key]).sum(), state[key])
+        (g_ref,) = torch.autograd.grad((ref * weights[key]).sum(), state[key])
+        assert torch.equal(g_got, g_ref) and g_got[1].abs().sum() == 0, key

@@ -271,3 +271,29 @@ def test_a_recurrent_window_gives_the_same_parameter_gradients_with_and_without_
     assert all(g.abs().sum() > 0 for g in g1.values())
     for name in g0:
         torch.testing.assert_close(g0[name], g1[name], atol=1e-12, rtol=0, msg=name)
+
+
+def test_without_gradient_the_step_runs_without_an_autograd_node(monkeypatch):
+    """Acting (no_grad, or a ξ that needs no gradient): the same compiled pass, the same
+    state_t, but no autograd Function and nothing kept for a backward pass."""
+    mem = DNCMemory(9, 4, 2).to(F64)
+    g = torch.Generator().manual_seed(21)
+    state = _warm_state(mem, 4, g)
+    xi = torch.randn(4, mem.interface_size, generator=g, dtype=F64)
+    ref = mem.truncated_step(xi.clone().requires_grad_(), state)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the autograd Function ran without a gradient to compute")
+
+    monkeypatch.setattr(_memory_kernel._MemoryStep, "apply", refuse)
+    out = {k: torch.empty(2, *v.shape, dtype=F64)[1] for k, v in state.items()}
+    with torch.no_grad():
+        got_no_grad = mem.truncated_step(xi.clone().requires_grad_(), state, out=out)
+    got_constant = mem.truncated_step(xi, state)
+    for got in (got_no_grad, got_constant):
+        for key in STATE_KEYS:
+            assert torch.equal(got[key], ref[key].detach()), key
+            assert not got[key].requires_grad and got[key].grad_fn is None
+    assert got_no_grad["link"] is out["link"]
+    with pytest.raises(AssertionError, match="autograd Function"):
+        mem.truncated_step(xi.clone().requires_grad_(), state)

@@ -517,18 +517,27 @@ def _one_or_all(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous()
 
 
+def _run_forward(eps, state, dest, xi):
+    """The compiled forward pass: (read vectors ``[B, R, W]``, the arrays backward needs).
+
+    ``state`` and ``dest`` are the six tensors of ``_STATE`` (``dest`` receives state_t).
+    """
+    batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
+    reads = xi.new_empty(batch, heads, width)
+    xi_np = _np(xi)
+    eps = np.full(1, eps, dtype=xi_np.dtype)
+    state_np = [_np(t) for t in state]
+    dest_np = [_np(t) for t in dest]
+    parts, saved = _step_forward(xi_np, *state_np, eps, *dest_np, _np(reads))
+    return reads, (xi_np, eps, state_np, dest_np, parts, saved)
+
+
 class _MemoryStep(torch.autograd.Function):
     """ξ ``[B, I]`` → read vectors ``[B, R, W]``; the rest of state_t is written into ``dest``."""
 
     @staticmethod
     def forward(ctx, eps, state, dest, xi):
-        batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
-        reads = xi.new_empty(batch, heads, width)
-        xi_np = _np(xi)
-        eps = np.full(1, eps, dtype=xi_np.dtype)
-        state_np = [_np(t) for t in state]
-        dest_np = [_np(t) for t in dest]
-        parts, saved = _step_forward(xi_np, *state_np, eps, *dest_np, _np(reads))
+        reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(eps, state, dest, xi)
         # numpy arrays, not save_for_backward: the state and ``dest`` may be time slices of
         # buffers whose other slices are written later (which bumps the shared version
         # counter); these slices themselves are never written again.
@@ -593,7 +602,13 @@ def memory_step(
         new[key] = given if usable else torch.empty(ref.shape, dtype=ref.dtype, device=ref.device)
     dest = [new[k] for k in _STATE]
     dest[5] = dest[5][:, 0]
-    new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), xi.contiguous())
+    xi = xi.contiguous()
+    if torch.is_grad_enabled() and xi.requires_grad:
+        new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), xi)
+    else:
+        # Nothing to differentiate (acting under no_grad, or a constant ξ): the same compiled
+        # pass, without the autograd node and the arrays it keeps for backward.
+        new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi)[0]
     for key, given in out.items():
         if given is not new[key]:
             given.copy_(new[key].detach())

@@ -261,9 +261,15 @@ class DNCModule(TensorDictModuleBase):
         }
 
     def _read_state(
-        self, tensordict: TensorDictBase, batch_shape: torch.Size, x: torch.Tensor, batch: int
+        self,
+        tensordict: TensorDictBase,
+        batch_shape: torch.Size,
+        x: torch.Tensor,
+        batch: int,
+        recurrent: bool | None = None,
     ) -> dict[str, torch.Tensor]:
         """Gather the incoming state as ``[batch, ...]`` (the first step's, in recurrent mode)."""
+        recurrent = self.recurrent_mode if recurrent is None else recurrent
         state = {}
         zeros = None
         for name, shape in self.state_shapes().items():
@@ -278,7 +284,7 @@ class DNCModule(TensorDictModuleBase):
                     f"state {key!r} has shape {tuple(value.shape)}, expected "
                     f"{(*batch_shape, *shape)} (batch dims {tuple(batch_shape)} then {shape})"
                 )
-            if self.recurrent_mode:
+            if recurrent:
                 value = value.reshape(batch, batch_shape[-1], *shape)[:, 0]
             state[name] = value.reshape(batch, *shape)
         return state
@@ -355,10 +361,23 @@ class DNCModule(TensorDictModuleBase):
                 )
                 for k, v in state.items()
             }
-        return {
-            k: torch.where(is_init.view(-1, *([1] * (v.dim() - 1))), 0.0, v)
-            for k, v in state.items()
-        }
+        rows = None
+        reset = {}
+        for k, v in state.items():
+            if k not in _BROADCAST_ZERO:
+                reset[k] = torch.where(is_init.view(-1, *([1] * (v.dim() - 1))), 0.0, v)
+                continue
+            # The large states (the N × N link, the memory): only the reset rows are read
+            # and written. Rows that hold zeros already (as the collector's primer leaves
+            # them at an episode start) need no copy of the state; otherwise a copy with
+            # those rows zeroed, the values (and gradient) of the torch.where above.
+            if rows is None:
+                rows = is_init.nonzero().squeeze(-1)
+            if not v.requires_grad and not bool(v.index_select(0, rows).any()):
+                reset[k] = v
+            else:
+                reset[k] = v.index_fill(0, rows, 0.0)
+        return reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Run one step (sequential mode) or every step of the last batch dim (recurrent)."""
@@ -374,7 +393,8 @@ class DNCModule(TensorDictModuleBase):
             present = [k for k in self._state_entries.values() if k in tensordict.keys(True)]
             if present:
                 raise missing_is_init_error("DNCModule", self.is_init_key, present[0])
-        if self.recurrent_mode:
+        recurrent = self.recurrent_mode
+        if recurrent:
             if len(batch_shape) == 0:
                 raise ValueError(
                     "recurrent mode needs a time dim: got a tensordict with batch_size []"
@@ -389,13 +409,13 @@ class DNCModule(TensorDictModuleBase):
             init = torch.zeros(batch, steps, dtype=torch.bool, device=x.device)
         else:
             init = is_init.reshape(batch, steps)
-        state = self._carry(self._read_state(tensordict, batch_shape, x, batch))
+        state = self._carry(self._read_state(tensordict, batch_shape, x, batch, recurrent))
 
         # In recurrent mode with a detached memory, each step writes its memory state straight
         # into the time slice of a [T, B, ...] buffer (contiguous per step, read as the next
         # step's state): no per-step allocation, no stacking; returned as [B, T, ...] views.
         buffers = {}
-        if self.recurrent_mode and self.detach_memory:
+        if recurrent and self.detach_memory:
             shapes = self.memory.state_shapes()
             buffers = {
                 k: x.new_empty(steps, batch, *shapes[k]) for k in STATE_KEYS if k != "read_vectors"
@@ -412,7 +432,7 @@ class DNCModule(TensorDictModuleBase):
             state = self._carry(new)
 
         shapes = self.state_shapes()
-        if self.recurrent_mode:
+        if recurrent:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
             for name in self.state_names:
                 if name in buffers:
