@@ -20,7 +20,7 @@ from torch.overrides import TorchFunctionMode
 from torchrl.envs import Compose, TransformedEnv
 
 from memnav_rl.envs import GridNavEnv
-from memnav_rl.envs.lidar import lidar_scan
+from memnav_rl.envs.lidar import beam_table, lidar_scan
 from memnav_rl.experts import (
     ACTION_DELTAS,
     UNREACHABLE_ACTION,
@@ -101,8 +101,52 @@ def test_hand_worked_detour_replans_once(planner_cls):
     assert (int(a[0]), bool(ok[0])) == (UNREACHABLE_ACTION, True)
 
 
-def _offset_worlds(rng, n_env, canvas, density):
-    """Random walled maps of random sizes at random places on a wall canvas."""
+@pytest.mark.parametrize("planner_cls", [WavefrontPlanner, IncrementalPlanner])
+def test_hand_worked_obstacle_behind_the_robot_and_one_scan_per_cell(planner_cls):
+    # 7 x 16 room, border walls, goal (3, 14). Not a drivable trajectory: the positions
+    # jump along the plan, to reach the case of a new obstacle on the plan behind the robot.
+    room = torch.ones(1, 7, 16, dtype=torch.bool)
+    room[0, 1:-1, 1:-1] = False
+    wall = room.clone()
+    wall[0, 3, 8] = True
+    goal = np.array([[3, 14]])
+    planner = planner_cls(1, (7, 16))
+
+    def observe(grid, cell, reset=None):
+        pos = np.array([cell])
+        a, ok = planner.observe(lidar_scan(grid, torch.as_tensor(pos)), pos, goal, reset=reset)
+        return int(a[0]), bool(ok[0]), np.asarray(planner.num_searches).tolist()
+
+    # all unknown beyond 5 m: the plan runs straight right along row 3, (3, 1) ... (3, 14)
+    assert observe(room, (3, 1), [True]) == (1, True, [1])
+    assert np.asarray(planner.occupancy)[0, 3, 6:9].tolist() == [1, 0, 0]  # 4.5 m, 5.5, 6.5
+    # at (3, 12), plan index 11, the 180° beam hits (3, 8) at 3.5 m: on the plan, but behind
+    # the robot, so the plan ahead still holds (no search)
+    assert observe(wall, (3, 12)) == (1, True, [1])
+    assert np.asarray(planner.occupancy)[0, 3, 8] == 2
+    # back at (3, 2), plan index 1: the plan from there runs into (3, 8), so the robot is off
+    # its usable part; re-read, blocked, one search. Shortest way round: 14 moves, down first
+    assert observe(wall, (3, 2)) == (0, True, [2])
+
+    # one scan per cell and episode: a second scan at the same cell is not mapped, even one
+    # that reads further (a wall at (3, 3) first hides the cells behind it)
+    near = room.clone()
+    near[0, 3, 3] = True
+    planner = planner_cls(1, (7, 16))
+    observe(near, (3, 1), [True])
+    before = np.asarray(planner.occupancy).copy()
+    assert before[0, 3, 3:5].tolist() == [2, 0]
+    observe(room, (3, 1))
+    np.testing.assert_array_equal(np.asarray(planner.occupancy), before)
+
+
+def _offset_worlds(rng, n_env, canvas, density, kind="walled"):
+    """Random maps of random sizes at random places on a canvas, and the grid the lidar
+    sees: ``"walled"``, a wall ring inside each map; ``"open"``, no ring (the beams reach
+    the map's edge, beyond it is wall); ``"beyond"``, no ring and the world goes on past
+    the map's edge with random obstacles that the lidar sees but the robot may not enter
+    (the planner's extent is only part of the world)."""
+    walled = kind == "walled"
     hc, wc = canvas
     grid = np.ones((n_env, hc, wc), dtype=bool)
     extents = np.zeros((n_env, 4), dtype=np.int64)
@@ -112,30 +156,38 @@ def _offset_worlds(rng, n_env, canvas, density):
         h, w = int(rng.integers(5, hc + 1)), int(rng.integers(5, wc + 1))
         r0, c0 = int(rng.integers(0, hc - h + 1)), int(rng.integers(0, wc - w + 1))
         g = rng.random((h, w)) < density
-        g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = True
+        if walled:
+            g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = True
         free = np.argwhere(~g)
         while len(free) < 2:
-            g[1:-1, 1:-1] = False
+            g[int(walled) : h - int(walled), int(walled) : w - int(walled)] = False
             free = np.argwhere(~g)
         i, j = rng.choice(len(free), 2, replace=False)
         grid[b, r0 : r0 + h, c0 : c0 + w] = g
         extents[b] = (r0, c0, h, w)
         starts[b], goals[b] = free[i] + (r0, c0), free[j] + (r0, c0)
-    return grid, extents, starts, goals
+    seen = grid.copy()
+    if kind == "beyond":
+        rows, cols = np.arange(hc)[None, :, None], np.arange(wc)[None, None, :]
+        r0, c0, h, w = (extents[:, k, None, None] for k in range(4))
+        outside = (rows < r0) | (rows >= r0 + h) | (cols < c0) | (cols >= c0 + w)
+        seen[outside] = rng.random(int(outside.sum())) < density
+    return grid, extents, starts, goals, seen
 
 
+@pytest.mark.parametrize("kind", ["walled", "open", "beyond"])
 @pytest.mark.parametrize("device", _DEVICES)
-def test_equals_numba_on_random_worlds_with_offsets_and_inactive_envs(device):
+def test_equals_numba_on_random_worlds_with_offsets_and_inactive_envs(device, kind):
     rng = np.random.default_rng(1)
     n_env, canvas = 24, (14, 16)
-    grid, extents, pos, goals = _offset_worlds(rng, n_env, canvas, 0.25)
+    grid, extents, pos, goals, seen = _offset_worlds(rng, n_env, canvas, 0.25, kind)
     numba = IncrementalPlanner(n_env, canvas)
     wave = WavefrontPlanner(n_env, canvas, device=device)
     reset = np.ones(n_env, dtype=bool)
     moves = np.array(ACTION_DELTAS)
     n_unreachable = n_reset = 0
     for step in range(120):
-        scan = lidar_scan(torch.as_tensor(grid), torch.as_tensor(pos))
+        scan = lidar_scan(torch.as_tensor(seen), torch.as_tensor(pos))
         active = rng.random(n_env) < 0.9
         a1, ok1 = numba.observe(scan, pos, goals, extents, reset=reset, active=active)
         a2, ok2 = wave.observe(scan.to(device), pos, goals, extents, reset=reset, active=active)
@@ -148,20 +200,59 @@ def test_equals_numba_on_random_worlds_with_offsets_and_inactive_envs(device):
         n_reset += int(reset.sum())
         drive = np.where(rng.random(n_env) < 0.3, rng.integers(0, 4, n_env), a1)
         target = pos + moves[drive]
-        hit = grid[np.arange(n_env), target[:, 0], target[:, 1]]
+        off = (target < 0).any(1) | (target >= canvas).any(1)  # off the canvas: a wall too
+        target = np.where(off[:, None], pos, target)
+        hit = off | grid[np.arange(n_env), target[:, 0], target[:, 1]]
         moved = active & ~hit
         pos = np.where(moved[:, None], target, pos)
         reset = active & (hit | (pos == goals).all(1))
         if reset.any():
-            g2, e2, s2, q2 = _offset_worlds(rng, n_env, canvas, 0.25)
-            grid[reset], extents[reset], pos[reset], goals[reset] = (
-                g2[reset], e2[reset], s2[reset], q2[reset],
+            g2, e2, s2, q2, v2 = _offset_worlds(rng, n_env, canvas, 0.25, kind)
+            grid[reset], extents[reset], pos[reset], goals[reset], seen[reset] = (
+                g2[reset], e2[reset], s2[reset], q2[reset], v2[reset],
             )
     assert n_unreachable > 0
     # searches beyond the one per episode start: newly seen obstacles blocked plans
     assert int(numba.num_searches.sum()) > n_reset + 50
     for b in range(n_env):
         np.testing.assert_array_equal(wave.planning_grid(b).cpu().numpy(), numba.planning_grid(b))
+
+
+def test_equals_numba_on_arbitrary_scans_and_teleports():
+    # Readings need not come from any world: each beam reads one of its own cells' entry
+    # distances (corner ties on the diagonals included) or max range, the robot jumps to a
+    # random cell of a small box each step, so beams leave the box, meet outside cells
+    # before or at their reading, and maps accumulate contradictions. Same maps, labels
+    # and searches.
+    rng = np.random.default_rng(3)
+    n_env, canvas = 32, (12, 12)
+    table = beam_table()
+    entry = table.entry.numpy().astype(np.float64)
+    n_valid = table.valid.numpy().sum(1)
+    numba, wave = IncrementalPlanner(n_env, canvas), WavefrontPlanner(n_env, canvas)
+    extents = np.zeros((n_env, 4), dtype=np.int64)
+    goals = np.zeros((n_env, 2), dtype=np.int64)
+    reset = np.ones(n_env, dtype=bool)
+    n_marked = 0
+    for step in range(60):
+        for b in np.flatnonzero(reset):
+            h, w = rng.integers(2, 9, size=2)
+            r0, c0 = rng.integers(0, 12 - h + 1), rng.integers(0, 12 - w + 1)
+            extents[b] = (r0, c0, h, w)
+            goals[b] = (r0 + rng.integers(h), c0 + rng.integers(w))
+        pos = extents[:, :2] + (rng.random((n_env, 2)) * extents[:, 2:]).astype(np.int64)
+        pick = (rng.random((n_env, len(n_valid))) * (n_valid + 1)).astype(np.int64)
+        drawn = entry[np.arange(len(n_valid)), np.minimum(pick, entry.shape[1] - 1)]
+        scan = np.where(pick < n_valid, drawn, table.max_range).astype(np.float32)
+        a1, ok1 = numba.observe(scan, pos, goals, extents, reset=reset)
+        a2, ok2 = wave.observe(torch.as_tensor(scan), pos, goals, extents, reset=reset)
+        np.testing.assert_array_equal(wave.occupancy.numpy(), numba.occupancy, f"step {step}")
+        np.testing.assert_array_equal(a2.numpy(), a1, err_msg=f"step {step}")
+        np.testing.assert_array_equal(ok2.numpy(), ok1, err_msg=f"step {step}")
+        np.testing.assert_array_equal(wave.num_searches.numpy(), numba.num_searches)
+        n_marked += int((numba.occupancy == 2).sum())
+        reset = rng.random(n_env) < 0.1
+    assert n_marked > 0 and not ok1.all()
 
 
 def _drive_pair(name: str, n_env: int, steps: int, device: str, seed: int = 0):
@@ -325,9 +416,9 @@ def test_auto_picks_the_torch_planner_on_cuda_and_agrees_with_numba():
     assert isinstance(env.transform.planner, WavefrontPlanner)
     rng = np.random.default_rng(2)
     n_env, canvas = 16, (14, 16)
-    grid, extents, pos, goals = _offset_worlds(rng, n_env, canvas, 0.25)
+    _, extents, pos, goals, seen = _offset_worlds(rng, n_env, canvas, 0.25, "beyond")
     numba, wave = IncrementalPlanner(n_env, canvas), WavefrontPlanner(n_env, canvas, device="cuda")
-    scan = lidar_scan(torch.as_tensor(grid), torch.as_tensor(pos))
+    scan = lidar_scan(torch.as_tensor(seen), torch.as_tensor(pos))
     a1, ok1 = numba.observe(scan, pos, goals, extents, reset=np.ones(n_env, dtype=bool))
     a2, ok2 = wave.observe(scan.cuda(), pos, goals, extents, reset=np.ones(n_env, dtype=bool))
     assert a2.device.type == "cuda"
