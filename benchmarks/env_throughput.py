@@ -11,6 +11,10 @@ and, in the same run, a single ``MiniGrid-Empty-8x8-v0`` env stepped with random
 (reset when done). Each figure is the best of ``--repeats`` timings.
 
     python benchmarks/env_throughput.py            # --threads 2 to compare
+    python benchmarks/env_throughput.py --device cuda --batch 65536 --lidar-cache off
+
+``--device`` (default cpu) puts the env there; ``--lidar-cache on|off`` forces the per-cell
+observation table or the per-step beam trace (default: the env's own choice).
 """
 
 from __future__ import annotations
@@ -68,7 +72,9 @@ def main() -> None:
         "--threads", type=int, default=1,
         help="torch intra-op threads (1 is fastest for these small ops, even on 2 cores)",
     )
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="where the env runs (default cpu)")
+    parser.add_argument("--lidar-cache", choices=("auto", "on", "off"), default="auto",
+                        help="observation table (on), beam trace each step (off), or auto")
     parser.add_argument("--maps", default="train", help="map-set name")
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 256])
     parser.add_argument("--frames", type=int, default=200_000, help="env steps per timing")
@@ -81,7 +87,8 @@ def main() -> None:
     mg_best = max(mg) if mg[0] is not None else None
     rows = []
     for b in args.batch:
-        env = GridNavEnv(args.maps, batch_size=[b], seed=0, device=args.device)
+        cache = {"auto": None, "on": True, "off": False}[args.lidar_cache]
+        env = GridNavEnv(args.maps, batch_size=[b], seed=0, device=args.device, lidar_cache=cache)
         steps = min(args.max_iters, max(200, args.frames // b))
         _loop(env, 50)
         _rollout(env, 50)
@@ -89,7 +96,8 @@ def main() -> None:
             best = max(fn(env, steps) for _ in range(args.repeats))
             rows.append((name, b, best))
 
-    print(f"torch threads: {args.threads}, device: {args.device}, maps: {args.maps!r}\n")
+    print(f"torch threads: {args.threads}, device: {args.device}, maps: {args.maps!r}, "
+          f"lidar cache: {args.lidar_cache}\n")
     print("| method | B | env steps/s | x Minigrid |")
     print("|---|---:|---:|---:|")
     for name, b, best in rows:

@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# GPU checks of issue 12, for a session that has a CUDA device (about 5 minutes; < 8 min).
+# GPU checks of issue 12, for a session that has a CUDA device (at most about 8 minutes:
+# every step has its own time limit, 470 s in all).
 #
 #   bash benchmarks/gpu_check.sh            # PYTHON=... to pick another interpreter
 #
 # 1. the CUDA-marked tests: torch planner == numba planner on cuda (random worlds, every
 #    train and interp map under a 30%-random driver), and env + lidar + expert + DNC policy
 #    with every tensor on cuda and no host copy in the step path;
-# 2. env + lidar steps/s at B = 65,536 (issue target: >= 1,000,000);
+# 2. env + lidar steps/s at B = 65,536 (issue target: >= 1,000,000), the lidar read from
+#    the per-cell observation table (the env's default for these maps) and traced per step;
 # 3. labelled steps/s (env + lidar + torch planner + 30%-random driver) at B = 65,536
 #    (issue target: >= 250,000);
 # 4. the policies' step on cuda (forward + backward of a [B, T] batch, and one collection
@@ -28,18 +30,20 @@ export MEMNAV_TEST_THREADS=1
 start=$SECONDS
 
 echo "== 1. CUDA tests"
-timeout 200 "$PYTHON" -m pytest -q -p no:cacheprovider -rs tests/test_wavefront.py -k cuda
+timeout 120 "$PYTHON" -m pytest -q -p no:cacheprovider -rs tests/test_wavefront.py -k cuda
 
 echo "== 2. env + lidar, B = 65,536 (target >= 1,000,000 steps/s)"
-timeout 120 "$PYTHON" benchmarks/env_throughput.py --device cuda --batch 65536 \
-    --max-iters 100 --repeats 2
+for cache in auto off; do
+    timeout 90 "$PYTHON" benchmarks/env_throughput.py --device cuda --batch 65536 \
+        --max-iters 50 --repeats 2 --lidar-cache "$cache"
+done
 
 echo "== 3. labelled steps, torch planner, B = 65,536 (target >= 250,000 steps/s)"
-timeout 150 "$PYTHON" benchmarks/expert_throughput.py --device cuda --planner torch \
+timeout 120 "$PYTHON" benchmarks/expert_throughput.py --device cuda --planner torch \
     --batch 65536 --steps 40 --repeats 2
 
 echo "== 4. policy step on cuda"
-timeout 60 "$PYTHON" benchmarks/policy_step.py --device cuda --archs lstm dnc \
+timeout 50 "$PYTHON" benchmarks/policy_step.py --device cuda --archs lstm dnc \
     --batch 1024 --iters 5 --repeats 2
 
 echo "gpu_check: done in $((SECONDS - start)) s"
