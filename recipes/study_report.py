@@ -7,7 +7,8 @@ in the report is computed here from those files; none is typed by hand.
 
 Aggregation: a run's figure on a test set is the mean over the three draws of that set
 (seeds 0, 1, 2 of the set generator); across training seeds we report the mean and
-Student's t 95 % interval of the mean (:func:`memnav_rl.evaluation.seed_interval`).
+Student's t 95 % interval of the mean (:func:`memnav_rl.evaluation.seed_interval`), clipped to
+the range the figure can take (0–100 % for rates, ≥ 0 otherwise).
 """
 
 from __future__ import annotations
@@ -147,8 +148,18 @@ def _fmt(mean: float, lo: float, hi: float, digits: int = 1, n: int | None = Non
     return text
 
 
-def _agg(values: Sequence[float], digits: int = 1) -> str:
-    return _fmt(*seed_interval(values), digits=digits)
+# The range each reported figure can take: its t interval is clipped to it.
+RATE, POSITIVE = (0.0, 100.0), (0.0, math.inf)
+_BOUNDS = {"success": RATE, "class_acc": RATE, "train_error_pct": RATE, "class_accuracy": RATE}
+
+
+def _bounds(metric: str) -> tuple[float, float]:
+    """(low, high) for a metric: 0–100 for the rates in %, else [0, ∞) (all are ≥ 0)."""
+    return _BOUNDS.get(metric, POSITIVE)
+
+
+def _agg(values: Sequence[float], digits: int = 1, metric: str = "") -> str:
+    return _fmt(*seed_interval(values, bounds=_bounds(metric)), digits=digits)
 
 
 def _group(runs: Iterable[RunResult], protocol: str) -> dict[str, list[RunResult]]:
@@ -170,7 +181,7 @@ def aggregate_rows(runs: Sequence[RunResult], protocol: str) -> list[dict]:
                        "kind": kind, "seeds": len(group)}
                 for m in METRICS:
                     vals = [run_metrics(r, test_set, kind)[m] for r in group]
-                    mean, lo, hi = seed_interval(vals)
+                    mean, lo, hi = seed_interval(vals, bounds=_bounds(m))
                     row.update({m: mean, f"{m}_lo": lo, f"{m}_hi": hi})
                 paper = PAPER_RESULTS.get(test_set, {}).get(name, {}).get(kind)
                 if paper:
@@ -195,7 +206,8 @@ def _table_iii_iv(runs: Sequence[RunResult], protocol: str, test_set: str) -> st
                     if paper else "–")
             lines.append(
                 f"| {ARCH_NAMES.get(name, name)} | {KIND_NAMES[kind]} | {len(group)} "
-                f"| {_agg([x['success'] for x in m])} | {_agg([x['class_acc'] for x in m])} "
+                f"| {_agg([x['success'] for x in m], metric='success')} "
+                f"| {_agg([x['class_acc'] for x in m], metric='class_acc')} "
                 f"| {_agg([x['astar'] for x in m], 3)} | {ptxt} |"
             )
     return "\n".join(lines)
@@ -230,13 +242,13 @@ def vc_rows(runs: Sequence[RunResult], protocol: str) -> list[dict]:
     """Table II aggregated: per (arch, action) the mean and interval of each VC figure."""
     rows = []
     for name, group in _group(runs, protocol).items():
-        radius = seed_interval([_float(r.vc[0]["radius"]) for r in group if r.vc])
+        radius = seed_interval([_float(r.vc[0]["radius"]) for r in group if r.vc], bounds=POSITIVE)
         for action in ACTIONS:
             row = {"protocol": protocol, "name": name, "class": action, "seeds": len(group),
                    "radius": radius[0], "radius_lo": radius[1], "radius_hi": radius[2]}
             for col in ("eta_est", "margin", "n_support", "train_error_pct"):
                 vals = [_float(v[col]) for r in group for v in r.vc if v["class"] == action]
-                mean, lo, hi = seed_interval(vals)
+                mean, lo, hi = seed_interval(vals, bounds=_bounds(col))
                 row.update({col: mean, f"{col}_lo": lo, f"{col}_hi": hi})
             paper = PAPER_TABLE_II.get(name)
             if paper:
@@ -265,7 +277,7 @@ def _table_ii(runs: Sequence[RunResult], protocol: str) -> str:
             cells = []
             for action in ACTIONS:
                 vals = [_float(v[col]) for r in group for v in r.vc if v["class"] == action]
-                text = _agg(vals, digits)
+                text = _agg(vals, digits, metric=col)
                 if paper:  # PAPER_TABLE_II: (eta, margin, nSV, training error %) per action
                     text += f" (paper {paper[1][action][k]})"
                 cells.append(text)
@@ -312,7 +324,8 @@ def fig5(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
                         v = _nanmean(eps)
                         vals.append(100 * v if metric == "class_accuracy" else v)
                     per_seed.append(vals)
-                stats = [seed_interval([s[b] for s in per_seed]) for b in range(len(LENGTH_BINS))]
+                stats = [seed_interval([s[b] for s in per_seed], bounds=_bounds(metric))
+                         for b in range(len(LENGTH_BINS))]
                 mean = np.array([s[0] for s in stats])
                 lo = np.array([s[1] for s in stats])
                 hi = np.array([s[2] for s in stats])
@@ -419,7 +432,8 @@ def sweep_figure(runs: Sequence[RunResult], path: Path) -> Path | None:
         floor = min(lams) / 10 if lams else 1e-6
         xs = [lam if lam > 0 else floor for lam in points]
         for ax, metric in zip(axes, ("success", "class_acc")):
-            stats = [seed_interval([run_metrics(r, "extrap", "cul_de_sac")[metric] for r in g])
+            stats = [seed_interval([run_metrics(r, "extrap", "cul_de_sac")[metric] for r in g],
+                                   bounds=_bounds(metric))
                      for g in points.values()]
             mean = np.array([s[0] for s in stats])
             lo = np.array([s[1] for s in stats])
@@ -467,7 +481,7 @@ def rank_correlation(runs: Sequence[RunResult], protocol: str) -> dict:
 # ----------------------------------------------------------------------------- verdicts
 def _arch_stat(runs, protocol, arch, test_set, kind, metric):
     vals = [run_metrics(r, test_set, kind)[metric] for r in runs if r.protocol == protocol and r.name == arch]
-    return seed_interval(vals), len(vals)
+    return seed_interval(vals, bounds=_bounds(metric)), len(vals)
 
 
 def claims(runs: Sequence[RunResult], protocol: str) -> list[dict]:
@@ -615,9 +629,9 @@ def _sweep_table(runs: Sequence[RunResult], protocol: str, arch: str) -> str:
              "|---|---|---|---|---|---|"]
     for lam, group in points.items():
         lines.append(
-            f"| {lam:g} | {len(group)} | {_agg([run_metrics(r, 'interp', 'cul_de_sac')['success'] for r in group])} "
-            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in group])} "
-            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in group])} "
+            f"| {lam:g} | {len(group)} | {_agg([run_metrics(r, 'interp', 'cul_de_sac')['success'] for r in group], metric='success')} "
+            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in group], metric='success')} "
+            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in group], metric='class_acc')} "
             f"| {_agg([run_eta(r) for r in group])} |"
         )
     return "\n".join(lines)
@@ -680,7 +694,7 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
         "",
         "**How to read the numbers.** A run's figure on a test set is the mean over three draws of that set "
         f"(generator seeds {', '.join(map(str, study.TEST_DRAWS))}: 100 interpolation maps, 202 extrapolation maps "
-        "each). Across training seeds: the mean and, in brackets, Student's t 95 % interval of the mean "
+        "each). Across training seeds: the mean and, in brackets, Student's t 95 % interval of the mean, clipped to the range the figure can take (0–100 % for rates) "
         "(no interval with one seed). The paper's numbers come from one training run on one draw. "
         "Checkpoint selection (`best.pt`) uses greedy validation on every second *training* map only; "
         "no test map is seen before the final evaluation.",
@@ -815,13 +829,13 @@ def headline(runs: Sequence[RunResult], doc_link: str) -> str:
             paper = PAPER_RESULTS["extrap"][name]["cul_de_sac"]
             lines.append(
                 f"| {protocol} | {ARCH_NAMES[name]} | {len(g)} "
-                f"| {_agg([run_metrics(r, 'interp', None)['success'] for r in g])} "
-                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in g])} "
-                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in g])} "
+                f"| {_agg([run_metrics(r, 'interp', None)['success'] for r in g], metric='success')} "
+                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in g], metric='success')} "
+                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in g], metric='class_acc')} "
                 f"| {_agg([run_eta(r) for r in g])} "
                 f"| {paper['success_pct']:.1f} / {paper['class_acc_pct']:.1f} |"
             )
-    note = (f"Mean over training seeds [Student's t 95 % interval]; each seed's figure is the mean over "
+    note = (f"Mean over training seeds [Student's t 95 % interval, clipped to 0–100 %]; each seed's figure is the mean over "
             f"three draws of the test set. Full tables, figures and the verdict on each of the paper's "
             f"claims: [{doc_link}]({doc_link}).")
     return "\n".join([HEADLINE_START, "", *lines, "", note, "", HEADLINE_END])

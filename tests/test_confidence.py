@@ -100,3 +100,17 @@ def test_seed_interval_against_a_hand_computed_t_interval():
     assert seed_interval([0.7, float("nan")])[0] == 0.7
     assert all(x != x for x in seed_interval([0.7])[1:])  # one seed: no interval
     assert seed_interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)
+
+
+def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
+    # 3 seeds of a success rate, 100, 100, 70: mean 90, s = √300, t_{0.975,2} = 4.302653
+    # → half-width 4.302653 · 10 = 43.03, i.e. [46.97, 133.03] before clipping to [0, 100].
+    from memnav_rl.evaluation import seed_interval
+
+    mean, low, high = seed_interval([100.0, 100.0, 70.0])
+    assert mean == 90.0 and high == pytest.approx(90.0 + 43.02653, abs=1e-4)
+    mean, low, high = seed_interval([100.0, 100.0, 70.0], bounds=(0.0, 100.0))
+    assert (mean, high) == (90.0, 100.0) and low == pytest.approx(90.0 - 43.02653, abs=1e-4)
+    assert seed_interval([0.0, 0.0, 30.0], bounds=(0.0, 100.0))[1] == 0.0
+    with pytest.raises(ValueError, match="bounds must be"):
+        seed_interval([1.0, 2.0], bounds=(1.0, 0.0))

@@ -153,13 +153,14 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
     doc = study_report.write_report(out, tmp_path / "docs" / "reproduction.md")
     text = doc.read_text()
     half = T1 * 35.35533905932738 / 2**0.5  # s of (50, 100) is 35.355; / sqrt(2)
-    assert f"| FF | Cul-de-sac | 2 | 75.0 [{75 - half:.1f}, {75 + half:.1f}] |" in text
+    assert half > 75  # the t interval leaves 0–100 % and is clipped to it
+    assert "| FF | Cul-de-sac | 2 | 75.0 [0.0, 100.0] |" in text
     # equal seeds: a zero-width interval; the paper's numbers beside ours
     assert "| LSTM | Parallel Walls | 2 | 100.0 [100.0, 100.0] | 100.0 [100.0, 100.0] | 1.000 [1.000, 1.000] " \
            "| 100.0 / 100.0 / 1.000 |" in text
     assert "| regularized DNC LSTM | 0 | 300,000 | 100.0 / 100.0 | 100.0 / 100.0 | 100.0 | 1.000 | 10.0 | 5.00 |" in text
     # Table II: the radius over seeds and the paper's beside it
-    assert "| FF (32.00 [6.59, 57.41]; paper 37.2) | η_est | 1000.0 [-270.6, 2270.6] (paper 8558.6) |" in text
+    assert "| FF (32.00 [6.59, 57.41]; paper 37.2) | η_est | 1000.0 [0.0, 2270.6] (paper 8558.6) |" in text
     verdicts = {c["claim"]: c["verdict"] for c in study_report.claims(study_report.load_runs(out), "fast")}
     assert verdicts["FF fails on cul-de-sacs (interpolation cul-de-sac success far below the memory nets)"] == "reproduced"
     assert verdicts["The memory nets reach 100 % success on interpolation"] == "reproduced"

@@ -123,13 +123,18 @@ def bootstrap_interval(
 
 
 def seed_interval(
-    values: Sequence[float] | np.ndarray, confidence: float = 0.95
+    values: Sequence[float] | np.ndarray,
+    confidence: float = 0.95,
+    bounds: tuple[float, float] | None = None,
 ) -> tuple[float, float, float]:
     """Mean over seeds and Student's t interval: ``mean ± t_{n−1} · s / √n``.
 
     Args:
         values: ``[n]`` one figure per training seed; NaN entries are dropped.
         confidence: two-sided coverage.
+        bounds: ``(low, high)`` the range the figure can take (e.g. ``(0, 100)`` for a rate
+            in %): the symmetric t interval is clipped to it (with 3 seeds it often leaves
+            it); ``None`` leaves it as is.
 
     Returns:
         ``(mean, low, high)``; ``(m, nan, nan)`` for one value (no spread to estimate from),
@@ -150,4 +155,10 @@ def seed_interval(
     from scipy.stats import t
 
     half = float(t.ppf(0.5 + confidence / 2.0, v.size - 1)) * float(v.std(ddof=1)) / math.sqrt(v.size)
-    return mean, mean - half, mean + half
+    low, high = mean - half, mean + half
+    if bounds is not None:
+        floor, ceiling = (float(x) for x in bounds)
+        if not floor <= ceiling:
+            raise ValueError(f"bounds must be (low, high) with low <= high, got {bounds!r}")
+        low, high = min(max(low, floor), ceiling), max(min(high, ceiling), floor)
+    return mean, low, high
