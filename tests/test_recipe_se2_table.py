@@ -38,7 +38,9 @@ def test_the_table_averages_seeds_and_lists_each(tmp_path):
     assert rows["LSTM"][3].strip() == "100.0" and rows["LSTM"][6].strip() == "1.20"
     assert rows["LSTM"][7].strip() == "20.0" and rows["LSTM"][8].strip() == "100.0"
     assert "| DNC" not in text  # no run on disk
-    assert "2 interp cul-de-sacs per run" in text and "--seeds 0 1 --frames 1000" in text
+    assert "2 interp cul-de-sacs per run" in text and "--seeds 0 1 --frames 1000`" in text
+    both = se2_table.table(tmp_path, ["ff"], [0], 1000, "continuous", "both")
+    assert "on the train maps" in both and "--action continuous --train-kind both`" in both
 
 
 def test_the_page_is_rewritten_between_its_markers_only(tmp_path):
@@ -59,3 +61,12 @@ def test_report_only_writes_table_md_and_refuses_tiny_budgets(tmp_path, capsys):
     with pytest.raises(SystemExit):
         se2_table.main(["--frames", "10", "--out", str(tmp_path)])
     assert "--frames must be >= 160" in capsys.readouterr().err
+
+
+def test_run_overrides_pick_the_training_maps_and_evaluate_on_cul_de_sacs(tmp_path):
+    culs = se2_table.run_overrides("lstm", 1, 3000, "continuous", tmp_path)
+    both = se2_table.run_overrides("lstm", 1, 3000, "continuous", tmp_path, "both")
+    assert "env.train_kind=cul_de_sac" in culs and "env.train_kind=null" in both
+    for overrides in (culs, both):
+        assert "env.eval_kind=cul_de_sac" in overrides and "env.seed=1" in overrides
+        assert "loss.beta.frames=1500" in overrides and "env.action=continuous" in overrides
