@@ -13,7 +13,8 @@ JSON exists is not repeated. The table gives, per arch, the mean over seeds and 
 seed's figure: success, collision and time-out rates, the path-length ratio against the
 expert's own path and the time to goal (over successful episodes), and the agreement
 with the expert on the policy's own trajectories. The page's table lies between the
-markers ``<!-- se2-table:start -->`` and ``<!-- se2-table:end -->``.
+markers ``<!-- se2-table:start -->`` and ``<!-- se2-table:end -->`` (``--marker`` names
+others, for a second table).
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ from memnav_rl.evaluation import SE2EvalResult  # noqa: E402
 
 ARCHS = ("ff", "lstm", "dnc")
 START, END = "<!-- se2-table:start -->", "<!-- se2-table:end -->"
+
+
+def markers(name: str = "se2-table") -> tuple[str, str]:
+    """The page markers a table named ``name`` lies between."""
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
 
 
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
@@ -123,13 +129,14 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
     return "\n".join(lines) + note
 
 
-def _write_docs(path: Path, text: str) -> None:
+def _write_docs(path: Path, text: str, name: str = "se2-table") -> None:
+    start, end = markers(name)
     page = path.read_text()
-    if START not in page or END not in page:
-        raise SystemExit(f"se2_table.py: {path} has no {START} ... {END} markers")
-    head, rest = page.split(START, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{START}\n{text}\n{END}{tail}")
+    if start not in page or end not in page:
+        raise SystemExit(f"se2_table.py: {path} has no {start} ... {end} markers")
+    head, rest = page.split(start, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{start}\n{text}\n{end}{tail}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -143,6 +150,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=REPO / "results" / "se2")
     parser.add_argument("--report-only", action="store_true", help="no training: the table only")
     parser.add_argument("--docs", type=Path, default=None, help="rewrite the table in this page")
+    parser.add_argument("--marker", default="se2-table",
+                        help="the page's markers: <!-- MARKER:start --> ... <!-- MARKER:end -->")
     args = parser.parse_args(argv)
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
@@ -156,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.docs is not None:
-        _write_docs(args.docs, text)
+        _write_docs(args.docs, text, args.marker)
         print(f"\nwrote the table into {args.docs}")
 
 

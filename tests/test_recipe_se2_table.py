@@ -70,3 +70,12 @@ def test_run_overrides_pick_the_training_maps_and_evaluate_on_cul_de_sacs(tmp_pa
     for overrides in (culs, both):
         assert "env.eval_kind=cul_de_sac" in overrides and "env.seed=1" in overrides
         assert "loss.beta.frames=1500" in overrides and "env.action=continuous" in overrides
+
+
+def test_a_named_marker_rewrites_its_own_table_only(tmp_path):
+    page = tmp_path / "page.md"
+    a_start, a_end = se2_table.markers()
+    b_start, b_end = se2_table.markers("other")
+    page.write_text(f"{a_start}\nA\n{a_end}\n{b_start}\nB\n{b_end}\n")
+    se2_table._write_docs(page, "new B", "other")
+    assert page.read_text() == f"{a_start}\nA\n{a_end}\n{b_start}\nnew B\n{b_end}\n"
