@@ -206,3 +206,26 @@ def test_a_training_whose_logs_stop_moving_is_stopped_with_its_process_group(tmp
             break
         time.sleep(0.1)
     assert alive.stdout.strip() == ""
+
+
+def test_every_planned_command_line_reads_back_through_hydras_grammar(tmp_path):
+    # The sweep's run names hold '=' and '+' ("dnc_reg-l2=1e+02"): unquoted, Hydra refused the
+    # paths built from them and every reg_sweep / lstm_reg run failed at once. Each override
+    # must parse to exactly the intended value, here under a folder with a quote in its name.
+    import reproduce_paper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    out = tmp_path / "it's results"
+    runs = study.plan(study.PROTOCOLS)
+    assert any("=" in run.name for run in runs)  # the case that failed
+    for run in runs:
+        run_dir = run.dir(out)
+        (run_dir / "checkpoints").mkdir(parents=True)
+        (run_dir / "checkpoints" / "last.pt").touch()
+        cmd = reproduce_paper._train_command(run, run_dir)
+        values = {o.key_or_group: o.value() for o in parser.parse_overrides(cmd[2:])}
+        assert values["logger.log_dir"] == str(run_dir.parent)
+        assert values["logger.exp_name"] == run_dir.name
+        assert values["hydra.run.dir"] == str(run_dir / "hydra")
+        assert values["resume"] == str(run_dir / "checkpoints" / "last.pt")
