@@ -589,9 +589,25 @@ _REASONS = {
 }
 
 
+# Where a protocol's own settings give the likelier reason (the paper protocol has the
+# paper's optimiser, λ and β, so the fast protocol's deviations cannot explain it).
+_PROTOCOL_REASONS = {
+    ("paper", "The regularized DNC generalizes"):
+        "not the optimiser or β (this protocol has the paper's); the penalty's normalisation is "
+        "unstated: under the mean of θ² (kept here) λ = 0.1 is a light penalty per parameter, and "
+        "with 3 seeds the intervals of the memory nets overlap; see the reg_norm and reg_sweep tables",
+    ("paper", "The DNC overfits"):
+        "with the paper's optimiser, β and 1M frames our DNC does not fall to 55 %; the paper's "
+        "figure comes from one run on one test draw, ours from 3 seeds × 3 draws",
+}
+
+
 def _reason(claim: dict, protocol: str) -> str:
     if claim["verdict"] == "reproduced":
         return "–"
+    for (name, head), text in _PROTOCOL_REASONS.items():
+        if name == protocol and claim["claim"].startswith(head):
+            return text
     for head, text in _REASONS.items():
         if claim["claim"].startswith(head):
             return text

@@ -229,3 +229,11 @@ def test_every_planned_command_line_reads_back_through_hydras_grammar(tmp_path):
         assert values["logger.exp_name"] == run_dir.name
         assert values["hydra.run.dir"] == str(run_dir / "hydra")
         assert values["resume"] == str(run_dir / "checkpoints" / "last.pt")
+
+
+def test_the_reason_given_for_a_claim_depends_on_the_protocol():
+    claim = {"claim": "The DNC overfits: about 55 % extrapolation success", "verdict": "not reproduced"}
+    assert "Adam" in study_report._reason(claim, "fast")  # fast departs from the paper there
+    paper = study_report._reason(claim, "paper")
+    assert "Adam" not in paper and "paper's optimiser" in paper
+    assert study_report._reason({**claim, "verdict": "reproduced"}, "paper") == "–"
