@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from memnav_rl.envs import GridNavEnv, MapSpec
@@ -123,7 +123,12 @@ def labelled_env(
         seed=seed,
         sampling="cycle",
     )
-    transforms = [AStarExpert()]
+    return _with_expert(base, AStarExpert(), policy)
+
+
+def _with_expert(base: EnvBase, expert: Any, policy: object) -> TransformedEnv:
+    """``base`` with the ``expert`` transform, then the policy's primer (when it has one)."""
+    transforms = [expert]
     make_primer = getattr(policy, "make_tensordict_primer", None)
     if callable(make_primer):
         primer = make_primer()

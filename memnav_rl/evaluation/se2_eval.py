@@ -42,12 +42,13 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
 from memnav_rl.evaluation.confidence import wilson_interval
 from memnav_rl.evaluation.eval_sets import EVAL_SET_NAMES, EvalSet
+from memnav_rl.evaluation.metrics import _with_expert
 from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
 
 __all__ = [
@@ -122,13 +123,7 @@ def se2_labelled_env(
         list(maps), batch_size=[len(maps)], max_steps=max_steps, seed=seed, sampling="cycle",
         action=action, **dict(env_kwargs or {}),
     )
-    transforms: list[Any] = [SE2Expert()]
-    make_primer = getattr(policy, "make_tensordict_primer", None)
-    if callable(make_primer):
-        primer = make_primer()
-        if primer is not None:
-            transforms.append(primer)
-    return TransformedEnv(base, Compose(*transforms))
+    return _with_expert(base, SE2Expert(), policy)
 
 
 @dataclass
