@@ -14,6 +14,7 @@ import os
 import signal
 import statistics
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -224,6 +225,8 @@ def test_a_missing_submitit_names_the_package(monkeypatch, tmp_path):
     with pytest.raises(ImportError, match=r"pip install memnav_rl\[slurm\]"):
         trainer.start()
     assert trainer.collector is None and _descendants() == []
+    # the workers' traceback folder made before the collector went away with it
+    assert list(Path(tempfile.gettempdir()).glob(f"memnav_dagger_{os.getpid()}_*")) == []
 
 
 @needs_ray

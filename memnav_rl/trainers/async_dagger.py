@@ -621,6 +621,10 @@ class AsyncDAgger:
                     num_threads=self.num_threads,
                     collector_kwargs=common,
                 )
+            except BaseException:  # no collector: nothing will call shutdown for this folder
+                shutil.rmtree(self._error_dir, ignore_errors=True)
+                self._error_dir = None
+                raise
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             self.collector = collector
@@ -637,14 +641,16 @@ class AsyncDAgger:
     def shutdown(self) -> None:
         """Stop the workers (always safe to call), close the progress bar."""
         collector, self.collector = self.collector, None
-        if collector is not None:
-            self.backend.shutdown(collector)
-        if self._error_dir is not None:
-            shutil.rmtree(self._error_dir, ignore_errors=True)
-            self._error_dir = None
-        if self._pbar is not None:
-            self._pbar.close()
-            self._pbar = None
+        try:
+            if collector is not None:
+                self.backend.shutdown(collector)
+        finally:  # a backend that fails to stop still leaves no temp folder behind
+            if self._error_dir is not None:
+                shutil.rmtree(self._error_dir, ignore_errors=True)
+                self._error_dir = None
+            if self._pbar is not None:
+                self._pbar.close()
+                self._pbar = None
 
     def __enter__(self) -> AsyncDAgger:
         self.stop_reason, self.stop_checkpoint = None, None
