@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import functools
 import time
+from collections.abc import Callable
 
 import torch
 from torchrl.collectors import Collector
@@ -70,8 +71,16 @@ def measure(
     warmup: int,
     mode: str,
     keep_full_state: bool = False,
+    backend: str = "local",
+    backend_options: dict | None = None,
+    before: Callable[[], None] | None = None,
+    after: Callable[[], None] | None = None,
 ):
-    """One run: (frames/s, updates/s, mean policy lag) over the timed part."""
+    """One run: (frames/s, updates/s, mean policy lag) over the timed part.
+
+    ``before`` / ``after`` are called right before and after the timed part (``after`` also
+    when the run fails in it), e.g. to pause other work on the machine.
+    """
     torch.manual_seed(0)
     policy = make_policy(arch)
     fpb = envs * window
@@ -85,22 +94,30 @@ def measure(
         optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
         progress_bar=False,
         keep_full_state=keep_full_state,
+        backend=backend,
+        backend_options=backend_options,
     )
     lags: list[float] = []
     t_start = None
     timed_frames = 0
     timed_updates = 0
-    with trainer:
-        for batch in trainer.collect():
-            metrics = trainer.update(batch)
-            trainer.push_weights()
-            if trainer.counters["updates"] == warmup:
-                t_start = time.perf_counter()
-            elif t_start is not None:
-                timed_frames += batch.numel()
-                timed_updates += 1
-                lags.append(metrics.get("policy_lag", 0.0))
-        elapsed = time.perf_counter() - t_start
+    try:
+        with trainer:
+            for batch in trainer.collect():
+                metrics = trainer.update(batch)
+                trainer.push_weights()
+                if trainer.counters["updates"] == warmup:
+                    if before is not None:
+                        before()
+                    t_start = time.perf_counter()
+                elif t_start is not None:
+                    timed_frames += batch.numel()
+                    timed_updates += 1
+                    lags.append(metrics.get("policy_lag", 0.0))
+            elapsed = time.perf_counter() - t_start
+    finally:
+        if t_start is not None and after is not None:
+            after()
     return timed_frames / elapsed, timed_updates / elapsed, sum(lags) / max(len(lags), 1)
 
 

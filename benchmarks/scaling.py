@@ -18,26 +18,20 @@ frames/s at the same number of workers. The Ray rows need ``pip install memnav_r
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import subprocess
-import time
+import sys
+from pathlib import Path
 
 import torch
-from torchrl.envs import TransformedEnv
 
-from memnav_rl.envs import GridNavEnv, map_set
-from memnav_rl.experts import AStarExpert
-from memnav_rl.modules import ARCHS, make_policy
-from memnav_rl.trainers import BACKENDS, AsyncDAgger
+from memnav_rl.modules import ARCHS
+from memnav_rl.trainers import BACKENDS
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import dagger_throughput  # the timed loop, shared with that benchmark
 
 DEFAULT_RUNS = ("local:1", "local:2", "ray:2", "distributed:2")
-
-
-def _env(batch_size: int, max_steps: int = 200) -> TransformedEnv:
-    return TransformedEnv(
-        GridNavEnv(map_set("train"), batch_size=[batch_size], max_steps=max_steps), AStarExpert()
-    )
 
 
 def _parse_run(text: str) -> tuple[str, int]:
@@ -66,43 +60,18 @@ def measure(
     before: str | None = None,
     after: str | None = None,
 ) -> tuple[float, float]:
-    """One run: (frames/s, mean policy lag in updates) over its timed part."""
-    torch.manual_seed(0)
-    policy = make_policy(arch)
-    fpb = envs * window
+    """One run: (frames/s, mean policy lag in updates) over its timed part.
+
+    The timed loop is `dagger_throughput.measure`'s (async mode); ``before`` / ``after``
+    are shell commands run around the timed part.
+    """
     options = {"num_cpus": max(os.cpu_count() or 1, workers)} if backend == "ray" else {}
-    trainer = AsyncDAgger(
-        policy,
-        functools.partial(_env, envs),
-        num_workers=workers,
-        frames_per_batch=fpb,
-        total_frames=fpb * warmup + frames,
-        mode="async",
-        optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
-        progress_bar=False,
-        backend=backend,
-        backend_options=options,
+    fps, _, lag = dagger_throughput.measure(
+        arch, workers, envs, window, frames, warmup, "async",
+        backend=backend, backend_options=options,
+        before=lambda: _hook(before), after=lambda: _hook(after),
     )
-    lags: list[float] = []
-    t_start, timed = None, 0
-    try:
-        with trainer:
-            for batch in trainer.collect():
-                metrics = trainer.update(batch)
-                trainer.push_weights()
-                if trainer.counters["updates"] == warmup:
-                    _hook(before)
-                    t_start = time.perf_counter()
-                elif t_start is not None:
-                    timed += batch.numel()
-                    lags.append(metrics.get("policy_lag", 0.0))
-            elapsed = time.perf_counter() - t_start
-            _hook(after)
-            t_start = None
-    finally:
-        if t_start is not None:
-            _hook(after)
-    return timed / elapsed, sum(lags) / max(len(lags), 1)
+    return fps, lag
 
 
 def main() -> None:
