@@ -27,7 +27,6 @@ import contextlib
 import json
 import os
 import platform
-import re
 import signal
 import subprocess
 import sys
@@ -76,29 +75,20 @@ def _write_status(run_dir: Path, status: dict) -> None:
 STALL_S = 900.0  # seconds without a new log line before a training is taken as hung
 
 
-def _quoted(value: object) -> str:
-    """A Hydra override value that is read back verbatim (a run name such as
-    ``dnc_reg-l2=1e+02`` breaks the unquoted grammar): single-quoted, each ``'`` escaped,
-    and the backslashes doubled only where Hydra reads them as escapes (before a quote or
-    at the end)."""
-    text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, str(value))
-    return "'" + text.replace("'", "\\'") + "'"
-
-
 def _train_command(run: study.Run, run_dir: Path, extra: Sequence[str] = ()) -> list[str]:
     """The dagger_dnc.py command line of one run: its overrides, then where it writes."""
     last = run_dir / "checkpoints" / "last.pt"
     cmd = [
         sys.executable, str(RECIPE), *run.overrides, *extra,
-        f"logger.log_dir={_quoted(run_dir.parent)}",
-        f"logger.exp_name={_quoted(run_dir.name)}",
+        f"logger.log_dir={study.hydra_value(run_dir.parent)}",
+        f"logger.exp_name={study.hydra_value(run_dir.name)}",
         "logger.progress_bar=false",
         "eval.enabled=false",
-        f"hydra.run.dir={_quoted(run_dir / 'hydra')}",
+        f"hydra.run.dir={study.hydra_value(run_dir / 'hydra')}",
         "hydra.output_subdir=null",
     ]
     if last.is_file():
-        cmd.append(f"+resume={_quoted(last)}")
+        cmd.append(f"+resume={study.hydra_value(last)}")
     return cmd
 
 

@@ -32,6 +32,9 @@ REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "recipes" / "dagger_dnc.py"
 sys.path.insert(0, str(REPO))
 
+sys.path.insert(0, str(REPO / "recipes"))
+import study  # noqa: E402  (hydra_value)
+
 from memnav_rl.evaluation import SE2EvalResult  # noqa: E402
 
 ARCHS = ("ff", "lstm", "dnc")
@@ -62,10 +65,10 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         "optim.lr=2e-3",
         f"logger.validate_every={frames // 2}",
         "logger.progress_bar=false",
-        f"logger.log_dir={out}",
+        f"logger.log_dir={study.hydra_value(out)}",
         f"logger.exp_name={arch}_seed{seed}",
         "eval.set=interp",
-        f"hydra.run.dir={out / f'{arch}_seed{seed}' / 'hydra'}",
+        f"hydra.run.dir={study.hydra_value(out / f'{arch}_seed{seed}' / 'hydra')}",
     ]
 
 

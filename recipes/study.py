@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -151,3 +152,12 @@ def read_status(run: Run, out: Path) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}  # a run killed while writing: it redoes its status
+
+
+def hydra_value(value: object) -> str:
+    """A Hydra override value that is read back verbatim (a run name such as
+    ``dnc_reg-l2=1e+02`` breaks the unquoted grammar): single-quoted, each ``'`` escaped,
+    and the backslashes doubled only where Hydra reads them as escapes (before a quote or
+    at the end)."""
+    text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, str(value))
+    return "'" + text.replace("'", "\\'") + "'"

@@ -79,3 +79,16 @@ def test_a_named_marker_rewrites_its_own_table_only(tmp_path):
     page.write_text(f"{a_start}\nA\n{a_end}\n{b_start}\nB\n{b_end}\n")
     se2_table._write_docs(page, "new B", "other")
     assert page.read_text() == f"{a_start}\nA\n{a_end}\n{b_start}\nnew B\n{b_end}\n"
+
+
+def test_the_run_overrides_read_back_through_hydras_grammar(tmp_path):
+    # An output folder with '=' and a quote in its name (as the study's sweep names have '=')
+    # reaches the recipe verbatim.
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    out = tmp_path / "se2 l2=1e+02 it's"
+    overrides = se2_table.run_overrides("lstm", 1, 1000, "primitives", out, "cul_de_sac")
+    values = {o.key_or_group: o.value() for o in OverridesParser.create().parse_overrides(overrides)}
+    assert values["logger.log_dir"] == str(out)
+    assert values["hydra.run.dir"] == str(out / "lstm_seed1" / "hydra")
+    assert values["model.arch"] == "lstm" and values["env.seed"] == 1
