@@ -26,3 +26,25 @@ def bfs_length(grid: np.ndarray, start, goal) -> int | None:
                 dist[n] = dist[(r, c)] + 1
                 queue.append(n)
     return None
+
+
+def fail_after(steps: int, message: str):
+    """A test-only TorchRL ``Transform`` whose env raises ``RuntimeError(message)`` after
+    ``steps`` steps: a worker that breaks mid-run, for the fault tests."""
+    from torchrl.envs import Transform
+
+    class _FailAfter(Transform):
+        def __init__(self) -> None:
+            super().__init__()
+            self.count = 0
+
+        def _step(self, tensordict, next_tensordict):
+            self.count += 1
+            if self.count > steps:
+                raise RuntimeError(message)
+            return next_tensordict
+
+        def _reset(self, tensordict, tensordict_reset):
+            return tensordict_reset
+
+    return _FailAfter()

@@ -7,8 +7,9 @@ import statistics
 
 import pytest
 import torch
+from reference import fail_after
 from tensordict import TensorDict
-from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.envs import GridNavEnv, map_set
@@ -30,26 +31,9 @@ def _env(batch_size: int = 8, maps=None, sampling: str = "random", seed: int | N
     return TransformedEnv(env, AStarExpert())
 
 
-class _FailAfter(Transform):
-    """Test-only: raises from a worker's env after a few steps."""
-
-    def __init__(self, steps: int) -> None:
-        super().__init__()
-        self.steps, self.count = steps, 0
-
-    def _step(self, tensordict, next_tensordict):
-        self.count += 1
-        if self.count > self.steps:
-            raise RuntimeError("env exploded on purpose in the worker")
-        return next_tensordict
-
-    def _reset(self, tensordict, tensordict_reset):
-        return tensordict_reset
-
-
 def _failing_env():
     env = _env(4)
-    env.append_transform(_FailAfter(12))
+    env.append_transform(fail_after(12, "env exploded on purpose in the worker"))
     return env
 
 

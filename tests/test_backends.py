@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from torchrl.envs import Transform, TransformedEnv
+from reference import fail_after
+from torchrl.envs import TransformedEnv
 
 from memnav_rl.envs import GridNavEnv, map_set
 from memnav_rl.experts import AStarExpert
@@ -52,26 +53,9 @@ def _env(batch_size: int = B):
     return TransformedEnv(env, AStarExpert())
 
 
-class _FailAfter(Transform):
-    """Test-only: the env raises after ``steps`` steps."""
-
-    def __init__(self, steps: int) -> None:
-        super().__init__()
-        self.steps, self.count = steps, 0
-
-    def _step(self, tensordict, next_tensordict):
-        self.count += 1
-        if self.count > self.steps:
-            raise RuntimeError("env broke on purpose in a remote worker")
-        return next_tensordict
-
-    def _reset(self, tensordict, tensordict_reset):
-        return tensordict_reset
-
-
 def _failing_env():
     env = _env()
-    env.append_transform(_FailAfter(12))
+    env.append_transform(fail_after(12, "env broke on purpose in a remote worker"))
     return env
 
 
