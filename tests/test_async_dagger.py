@@ -4,6 +4,8 @@ GreedyValidation)."""
 import functools
 import multiprocessing as mp
 import statistics
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -115,6 +117,36 @@ def test_a_raising_worker_surfaces_its_error_and_leaves_no_process():
         trainer.train()
     assert trainer.collector is None
     assert mp.active_children() == []
+
+
+_SIGINT_SCRIPT = """
+import multiprocessing as mp, os, signal, time
+from memnav_rl.trainers.async_dagger import _children_block_sigint
+
+if __name__ == "__main__":
+    got = []
+    signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    with _children_block_sigint():
+        with mp.get_context("spawn").Pool(1) as pool:  # its locks start the resource tracker
+            child = pool.apply(signal.pthread_sigmask, (signal.SIG_BLOCK, []))
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(100):  # another thread takes it; our handler runs here
+                if got:
+                    break
+                time.sleep(0.05)
+    print(sorted(s.name for s in child), got, signal.pthread_sigmask(signal.SIG_BLOCK, []))
+"""
+
+
+def test_workers_started_in_the_block_are_born_with_sigint_blocked(tmp_path):
+    # a fresh interpreter, so the resource tracker is not running yet: starting it used to
+    # unblock SIGINT, and the workers were born able to raise KeyboardInterrupt
+    script = tmp_path / "sigint.py"
+    script.write_text(_SIGINT_SCRIPT)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == ["['SIGINT']", "[2]", "set()"], done.stdout
 
 
 def test_resume_continues_counters_and_optimizer_state(tmp_path):

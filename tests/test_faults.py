@@ -221,6 +221,14 @@ def _children(pid: int) -> list[tuple[int, str]]:
     return out
 
 
+def _blocks_sigint(pid: int) -> bool:
+    """Whether the main thread of process ``pid`` has ``SIGINT`` in its signal mask."""
+    for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
+        if line.startswith("SigBlk:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGINT - 1) & 1)
+    raise AssertionError(f"no SigBlk line for process {pid}")
+
+
 def _start(tmp_path: Path, *overrides: str) -> subprocess.Popen:
     cmd = [
         sys.executable, str(RECIPE),
@@ -290,6 +298,12 @@ def test_ctrl_c_of_the_process_group_saves_quietly_and_prints_the_resume_command
     # the DNC: its compiled memory step used to spill ~200 lines of SystemError per worker
     proc = _start(tmp_path, "model.arch=dnc_reg", "model.hidden=32")
     _wait_for_updates(proc, tmp_path, 2)
+    # the workers block SIGINT: none can raise KeyboardInterrupt, so the ending below does
+    # not depend on where each worker happens to be (it used to fail by chance)
+    workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
+    assert len(workers) == 2, _children(proc.pid)
+    assert [_blocks_sigint(pid) for pid in workers] == [True, True]
+    assert not _blocks_sigint(proc.pid)  # the learner handles it
     os.killpg(proc.pid, signal.SIGINT)
     out, err = _finish(proc)
     _check_stopped(proc, out, err, tmp_path, 130, 2)

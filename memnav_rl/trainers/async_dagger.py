@@ -20,6 +20,7 @@ accuracy against the expert of the greedy policy on a fixed set of maps).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import math
@@ -100,6 +101,32 @@ class _Deferred:
             trainer._pending_signal = None
             if not trainer._stopping:
                 raise TrainingInterrupted(pending)
+
+
+@contextlib.contextmanager
+def _children_block_sigint() -> Iterator[None]:
+    """Processes started inside the block have ``SIGINT`` blocked from their first
+    instruction, so a spawned worker never raises ``KeyboardInterrupt`` (inside a numba
+    kernel that became a cascade of ``SystemError``); this process still handles it.
+
+    A signal mask survives ``fork`` and ``exec``, and the threads a worker starts inherit
+    it. Only the calling thread's mask changes, so a ``SIGINT`` meanwhile reaches this
+    process's handler through another thread. The resource tracker is started first:
+    starting it inside the block would unblock ``SIGINT`` (CPython's ``resource_tracker``
+    unblocks instead of restoring the caller's mask) and the workers would be born with
+    an empty mask. Main thread only; elsewhere the block changes nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def _uninterrupted(method: Callable) -> Callable:
@@ -426,7 +453,7 @@ class AsyncDAgger:
     last completed update, shuts the workers down, and sets ``stop_reason``
     (``"SIGINT"``, ``"SIGTERM"`` or ``"worker"``) and ``stop_checkpoint`` (the path
     written, or ``None`` without ``checkpoint_dir``); the exception then propagates.
-    Worker processes ignore ``SIGINT`` (a Ctrl-C of the process group reaches the learner
+    Worker processes block ``SIGINT`` (a Ctrl-C of the process group reaches the learner
     only, which stops them). Signal handlers are installed from the main thread only.
 
     >>> import torch
@@ -605,28 +632,26 @@ class AsyncDAgger:
             common["total_frames"] = (
                 math.ceil(remaining / common["frames_per_batch"]) * common["frames_per_batch"]
             )
-        # The workers are started with SIGINT blocked (they inherit the mask), so a
-        # Ctrl-C of the process group reaches the learner only; a stop signal arriving
-        # meanwhile is raised once the collector exists and can be shut down.
+        # The workers block SIGINT from birth, so a Ctrl-C of the process group reaches
+        # the learner only; a stop signal arriving meanwhile is raised once the collector
+        # exists and can be shut down.
         with _Deferred(self):
-            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             try:
-                collector = self.backend.make_collector(
-                    make_env,
-                    acting,
-                    num_workers=self.num_workers,
-                    mode=self.mode,
-                    seed=None if self.seed is None
-                    else self.seed + 1000 * int(self.counters["updates"]),
-                    num_threads=self.num_threads,
-                    collector_kwargs=common,
-                )
+                with _children_block_sigint():
+                    collector = self.backend.make_collector(
+                        make_env,
+                        acting,
+                        num_workers=self.num_workers,
+                        mode=self.mode,
+                        seed=None if self.seed is None
+                        else self.seed + 1000 * int(self.counters["updates"]),
+                        num_threads=self.num_threads,
+                        collector_kwargs=common,
+                    )
             except BaseException:  # no collector: nothing will call shutdown for this folder
                 shutil.rmtree(self._error_dir, ignore_errors=True)
                 self._error_dir = None
                 raise
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             self.collector = collector
         self._t_start = time.perf_counter()
         self._frames_at_start = int(self.counters["frames"])
