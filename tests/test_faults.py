@@ -229,6 +229,28 @@ def _blocks_sigint(pid: int) -> bool:
     raise AssertionError(f"no SigBlk line for process {pid}")
 
 
+@pytest.fixture
+def start(tmp_path):
+    """``start(*overrides)`` starts the recipe in its own session (see :func:`_start`);
+    whatever the test's outcome, every process of the sessions it started is killed."""
+    procs = []
+
+    def _go(*overrides: str) -> subprocess.Popen:
+        procs.append(_start(tmp_path, *overrides))
+        return procs[-1]
+
+    yield _go
+    for proc in procs:
+        for pid in _session_processes(proc.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
 def _start(tmp_path: Path, *overrides: str) -> subprocess.Popen:
     cmd = [
         sys.executable, str(RECIPE),
@@ -294,9 +316,9 @@ def _check_stopped(proc, out, err, tmp_path, code, updates):
 
 
 @pytest.mark.slow
-def test_ctrl_c_of_the_process_group_saves_quietly_and_prints_the_resume_command(tmp_path):
+def test_ctrl_c_of_the_process_group_saves_quietly_and_prints_the_resume_command(tmp_path, start):
     # the DNC: its compiled memory step used to spill ~200 lines of SystemError per worker
-    proc = _start(tmp_path, "model.arch=dnc_reg", "model.hidden=32")
+    proc = start("model.arch=dnc_reg", "model.hidden=32")
     _wait_for_updates(proc, tmp_path, 2)
     # the workers block SIGINT: none can raise KeyboardInterrupt, so the ending below does
     # not depend on where each worker happens to be (it used to fail by chance)
@@ -311,8 +333,8 @@ def test_ctrl_c_of_the_process_group_saves_quietly_and_prints_the_resume_command
 
 
 @pytest.mark.slow
-def test_sigterm_saves_and_the_printed_command_resumes_without_repeating_log_rows(tmp_path):
-    proc = _start(tmp_path, "model.arch=ff")
+def test_sigterm_saves_and_the_printed_command_resumes_without_repeating_log_rows(tmp_path, start):
+    proc = start("model.arch=ff")
     _wait_for_updates(proc, tmp_path, 3)
     os.kill(proc.pid, signal.SIGTERM)
     out, err = _finish(proc)
@@ -335,8 +357,8 @@ def test_sigterm_saves_and_the_printed_command_resumes_without_repeating_log_row
 
 
 @pytest.mark.slow
-def test_a_killed_worker_saves_and_prints_the_resume_command(tmp_path):
-    proc = _start(tmp_path, "model.arch=ff")
+def test_a_killed_worker_saves_and_prints_the_resume_command(tmp_path, start):
+    proc = start("model.arch=ff")
     _wait_for_updates(proc, tmp_path, 2)
     workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
     assert len(workers) == 2, _children(proc.pid)
