@@ -63,9 +63,39 @@ def _softmax_into(z, out):  # pragma: no cover - compiled
         out[n] /= total
 
 
+@njit(cache=True)
+def _zero_sample(mem0, rw0):  # pragma: no cover - compiled
+    """One sample of the zero state: memory ``[N, W]``, a slot vector ``[N]`` (usage,
+    precedence, write weights), link ``[N, N]``, read weights ``[R, N]``."""
+    slots, width, heads = mem0.shape[1], mem0.shape[2], rw0.shape[1]
+    dtype = mem0.dtype
+    return (
+        np.zeros((slots, width), dtype=dtype),
+        np.zeros(slots, dtype=dtype),
+        np.zeros((slots, slots), dtype=dtype),
+        np.zeros((heads, slots), dtype=dtype),
+    )
+
+
+@njit(cache=True)
+def _sample(b, reset, zeros, mem0, usage0, link0, prec0, rw0, ww0):  # pragma: no cover
+    """Sample ``b``'s state_{t−1} (M, u, L, p, w^r, w^w): the zero state where ``reset[b]``;
+    a state array of one sample (a broadcast zero state) serves every ``b``."""
+    if reset[b]:
+        return zeros[0], zeros[1], zeros[2], zeros[1], zeros[3], zeros[1]
+    return (
+        mem0[b % mem0.shape[0]],
+        usage0[b % usage0.shape[0]],
+        link0[b % link0.shape[0]],
+        prec0[b % prec0.shape[0]],
+        rw0[b % rw0.shape[0]],
+        ww0[b % ww0.shape[0]],
+    )
+
+
 @njit(cache=True, fastmath=_FAST)
 def _forward(
-    mem0, usage0, link0, prec0, rw0, ww0,
+    mem0, usage0, link0, prec0, rw0, ww0, reset,
     keys, strengths, wkey, wstrength, erase, wvec, free, gate_a, gate_w, modes, eps_,
     mem, usage, link, prec, rw, ww, reads,
     ubar, order, alloc, wcontent, wcos, norm0, wkey_norm, fwd, bwd, rcontent, rcos, norm, key_norm,
@@ -78,16 +108,17 @@ def _forward(
     zero = eps - eps
     one = eps / eps
     z = np.empty(slots, dtype=mem0.dtype)
+    zeros = _zero_sample(mem0, rw0)
     for b in range(batch):
-        # A state array may hold one sample for the whole batch (a broadcast zero state).
-        bm, bu, bl = b % mem0.shape[0], b % usage0.shape[0], b % link0.shape[0]
-        bp, br, bw = b % prec0.shape[0], b % rw0.shape[0], b % ww0.shape[0]
+        # A state array may hold one sample for the whole batch (a broadcast zero state);
+        # a row flagged in ``reset`` reads the zero state (an episode start).
+        m0, u0, l0, p0, r0, w0 = _sample(b, reset, zeros, mem0, usage0, link0, prec0, rw0, ww0)
         # retention ψ and usage u = ū ψ
         for n in range(slots):
             psi = one
             for r in range(heads):
-                psi *= one - free[b, r] * rw0[br, r, n]
-            ub = usage0[bu, n] + ww0[bw, n] - usage0[bu, n] * ww0[bw, n]
+                psi *= one - free[b, r] * r0[r, n]
+            ub = u0[n] + w0[n] - u0[n] * w0[n]
             ubar[b, n] = ub
             usage[b, n] = ub * psi
         # allocation over the slots sorted by ascending usage (stable)
@@ -106,8 +137,8 @@ def _forward(
             dot = zero
             sq = zero
             for k in range(width):
-                dot += wkey[b, k] * mem0[bm, n, k]
-                sq += mem0[bm, n, k] * mem0[bm, n, k]
+                dot += wkey[b, k] * m0[n, k]
+                sq += m0[n, k] * m0[n, k]
             norm0[b, n] = np.sqrt(sq + eps)
             wcos[b, n] = dot / (wkey_norm[b] * norm0[b, n] + eps)
             z[n] = wstrength[b] * wcos[b, n]
@@ -119,7 +150,7 @@ def _forward(
             ww[b, n] = w
             total_w += w
             for k in range(width):
-                mem[b, n, k] = mem0[bm, n, k] + w * (wvec[b, k] - mem0[bm, n, k] * erase[b, k])
+                mem[b, n, k] = m0[n, k] + w * (wvec[b, k] - m0[n, k] * erase[b, k])
         # link L_t (zero diagonal), then f = L_t ρ and b = L_tᵀ ρ with ρ = w^r_{t−1}, row by row
         for r in range(heads):
             for n in range(slots):
@@ -127,13 +158,13 @@ def _forward(
         for i in range(slots):
             wi = ww[b, i]
             keep = one - wi
-            row0 = link0[bl, i]
+            row0 = l0[i]
             row = link[b, i]
             for j in range(slots):
-                row[j] = row0[j] * keep - row0[j] * ww[b, j] + wi * prec0[bp, j]
+                row[j] = row0[j] * keep - row0[j] * ww[b, j] + wi * p0[j]
             row[i] = zero
             for r in range(heads):
-                rho = rw0[br, r]
+                rho = r0[r]
                 acc = zero
                 for j in range(slots):
                     acc += row[j] * rho[j]
@@ -143,7 +174,7 @@ def _forward(
                 for j in range(slots):
                     out[j] += row[j] * c
         for n in range(slots):
-            prec[b, n] = (one - total_w) * prec0[bp, n] + ww[b, n]
+            prec[b, n] = (one - total_w) * p0[n] + ww[b, n]
         # read content on M_t
         for n in range(slots):
             sq = zero
@@ -213,7 +244,7 @@ def _content_backward(grad, content, cos, key, key_norm, strength, mem, norm, ep
 @njit(cache=True, fastmath=_FAST)
 def _backward(
     grad_reads,
-    mem0, usage, link0, prec0, rw0,
+    mem0, usage, link0, prec0, rw0, reset,
     keys, strengths, wkey, wstrength, erase, wvec, free, gate_a, gate_w, modes, eps_,
     mem, rw, ww,
     ubar, order, alloc, wcontent, wcos, norm0, wkey_norm, fwd, bwd, rcontent, rcos, norm, key_norm,
@@ -236,8 +267,9 @@ def _backward(
     g_alloc = np.empty(slots, dtype=dtype)
     g_usage = np.empty(slots, dtype=dtype)
     before = np.empty(slots, dtype=dtype)
+    zeros = _zero_sample(mem0, rw0)
     for b in range(batch):
-        bm, bl, bp, br = b % mem0.shape[0], b % link0.shape[0], b % prec0.shape[0], b % rw0.shape[0]
+        m0, _, l0, p0, r0, _ = _sample(b, reset, zeros, mem0, usage, link0, prec0, rw0, usage)
         # reads r = w^r M_t
         for r in range(heads):
             for n in range(slots):
@@ -284,14 +316,14 @@ def _backward(
                 g_link[j] = zero
             for r in range(heads):
                 gf = g_fwd[r, i]
-                rho_i = rw0[br, r, i]
+                rho_i = r0[r, i]
                 for j in range(slots):
-                    g_link[j] += gf * rw0[br, r, j] + rho_i * g_bwd[r, j]
+                    g_link[j] += gf * r0[r, j] + rho_i * g_bwd[r, j]
             g_link[i] = zero
-            row0 = link0[bl, i]
+            row0 = l0[i]
             acc = zero
             for j in range(slots):
-                acc += g_link[j] * (prec0[bp, j] - row0[j])
+                acc += g_link[j] * (p0[j] - row0[j])
                 g_w[j] -= g_link[j] * row0[j]
             g_w[i] += acc
         # erase-then-add
@@ -303,8 +335,8 @@ def _backward(
             w = ww[b, n]
             for k in range(width):
                 gm = g_mem[n, k]
-                acc += gm * (wvec[b, k] - mem0[bm, n, k] * erase[b, k])
-                g_erase[b, k] -= gm * mem0[bm, n, k] * w
+                acc += gm * (wvec[b, k] - m0[n, k] * erase[b, k])
+                g_erase[b, k] -= gm * m0[n, k] * w
                 g_wvec[b, k] += gm * w
             g_w[n] += acc
         # write weighting
@@ -322,7 +354,7 @@ def _backward(
         # write content on M_{t−1} (a constant: no gradient to it)
         g_wstrength[b] = _content_backward(
             g_content, wcontent[b], wcos[b], wkey[b], wkey_norm[b], wstrength[b],
-            mem0[bm], norm0[b], eps, g_wkey[b], g_mem, g_norm, False,
+            m0, norm0[b], eps, g_wkey[b], g_mem, g_norm, False,
         )  # fmt: skip
         # allocation, through the sorted usages
         prod = one
@@ -341,8 +373,8 @@ def _backward(
                 others = one
                 for s in range(heads):
                     if s != r:
-                        others *= one - free[b, s] * rw0[br, s, n]
-                acc -= g_usage[n] * ubar[b, n] * rw0[br, r, n] * others
+                        others *= one - free[b, s] * r0[s, n]
+                acc -= g_usage[n] * ubar[b, n] * r0[r, n] * others
             g_free[b, r] = acc
 
 
@@ -457,9 +489,12 @@ def _interface_backward(
 
 
 @njit(cache=True)
-def _step_forward(xi, mem0, usage0, link0, prec0, rw0, ww0, eps_,
+def _step_forward(xi, mem0, usage0, link0, prec0, rw0, ww0, reset, eps_,
                   mem, usage, link, prec, rw, ww, reads):  # pragma: no cover  # fmt: skip
-    """ξ and state_{t−1} → state_t (into the given arrays); returns what backward needs."""
+    """ξ and state_{t−1} → state_t (into the given arrays); returns what backward needs.
+
+    ``reset [B]`` bool: the samples whose state_{t−1} is read as the zero state.
+    """
     batch, heads = xi.shape[0], rw0.shape[1]
     slots, width = mem0.shape[1], mem0.shape[2]
     dtype = xi.dtype
@@ -480,14 +515,14 @@ def _step_forward(xi, mem0, usage0, link0, prec0, rw0, ww0, eps_,
         np.empty((batch, heads), dtype=dtype),  # ‖k^r‖
     )
     _forward(
-        mem0, usage0, link0, prec0, rw0, ww0, *parts, eps_,
+        mem0, usage0, link0, prec0, rw0, ww0, reset, *parts, eps_,
         mem, usage, link, prec, rw, ww, reads, *saved,
     )  # fmt: skip
     return parts, saved
 
 
 @njit(cache=True)
-def _step_backward(grad_reads, xi, mem0, usage, link0, prec0, rw0, eps_, mem, rw, ww,
+def _step_backward(grad_reads, xi, mem0, usage, link0, prec0, rw0, reset, eps_, mem, rw, ww,
                    parts, saved, g_xi):  # pragma: no cover  # fmt: skip
     """∂ℓ/∂r → ∂ℓ/∂ξ, written into ``g_xi``."""
     grads = (
@@ -497,7 +532,8 @@ def _step_backward(grad_reads, xi, mem0, usage, link0, prec0, rw0, eps_, mem, rw
         np.empty_like(parts[9]),
     )  # fmt: skip
     _backward(
-        grad_reads, mem0, usage, link0, prec0, rw0, *parts, eps_, mem, rw, ww, *saved, *grads,
+        grad_reads, mem0, usage, link0, prec0, rw0, reset, *parts, eps_, mem, rw, ww, *saved,
+        *grads,
     )  # fmt: skip
     strengths, erase, free, gate_a, gate_w, modes = (
         parts[1], parts[4], parts[6], parts[7], parts[8], parts[9]
@@ -517,10 +553,11 @@ def _one_or_all(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous()
 
 
-def _run_forward(eps, state, dest, xi):
+def _run_forward(eps, state, dest, xi, reset):
     """The compiled forward pass: (read vectors ``[B, R, W]``, the arrays backward needs).
 
-    ``state`` and ``dest`` are the six tensors of ``_STATE`` (``dest`` receives state_t).
+    ``state`` and ``dest`` are the six tensors of ``_STATE`` (``dest`` receives state_t);
+    ``reset`` a bool array ``[B]`` (the rows that start from the zero state).
     """
     batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
     reads = xi.new_empty(batch, heads, width)
@@ -528,7 +565,7 @@ def _run_forward(eps, state, dest, xi):
     eps = np.full(1, eps, dtype=xi_np.dtype)
     state_np = [_np(t) for t in state]
     dest_np = [_np(t) for t in dest]
-    parts, saved = _step_forward(xi_np, *state_np, eps, *dest_np, _np(reads))
+    parts, saved = _step_forward(xi_np, *state_np, reset, eps, *dest_np, _np(reads))
     return reads, (xi_np, eps, state_np, dest_np, parts, saved)
 
 
@@ -536,14 +573,16 @@ class _MemoryStep(torch.autograd.Function):
     """ξ ``[B, I]`` → read vectors ``[B, R, W]``; the rest of state_t is written into ``dest``."""
 
     @staticmethod
-    def forward(ctx, eps, state, dest, xi):
-        reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(eps, state, dest, xi)
+    def forward(ctx, eps, state, dest, reset, xi):
+        reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(
+            eps, state, dest, xi, reset
+        )
         # numpy arrays, not save_for_backward: the state and ``dest`` may be time slices of
         # buffers whose other slices are written later (which bumps the shared version
         # counter); these slices themselves are never written again.
         mem0, _, link0, prec0, rw0, _ = state_np
         mem, usage, _, _, rw, ww = dest_np
-        ctx.arrays = (xi_np, mem0, usage, link0, prec0, rw0, eps, mem, rw, ww, parts, saved)
+        ctx.arrays = (xi_np, mem0, usage, link0, prec0, rw0, reset, eps, mem, rw, ww, parts, saved)
         ctx.set_materialize_grads(False)
         return reads
 
@@ -552,13 +591,14 @@ class _MemoryStep(torch.autograd.Function):
     def backward(ctx, grad_reads):
         xi = torch.from_numpy(ctx.arrays[0])
         if grad_reads is None:
-            return None, None, None, torch.zeros_like(xi)
+            return None, None, None, None, torch.zeros_like(xi)
         g_xi = torch.empty_like(xi)
         _step_backward(_np(grad_reads.contiguous()), *ctx.arrays, _np(g_xi))
-        return None, None, None, g_xi
+        return None, None, None, None, g_xi
 
 
 _STATE = ("memory", "usage", "link", "precedence", "read_weights", "write_weights")
+_NO_RESET: dict[int, np.ndarray] = {}  # all-False flags per batch size (never written)
 
 
 def supports(xi: torch.Tensor, state: Mapping[str, torch.Tensor]) -> bool:
@@ -576,11 +616,14 @@ def memory_step(
     state: Mapping[str, torch.Tensor],
     eps: float,
     out: Mapping[str, torch.Tensor] | None = None,
+    reset: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """:meth:`DNCMemory.truncated_step` on the CPU: ξ ``[B, I]`` and the detached state_{t−1}.
 
     ``out`` optional destinations of state_t (contiguous ones are written directly and
-    returned). Returns the state_t dict; every entry but ``"read_vectors"`` is detached.
+    returned). ``reset`` optional ``[B]`` bool: the rows whose state_{t−1} is read as the
+    zero state (their entries of ``state`` are not read), as if zeroed there first.
+    Returns the state_t dict; every entry but ``"read_vectors"`` is detached.
     """
     # Contiguous arrays only: the compiled loops then index with unit strides and vectorise
     # (a copy only for a time slice of a [B, T, ...] input). A state broadcast from one
@@ -603,12 +646,18 @@ def memory_step(
     dest = [new[k] for k in _STATE]
     dest[5] = dest[5][:, 0]
     xi = xi.contiguous()
+    if reset is None:
+        flags = _NO_RESET.get(xi.shape[0])
+        if flags is None:
+            flags = _NO_RESET.setdefault(xi.shape[0], np.zeros(xi.shape[0], dtype=np.bool_))
+    else:
+        flags = reset.detach().reshape(xi.shape[0]).to(torch.bool).contiguous().numpy()
     if torch.is_grad_enabled() and xi.requires_grad:
-        new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), xi)
+        new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), flags, xi)
     else:
         # Nothing to differentiate (acting under no_grad, or a constant ξ): the same compiled
         # pass, without the autograd node and the arrays it keeps for backward.
-        new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi)[0]
+        new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi, flags)[0]
     for key, given in out.items():
         if given is not new[key]:
             given.copy_(new[key].detach())

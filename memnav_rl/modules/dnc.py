@@ -20,6 +20,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.modules import recurrent_mode as _torchrl_recurrent_mode
 
+from memnav_rl.modules import _memory_kernel
 from memnav_rl.modules.memory import STATE_KEYS, DNCMemory, _positive_int
 
 IS_INIT_KEY = "is_init"
@@ -32,6 +33,8 @@ MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
 """Names of the memory-state tensors under ``state_key``: the ones detached across time steps."""
 
 _BROADCAST_ZERO = frozenset({"link", "memory"})
+_KERNEL_RESET = frozenset(STATE_KEYS) - {"read_vectors"}
+"""State entries the compiled memory step reads as zero on its reset rows itself."""
 
 
 def _key_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -305,28 +308,31 @@ class DNCModule(TensorDictModuleBase):
         bias = None if cell.bias_ih is None else cell.bias_ih + cell.bias_hh
         return nn.functional.linear(x, cell.weight_ih[:, : self.input_size], bias)
 
-    def _recurrent_weight(self) -> torch.Tensor:
-        """``[W_ih[:, input_size:], W_hh]``, ``[4H, R·W + H]``: the gates' weight on ``[r_{t−1}, h_{t−1}]``."""
+    def _recurrent_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(W_ih[:, input_size:]ᵀ, W_hhᵀ)``, ``[R·W, 4H]`` and ``[H, 4H]``: the gates'
+        weights on r_{t−1} and on h_{t−1} (views, no copy)."""
         cell = self.controller
-        return torch.cat([cell.weight_ih[:, self.input_size :], cell.weight_hh], dim=1)
+        return cell.weight_ih[:, self.input_size :].t(), cell.weight_hh.t()
 
     def _step(
         self,
         x_proj: torch.Tensor,
-        recurrent_weight: torch.Tensor,
+        recurrent_weights: tuple[torch.Tensor, torch.Tensor],
         state: dict[str, torch.Tensor],
         out: dict[str, torch.Tensor] | None = None,
+        reset: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One time step from the projected input ``x_proj [B, 4H]`` and state_{t−1}.
 
         The controller is ``self.controller``'s LSTM cell on ``[x_t, r_{t−1}]`` (gates i, f,
         g, o as in ``torch.nn.LSTMCell``), with the input part of the gates precomputed.
+        ``reset`` ``[B]`` bool, if given: the rows whose memory state (the entries of
+        ``_KERNEL_RESET``) the compiled memory step reads as zero (not zeroed in ``state``).
         Returns (``[h_t, r_t]``, state_t).
         """
-        prev_reads = state["read_vectors"].flatten(1)
-        gates = torch.addmm(
-            x_proj, torch.cat([prev_reads, state["controller_h"]], dim=-1), recurrent_weight.t()
-        )
+        weight_reads, weight_h = recurrent_weights
+        gates = torch.addmm(x_proj, state["read_vectors"].flatten(1), weight_reads)
+        gates = torch.addmm(gates, state["controller_h"], weight_h)
         in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
         c = torch.addcmul(
             torch.sigmoid(forget_gate) * state["controller_c"],
@@ -336,7 +342,7 @@ class DNCModule(TensorDictModuleBase):
         h = torch.sigmoid(out_gate) * torch.tanh(c)
         xi = self.interface_layer(h)
         if self.detach_memory:
-            new = self.memory.truncated_step(xi, state, out=out)
+            new = self.memory.truncated_step(xi, state, out=out, reset=reset)
         else:
             new = self.memory.step(self.memory.interface(xi), state, out=out)
         new["controller_h"] = h
@@ -345,10 +351,17 @@ class DNCModule(TensorDictModuleBase):
         return out, new
 
     @staticmethod
-    def _reset(state: dict[str, torch.Tensor], is_init: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Zero the state of the rows where ``is_init [B]`` is set."""
+    def _reset(
+        state: dict[str, torch.Tensor], is_init: torch.Tensor, keep: frozenset = frozenset()
+    ) -> dict[str, torch.Tensor]:
+        """Zero the state of the rows where ``is_init [B]`` is set (but the entries in
+        ``keep``, left as they are: the compiled memory step reads them as zero itself)."""
         if not bool(is_init.any()):
             return state
+        if keep:
+            reset = DNCModule._reset({k: v for k, v in state.items() if k not in keep}, is_init)
+            reset.update({k: v for k, v in state.items() if k in keep})
+            return reset
         if bool(is_init.all()):
             # The large zero states (link, memory) as one zero sample broadcast over the
             # batch: no fresh [B, N, N] buffer to fault in (the step only reads them), and
@@ -421,12 +434,21 @@ class DNCModule(TensorDictModuleBase):
                 k: x.new_empty(steps, batch, *shapes[k]) for k in STATE_KEYS if k != "read_vectors"
             }
         x_proj = self._input_projection(x)
-        recurrent_weight = self._recurrent_weight()
+        recurrent_weights = self._recurrent_weights()
+        # On the compiled memory step the reset rows of the memory state are read as zero
+        # there: no zeroed copy of the N × N link and the memory at an episode start.
+        kernel_reset = self.detach_memory and _memory_kernel.supports(
+            self.interface_layer.weight, state
+        )
+        keep = _KERNEL_RESET if kernel_reset else frozenset()
         outputs, states = [], []
         for t in range(steps):
-            state = self._reset(state, init[:, t])
+            flags = init[:, t]
+            state = self._reset(state, flags, keep)
             dest = {k: v[t] for k, v in buffers.items()} or None
-            out, new = self._step(x_proj[:, t], recurrent_weight, state, dest)
+            out, new = self._step(
+                x_proj[:, t], recurrent_weights, state, dest, flags if kernel_reset else None
+            )
             outputs.append(out)
             states.append(new)
             state = self._carry(new)

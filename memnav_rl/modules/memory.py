@@ -325,6 +325,7 @@ class DNCMemory(nn.Module):
         xi: torch.Tensor,
         state: Mapping[str, torch.Tensor],
         out: Mapping[str, torch.Tensor] | None = None,
+        reset: torch.Tensor | None = None,
     ) -> dict:
         """One step with the paper's truncated gradient: ξ_t ``[B, interface_size]`` → state_t.
 
@@ -335,6 +336,10 @@ class DNCMemory(nn.Module):
         float32/float64 with a detached state_{t−1} the step runs as one compiled pass
         forward and one backward (:mod:`memnav_rl.modules._memory_kernel`); elsewhere as
         :meth:`step` with ``link_grad=False``. ``out`` as in :meth:`step`.
+
+        ``reset`` (optional, ``[B]`` bool): rows that start from the zero state, i.e. the
+        step of ``state`` zeroed on those rows, without a zeroed copy of the state (the
+        compiled step reads zeros there).
 
         >>> mem = DNCMemory(4, 2, 1)
         >>> xi = torch.zeros(1, 16, requires_grad=True)
@@ -349,8 +354,18 @@ class DNCMemory(nn.Module):
             )
         # Checked on every call: the compiled loops index without bounds checks.
         self.check_state(state, xi.shape[0])
+        if reset is not None and (reset.dtype != torch.bool or reset.shape != xi.shape[:1]):
+            raise ValueError(
+                f"reset must be a bool tensor of shape {tuple(xi.shape[:1])} (one flag per "
+                f"row of xi), got dtype {reset.dtype} and shape {tuple(reset.shape)}"
+            )
         if _memory_kernel.supports(xi, state):
-            return _memory_kernel.memory_step(xi, state, self._epsilon, out)
+            return _memory_kernel.memory_step(xi, state, self._epsilon, out, reset)
+        if reset is not None:
+            state = {
+                k: torch.where(reset.view(-1, *([1] * (v.dim() - 1))), 0.0, v)
+                for k, v in state.items()
+            }
         new = self.step(self.interface(xi), state, link_grad=False, out=out)
         return {k: (v if k == "read_vectors" else v.detach()) for k, v in new.items()}
 
