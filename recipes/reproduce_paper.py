@@ -9,8 +9,9 @@
 Protocols (``recipes/study.py``): ``fast`` (the front door's small default, 5 seeds),
 ``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
 ``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
-``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds), and
-``beyond`` (the fast protocol for GRU, windowed transformer and LRU, reported apart).
+``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds), ``beyond`` (the
+fast protocol for GRU, windowed transformer and LRU, reported apart), and ``confirm`` (the
+regularized DNC at the front door's default, which the sweep chose, on 5 fresh seeds).
 
 Each run trains with ``recipes/dagger_dnc.py`` in a subprocess, then evaluates its
 ``best.pt`` (selected on training maps only) on three draws of the interpolation and

@@ -37,6 +37,13 @@ PAPER_L2_NORM = "mean"
 # under the mean. The sweep spans four decades from the paper's 0.1 up past that.
 L2_SWEEP = (0.1, 1.0, 10.0, 100.0, 1000.0)
 NORMS = ("sum", "half_sum", "mean", "decoupled")
+# The fast protocol's dnc_reg penalty: the front door's default when those runs were made.
+# The sweep then moved the default to lambda = 10 under the mean (the reg_sweep runs of
+# lambda = 10 are that default's runs); pinned so the committed fast results stay true.
+FAST_DNC_REG_L2 = ("loss.l2_lambda=0.001", "loss.l2_norm=sum")
+# The sweep picked dnc_reg's default from seeds 0-2 by their extrapolation success, so
+# that figure is optimistic; the confirm protocol runs the default on fresh seeds.
+CONFIRM_SEEDS = (3, 4, 5, 6, 7)
 
 # Evaluation: every selected checkpoint on three draws of each test set (seeds of the set
 # generator), so that no finding rests on one draw of 100 or 202 maps.
@@ -95,8 +102,8 @@ def _lam(value: float) -> str:
 
 def protocol_runs(protocol: str) -> list[Run]:
     """Every run of ``protocol``, seeds outermost (a partial study covers every arch)."""
-    if protocol == "fast":
-        return [_fast(a, s) for s in range(5) for a in ARCHS]
+    if protocol == "fast":  # dnc_reg: the front door's default when the study ran it
+        return [_fast(a, s, FAST_DNC_REG_L2 if a == "dnc_reg" else ()) for s in range(5) for a in ARCHS]
     if protocol == "paper":
         return [_paper(a, s) for s in range(3) for a in ARCHS]
     if protocol == "beyond":  # the fast protocol for the memories the paper did not have
@@ -118,10 +125,24 @@ def protocol_runs(protocol: str) -> list[Run]:
                 runs.append(_fast(arch, s, extra, f"{arch}-l2={_lam(lam)}", protocol,
                                   {"l2_lambda": lam, "l2_norm": PAPER_L2_NORM}))
         return runs
+    if protocol == "confirm":  # the front door's dnc_reg default on seeds the sweep never saw
+        lam, norm = default_l2()
+        extra = (f"loss.l2_lambda={lam}", f"loss.l2_norm={norm}")
+        return [_fast("dnc_reg", s, extra, f"dnc_reg-l2={_lam(lam)}-{norm}", protocol,
+                      {"l2_lambda": lam, "l2_norm": norm}) for s in CONFIRM_SEEDS]
     raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
 
 
-PROTOCOLS = ("fast", "paper", "reg_norm", "reg_sweep", "lstm_reg", "beyond")
+def default_l2() -> tuple[float, str]:
+    """The front door's L2 default (``loss.l2_lambda``, ``loss.l2_norm``) as
+    ``recipes/config/dagger_dnc.yaml`` has it."""
+    import yaml
+
+    loss = yaml.safe_load((Path(__file__).parent / "config" / "dagger_dnc.yaml").read_text())["loss"]
+    return float(loss["l2_lambda"]), str(loss["l2_norm"])
+
+
+PROTOCOLS = ("fast", "paper", "reg_norm", "reg_sweep", "lstm_reg", "beyond", "confirm")
 
 
 def plan(

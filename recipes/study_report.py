@@ -454,6 +454,49 @@ def sweep_figure(runs: Sequence[RunResult], path: Path) -> Path | None:
     return path
 
 
+def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference: str | None = None,
+                 min_interp: float = 95.0) -> dict:
+    """The λ of a sweep with the highest mean extrapolation cul-de-sac success, among the λ
+    whose every seed keeps interpolation (cul-de-sac success ≥ ``min_interp`` %), tested
+    against λ = 0 and against the ``fast`` protocol's ``reference`` arch (Welch's t over
+    seeds, two-sided).
+
+    Returns ``{"complete", "best", "seeds", "by_lambda": {λ: (mean, lo, hi, n)},
+    "eligible", "vs": {name: {"mean", "lo", "hi", "n", "diff", "p"}}}``; ``best`` is
+    ``None`` while no λ > 0 has a finished seed. ``p_adjusted`` is Bonferroni's, ``p`` times
+    the number of eligible λ: the best λ is picked from the same runs it is tested on.
+    """
+    points = _sweep_points(runs, protocol, arch)
+    planned = {r.key for r in study.protocol_runs(protocol)}
+    done = {f"{r.protocol}/{r.name}/seed{r.seed}" for r in runs if r.protocol == protocol}
+
+    def extrap(group):
+        return [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in group]
+
+    by_lambda = {lam: (*seed_interval(extrap(g), bounds=(0.0, 100.0)), len(g)) for lam, g in points.items()}
+    eligible = [lam for lam, g in points.items() if lam > 0 and g
+                and all(run_metrics(r, "interp", "cul_de_sac")["success"] >= min_interp for r in g)]
+    out = {"complete": planned <= done, "by_lambda": by_lambda, "eligible": eligible, "best": None,
+           "seeds": 0, "vs": {}}
+    if not eligible:
+        return out
+    best = max(eligible, key=lambda lam: by_lambda[lam][0])
+    best_vals = extrap(points[best])
+    out.update(best=best, seeds=len(best_vals))
+    others = {"λ = 0": extrap(points.get(0.0, []))}
+    if reference is not None:
+        others[f"fast {reference}"] = extrap([r for r in runs if r.protocol == "fast" and r.name == reference])
+    for name, vals in others.items():
+        if not vals:
+            continue
+        mean, lo, hi = seed_interval(vals, bounds=(0.0, 100.0))
+        p = _welch(best_vals, vals)
+        out["vs"][name] = {"mean": mean, "lo": lo, "hi": hi, "n": len(vals),
+                           "diff": by_lambda[best][0] - mean, "p": p,
+                           "p_adjusted": min(1.0, p * len(eligible)) if math.isfinite(p) else p}
+    return out
+
+
 # --------------------------------------------------------------------- the VC question
 def rank_correlation(runs: Sequence[RunResult], protocol: str) -> dict:
     """Spearman and Kendall between η_est and extrapolation success over (arch, seed) runs."""
@@ -818,11 +861,95 @@ def _choice_lines(runs: Sequence[RunResult]) -> list[str]:
               "and the sweeps: it is the reading under which the paper's λ = 0.1 trains, and RMSProp (the "
               "paper's optimizer) has no decoupled form in torch. Under it λ = 0.1 is a light penalty, so the "
               f"sweep runs from {min(study.L2_SWEEP):g} up to {max(study.L2_SWEEP):g} (the group holds "
-              f"{group:,} parameters, so the fast default's λ = 1e-3 under Σθ² is λ ≈ {1e-3 * group:.0f} "
-              "under the mean). The front door's default (`loss.l2_lambda=1e-3`, `l2_norm=sum`) is kept until the "
-              "sweep's seeds show a λ that does better on extrapolation without losing interpolation.", ""]
+              f"{group:,} parameters, so the fast protocol's λ = 1e-3 under Σθ² is λ ≈ {1e-3 * group:.0f} "
+              "under the mean).", ""]
+    lines += _sweep_verdict(runs, "reg_sweep", "dnc_reg", "dnc_reg")
+    lines += _confirm_lines(runs)
+    lines += _sweep_verdict(runs, "lstm_reg", "lstm", None)
     return lines
 
+
+def _welch(a: Sequence[float], b: Sequence[float]) -> float:
+    from scipy.stats import ttest_ind
+
+    if len(a) < 2 or len(b) < 2 or (np.std(a) == 0 and np.std(b) == 0):
+        return math.nan
+    return float(ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def _confirm_lines(runs: Sequence[RunResult]) -> list[str]:
+    """dnc_reg at the front door's default on the fresh seeds of the ``confirm`` protocol,
+    against the fast protocol's archs (the sweep's own figure is optimistic: it picked λ)."""
+    confirm = [r for r in runs if r.protocol == "confirm"]
+    planned = len(study.protocol_runs("confirm"))
+    lam, norm = study.default_l2()
+    head = (f"**Confirmation on fresh seeds** (`confirm`: dnc_reg at the default, λ = {lam:g} under `{norm}`, "
+            f"seeds {', '.join(map(str, study.CONFIRM_SEEDS))}; the sweep picked λ by the extrapolation success of "
+            "seeds 0–2, so its own figure is optimistic):")
+    if not confirm:
+        return [head + " no run has finished yet.", ""]
+
+    def extrap(group):
+        return [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in group]
+
+    mine = extrap(confirm)
+    interp = [run_metrics(r, "interp", "cul_de_sac")["success"] for r in confirm]
+    lines = [head + f" {len(confirm)} of {planned} runs finished. Interp cul-de-sac success "
+             f"{_agg(interp, metric='success')} %, extrap cul-de-sac success {_agg(mine, metric='success')} %.", "",
+             "| against (fast protocol) | seeds | extrap CdS success (%) | difference (points) | Welch's t p |",
+             "|---|---|---|---|---|"]
+    groups = _group(runs, "fast")
+    for name in _order(groups):
+        if name not in study.ARCHS:
+            continue
+        theirs = extrap(groups[name])
+        p = _welch(mine, theirs)
+        label = ARCH_NAMES[name] + (" (the earlier default)" if name == "dnc_reg" else "")
+        lines.append(f"| {label} | {len(theirs)} | {_agg(theirs, metric='success')} "
+                     f"| {np.mean(mine) - np.mean(theirs):+.1f} | {'–' if not math.isfinite(p) else f'{p:.3f}'} |")
+    return [*lines, ""]
+
+
+def _p(v: dict) -> str:
+    if not math.isfinite(v["p"]):
+        return "p not defined (no spread)"
+    return f"Welch's t p = {v['p']:.3f}, {v['p_adjusted']:.3f} after Bonferroni for picking the best λ"
+
+
+def _sweep_verdict(runs: Sequence[RunResult], protocol: str, arch: str, reference: str | None) -> list[str]:
+    """The sweep's choice in words: the best λ, how far it is from λ = 0 (and from the fast
+    protocol's ``reference``), whether the front door's default follows it (dnc_reg)."""
+    c = sweep_choice(runs, protocol, arch, reference)
+    name = ARCH_NAMES.get(arch, arch)
+    if c["best"] is None:
+        return [f"**{name}** (`{protocol}`): no λ has a finished seed yet.", ""]
+    mean, lo, hi, n = c["by_lambda"][c["best"]]
+    text = (f"**{name}** (`{protocol}`{'' if c['complete'] else ', not complete yet'}): of the λ that keep "
+            "interpolation on every seed (interp cul-de-sac success ≥ 95 %), "
+            f"λ = {c['best']:g} has the highest mean extrapolation cul-de-sac success, "
+            f"{_fmt(mean, lo, hi, n=n)} over {n} seeds.")
+    significant = []
+    for other, v in c["vs"].items():
+        text += (f" Against {other} ({_fmt(v['mean'], v['lo'], v['hi'], n=v['n'])}, {v['n']} seeds): "
+                 f"{v['diff']:+.1f} points, {_p(v)}.")
+        if math.isfinite(v["p"]) and v["p_adjusted"] < 0.05 and v["diff"] > 0:
+            significant.append(other)
+    text += (f" The gain over {' and '.join(significant)} is significant at the 5 % level after the "
+             "correction; any other is not." if significant else
+             " No gain is significant at the 5 % level with these seeds: the seed spread is larger than the "
+             "differences between λ.")
+    lines = [text, ""]
+    if arch == "dnc_reg":
+        lam, norm = study.default_l2()
+        follows = norm == study.PAPER_L2_NORM and math.isclose(lam, c["best"])
+        lines += [
+            f"dnc_reg's default (`recipes/config/dagger_dnc.yaml`): `loss.l2_lambda={lam:g}`, `loss.l2_norm={norm}`"
+            + (" — the sweep's best λ under the normalisation the study keeps: the best estimate the seeds give, "
+               "an interpolation kept on every seed, and one normalisation for the front door and the paper "
+               "protocol. The `fast` protocol's dnc_reg runs keep the earlier default (λ = 1e-3 under Σθ², "
+               "pinned in `recipes/study.py`), so their committed results stay what they were."
+               if follows else f" — not the sweep's best (λ = {c['best']:g} under `{study.PAPER_L2_NORM}`)."), ""]
+    return lines
 
 
 HEADLINE_START = "<!-- reproduction headline: generated by recipes/reproduce_paper.py report -->"
@@ -836,21 +963,37 @@ def headline(runs: Sequence[RunResult], doc_link: str) -> str:
         "| extrap cul-de-sac class. acc (%) | η_est | paper: extrap CdS success / acc |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    rows = []
     for protocol in ("fast", "paper"):
         groups = _group(runs, protocol)
         for name in _order(groups):
-            if name not in study.ARCHS:
-                continue
-            g = groups[name]
-            paper = PAPER_RESULTS["extrap"][name]["cul_de_sac"]
-            lines.append(
-                f"| {protocol} | {ARCH_NAMES[name]} | {len(g)} "
-                f"| {_agg([run_metrics(r, 'interp', None)['success'] for r in g], metric='success')} "
-                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in g], metric='success')} "
-                f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in g], metric='class_acc')} "
-                f"| {_agg([run_eta(r) for r in g])} "
-                f"| {paper['success_pct']:.1f} / {paper['class_acc_pct']:.1f} |"
-            )
+            if name in study.ARCHS:
+                label = ARCH_NAMES[name]
+                if protocol == "fast" and name == "dnc_reg":  # pinned: the default before the sweep
+                    pinned = dict(o.split("=", 1) for o in study.FAST_DNC_REG_L2)
+                    label += (f", λ = {float(pinned['loss.l2_lambda']):g} under "
+                              f"`{pinned['loss.l2_norm']}` (the earlier default)")
+                rows.append((protocol, name, label, groups[name]))
+        choice = sweep_choice(runs, "reg_sweep", "dnc_reg") if protocol == "fast" else {"best": None}
+        if choice["best"] is not None:  # the sweep's choice: the front door's dnc_reg default
+            best = [r for r in runs if r.protocol == "reg_sweep" and r.variant.get("l2_lambda") == choice["best"]]
+            rows.append(("fast", "dnc_reg", f"{ARCH_NAMES['dnc_reg']}, λ = {choice['best']:g} under `{study.PAPER_L2_NORM}` "
+                         "(reg_sweep's choice, its seeds)", best))
+            confirm = [r for r in runs if r.protocol == "confirm"]
+            if confirm:
+                lam, norm = study.default_l2()
+                rows.append(("confirm", "dnc_reg", f"{ARCH_NAMES['dnc_reg']}, the default λ = {lam:g} under `{norm}` "
+                             "(fresh seeds)", confirm))
+    for protocol, name, label, g in rows:
+        paper = PAPER_RESULTS["extrap"][name]["cul_de_sac"]
+        lines.append(
+            f"| {protocol} | {label} | {len(g)} "
+            f"| {_agg([run_metrics(r, 'interp', None)['success'] for r in g], metric='success')} "
+            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['success'] for r in g], metric='success')} "
+            f"| {_agg([run_metrics(r, 'extrap', 'cul_de_sac')['class_acc'] for r in g], metric='class_acc')} "
+            f"| {_agg([run_eta(r) for r in g])} "
+            f"| {paper['success_pct']:.1f} / {paper['class_acc_pct']:.1f} |"
+        )
     note = (f"Mean over training seeds [Student's t 95 % interval, clipped to 0–100 %]; each seed's figure is the mean over "
             f"three draws of the test set. Full tables, figures and the verdict on each of the paper's "
             f"claims: [{doc_link}]({doc_link}).")

@@ -110,13 +110,15 @@ def test_the_plan_lists_each_protocol_and_selects_archs_and_seeds():
 
 # ----------------------------------------------------------------- the report, on fixtures
 def _write_run(out: Path, arch: str, seed: int, interp_cds: list[bool], extrap_cds: list[bool],
-               eta: float, radius: float) -> None:
+               eta: float, radius: float, protocol: str = "fast", name: str | None = None,
+               variant: dict | None = None) -> None:
     """A finished run: per draw the same episodes; parallel walls all succeed."""
-    run_dir = out / "fast" / arch / f"seed{seed}"
+    name = name or arch
+    run_dir = out / protocol / name / f"seed{seed}"
     run_dir.mkdir(parents=True)
-    status = {"state": "done", "protocol": "fast", "name": arch, "arch": arch, "seed": seed,
+    status = {"state": "done", "protocol": protocol, "name": name, "arch": arch, "seed": seed,
               "frames": 300000, "train_wall_s": 100.0, "eval_wall_s": 5.0, "vc_wall_s": 1.0,
-              "overrides": [], "variant": {}, "code": "abc1234",
+              "overrides": [], "variant": variant or {}, "code": "abc1234",
               "hardware": {"cpus": 2, "processor": "x86_64", "torch": "2.13.0"}}
     (run_dir / "run.json").write_text(json.dumps(status))
     fields = ["test_set", "draw", "kind", "length", "success", "class_accuracy", "astar_ratio"]
@@ -171,6 +173,60 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
     rc = study_report.rank_correlation(study_report.load_runs(out), "fast")
     assert rc["n"] == 8 and rc["vc_order"] == ["dnc_reg", "lstm", "dnc", "ff"]
     assert rc["spearman"] < 0
+
+
+def _hits(k: int, n: int = 4) -> list[bool]:
+    return [True] * k + [False] * (n - k)
+
+
+def test_the_sweep_choice_skips_a_lambda_that_loses_interpolation_and_tests_like_a_hand_welch(tmp_path):
+    from scipy.stats import t as student
+
+    out = tmp_path / "results"
+    for seed, (dnc, reg) in enumerate(zip((1, 2, 2), (2, 3, 2))):  # extrap successes of 4
+        _write_run(out, "dnc", seed, _hits(4), _hits(dnc), 1.0, 1.0)
+        _write_run(out, "dnc_reg", seed, _hits(4), _hits(reg), 1.0, 1.0)
+    extrap = {0.1: (2, 2, 3), 1.0: (4, 4, 4), 10.0: (3, 4, 4), 100.0: (1, 1, 1), 1000.0: (0, 0, 1)}
+    for lam, hits in extrap.items():
+        for seed, k in enumerate(hits):
+            interp = _hits(2) if (lam == 1.0 and seed == 1) else _hits(4)  # λ = 1 loses interp once
+            _write_run(out, "dnc_reg", seed, interp, _hits(k), 1.0, 1.0, protocol="reg_sweep",
+                       name=f"dnc_reg-l2={lam:.0e}", variant={"l2_lambda": lam, "l2_norm": "mean"})
+    c = study_report.sweep_choice(study_report.load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg")
+    assert c["complete"] and c["eligible"] == [0.1, 10.0, 100.0, 1000.0]
+    assert c["best"] == 10.0 and c["seeds"] == 3  # λ = 1 has the top mean but is not eligible
+    # Welch by hand: (75, 100, 100) against the plain DNC's (25, 50, 50); equal variances
+    # 208.33, so t = 50 / sqrt(2 · 208.33 / 3) and Welch–Satterthwaite gives df = 4
+    var = ((75 - 275 / 3) ** 2 + 2 * (100 - 275 / 3) ** 2) / 2
+    t_stat = 50 / (2 * var / 3) ** 0.5
+    p = 2 * student.sf(t_stat, 4)
+    vs = c["vs"]["λ = 0"]
+    assert vs["diff"] == pytest.approx(50.0) and vs["p"] == pytest.approx(p, rel=1e-9)
+    assert vs["p_adjusted"] == pytest.approx(4 * p, rel=1e-9)  # best of 4 eligible λ
+    assert c["vs"]["fast dnc_reg"]["mean"] == pytest.approx(100 * 7 / 12)
+    lines = "\n".join(study_report._sweep_verdict(study_report.load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg"))
+    assert "λ = 10 has the highest mean extrapolation cul-de-sac success" in lines
+    assert ("significant at the 5 % level after the correction" in lines) == (4 * p < 0.05)
+
+
+def test_the_front_doors_dnc_reg_default_is_the_committed_sweeps_choice():
+    # recipes/config/dagger_dnc.yaml against results/reg_sweep: a default changed without the
+    # evidence (or evidence that moved) fails here
+    runs = study_report.load_runs(RECIPES.parent / "results", ("fast", "reg_sweep"))
+    c = study_report.sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg")
+    assert c["complete"]
+    assert study.default_l2() == (c["best"], study.PAPER_L2_NORM)
+    fast = [r for r in study.protocol_runs("fast") if r.arch == "dnc_reg"]
+    assert all(r.overrides[-2:] == study.FAST_DNC_REG_L2 for r in fast)  # the committed fast runs' penalty
+
+
+def test_the_confirm_protocol_runs_the_default_on_seeds_the_sweep_never_used():
+    confirm = study.protocol_runs("confirm")
+    lam, norm = study.default_l2()
+    assert {r.arch for r in confirm} == {"dnc_reg"} and len(confirm) == 5
+    assert all(f"loss.l2_lambda={lam}" in r.overrides and f"loss.l2_norm={norm}" in r.overrides for r in confirm)
+    sweep_seeds = {r.seed for r in study.protocol_runs("reg_sweep")}
+    assert sweep_seeds.isdisjoint(r.seed for r in confirm)
 
 
 def test_run_metrics_average_the_draws_like_a_hand_count(tmp_path):

@@ -32,10 +32,10 @@ optim:
   max_grad_norm: 1.0       # null: no clipping
 
 loss:
-  l2_lambda: 0.001         # dnc_reg only (other archs have no L2 group); null: the
-                           # policy's own, the paper's 0.1, which with lambda * sum theta^2
-                           # over the 212k memory/LSTM parameters stops learning here
-  l2_norm: sum             # sum: lambda sum theta^2 | half_sum: lambda/2 sum theta^2 | mean: lambda
+  l2_lambda: 10.0          # dnc_reg only (other archs have no L2 group); null: the policy's
+                           # own, the paper's 0.1. 10 under the mean: the reproduction study's
+                           # lambda sweep (docs/reproduction.md, "The regularization question")
+  l2_norm: mean            # sum: lambda sum theta^2 | half_sum: lambda/2 sum theta^2 | mean: lambda
                            # mean theta^2 over the group | decoupled: AdamW weight decay lambda
   l2_group: auto           # auto: the policy's own group (dnc_reg) | lstm: the LSTM layer (lstm arch)
   mask_unreachable: true
