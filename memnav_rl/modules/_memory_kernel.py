@@ -44,6 +44,7 @@ import torch
 from numba import njit
 
 _DTYPES = (torch.float32, torch.float64)
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 # Reassociation lets LLVM vectorise the dot products and sums (a different summation order,
 # as any BLAS takes); no other IEEE rule is relaxed.
 _FAST = {"reassoc", "contract"}
@@ -543,7 +544,17 @@ def _step_backward(grad_reads, xi, mem0, usage, link0, prec0, rw0, reset, eps_, 
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().numpy()
+    return (x.detach() if x.requires_grad else x).numpy()
+
+
+_EPS: dict[tuple[float, torch.dtype], np.ndarray] = {}  # ε as a 1-array per dtype (read only)
+
+
+def _eps_array(eps: float, dtype: torch.dtype) -> np.ndarray:
+    array = _EPS.get((eps, dtype))
+    if array is None:
+        array = _EPS.setdefault((eps, dtype), np.full(1, eps, dtype=_NP_DTYPES[dtype]))
+    return array
 
 
 def _one_or_all(x: torch.Tensor) -> torch.Tensor:
@@ -562,7 +573,7 @@ def _run_forward(eps, state, dest, xi, reset):
     batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
     reads = xi.new_empty(batch, heads, width)
     xi_np = _np(xi)
-    eps = np.full(1, eps, dtype=xi_np.dtype)
+    eps = _eps_array(eps, xi.dtype)
     state_np = [_np(t) for t in state]
     dest_np = [_np(t) for t in dest]
     parts, saved = _step_forward(xi_np, *state_np, reset, eps, *dest_np, _np(reads))
