@@ -11,6 +11,10 @@ push). The timer starts after the first ``--warmup`` updates, so process start-u
 first-call costs are left out; the best of ``--repeats`` runs is reported (the machine may
 be shared). The archs are interleaved in each repeat, so background load hits them alike.
 
+``--cpu`` adds the CPU time per update of the learner process and of all worker processes
+together (Linux: from ``/proc``, over the timed part). Unlike frames/s, CPU time barely
+moves with other load on the machine, so it compares runs made at different times.
+
 The collected windows keep only each window's start state (``WindowStateCollector``, the
 trainer's default); ``--keep-full-state`` stores every step's, as TorchRL's ``Collector``
 does. The footprint table gives the bytes per frame of one collected window both ways.
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import time
 from collections.abc import Callable
 
@@ -62,6 +67,38 @@ def footprint(arch: str, envs: int, window: int) -> tuple[float, float]:
     return sizes[0], sizes[1]
 
 
+def _children_cpu() -> float:
+    """CPU seconds (user + system) used so far by this process's live descendants.
+
+    Read from ``/proc`` (Linux); 0.0 where it is missing.
+    """
+    if not os.path.isdir("/proc"):
+        return 0.0
+    parents: dict[int, int] = {}
+    times: dict[int, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        parents[int(entry)] = int(fields[1])
+        times[int(entry)] = (int(fields[11]) + int(fields[12])) / tick
+    mine = {os.getpid()}
+    grew = True
+    while grew:
+        grew = False
+        for pid, ppid in parents.items():
+            if ppid in mine and pid not in mine:
+                mine.add(pid)
+                grew = True
+    mine.discard(os.getpid())
+    return sum(times[p] for p in mine)
+
+
 def measure(
     arch: str,
     workers: int,
@@ -75,11 +112,14 @@ def measure(
     backend_options: dict | None = None,
     before: Callable[[], None] | None = None,
     after: Callable[[], None] | None = None,
+    cpu: dict | None = None,
 ):
     """One run: (frames/s, updates/s, mean policy lag) over the timed part.
 
     ``before`` / ``after`` are called right before and after the timed part (``after`` also
-    when the run fails in it), e.g. to pause other work on the machine.
+    when the run fails in it), e.g. to pause other work on the machine. If ``cpu`` is a
+    dict, it receives the CPU milliseconds per timed update of the learner process
+    (``"learner_ms"``) and of the worker processes together (``"workers_ms"``).
     """
     torch.manual_seed(0)
     policy = make_policy(arch)
@@ -110,11 +150,17 @@ def measure(
                     if before is not None:
                         before()
                     t_start = time.perf_counter()
+                    cpu_start = (time.process_time(), _children_cpu())
                 elif t_start is not None:
                     timed_frames += batch.numel()
                     timed_updates += 1
                     lags.append(metrics.get("policy_lag", 0.0))
             elapsed = time.perf_counter() - t_start
+            if cpu is not None:
+                learner = time.process_time() - cpu_start[0]
+                workers = _children_cpu() - cpu_start[1]
+                cpu["learner_ms"] = 1e3 * learner / max(timed_updates, 1)
+                cpu["workers_ms"] = 1e3 * workers / max(timed_updates, 1)
     finally:
         if t_start is not None and after is not None:
             after()
@@ -137,6 +183,11 @@ def main() -> None:
         help="store every step's recurrent state (TorchRL's Collector) instead of each window's start",
     )
     parser.add_argument("--footprint-only", action="store_true", help="only the bytes/frame table")
+    parser.add_argument(
+        "--cpu",
+        action="store_true",
+        help="also the CPU ms per update of the learner and of the workers (Linux /proc)",
+    )
     args = parser.parse_args()
 
     torch.set_num_threads(1)
@@ -149,8 +200,10 @@ def main() -> None:
         return
 
     runs: dict[str, list[tuple[float, float, float]]] = {arch: [] for arch in args.arch}
+    cpus: dict[str, list[dict]] = {arch: [] for arch in args.arch}
     for _ in range(args.repeats):
         for arch in args.arch:
+            cpu = {} if args.cpu else None
             runs[arch].append(
                 measure(
                     arch,
@@ -161,9 +214,17 @@ def main() -> None:
                     args.warmup,
                     args.mode,
                     args.keep_full_state,
+                    cpu=cpu,
                 )
             )
-            print(f"{arch}: {runs[arch][-1][0]:.0f} frames/s", flush=True)
+            line = f"{arch}: {runs[arch][-1][0]:.0f} frames/s"
+            if cpu:
+                cpus[arch].append(cpu)
+                line += (
+                    f", CPU per update: learner {cpu['learner_ms']:.1f} ms, "
+                    f"workers {cpu['workers_ms']:.1f} ms"
+                )
+            print(line, flush=True)
     rows = [(arch, *max(r)) for arch, r in runs.items()]
 
     storage = "every step's state" if args.keep_full_state else "window-start state only"
@@ -178,6 +239,14 @@ def main() -> None:
     for arch, fps, ups, lag in rows:
         ratio = f"{fps / base:.2f}" if base else "–"
         print(f"| {arch} | {fps:.0f} | {ratio} | {ups:.1f} | {lag:.2f} |")
+    if args.cpu:
+        print("\nCPU time per update, lowest of the repeats (ms; the workers' summed)\n")
+        print("| arch | learner process | worker processes | in all |")
+        print("|---|---|---|---|")
+        for arch, measured in cpus.items():
+            learner = min(c["learner_ms"] for c in measured)
+            workers = min(c["workers_ms"] for c in measured)
+            print(f"| {arch} | {learner:.1f} | {workers:.1f} | {learner + workers:.1f} |")
 
 
 if __name__ == "__main__":

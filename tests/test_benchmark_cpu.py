@@ -1,0 +1,38 @@
+"""benchmarks/dagger_throughput.py's per-process CPU time (``--cpu``), read from /proc."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import dagger_throughput
+
+_BURN = """
+import sys, time
+start = time.process_time()
+x = 0
+while time.process_time() - start < 0.4:
+    x += 1
+print(time.process_time(), flush=True)
+sys.stdin.readline()
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_children_cpu_counts_a_live_child_and_its_own_cpu_time():
+    before = dagger_throughput._children_cpu()
+    child = subprocess.Popen(
+        [sys.executable, "-c", _BURN], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        own = float(child.stdout.readline())  # the child's CPU seconds, by itself
+        got = dagger_throughput._children_cpu() - before
+    finally:
+        child.communicate("\n", timeout=60)
+    assert own >= 0.4
+    # /proc counts in clock ticks (10 ms) and includes the interpreter's start-up: a wide
+    # margin above, a tick below
+    assert own - 0.02 <= got <= own + 1.0
+    assert dagger_throughput._children_cpu() - before < 0.02  # an ended child is not counted
