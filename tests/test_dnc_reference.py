@@ -148,3 +148,61 @@ def test_the_compiled_step_reads_reset_rows_as_zero_without_reading_them(monkeyp
         torch.testing.assert_close(new[k], ref[k], atol=1e-12, rtol=0, msg=k)
     with pytest.raises(ValueError, match="reset must be a bool tensor of shape"):
         memory.truncated_step(xi, state, reset=torch.ones(3, dtype=torch.bool))
+
+
+def test_training_runs_the_window_node_with_the_reference_input_and_state_gradients(monkeypatch):
+    """A recurrent call with gradient is one ``_ControllerWindow`` node (acting is not); its
+    hand-written backward through time gives the pure-torch loop's gradient w.r.t. the input
+    and the window-start controller state too, across mid-window resets, for a loss on the
+    output and on the next states. (Finite differences do not apply: the truncated gradient
+    leaves out, by design, the path through the memory state between steps.)"""
+    from memnav_rl.modules import dnc as dnc_module
+
+    calls = []
+    original = dnc_module._ControllerWindow.apply
+
+    def counting(*args):
+        calls.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(dnc_module._ControllerWindow, "apply", counting)
+    module, x, is_init, start = _case(torch.float64, seed=8)
+    batch, steps = x.shape[:2]
+    g = torch.Generator().manual_seed(9)
+    w_y = torch.randn(batch, steps, module.output_size, generator=g, dtype=torch.float64)
+    w_c = torch.randn(batch, steps, module.hidden_size, generator=g, dtype=torch.float64)
+    w_r = torch.randn(batch, steps, 2, 4, generator=g, dtype=torch.float64)
+
+    def gradients(run):
+        leaves = [x.clone().requires_grad_()] + [
+            start[k].clone().requires_grad_() for k in CONTROLLER_KEYS
+        ]
+        y, c, r = run(*leaves)
+        loss = (y * w_y).sum() + (c * w_c).sum() + (r * w_r).sum()
+        return torch.autograd.grad(loss, leaves)
+
+    def reference(x, h0, c0):
+        state = dict(start, controller_h=h0, controller_c=c0)
+        y, nexts = _reference(module, x, is_init, state)
+        return y, nexts["controller_c"], nexts["read_vectors"]
+
+    def window(x, h0, c0):
+        td = TensorDict({"x": x, "is_init": is_init}, [batch, steps])
+        for k, v in dict(start, controller_h=h0, controller_c=c0).items():
+            td["dnc", k] = v.unsqueeze(1).expand(-1, steps, *v.shape[1:])
+        with set_recurrent_mode(True):
+            out = module(td)
+        return out["y"], out["next", "dnc", "controller_c"], out["next", "dnc", "read_vectors"]
+
+    want = gradients(reference)
+    got = gradients(window)
+    assert calls
+    for name, a, b in zip(("x", "h0", "c0"), got, want):
+        assert b.abs().sum() > 0
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10, msg=name)
+    # the reset rows of the window start get no gradient
+    assert got[1][0].abs().sum() == 0 and got[2][0].abs().sum() == 0
+    calls.clear()
+    with torch.no_grad():
+        window(x, start["controller_h"], start["controller_c"])
+    assert not calls

@@ -636,6 +636,56 @@ def memory_step(
     zero state (their entries of ``state`` are not read), as if zeroed there first.
     Returns the state_t dict; every entry but ``"read_vectors"`` is detached.
     """
+    state_tensors, new, dest, xi, flags = _prepare(xi, state, out, reset)
+    if torch.is_grad_enabled() and xi.requires_grad:
+        new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), flags, xi)
+    else:
+        # Nothing to differentiate (acting under no_grad, or a constant ξ): the same compiled
+        # pass, without the autograd node and the arrays it keeps for backward.
+        new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi, flags)[0]
+    _copy_out(new, out)
+    return new
+
+
+def forward_saving(
+    xi: torch.Tensor,
+    state: Mapping[str, torch.Tensor],
+    eps: float,
+    out: Mapping[str, torch.Tensor] | None = None,
+    reset: torch.Tensor | None = None,
+) -> tuple[dict[str, torch.Tensor], tuple]:
+    """:func:`memory_step` without an autograd node: (state_t, what :func:`backward_of` needs).
+
+    Every entry of state_t is a plain tensor (no gradient); ``backward_of(saved, ∂ℓ/∂r)``
+    gives ∂ℓ/∂ξ, for a caller that runs its own backward pass.
+    """
+    state_tensors, new, dest, xi, flags = _prepare(xi, state, out, reset)
+    reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(
+        eps, state_tensors, dest, xi.detach(), flags
+    )
+    new["read_vectors"] = reads
+    _copy_out(new, out)
+    mem0, _, link0, prec0, rw0, _ = state_np
+    mem, usage, _, _, rw, ww = dest_np
+    return new, (xi_np, mem0, usage, link0, prec0, rw0, flags, eps, mem, rw, ww, parts, saved)
+
+
+def backward_of(saved: tuple, grad_reads: torch.Tensor) -> torch.Tensor:
+    """∂ℓ/∂ξ ``[B, I]`` from ∂ℓ/∂r ``[B, R, W]``, for the step :func:`forward_saving` ran."""
+    g_xi = torch.empty_like(torch.from_numpy(saved[0]))
+    _step_backward(_np(grad_reads.contiguous()), *saved, _np(g_xi))
+    return g_xi
+
+
+def _copy_out(new: dict, out: Mapping[str, torch.Tensor] | None) -> None:
+    for key, given in (out or {}).items():
+        if given is not new[key]:
+            given.copy_(new[key].detach())
+
+
+def _prepare(xi, state, out, reset):
+    """memory_step's inputs as the compiled pass takes them: (state tensors, the state_t
+    dict with its destinations, those destinations, ξ contiguous, the reset flags)."""
     # Contiguous arrays only: the compiled loops then index with unit strides and vectorise
     # (a copy only for a time slice of a [B, T, ...] input). A state broadcast from one
     # sample (the zero state after a reset) is passed as that one sample.
@@ -663,13 +713,4 @@ def memory_step(
             flags = _NO_RESET.setdefault(xi.shape[0], np.zeros(xi.shape[0], dtype=np.bool_))
     else:
         flags = reset.detach().reshape(xi.shape[0]).to(torch.bool).contiguous().numpy()
-    if torch.is_grad_enabled() and xi.requires_grad:
-        new["read_vectors"] = _MemoryStep.apply(eps, tuple(state_tensors), tuple(dest), flags, xi)
-    else:
-        # Nothing to differentiate (acting under no_grad, or a constant ξ): the same compiled
-        # pass, without the autograd node and the arrays it keeps for backward.
-        new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi, flags)[0]
-    for key, given in out.items():
-        if given is not new[key]:
-            given.copy_(new[key].detach())
-    return new
+    return state_tensors, new, dest, xi, flags

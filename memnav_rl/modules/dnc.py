@@ -93,6 +93,120 @@ class _ZeroStatePrimer(TensorDictPrimer):
         return tensordict_reset
 
 
+def _lstm_gates(gates: torch.Tensor, c_prev: torch.Tensor):
+    """``torch.nn.LSTMCell``'s gates (i, f, g, o) from their pre-activations ``[B, 4H]``:
+    (i, f, g, o, c_t, tanh c_t, h_t)."""
+    in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
+    i, f, o = torch.sigmoid(in_gate), torch.sigmoid(forget_gate), torch.sigmoid(out_gate)
+    g = torch.tanh(cell_gate)
+    c = torch.addcmul(f * c_prev, i, g)
+    tanh_c = torch.tanh(c)
+    return i, f, g, o, c, tanh_c, o * tanh_c
+
+
+class _ControllerWindow(torch.autograd.Function):
+    """The DNC over a ``[B, T]`` window in one autograd node (detached memory, compiled step).
+
+    With the memory state detached between steps (the paper's truncated gradient), the
+    read vectors r_{t−1} that enter the controller at step t are constants, and the
+    gradient of the window is: the compiled memory step's backward at each step (∂r_t →
+    ∂ξ_t, independent across steps), the interface layer, and the controller LSTM's
+    backpropagation through time (through h and c only). The forward runs without autograd
+    and the backward is written out here, with the weights' gradients as one product over
+    the window each (instead of ~15 autograd nodes per step).
+
+    Inputs: ``x_proj [B, T, 4H]`` (the gates' input part, with both biases), ``weight_reads``
+    = W_ih[:, input_size:] ``[4H, R·W]``, ``weight_hh [4H, H]``, the interface layer's weight
+    ``[I, H]`` and bias ``[I]``, the window-start ``h_0, c_0 [B, H]``, then (no gradient)
+    the episode-start flags ``init [B, T]``, the window-start memory state (a dict), the
+    ``[T, B, ...]`` destination buffers of the memory state, ε. Outputs ``H, C [B, T, H]``
+    and ``R [B, T, R, W]``; the memory state is written into the buffers.
+    """
+
+    @staticmethod
+    def forward(ctx, x_proj, weight_reads, weight_hh, w_int, b_int, h0, c0, init, state, buffers,
+                eps):  # fmt: skip
+        steps = x_proj.shape[1]
+        state = dict(state)
+        h, c, reads = h0, c0, state["read_vectors"]
+        hs, cs, rs, saved = [], [], [], []
+        for t in range(steps):
+            flags = init[:, t]
+            reset = bool(flags.any())
+            if reset:
+                keep = flags.view(-1, 1)
+                h = torch.where(keep, 0.0, h)
+                c = torch.where(keep, 0.0, c)
+                reads = torch.where(flags.view(-1, 1, 1), 0.0, reads)
+            gates = torch.addmm(x_proj[:, t], reads.flatten(1), weight_reads.t())
+            gates = torch.addmm(gates, h, weight_hh.t())
+            i, f, g, o, c_new, tanh_c, h_new = _lstm_gates(gates, c)
+            xi = nn.functional.linear(h_new, w_int, b_int)
+            dest = {k: v[t] for k, v in buffers.items()}
+            new, arrays = _memory_kernel.forward_saving(
+                xi, state, eps, out=dest, reset=flags if reset else None
+            )
+            saved.append((i, f, g, o, c, tanh_c, h, reads, flags if reset else None, arrays))
+            h, c, reads = h_new, c_new, new["read_vectors"]
+            state = new
+            hs.append(h)
+            cs.append(c)
+            rs.append(reads)
+        # Kept as attributes, not save_for_backward: the state slices alias buffers whose
+        # other slices are written meanwhile; the saved tensors are never written again.
+        ctx.saved = saved
+        ctx.hs = hs
+        ctx.weights = (weight_hh, w_int, b_int is not None)
+        return torch.stack(hs, 1), torch.stack(cs, 1), torch.stack(rs, 1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_h, grad_c, grad_r):
+        weight_hh, w_int, has_bias = ctx.weights
+        saved, H = ctx.saved, torch.stack(ctx.hs, 1)
+        batch, steps = H.shape[:2]
+        # ∂r_t → ∂ξ_t at each step (the memory state is a constant to every step)
+        grad_xi = torch.stack(
+            [_memory_kernel.backward_of(s[-1], grad_r[:, t]) for t, s in enumerate(saved)], 1
+        )
+        grad_h = grad_h + torch.matmul(grad_xi, w_int)
+        grad_gates = [None] * steps
+        dh_next = dc_next = None
+        for t in range(steps - 1, -1, -1):
+            i, f, g, o, c_prev, tanh_c, _, _, flags, _ = saved[t]
+            dh = grad_h[:, t] if dh_next is None else grad_h[:, t] + dh_next
+            dc = grad_c[:, t] + dh * o * (1 - tanh_c * tanh_c)
+            if dc_next is not None:
+                dc = dc + dc_next
+            # through c_t = f c_{t−1} + i g and h_t = o tanh c_t, then the gates' activations
+            grad_gates[t] = torch.cat(
+                [
+                    dc * g * i * (1 - i),
+                    dc * c_prev * f * (1 - f),
+                    dc * i * (1 - g * g),
+                    dh * tanh_c * o * (1 - o),
+                ],
+                dim=-1,
+            )
+            dh_next = grad_gates[t] @ weight_hh
+            dc_next = dc * f
+            if flags is not None:  # h_{t−1}, c_{t−1} were replaced by zeros on those rows
+                keep = flags.view(-1, 1)
+                dh_next = torch.where(keep, 0.0, dh_next)
+                dc_next = torch.where(keep, 0.0, dc_next)
+        grad_gates = torch.stack(grad_gates, 1)
+        flat_gates = grad_gates.reshape(batch * steps, -1)
+        h_prev = torch.stack([s[6] for s in saved], 1).reshape(batch * steps, -1)
+        r_prev = torch.stack([s[7].flatten(1) for s in saved], 1).reshape(batch * steps, -1)
+        grad_weight_reads = flat_gates.t() @ r_prev
+        grad_weight_hh = flat_gates.t() @ h_prev
+        flat_xi = grad_xi.reshape(batch * steps, -1)
+        grad_w_int = flat_xi.t() @ H.reshape(batch * steps, -1)
+        grad_b_int = flat_xi.sum(0) if has_bias else None
+        return (grad_gates, grad_weight_reads, grad_weight_hh, grad_w_int, grad_b_int, dh_next,
+                dc_next, None, None, None, None)  # fmt: skip
+
+
 def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: NestedKey) -> KeyError:
     """The error a recurrent module raises when it has a state but no episode-start flag."""
     return KeyError(
@@ -441,6 +555,32 @@ class DNCModule(TensorDictModuleBase):
             self.interface_layer.weight, state
         )
         keep = _KERNEL_RESET if kernel_reset else frozenset()
+        shapes = self.state_shapes()
+        if recurrent and kernel_reset and torch.is_grad_enabled():
+            # Training: the whole window as one autograd node (see _ControllerWindow).
+            cell, layer = self.controller, self.interface_layer
+            h, c, r = _ControllerWindow.apply(
+                x_proj,
+                cell.weight_ih[:, self.input_size :],
+                cell.weight_hh,
+                layer.weight,
+                layer.bias,
+                state["controller_h"],
+                state["controller_c"],
+                init,
+                {k: state[k] for k in STATE_KEYS},
+                buffers,
+                self.memory._epsilon,
+            )
+            tensordict.set(
+                self.out_key, torch.cat([h, r.flatten(2)], -1).reshape(*batch_shape, -1)
+            )
+            values = {"controller_h": h, "controller_c": c, "read_vectors": r}
+            values.update({k: v.transpose(0, 1) for k, v in buffers.items()})
+            for name in self.state_names:
+                value = values[name].reshape(*batch_shape, *shapes[name])
+                tensordict.set(self._next_entries[name], value)
+            return tensordict
         outputs, states = [], []
         for t in range(steps):
             flags = init[:, t]
@@ -453,7 +593,6 @@ class DNCModule(TensorDictModuleBase):
             states.append(new)
             state = self._carry(new)
 
-        shapes = self.state_shapes()
         if recurrent:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
             for name in self.state_names:
