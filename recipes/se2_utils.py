@@ -113,15 +113,18 @@ def make_validator(env_cfg: Mapping[str, Any]) -> SE2Validation:
 
 def make_evaluator(env_cfg: Mapping[str, Any], set_name: str = "interp",
                    kind: str | None = None) -> Callable[..., Any]:
-    """``policy -> SE2EvalResult`` on a test set's maps (of one ``kind``, or all)."""
+    """``policy -> SE2EvalResult`` on a test set's maps (of one ``kind``, or all); the
+    returned function also takes ``exploration`` and ``sample_seed`` (:func:`evaluate_se2`)."""
     test = se2_eval_set(set_name)
     maps: Sequence[MapSpec] = [m for m in test.maps if kind is None or m.kind == kind]
     if not maps:
         raise ValueError(f"eval kind {kind!r} leaves no map of set {set_name!r}")
     action, kwargs = action_of(env_cfg), env_kwargs(env_cfg)
 
-    def run(policy: torch.nn.Module, label: str | None = None):
+    def run(policy: torch.nn.Module, label: str | None = None, exploration: str = "greedy",
+            sample_seed: int = 0):
         return evaluate_se2(policy, list(maps), test.max_steps, action=action,
-                            env_kwargs=kwargs, label=label)
+                            env_kwargs=kwargs, label=label, exploration=exploration,
+                            sample_seed=sample_seed)
 
     return run

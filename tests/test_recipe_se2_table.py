@@ -92,3 +92,18 @@ def test_the_run_overrides_read_back_through_hydras_grammar(tmp_path):
     assert values["logger.log_dir"] == str(out)
     assert values["hydra.run.dir"] == str(out / "lstm_seed1" / "hydra")
     assert values["model.arch"] == "lstm" and values["env.seed"] == 1
+
+
+def test_the_sampled_column_averages_each_runs_draws_then_the_seeds(tmp_path):
+    _write(tmp_path, "lstm", 0, [_episode(False, False)] * 2)
+    _write(tmp_path, "lstm", 1, [_episode(False, False)] * 2)
+    draws = {0: [[True, False], [True, True]], 1: [[False, False], [True, False]]}  # per seed, per draw
+    for seed, per_draw in draws.items():
+        for k, hits in enumerate(per_draw):
+            SE2EvalResult([_episode(h, False) for h in hits], 400, "primitives").to_json(
+                tmp_path / f"lstm_seed{seed}" / se2_table.SAMPLED.format(draw=k))
+    text = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both", draws=2)
+    row = next(line.split("|") for line in text.splitlines() if line.startswith("| LSTM"))
+    assert row[3].strip() == "0.0 (0.0, 0.0)"  # greedy
+    assert row[9].strip() == "50.0 (75.0, 25.0)"  # sampled: seed 0 (50 + 100) / 2, seed 1 (0 + 50) / 2
+    assert "Success %, sampled (2 draws)" in text and "--sampled 2`" in text

@@ -155,3 +155,54 @@ def test_bad_arguments_name_the_argument():
         evaluate_se2(_constant(0), MAPS, 0)
     with pytest.raises(ValueError, match=r"'action' must be \[1, 2\] float"):
         evaluate_se2(_constant(0), MAPS[:1], 10, action="continuous")
+
+
+def _biased(p_straight: float):
+    """A stochastic primitive policy: straight (0) with ``p_straight``, else turn left in
+    place (5); its mode is straight for ``p_straight > 0.5``."""
+    from tensordict.nn import InteractionType
+    from torchrl.modules import ProbabilisticActor
+
+    probs = torch.zeros(7)
+    probs[0], probs[5] = p_straight, 1 - p_straight
+    logits = torch.log(probs.clamp_min(1e-30))
+
+    def head(obs):
+        return logits.expand(obs.shape[0], 7).clone()
+
+    return ProbabilisticActor(TensorDictModule(head, ["observation"], ["logits"]), in_keys=["logits"],
+                              distribution_class=torch.distributions.Categorical,
+                              default_interaction_type=InteractionType.DETERMINISTIC)
+
+
+def _steps_paths(result):
+    return [(e["steps"], round(e["path_length"], 9), e["success"], e["collision"]) for e in result.episodes]
+
+
+def test_greedy_evaluation_acts_with_the_mode_and_a_point_mass_samples_the_same():
+    greedy = evaluate_se2(_biased(0.6), CULS, 300)
+    assert _steps_paths(greedy) == _steps_paths(evaluate_se2(_constant(0), CULS, 300))
+    assert greedy.extra == {"exploration": "greedy"}
+    point = evaluate_se2(_biased(1.0), CULS, 300, exploration="sampled", sample_seed=3)
+    assert _steps_paths(point) == _steps_paths(greedy)
+
+
+def test_sampled_evaluation_is_seeded_leaves_the_callers_stream_and_follows_the_draws(tmp_path):
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    one = evaluate_se2(_biased(0.6), CULS, 300, exploration="sampled", sample_seed=0)
+    assert torch.equal(torch.get_rng_state(), before)  # forked, not consumed
+    again = evaluate_se2(_biased(0.6), CULS, 300, exploration="sampled", sample_seed=0)
+    other = evaluate_se2(_biased(0.6), CULS, 300, exploration="sampled", sample_seed=1)
+    assert _steps_paths(one) == _steps_paths(again)
+    assert _steps_paths(one) != _steps_paths(other)
+    # every step either drives 0.5 m straight or turns in place: the moving steps are the
+    # straight draws (the colliding step leaves the robot in place), so some draws turned
+    for ep in one.episodes:
+        moving = ep["path_length"] / 0.5
+        assert moving == pytest.approx(round(moving), abs=1e-4)  # float32 poses
+        assert round(moving) < ep["steps"] - int(ep["collision"])
+    assert one.extra == {"exploration": "sampled", "sample_seed": 0}
+    assert SE2EvalResult.from_json(one.to_json(tmp_path / "s.json")).extra == one.extra
+    with pytest.raises(ValueError, match=r"exploration must be one of \('greedy', 'sampled'\), got 'mean'"):
+        evaluate_se2(_biased(0.6), CULS, 10, exploration="mean")

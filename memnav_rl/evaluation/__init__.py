@@ -27,6 +27,7 @@ from memnav_rl.evaluation.results import (
     write_rows_csv,
 )
 from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (issue 14, beyond the paper)
+    EXPLORATIONS,
     SE2_MAX_STEPS,
     SE2EvalResult,
     SE2Validation,
@@ -45,6 +46,7 @@ from memnav_rl.evaluation.vc import (
 )
 
 __all__ = [
+    "EXPLORATIONS",
     "EXTRAP_MAX_STEPS",
     "INTERP_MAX_STEPS",
     "PAPER_RESULTS",

@@ -52,6 +52,7 @@ from memnav_rl.evaluation.metrics import _with_expert
 from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
 
 __all__ = [
+    "EXPLORATIONS",
     "SE2_MAX_STEPS",
     "SE2EvalResult",
     "SE2Validation",
@@ -68,6 +69,10 @@ SE2_MAX_STEPS: dict[str, int] = {"interp": 400, "extrap": 1500}
 AGREEMENT_TOLERANCE = 0.1
 
 _ACTIONS = ("primitives", "continuous")
+# How the policy acts in evaluation: its mode ("greedy": the argmax primitive, or the mean
+# (v, w)) or a draw from its distribution ("sampled", seeded).
+EXPLORATIONS = ("greedy", "sampled")
+_EXPLORATION_TYPES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
 _LABEL_KEYS = {"primitives": "expert_primitive", "continuous": "expert_action"}
 # Expert reference runs already made: (map, max_steps, action, env kwargs) -> (steps, ok, path).
 _EXPERT_CACHE: dict[tuple, tuple[int, bool, float]] = {}
@@ -270,8 +275,10 @@ def evaluate_se2(
     tolerance: float = AGREEMENT_TOLERANCE,
     seed: int = 0,
     label: str | None = None,
+    exploration: str = "greedy",
+    sample_seed: int = 0,
 ) -> SE2EvalResult:
-    """Run the greedy policy once on every map and score it against the SE(2) expert.
+    """Run the policy once on every map and score it against the SE(2) expert.
 
     Args:
         policy: a TensorDictModule reading ``"observation"`` ``[B, 146]`` (and its
@@ -287,6 +294,12 @@ def evaluate_se2(
         tolerance: continuous agreement tolerance, m/s and rad/s.
         seed: env seed.
         label: stored on the result.
+        exploration: one of :data:`EXPLORATIONS`. ``"greedy"`` (default) acts with the
+            policy's mode. ``"sampled"`` draws each action from the policy's distribution,
+            as the DAgger workers do: a greedy primitive policy can lock into a two-step
+            cycle (turn left, turn right) that a draw breaks. Stored in ``extra``.
+        sample_seed: ``"sampled"`` only: the seed of the draws (torch's global generator
+            is forked, so the caller's stream is left as it was).
 
     Returns:
         An :class:`SE2EvalResult`, one row per map in the order of ``maps``.
@@ -303,6 +316,9 @@ def evaluate_se2(
     maps = _check_maps(maps)
     max_steps = _check_positive_int("max_steps", max_steps)
     batch_size = len(maps) if batch_size is None else _check_positive_int("batch_size", batch_size)
+    if exploration not in EXPLORATIONS:
+        raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+    sample_seed = int(sample_seed)
     env_kwargs = dict(env_kwargs or {})
     dt = float(env_kwargs.get("dt", 0.5))
     frozen = _freeze(env_kwargs)
@@ -325,7 +341,11 @@ def evaluate_se2(
                         _EXPERT_CACHE[k] = (int(n), bool(ok), float(length))
                 env = se2_labelled_env(chunk, action, max_steps, policy, seed, env_kwargs)
                 try:
-                    parts.append(_rollout(env, policy, action, max_steps, tolerance))
+                    with torch.random.fork_rng(devices=[]), set_exploration_type(
+                        _EXPLORATION_TYPES[exploration]
+                    ):
+                        torch.manual_seed(sample_seed + start)
+                        parts.append(_rollout(env, policy, action, max_steps, tolerance))
                 finally:
                     env.close()
     finally:
@@ -361,7 +381,11 @@ def evaluate_se2(
                 else math.nan,
             }
         )
-    return SE2EvalResult(episodes, max_steps=max_steps, action=action, dt=dt, label=label)
+    extra = {"exploration": exploration}
+    if exploration == "sampled":
+        extra["sample_seed"] = sample_seed
+    return SE2EvalResult(episodes, max_steps=max_steps, action=action, dt=dt, label=label,
+                         extra=extra)
 
 
 def _nanmean(values: Sequence[float]) -> float:
