@@ -899,15 +899,24 @@ def _confirm_lines(runs: Sequence[RunResult]) -> list[str]:
              "| against (fast protocol) | seeds | extrap CdS success (%) | difference (points) | Welch's t p |",
              "|---|---|---|---|---|"]
     groups = _group(runs, "fast")
+    above, beaten, level = [], [], []
     for name in _order(groups):
         if name not in study.ARCHS:
             continue
         theirs = extrap(groups[name])
         p = _welch(mine, theirs)
+        diff = float(np.mean(mine) - np.mean(theirs))
         label = ARCH_NAMES[name] + (" (the earlier default)" if name == "dnc_reg" else "")
         lines.append(f"| {label} | {len(theirs)} | {_agg(theirs, metric='success')} "
-                     f"| {np.mean(mine) - np.mean(theirs):+.1f} | {'–' if not math.isfinite(p) else f'{p:.3f}'} |")
-    return [*lines, ""]
+                     f"| {diff:+.1f} | {'–' if not math.isfinite(p) else f'{p:.3f}'} |")
+        (above if diff > 0 else beaten).append(label)
+        if diff > 0 and not (math.isfinite(p) and p < 0.05):
+            level.append(label)
+    verdict = ("On fresh seeds the default has a higher mean than " + (", ".join(above) or "none of the fast archs")
+               + (f"; below: {', '.join(beaten)}" if beaten else "") + ". "
+               + (f"The difference is within the seed spread (p ≥ 0.05) against {', '.join(level)}."
+                  if level else "Every difference above is significant at the 5 % level."))
+    return [*lines, "", verdict, ""]
 
 
 def _p(v: dict) -> str:
