@@ -107,3 +107,11 @@ def test_the_sampled_column_averages_each_runs_draws_then_the_seeds(tmp_path):
     assert row[3].strip() == "0.0 (0.0, 0.0)"  # greedy
     assert row[9].strip() == "50.0 (75.0, 25.0)"  # sampled: seed 0 (50 + 100) / 2, seed 1 (0 + 50) / 2
     assert "Success %, sampled (2 draws)" in text and "--sampled 2`" in text
+
+
+def test_the_table_says_whether_each_memory_arch_is_above_the_ff(tmp_path):
+    _write(tmp_path, "ff", 0, [_episode(True, False, 1.0, 1.0), _episode(False, True)])  # 50 %
+    _write(tmp_path, "lstm", 0, [_episode(True, False, 1.0, 1.0)] * 2)  # 100 %
+    _write(tmp_path, "dnc", 0, [_episode(False, True)] * 2)  # 0 %
+    text = se2_table.table(tmp_path, ["ff", "lstm", "dnc"], [0], 1000, "primitives")
+    assert "greedy: FF 50.0 %, LSTM 100.0 % (above the FF), DNC 0.0 % (not above the FF)." in text
