@@ -17,7 +17,9 @@ Stopping: Ctrl-C (``SIGINT``), ``SIGTERM`` or a failed worker process writes
 stderr and exits with 130 (SIGINT), 143 (SIGTERM) or 1 (worker failure). An output folder
 that cannot be written, or a checkpoint that cannot be resumed (another optimizer, another
 architecture, NaN weights), is refused before any work with a one-line error and exit
-code 2. A changed ``optim.lr`` (or other optimizer setting) on resume is applied, and said.
+code 2. A changed ``optim.lr`` (or other optimizer setting) on resume is applied, and said;
+so is an L2 setting (``loss.l2_lambda``, ``l2_norm``, ``l2_group``) that differs from the
+checkpoint's, with the override that keeps the checkpoint's value.
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def main(cfg: DictConfig) -> None:
     # L2 acts on a group: dnc_reg's own memory/LSTM group (loss.l2_group=auto) or the LSTM
     # layer (l2_group=lstm); archs without a group ignore loss.l2_lambda. l2_norm=decoupled
     # moves the penalty from the loss into the optimizer (AdamW weight decay on the group).
-    l2_norm = str(cfg.loss.get("l2_norm", "sum"))
+    l2_norm = str(cfg.loss.get("l2_norm", "mean"))
     group = utils.l2_group(policy, str(cfg.loss.get("l2_group", "auto")))
     decoupled = l2_norm == "decoupled"
     objective = se2_utils.loss_kwargs(cfg.env, cfg.loss) if se2 else {}
@@ -159,6 +161,11 @@ def main(cfg: DictConfig) -> None:
         for change in ckpt["optimizer_changes"]:
             print(f"resume: optimizer {change['key']} = {change['applied']!r} applied "
                   f"(the checkpoint had {change['checkpoint']!r})")
+        saved_loss = (ckpt.get("config") or {}).get("loss") or {}
+        for key in ("l2_lambda", "l2_norm", "l2_group"):  # a default may have moved since
+            if key in saved_loss and saved_loss[key] != cfg.loss.get(key):
+                print(f"resume: loss.{key} = {cfg.loss.get(key)!r} applied (the checkpoint had "
+                      f"{saved_loss[key]!r}; pass loss.{key}={saved_loss[key]} to keep it)")
     frames_before = int(trainer.counters["frames"])
 
     # Algorithm 1, for every learner at once.

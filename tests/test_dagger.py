@@ -142,7 +142,7 @@ def test_gradients_reach_only_the_policy_parameters_on_the_logits_path():
 def test_explicit_l2_group_adds_lambda_sum_of_squares_and_its_gradient():
     policy = _lstm_policy()
     group = list(policy[0].parameters())  # the LSTM only
-    loss = DAggerLoss(policy, l2_lambda=0.1, l2_params=group)
+    loss = DAggerLoss(policy, l2_lambda=0.1, l2_params=group, l2_norm="sum")
     td = TensorDict(
         {
             "observation": torch.randn(1, 2, OBS),
@@ -226,16 +226,18 @@ def test_l2_term_appears_for_dnc_reg_only(arch):
     if arch != "dnc_reg":
         assert group == [] and float(out["loss_l2"].detach()) == 0.0
         return
-    # lambda = 0.1 times the sum of squares of exactly the policy's declared group
+    # by default lambda = 0.1 times the mean square over exactly the policy's declared group
     declared = {id(p) for p in policy.regularized_parameters()}
     assert {id(p) for p in group} == declared and len(group) > 0
-    expected = 0.1 * sum(float(p.detach().double().pow(2).sum()) for p in group)
+    n = sum(p.numel() for p in group)
+    expected = 0.1 * sum(float(p.detach().double().pow(2).sum()) for p in group) / n
+    assert loss.l2_norm == "mean"
     assert float(out["loss_l2"].detach()) == pytest.approx(expected, rel=1e-5)
     policy.zero_grad()
     out["loss_l2"].backward()
     for p in policy.parameters():
         if id(p) in declared:
-            torch.testing.assert_close(p.grad, 0.2 * p.detach())
+            torch.testing.assert_close(p.grad, 0.2 * p.detach() / n)
         else:
             assert p.grad is None or p.grad.abs().sum() == 0
 

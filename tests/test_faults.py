@@ -403,6 +403,27 @@ def test_resume_refuses_another_optimizer_and_applies_a_new_lr(tmp_path):
 
 
 @pytest.mark.slow
+def test_resume_says_which_l2_settings_apply_when_they_differ_from_the_checkpoints(tmp_path):
+    # a run saved under the earlier default (lambda 1e-3 under the sum) resumed with today's
+    torch.manual_seed(0)
+    policy = make_policy("ff", hidden=128)
+    adam = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    old = {"l2_lambda": 0.001, "l2_norm": "sum", "l2_group": "auto"}
+    ckpt = save_checkpoint(tmp_path / "old.pt", policy, adam, {"model": dict(policy.config), "loss": old},
+                           {"frames": 0, "updates": 0})
+    moved = _run(tmp_path, "optim.name=adam", "collector.total_frames=40", f"+resume={ckpt}")
+    assert moved.returncode == 0, moved.stderr[-3000:]
+    assert ("resume: loss.l2_lambda = 10.0 applied (the checkpoint had 0.001; pass "
+            "loss.l2_lambda=0.001 to keep it)") in moved.stdout
+    assert "resume: loss.l2_norm = 'mean' applied (the checkpoint had 'sum'" in moved.stdout
+    assert "loss.l2_group" not in moved.stdout  # unchanged: not mentioned
+    kept = _run(tmp_path, "optim.name=adam", "collector.total_frames=80", "loss.l2_lambda=0.001",
+                "loss.l2_norm=sum", f"+resume={ckpt}")
+    assert kept.returncode == 0, kept.stderr[-3000:]
+    assert "resume: loss." not in kept.stdout
+
+
+@pytest.mark.slow
 def test_an_unwritable_log_dir_is_refused_before_training(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")

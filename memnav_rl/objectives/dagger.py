@@ -99,8 +99,11 @@ class DAggerLoss(LossModule):
             ``make_policy("dnc_reg")`` has: lambda = 0.1) and otherwise uses no penalty.
         l2_params: the parameters penalised; ``None`` takes the policy's declaration
             (required when ``l2_lambda > 0`` and the policy declares none).
-        l2_norm: the penalty's normalisation, one of :data:`L2_NORMS` (default
-            ``"sum"``: λ·Σθ²).
+        l2_norm: the penalty's normalisation, one of :data:`L2_NORMS`. The default
+            ``"mean"`` is λ·mean θ² over the group's scalars, the reading of the paper's
+            unstated normalisation that the reproduction study settled
+            (``docs/reproduction.md``): under ``"sum"`` (λ·Σθ²) the paper's λ = 0.1 on
+            dnc_reg's 212k parameters does not learn.
         mask_unreachable: if ``True`` (default), steps whose ``"expert_reachable"`` is
             ``False`` (no path on the expert's map, so its label is meaningless) are left
             out, along with steps masked by TorchRL's ``("collector", "mask")``.
@@ -123,7 +126,7 @@ class DAggerLoss(LossModule):
     share a state key is refused (``ValueError``).
 
     Output (a TensorDict of scalars): ``"loss_objective"`` (the cross-entropy, nats,
-    reduced as ``reduction`` says), ``"loss_l2"`` (``lambda * sum ||theta||^2``, zero without a penalty),
+    reduced as ``reduction`` says), ``"loss_l2"`` (the L2 penalty, normalised as ``l2_norm`` says; zero without one),
     ``"accuracy"`` (fraction of valid steps whose argmax equals the expert's action; a
     metric, detached) and ``"num_valid"`` (number of valid steps). Optimise the sum of
     the ``"loss_*"`` entries. The continuous objectives also write ``"action_error"``:
@@ -172,7 +175,7 @@ class DAggerLoss(LossModule):
         l2_params: Iterable[nn.Parameter] | None = None,
         mask_unreachable: bool = True,
         reduction: str = "window",
-        l2_norm: str = "sum",
+        l2_norm: str = "mean",
         objective: str = "cross_entropy",
         accuracy_tolerance: float | Sequence[float] = 0.1,
     ) -> None:
