@@ -565,7 +565,8 @@ def _one_or_all(x: torch.Tensor) -> torch.Tensor:
 
 
 def _run_forward(eps, state, dest, xi, reset):
-    """The compiled forward pass: (read vectors ``[B, R, W]``, the arrays backward needs).
+    """The compiled forward pass: (read vectors ``[B, R, W]``, the arguments
+    ``_step_backward`` takes after ∂ℓ/∂r, its first array being ξ).
 
     ``state`` and ``dest`` are the six tensors of ``_STATE`` (``dest`` receives state_t);
     ``reset`` a bool array ``[B]`` (the rows that start from the zero state).
@@ -574,10 +575,14 @@ def _run_forward(eps, state, dest, xi, reset):
     reads = xi.new_empty(batch, heads, width)
     xi_np = _np(xi)
     eps = _eps_array(eps, xi.dtype)
-    state_np = [_np(t) for t in state]
-    dest_np = [_np(t) for t in dest]
-    parts, saved = _step_forward(xi_np, *state_np, reset, eps, *dest_np, _np(reads))
-    return reads, (xi_np, eps, state_np, dest_np, parts, saved)
+    mem0, usage0, link0, prec0, rw0, ww0 = (_np(t) for t in state)
+    mem, usage, link, prec, rw, ww = (_np(t) for t in dest)
+    parts, saved = _step_forward(xi_np, mem0, usage0, link0, prec0, rw0, ww0, reset, eps,
+                                 mem, usage, link, prec, rw, ww, _np(reads))  # fmt: skip
+    # numpy arrays: the state and ``dest`` may be time slices of buffers whose other slices
+    # are written later (which bumps the shared version counter); these slices themselves
+    # are never written again.
+    return reads, (xi_np, mem0, usage, link0, prec0, rw0, reset, eps, mem, rw, ww, parts, saved)
 
 
 class _MemoryStep(torch.autograd.Function):
@@ -585,15 +590,7 @@ class _MemoryStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, eps, state, dest, reset, xi):
-        reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(
-            eps, state, dest, xi, reset
-        )
-        # numpy arrays, not save_for_backward: the state and ``dest`` may be time slices of
-        # buffers whose other slices are written later (which bumps the shared version
-        # counter); these slices themselves are never written again.
-        mem0, _, link0, prec0, rw0, _ = state_np
-        mem, usage, _, _, rw, ww = dest_np
-        ctx.arrays = (xi_np, mem0, usage, link0, prec0, rw0, reset, eps, mem, rw, ww, parts, saved)
+        reads, ctx.arrays = _run_forward(eps, state, dest, xi, reset)  # not save_for_backward
         ctx.set_materialize_grads(False)
         return reads
 
@@ -660,14 +657,9 @@ def forward_saving(
     gives ∂ℓ/∂ξ, for a caller that runs its own backward pass.
     """
     state_tensors, new, dest, xi, flags = _prepare(xi, state, out, reset)
-    reads, (xi_np, eps, state_np, dest_np, parts, saved) = _run_forward(
-        eps, state_tensors, dest, xi.detach(), flags
-    )
-    new["read_vectors"] = reads
+    new["read_vectors"], saved = _run_forward(eps, state_tensors, dest, xi.detach(), flags)
     _copy_out(new, out)
-    mem0, _, link0, prec0, rw0, _ = state_np
-    mem, usage, _, _, rw, ww = dest_np
-    return new, (xi_np, mem0, usage, link0, prec0, rw0, flags, eps, mem, rw, ww, parts, saved)
+    return new, saved
 
 
 def backward_of(saved: tuple, grad_reads: torch.Tensor) -> torch.Tensor:

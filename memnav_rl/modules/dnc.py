@@ -154,16 +154,17 @@ class _ControllerWindow(torch.autograd.Function):
             rs.append(reads)
         # Kept as attributes, not save_for_backward: the state slices alias buffers whose
         # other slices are written meanwhile; the saved tensors are never written again.
+        H = torch.stack(hs, 1)
         ctx.saved = saved
-        ctx.hs = hs
+        ctx.save_for_backward(H)  # an output, never written: the interface layer's input
         ctx.weights = (weight_hh, w_int, b_int is not None)
-        return torch.stack(hs, 1), torch.stack(cs, 1), torch.stack(rs, 1)
+        return H, torch.stack(cs, 1), torch.stack(rs, 1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_h, grad_c, grad_r):
         weight_hh, w_int, has_bias = ctx.weights
-        saved, H = ctx.saved, torch.stack(ctx.hs, 1)
+        saved, (H,) = ctx.saved, ctx.saved_tensors
         batch, steps = H.shape[:2]
         # ∂r_t → ∂ξ_t at each step (the memory state is a constant to every step)
         grad_xi = torch.stack(
@@ -447,13 +448,7 @@ class DNCModule(TensorDictModuleBase):
         weight_reads, weight_h = recurrent_weights
         gates = torch.addmm(x_proj, state["read_vectors"].flatten(1), weight_reads)
         gates = torch.addmm(gates, state["controller_h"], weight_h)
-        in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=-1)
-        c = torch.addcmul(
-            torch.sigmoid(forget_gate) * state["controller_c"],
-            torch.sigmoid(in_gate),
-            torch.tanh(cell_gate),
-        )
-        h = torch.sigmoid(out_gate) * torch.tanh(c)
+        *_, c, _, h = _lstm_gates(gates, state["controller_c"])
         xi = self.interface_layer(h)
         if self.detach_memory:
             new = self.memory.truncated_step(xi, state, out=out, reset=reset)
