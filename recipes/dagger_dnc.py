@@ -18,8 +18,8 @@ stderr and exits with 130 (SIGINT), 143 (SIGTERM) or 1 (worker failure). An outp
 that cannot be written, or a checkpoint that cannot be resumed (another optimizer, another
 architecture, NaN weights), is refused before any work with a one-line error and exit
 code 2. A changed ``optim.lr`` (or other optimizer setting) on resume is applied, and said;
-so is an L2 setting (``loss.l2_lambda``, ``l2_norm``, ``l2_group``) that differs from the
-checkpoint's, with the override that keeps the checkpoint's value.
+so is an L2 setting (``loss.l2_lambda``, ``l2_norm``, ``l2_group``) of a policy with an L2
+group that differs from the checkpoint's, with the override that keeps the checkpoint's value.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ def main(cfg: DictConfig) -> None:
         for change in ckpt["optimizer_changes"]:
             print(f"resume: optimizer {change['key']} = {change['applied']!r} applied "
                   f"(the checkpoint had {change['checkpoint']!r})")
-        saved_loss = (ckpt.get("config") or {}).get("loss") or {}
+        saved_loss = (ckpt.get("config") or {}).get("loss") or {} if group else {}
         for key in ("l2_lambda", "l2_norm", "l2_group"):  # a default may have moved since
             if key in saved_loss and saved_loss[key] != cfg.loss.get(key):
                 print(f"resume: loss.{key} = {cfg.loss.get(key)!r} applied (the checkpoint had "

@@ -406,19 +406,25 @@ def test_resume_refuses_another_optimizer_and_applies_a_new_lr(tmp_path):
 def test_resume_says_which_l2_settings_apply_when_they_differ_from_the_checkpoints(tmp_path):
     # a run saved under the earlier default (lambda 1e-3 under the sum) resumed with today's
     torch.manual_seed(0)
-    policy = make_policy("ff", hidden=128)
+    policy = make_policy("dnc_reg", hidden=32)  # an arch with an L2 group
     adam = torch.optim.Adam(policy.parameters(), lr=1e-3)
     old = {"l2_lambda": 0.001, "l2_norm": "sum", "l2_group": "auto"}
     ckpt = save_checkpoint(tmp_path / "old.pt", policy, adam, {"model": dict(policy.config), "loss": old},
                            {"frames": 0, "updates": 0})
-    moved = _run(tmp_path, "optim.name=adam", "collector.total_frames=40", f"+resume={ckpt}")
+    ff_policy = make_policy("ff", hidden=128)  # no group: its L2 settings are not mentioned
+    ff = save_checkpoint(tmp_path / "ff.pt", ff_policy, torch.optim.Adam(ff_policy.parameters(), lr=1e-3),
+                         {"model": dict(ff_policy.config), "loss": old}, {"frames": 0, "updates": 0})
+    quiet = _run(tmp_path, "optim.name=adam", "collector.total_frames=40", f"+resume={ff}")
+    assert quiet.returncode == 0 and "resume: loss." not in quiet.stdout, quiet.stderr[-3000:]
+    dnc = ("model.arch=dnc_reg", "model.hidden=32", "logger.exp_name=dnc")
+    moved = _run(tmp_path, "optim.name=adam", "collector.total_frames=40", *dnc, f"+resume={ckpt}")
     assert moved.returncode == 0, moved.stderr[-3000:]
     assert ("resume: loss.l2_lambda = 10.0 applied (the checkpoint had 0.001; pass "
             "loss.l2_lambda=0.001 to keep it)") in moved.stdout
     assert "resume: loss.l2_norm = 'mean' applied (the checkpoint had 'sum'" in moved.stdout
     assert "loss.l2_group" not in moved.stdout  # unchanged: not mentioned
     kept = _run(tmp_path, "optim.name=adam", "collector.total_frames=80", "loss.l2_lambda=0.001",
-                "loss.l2_norm=sum", f"+resume={ckpt}")
+                "loss.l2_norm=sum", *dnc, f"+resume={ckpt}")
     assert kept.returncode == 0, kept.stderr[-3000:]
     assert "resume: loss." not in kept.stdout
 
