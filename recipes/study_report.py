@@ -470,10 +470,7 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
     planned = {r.key for r in study.protocol_runs(protocol)}
     done = {f"{r.protocol}/{r.name}/seed{r.seed}" for r in runs if r.protocol == protocol}
 
-    def extrap(group):
-        return [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in group]
-
-    by_lambda = {lam: (*seed_interval(extrap(g), bounds=(0.0, 100.0)), len(g)) for lam, g in points.items()}
+    by_lambda = {lam: (*seed_interval(_extrap_cds(g), bounds=(0.0, 100.0)), len(g)) for lam, g in points.items()}
     eligible = [lam for lam, g in points.items() if lam > 0 and g
                 and all(run_metrics(r, "interp", "cul_de_sac")["success"] >= min_interp for r in g)]
     out = {"complete": planned <= done, "by_lambda": by_lambda, "eligible": eligible, "best": None,
@@ -481,11 +478,11 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
     if not eligible:
         return out
     best = max(eligible, key=lambda lam: by_lambda[lam][0])
-    best_vals = extrap(points[best])
+    best_vals = _extrap_cds(points[best])
     out.update(best=best, seeds=len(best_vals))
-    others = {"λ = 0": extrap(points.get(0.0, []))}
+    others = {"λ = 0": _extrap_cds(points.get(0.0, []))}
     if reference is not None:
-        others[f"fast {reference}"] = extrap([r for r in runs if r.protocol == "fast" and r.name == reference])
+        others[f"fast {reference}"] = _extrap_cds([r for r in runs if r.protocol == "fast" and r.name == reference])
     for name, vals in others.items():
         if not vals:
             continue
@@ -522,6 +519,11 @@ def rank_correlation(runs: Sequence[RunResult], protocol: str) -> dict:
 
 
 # ----------------------------------------------------------------------------- verdicts
+def _extrap_cds(group: Iterable[RunResult]) -> list[float]:
+    """Extrapolation cul-de-sac success (%) of each run of ``group``."""
+    return [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in group]
+
+
 def _arch_stat(runs, protocol, arch, test_set, kind, metric):
     vals = [run_metrics(r, test_set, kind)[metric] for r in runs if r.protocol == protocol and r.name == arch]
     return seed_interval(vals, bounds=_bounds(metric)), len(vals)
@@ -889,10 +891,7 @@ def _confirm_lines(runs: Sequence[RunResult]) -> list[str]:
     if not confirm:
         return [head + " no run has finished yet.", ""]
 
-    def extrap(group):
-        return [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in group]
-
-    mine = extrap(confirm)
+    mine = _extrap_cds(confirm)
     interp = [run_metrics(r, "interp", "cul_de_sac")["success"] for r in confirm]
     lines = [head + f" {len(confirm)} of {planned} runs finished. Interp cul-de-sac success "
              f"{_agg(interp, metric='success')} %, extrap cul-de-sac success {_agg(mine, metric='success')} %.", "",
@@ -903,7 +902,7 @@ def _confirm_lines(runs: Sequence[RunResult]) -> list[str]:
     for name in _order(groups):
         if name not in study.ARCHS:
             continue
-        theirs = extrap(groups[name])
+        theirs = _extrap_cds(groups[name])
         p = _welch(mine, theirs)
         diff = float(np.mean(mine) - np.mean(theirs))
         label = ARCH_NAMES[name] + (" (the earlier default)" if name == "dnc_reg" else "")
