@@ -152,8 +152,7 @@ def _versus_ff(out: Path, archs: list[str], seeds: list[int], draws: int) -> str
         for arch in (a for a in archs if a != "ff"):
             mean = _mean_success(out, arch, seeds, mode == "sampled")
             if not math.isnan(mean):
-                name = "LSTM" if arch == "lstm" else arch.upper()
-                found.append(f"{name} {100 * mean:.1f} % ({'above' if mean > ff else 'not above'} the FF)")
+                found.append(f"{arch.upper()} {100 * mean:.1f} % ({'above' if mean > ff else 'not above'} the FF)")
         if found:
             parts.append(f"{mode}: FF {100 * ff:.1f} %, " + ", ".join(found))
     return ("Mean success over seeds, " + "; ".join(parts) + ".") if parts else ""
@@ -182,7 +181,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
             return [row[key] for row in rows]
 
         lines.append(
-            f"| {arch.upper() if arch != 'lstm' else 'LSTM'} | "
+            f"| {arch.upper()} | "
             f"{', '.join(str(s) for s, _ in results)} | "
             f"{_fmt(col('success'), 100, 1)} | {_fmt(col('collision'), 100, 1)} | "
             f"{_fmt(col('truncated'), 100, 1)} | {_fmt(col('path_ratio'), 1, 2)} | "
