@@ -8,8 +8,11 @@ import torch
 from memnav_rl.objectives import DAggerLoss
 
 
-def _collect_windows(arch, collector_cls, windows=3, batch=4, steps=5, max_steps=6):
-    """``windows`` [batch, steps] windows of a small-memory policy on GridNav, seeded."""
+def _collect_windows(
+    arch, collector_cls, windows=3, batch=4, steps=5, max_steps=6, primer=True, **kwargs
+):
+    """``windows`` [batch, steps] windows of a small-memory policy on GridNav, seeded
+    (``primer=False``: the env does not carry the recurrent state)."""
     from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType
 
@@ -24,7 +27,8 @@ def _collect_windows(arch, collector_cls, windows=3, batch=4, steps=5, max_steps
         GridNavEnv(map_set("train")[:8], batch_size=[batch], max_steps=max_steps, seed=0),
         AStarExpert(),
     )
-    env.append_transform(policy.make_tensordict_primer())
+    if primer:
+        env.append_transform(policy.make_tensordict_primer())
     torch.manual_seed(1)
     collector = collector_cls(
         env,
@@ -32,6 +36,7 @@ def _collect_windows(arch, collector_cls, windows=3, batch=4, steps=5, max_steps
         frames_per_batch=batch * steps,
         total_frames=batch * steps * windows,
         exploration_type=ExplorationType.RANDOM,
+        **kwargs,
     )
     data = list(collector)
     collector.shutdown()
@@ -71,6 +76,79 @@ def test_slim_windows_give_the_loss_and_gradients_of_the_full_ones(arch):
         for a, b in zip(gf, gs):
             assert torch.equal(a, b)
     assert _bytes_per_frame(slim[0]) < _bytes_per_frame(full[0])
+
+
+@pytest.mark.parametrize("arch", ["dnc", "lstm", "gru", "transformer", "lru"])
+def test_a_collector_holding_the_state_collects_the_batches_of_an_env_carrying_it(arch):
+    """Without the primer on the env the collector holds the state itself: every entry of
+    every batch (actions, logits, the packed window-start state) is the same, bit for bit,
+    and the env's steps never see a state entry."""
+    from memnav_rl.modules import WINDOW_STATE_KEY, WindowStateCollector
+
+    policy, carried = _collect_windows(arch, WindowStateCollector, windows=8)
+    _, held = _collect_windows(arch, WindowStateCollector, windows=8, primer=False)
+    assert any(bool(w["is_init"][:, 1:].any()) for w in carried), "need resets inside a window"
+    assert any(bool(w["is_init"][:, 0].any()) for w in carried[1:]), "need a reset at a start"
+    assert any(bool(w["is_init"][:, 0].logical_not().any()) for w in carried[1:])
+    for c, h in zip(carried, held):
+        assert set(c.keys(True, True)) == set(h.keys(True, True))
+        for key in c.keys(True, True):
+            assert torch.equal(c[key], h[key]), key
+    assert all(bool(h[WINDOW_STATE_KEY, "packed"].any()) for h in held[1:])  # not zeros
+    assert not set(policy.state_keys) & set(held[0]["next"].keys(True, True))
+
+
+def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
+    """The env's steps get no state entry, and no primer is registered on the env."""
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import ExplorationType
+
+    from memnav_rl.envs import GridNavEnv, map_set
+    from memnav_rl.experts import AStarExpert
+    from memnav_rl.modules import WindowStateCollector, make_policy
+
+    policy = make_policy("dnc", hidden=16, memory_size=6, word_size=4)
+    env = TransformedEnv(
+        GridNavEnv(map_set("train")[:4], batch_size=[2], max_steps=6, seed=0), AStarExpert()
+    )
+    seen = []
+    step = env.step
+
+    def spy(td):
+        seen.append(set(td.keys(True, True)))
+        return step(td)
+
+    env.step = spy
+    collector = WindowStateCollector(
+        env, policy, frames_per_batch=6, total_frames=12,
+        exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=True,
+    )
+    transforms = [type(t).__name__ for t in collector.env.transform.modules()]
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and len(seen) >= 6
+    state = set(policy.state_keys) | {("next", *k) for k in policy.state_keys}
+    assert all(not (keys & state) for keys in seen)
+    assert "AStarExpert" in transforms and "TensorDictPrimer" not in transforms, transforms
+
+
+def test_a_partly_carried_state_is_refused():
+    from torchrl.envs import TensorDictPrimer, TransformedEnv
+    from torchrl.envs.utils import ExplorationType
+
+    from memnav_rl.envs import GridNavEnv, map_set
+    from memnav_rl.modules import WindowStateCollector, make_policy
+
+    policy = make_policy("lstm", hidden=8)
+    primer = policy.make_tensordict_primer()
+    key = next(iter(primer.primers.keys(True, True)))
+    env = TransformedEnv(
+        GridNavEnv(map_set("train")[:2], batch_size=[2], seed=0),
+        TensorDictPrimer({key: primer.primers[key]}, expand_specs=True),
+    )
+    with pytest.raises(ValueError, match="part of the policy's recurrent state"):
+        WindowStateCollector(env, policy, frames_per_batch=4, total_frames=4,
+                             exploration_type=ExplorationType.RANDOM)
 
 
 def test_slim_dnc_frame_holds_the_window_start_state_once():

@@ -11,6 +11,12 @@ state of ``S`` numbers per env, so a frame costs ``S / T`` numbers (17 KiB for t
 ``T = 5``). :func:`unpack_window_state` gives the state entries back for training
 (:class:`~memnav_rl.objectives.DAggerLoss` calls it itself).
 
+Where the env does not carry the state (no primer on it), :class:`WindowStateCollector`
+holds the state itself between steps: the env and TorchRL's step bookkeeping then see no
+recurrent state at all (no partial-reset merge of the link and the memory, no copy of
+``"next"`` to the root). The collected batches are those of an env with the primer, bit
+for bit.
+
 To keep every step's state (for analysis), use TorchRL's ``Collector`` as usual; the
 trainer's flag is ``AsyncDAgger(..., keep_full_state=True)``.
 """
@@ -107,6 +113,123 @@ def _state_numel(shapes: Sequence[torch.Size]) -> int:
     return sum(math.prod(s) for s in shapes)
 
 
+def _state_flags(policy: nn.Module) -> dict[tuple[str, ...], NestedKey]:
+    """Each recurrent state key of ``policy`` → the episode-start flag its module reads."""
+    flags: dict[tuple[str, ...], NestedKey] = {}
+    for module in policy.modules():
+        for key in _module_state_keys(module):
+            flags.setdefault(_key_tuple(key), getattr(module, "is_init_key", IS_INIT_KEY))
+    return flags
+
+
+def _env_keys(env) -> set:
+    """The keys the env writes at reset and step (observations and state)."""
+    keys: set = set()
+    for name in ("full_observation_spec", "full_state_spec"):
+        spec = getattr(env, name, None)
+        if spec is not None:
+            keys.update(_key_tuple(k) for k in spec.keys(True, True))
+    return keys
+
+
+class _HeldState:
+    """The policy call of a :class:`WindowStateCollector` that holds the recurrent state.
+
+    Before each call the held state is put in the tensordict at the policy's state keys;
+    after it, the policy's ``("next", *key)`` updates become the held state, and both are
+    taken out again, so the env never sees them. A row whose episode starts holds the
+    previous episode's state: it is zeroed (at ``zero_at[i]``, the entry's ``is_init``
+    flag), as a primer's reset leaves it, but for the entries given ``None``: a
+    :class:`~memnav_rl.modules.DNCModule` reads the state of such a row as zero itself,
+    so its N × N link and memory are not copied at every episode start.
+
+    A nested tensordict that holds nothing but such entries (the DNC's ``"dnc"``) moves
+    as one piece: the policy's ``("next", "dnc")`` becomes the next call's ``"dnc"``.
+    """
+
+    def __init__(
+        self,
+        policy,
+        keys: Sequence[tuple[str, ...]],
+        zero_at: Sequence[NestedKey | None],
+        state: Sequence[torch.Tensor],
+    ) -> None:
+        self.policy = policy
+        self.keys = list(keys)
+        self.zero_at = list(zero_at)
+        self._single = list(range(len(self.keys)))  # entries moved one by one
+        self._nodes: list[tuple[tuple[str, ...], list[int]]] | None = None  # set at 1st call
+        self._values: dict[int, torch.Tensor] = dict(enumerate(state))
+        self._held_nodes: dict[tuple[str, ...], TensorDictBase] = {}
+
+    @property
+    def state(self) -> list[torch.Tensor]:
+        """The held state, one tensor ``[*B, *shape]`` per key."""
+        values = dict(self._values)
+        for prefix, members in self._nodes or []:
+            node = self._held_nodes[prefix]
+            values.update({i: node.get(self.keys[i][len(prefix) :]) for i in members})
+        return [values[i] for i in range(len(self.keys))]
+
+    def _plan(self, out: TensorDictBase) -> None:
+        """Find the nested tensordicts that hold state entries only (once)."""
+        groups: dict[tuple[str, ...], list[int]] = {}
+        for i, key in enumerate(self.keys):
+            groups.setdefault(key[:-1], []).append(i)
+        self._nodes, single = [], []
+        for prefix, members in groups.items():
+            node = out.get(("next", *prefix), None) if prefix else None
+            leaves = {self.keys[i][-1] for i in members}
+            if (
+                node is not None
+                and all(self.zero_at[i] is None for i in members)
+                and set(node.keys()) == leaves
+                and set(out.get(prefix).keys()) == leaves
+            ):
+                self._nodes.append((prefix, members))
+            else:
+                single.extend(members)
+        self._single = single
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for prefix, node in self._held_nodes.items():
+            tensordict.set(prefix, node)
+        for i in self._single:
+            value, flag = self._values[i], self.zero_at[i]
+            start = None if flag is None else tensordict.get(flag, None)
+            if start is not None and bool(start.any()):
+                dims = tensordict.batch_dims
+                shape = (*start.shape[:dims], *([1] * (value.dim() - dims)))
+                value = torch.where(start.reshape(shape), 0, value)
+            tensordict.set(self.keys[i], value)
+        out = self.policy(tensordict)
+        if self._nodes is None:
+            self._plan(out)
+            self._values = {i: self._values[i] for i in self._single}
+        for prefix, _ in self._nodes:
+            self._held_nodes[prefix] = out.pop(("next", *prefix))
+            out.del_(prefix)
+        for i in self._single:
+            key = self.keys[i]
+            self._values[i] = out.pop(("next", *key))
+            out.del_(key)
+        for prefix in {self.keys[i][:-1] for i in self._single if len(self.keys[i]) > 1}:
+            for depth in range(len(prefix), 0, -1):  # the nested tensordicts left empty
+                for root in ((), ("next",)):
+                    node = out.get((*root, *prefix[:depth]), None)
+                    if node is not None and not len(node.keys()):
+                        out.del_((*root, *prefix[:depth]))
+        if out is not tensordict:
+            for key in self.keys:
+                tensordict.pop(key, None)
+        return out
+
+    def __getattr__(self, name: str):
+        if name == "policy":  # not set yet (e.g. while unpickling)
+            raise AttributeError(name)
+        return getattr(self.policy, name)
+
+
 class WindowStateCollector(Collector):
     """TorchRL's ``Collector`` storing the recurrent state at each window's start only.
 
@@ -120,6 +243,13 @@ class WindowStateCollector(Collector):
     With several workers: ``MultiAsyncCollector(..., collector_class=WindowStateCollector)``.
     ``split_trajs=True`` is refused (a batch must be whole windows).
 
+    The env need not carry the state: without the policy's primer on it, the collector
+    holds the state itself between steps (module doc), which saves TorchRL's per-step work
+    on every state entry (for the DNC, the partial-reset merge and the ``"next"`` → root
+    copy of the N × N link and the memory). ``auto_register_policy_transforms`` then adds
+    only a missing ``InitTracker``, never the primer. An env with the primer carries the
+    state as with ``Collector``; the batches are the same either way.
+
     Footprint per frame at the defaults (B = 16, T = 5, float32), measured with
     ``benchmarks/dagger_throughput.py --footprint``: see ``docs/torchrl_gymnasium.md``.
     """
@@ -130,15 +260,35 @@ class WindowStateCollector(Collector):
                 "WindowStateCollector needs whole [B, T] windows: split_trajs=True is not "
                 "supported (use torchrl's Collector to split trajectories)"
             )
+        self._held: _HeldState | None = None
+        self._held_flags: dict[tuple[str, ...], NestedKey] = {}
         super().__init__(*args, **kwargs)
         policy = getattr(self, "_wrapped_policy_uncompiled", None) or self.policy
         layout = window_state_layout(policy) if isinstance(policy, nn.Module) else []
         carrier = self._carrier
-        self._window_keys = [e.key for e in layout if e.key in carrier.keys(True, True)]
+        batch = carrier.batch_size
+        if self._held_flags:
+            # the env does not carry the state: this collector holds it, zeros at first
+            self._window_keys = [e.key for e in layout]
+            reads_zero = {
+                _key_tuple(k)
+                for m in policy.modules()
+                if isinstance(m, DNCModule)
+                for k in _module_state_keys(m)
+            }
+            values = self._held_zeros(layout, policy, batch)
+            self._held = _HeldState(
+                policy,
+                self._window_keys,
+                [None if k in reads_zero else self._held_flags[k] for k in self._window_keys],
+                values,
+            )
+            self._wrapped_policy = self._held
+        else:
+            self._window_keys = [e.key for e in layout if e.key in carrier.keys(True, True)]
+            values = [carrier.get(k) for k in self._window_keys]
         if not self._window_keys:
             return
-        values = [carrier.get(k) for k in self._window_keys]
-        batch = carrier.batch_size
         dtypes = {v.dtype for v in values}
         if len(dtypes) != 1:
             raise TypeError(
@@ -167,6 +317,39 @@ class WindowStateCollector(Collector):
             self._final_rollout = rollout
         self._drop = drop
 
+    def _maybe_setup_policy_env_transforms(self, env, policy):
+        """Collector's, but for an env that does not carry the policy's state: then this
+        collector holds it (:class:`_HeldState`, set up in ``__init__``) and only a missing ``InitTracker`` is
+        appended (with ``auto_register_policy_transforms=True``), never the primer."""
+        if not isinstance(policy, nn.Module):
+            return super()._maybe_setup_policy_env_transforms(env, policy)
+        flags = _state_flags(policy)
+        carried = _env_keys(env)
+        if not flags or set(flags) <= carried:
+            return super()._maybe_setup_policy_env_transforms(env, policy)
+        if set(flags) & carried:
+            raise ValueError(
+                "the env carries part of the policy's recurrent state "
+                f"({sorted(map(str, set(flags) & carried))} but not "
+                f"{sorted(map(str, set(flags) - carried))}): append the policy's whole primer "
+                "(env.append_transform(policy.make_tensordict_primer())), or none"
+            )
+        self._held_flags = flags
+        if self._auto_register_policy_transforms is True:
+            from torchrl.envs import InitTracker
+
+            for flag in dict.fromkeys(flags.values()):
+                if isinstance(flag, str) and (flag,) not in carried:
+                    env = env.append_transform(InitTracker(init_key=flag))
+                    carried = _env_keys(env)
+        return env
+
+    @staticmethod
+    def _held_zeros(layout, policy: nn.Module, batch: torch.Size) -> list[torch.Tensor]:
+        first = next(iter(policy.parameters()), None)
+        kwargs = {} if first is None else {"dtype": first.dtype, "device": first.device}
+        return [torch.zeros(*batch, *e.shape, **kwargs) for e in layout]
+
     def rollout(self) -> TensorDictBase | None:
         """One window: ``Collector.rollout`` plus the packed state of its first step."""
         if not self._window_keys:
@@ -174,8 +357,17 @@ class WindowStateCollector(Collector):
         carrier = self._carrier
         batch = carrier.batch_size
         offset = 0
-        for key in self._window_keys:
-            flat = carrier.get(key).reshape(*batch, -1)
+        held = None if self._held is None else self._held.state
+        for i, key in enumerate(self._window_keys):
+            if held is None:
+                flat = carrier.get(key).reshape(*batch, -1)
+            else:
+                # a row starting an episode holds the last episode's state: zero, as a
+                # primer's reset leaves it
+                flat = held[i].reshape(*batch, -1)
+                start = carrier.get(self._held_flags[key], None)
+                if start is not None and bool(start.any()):
+                    flat = torch.where(start.reshape(*batch, 1), 0, flat)
             self._packed[..., offset : offset + flat.shape[-1]].copy_(flat)
             offset += flat.shape[-1]
         result = super().rollout()

@@ -286,14 +286,19 @@ class _ReportingEnv(TransformedEnv):
 
 
 class _EnvMaker:
-    """Picklable factory: ``env_fn()`` with the policy's primer appended; with
+    """Picklable factory: ``env_fn()`` with the policy's primer appended (unless
+    ``primer=False``: a :class:`WindowStateCollector` holds the state itself); with
     ``error_dir``, a failing step or reset leaves its traceback there."""
 
     def __init__(
-        self, env_fn: Callable[[], EnvBase], policy: nn.Module, error_dir: str | None = None
+        self,
+        env_fn: Callable[[], EnvBase],
+        policy: nn.Module,
+        error_dir: str | None = None,
+        primer: bool = True,
     ) -> None:
         self.env_fn = env_fn
-        self.primer = _primer_of(policy)
+        self.primer = _primer_of(policy) if primer else None
         self.error_dir = error_dir
 
     def __call__(self) -> EnvBase:
@@ -617,7 +622,6 @@ class AsyncDAgger:
         self._error_dir = tempfile.mkdtemp(prefix=f"{_ERROR_DIR_PREFIX}{os.getpid()}_")
         # a worker's traceback file is read here: only where workers share this /tmp
         reports = getattr(self.backend, "shares_tmp", True)
-        make_env = _EnvMaker(self.env_fn, self.policy, self._error_dir if reports else None)
         common = {
             "frames_per_batch": self.frames_per_batch,
             "total_frames": remaining,
@@ -627,6 +631,13 @@ class AsyncDAgger:
         common.update(self.collector_kwargs)
         if not self.keep_full_state:
             common.setdefault("collector_class", WindowStateCollector)
+        # a WindowStateCollector holds the recurrent state itself: no primer on the env
+        held = isinstance(common.get("collector_class"), type) and issubclass(
+            common["collector_class"], WindowStateCollector
+        )
+        make_env = _EnvMaker(
+            self.env_fn, self.policy, self._error_dir if reports else None, primer=not held
+        )
         if self.mode == "sync":
             common["frames_per_batch"] = self.frames_per_batch * self.num_workers
             common["total_frames"] = (
