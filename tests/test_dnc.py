@@ -296,3 +296,27 @@ def test_a_partial_reset_of_a_state_with_gradient_gives_torch_wheres_gradient():
         (g_got,) = torch.autograd.grad((got * weights[key]).sum(), state[key])
         (g_ref,) = torch.autograd.grad((ref * weights[key]).sum(), state[key])
         assert torch.equal(g_got, g_ref) and g_got[1].abs().sum() == 0, key
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_the_next_state_is_written_beside_entries_already_under_its_prefix(recurrent):
+    """The next state goes in as one nested tensordict where there is none yet; where one
+    exists, its other entries are kept and the state entries are the same values."""
+    module = _module()
+    x, is_init = _sequence()
+    if not recurrent:
+        x, is_init = x[:, 0], is_init[:, 0]
+    batch = x.shape[:-1]
+
+    def call(td):
+        with set_recurrent_mode(recurrent):
+            return module(td)
+
+    fresh = call(TensorDict({"x": x, "is_init": is_init}, batch))
+    extra = torch.arange(float(B)).reshape(B, *([1] * (len(batch) - 1))).expand(batch)
+    crowded = TensorDict({"x": x, "is_init": is_init, ("next", "dnc", "extra"): extra}, batch)
+    crowded = call(crowded)
+    assert torch.equal(crowded["next", "dnc", "extra"], extra)
+    for name in module.state_names:
+        assert torch.equal(crowded["next", "dnc", name], fresh["next", "dnc", name]), name
+    assert set(fresh["next", "dnc"].keys()) == set(module.state_names)

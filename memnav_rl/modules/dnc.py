@@ -12,7 +12,7 @@ mode, for collection) or over the time dim of ``[B, T]`` data under
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -158,39 +158,52 @@ class _ControllerWindow(torch.autograd.Function):
         ctx.saved = saved
         ctx.save_for_backward(H)  # an output, never written: the interface layer's input
         ctx.weights = (weight_hh, w_int, b_int is not None)
+        ctx.coefficients = _ControllerWindow._coefficients(saved)
+        ctx.set_materialize_grads(False)
         return H, torch.stack(cs, 1), torch.stack(rs, 1)
+
+    @staticmethod
+    def _coefficients(saved: list) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The LSTM backward's local derivatives for all steps at once, ``[T, B, ...]``:
+        (∂gates/∂(dc, dc, dc, dh) ``[T, B, 4H]``, ∂c_t/∂h_t's factor o (1 − tanh² c_t)
+        ``[T, B, H]``, the forget gate f ``[T, B, H]``)."""
+        i, f, g, o, c_prev, tanh_c = (torch.stack([s[k] for s in saved]) for k in range(6))
+        gates = torch.cat(
+            [g * i * (1 - i), c_prev * f * (1 - f), i * (1 - g * g), tanh_c * o * (1 - o)],
+            dim=-1,
+        )
+        return gates, o * (1 - tanh_c * tanh_c), f
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_h, grad_c, grad_r):
         weight_hh, w_int, has_bias = ctx.weights
         saved, (H,) = ctx.saved, ctx.saved_tensors
+        coef_gates, coef_c, forget = ctx.coefficients
         batch, steps = H.shape[:2]
         # ∂r_t → ∂ξ_t at each step (the memory state is a constant to every step)
-        grad_xi = torch.stack(
-            [_memory_kernel.backward_of(s[-1], grad_r[:, t]) for t, s in enumerate(saved)], 1
-        )
-        grad_h = grad_h + torch.matmul(grad_xi, w_int)
+        if grad_r is None:
+            grad_xi = H.new_zeros(batch, steps, w_int.shape[0])
+        else:
+            grad_xi = torch.stack(
+                [_memory_kernel.backward_of(s[-1], grad_r[:, t]) for t, s in enumerate(saved)], 1
+            )
+        grad_xi_h = torch.matmul(grad_xi, w_int)
+        grad_h = grad_xi_h if grad_h is None else grad_h + grad_xi_h
         grad_gates = [None] * steps
         dh_next = dc_next = None
         for t in range(steps - 1, -1, -1):
-            i, f, g, o, c_prev, tanh_c, _, _, flags, _ = saved[t]
+            flags = saved[t][8]
             dh = grad_h[:, t] if dh_next is None else grad_h[:, t] + dh_next
-            dc = grad_c[:, t] + dh * o * (1 - tanh_c * tanh_c)
+            # through h_t = o tanh c_t and c_t = f c_{t−1} + i g, then the gates' activations
+            dc = dh * coef_c[t]
+            if grad_c is not None:
+                dc = dc + grad_c[:, t]
             if dc_next is not None:
                 dc = dc + dc_next
-            # through c_t = f c_{t−1} + i g and h_t = o tanh c_t, then the gates' activations
-            grad_gates[t] = torch.cat(
-                [
-                    dc * g * i * (1 - i),
-                    dc * c_prev * f * (1 - f),
-                    dc * i * (1 - g * g),
-                    dh * tanh_c * o * (1 - o),
-                ],
-                dim=-1,
-            )
+            grad_gates[t] = torch.cat([dc, dc, dc, dh], dim=-1).mul_(coef_gates[t])
             dh_next = grad_gates[t] @ weight_hh
-            dc_next = dc * f
+            dc_next = dc * forget[t]
             if flags is not None:  # h_{t−1}, c_{t−1} were replaced by zeros on those rows
                 keep = flags.view(-1, 1)
                 dh_next = torch.where(keep, 0.0, dh_next)
@@ -325,6 +338,7 @@ class DNCModule(TensorDictModuleBase):
         prefix = _key_tuple(self.state_key)
         self._state_entries = {name: (*prefix, name) for name in self.state_names}
         self._next_entries = {name: ("next", *prefix, name) for name in self.state_names}
+        self._next_node = ("next", *prefix)
         clash = {_key_tuple(k) for k in (self.in_key, self.out_key, self.is_init_key)}
         if len(clash) < 3 or any(k[: len(prefix)] == prefix for k in clash):
             raise ValueError(
@@ -572,9 +586,7 @@ class DNCModule(TensorDictModuleBase):
             )
             values = {"controller_h": h, "controller_c": c, "read_vectors": r}
             values.update({k: v.transpose(0, 1) for k, v in buffers.items()})
-            for name in self.state_names:
-                value = values[name].reshape(*batch_shape, *shapes[name])
-                tensordict.set(self._next_entries[name], value)
+            self._write_next(tensordict, batch_shape, values)
             return tensordict
         outputs, states = [], []
         for t in range(steps):
@@ -590,20 +602,32 @@ class DNCModule(TensorDictModuleBase):
 
         if recurrent:
             tensordict.set(self.out_key, torch.stack(outputs, 1).reshape(*batch_shape, -1))
-            for name in self.state_names:
-                if name in buffers:
-                    value = buffers[name].transpose(0, 1)
-                else:
-                    value = torch.stack([s[name] for s in states], 1)
-                tensordict.set(
-                    self._next_entries[name], value.reshape(*batch_shape, *shapes[name])
-                )
+            values = {
+                name: buffers[name].transpose(0, 1)
+                if name in buffers
+                else torch.stack([s[name] for s in states], 1)
+                for name in self.state_names
+            }
         else:
             tensordict.set(self.out_key, outputs[0].reshape(*batch_shape, -1))
-            for name in self.state_names:
-                value = states[0][name].reshape(*batch_shape, *shapes[name])
-                tensordict.set(self._next_entries[name], value)
+            values = states[0]
+        self._write_next(tensordict, batch_shape, values)
         return tensordict
+
+    def _write_next(
+        self, tensordict: TensorDictBase, batch_shape: torch.Size, values: dict
+    ) -> None:
+        """Set state_t (``values``, each ``[B, ...]`` or ``[B, T, ...]`` flat over the batch
+        dims) at the ``("next", *state_key, name)`` entries: as one nested tensordict where
+        there is none yet (one ``set`` instead of one per entry), else entry by entry."""
+        shapes = self.state_shapes()
+        values = {n: values[n].reshape(*batch_shape, *shapes[n]) for n in self.state_names}
+        node_key = self._next_node
+        if tensordict.get(node_key, None) is None:
+            tensordict.set(node_key, TensorDict(values, batch_size=batch_shape, device=tensordict.device))
+            return
+        for name, value in values.items():
+            tensordict.set(self._next_entries[name], value)
 
     def extra_repr(self) -> str:
         return (
