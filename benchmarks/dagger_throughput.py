@@ -5,6 +5,9 @@
     python benchmarks/dagger_throughput.py --keep-full-state  # every step's state stored
     python benchmarks/dagger_throughput.py --footprint-only   # bytes per collected frame
 
+With ``--repeats`` above 1 it also gives each arch's frames/s over the FF's within each
+repeat (the archs of a repeat run back to back) and their median.
+
 A frame is one environment step that is collected (policy acts, expert labels) *and* used
 in one learner update (recomputed logits, cross-entropy, backward, optimizer step, weight
 push). The timer starts after the first ``--warmup`` updates, so process start-up and
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import statistics
 import time
 from collections.abc import Callable
 
@@ -167,6 +171,25 @@ def measure(
     return timed_frames / elapsed, timed_updates / elapsed, sum(lags) / max(len(lags), 1)
 
 
+def paired_ratios(
+    frames_per_s: dict[str, list[float]], base: str = "ff"
+) -> dict[str, tuple[list[float], float]]:
+    """Each arch's frames/s over ``base``'s in the same repeat, and their median.
+
+    The archs of one repeat run back to back, so a slow or fast spell of the machine moves
+    both alike; the ratio of two best-of-N figures may pair a fast ``base`` run with a slow
+    one. ``{arch: ([ratio per repeat], median)}`` for every arch but ``base``.
+    """
+    ref = frames_per_s[base]
+    out = {}
+    for arch, values in frames_per_s.items():
+        if arch == base:
+            continue
+        ratios = [v / r for v, r in zip(values, ref)]
+        out[arch] = (ratios, statistics.median(ratios))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--arch", nargs="+", default=list(ARCHS), choices=ARCHS)
@@ -239,6 +262,13 @@ def main() -> None:
     for arch, fps, ups, lag in rows:
         ratio = f"{fps / base:.2f}" if base else "–"
         print(f"| {arch} | {fps:.0f} | {ratio} | {ups:.1f} | {lag:.2f} |")
+    if base and args.repeats > 1:
+        paired = paired_ratios({arch: [r[0] for r in runs[arch]] for arch in runs})
+        print("\n× ff within each repeat (the archs run back to back)\n")
+        print("| arch | per repeat | median |")
+        print("|---|---|---|")
+        for arch, (ratios, median) in paired.items():
+            print(f"| {arch} | {', '.join(f'{r:.2f}' for r in ratios)} | {median:.2f} |")
     if args.cpu:
         print("\nCPU time per update, lowest of the repeats (ms; the workers' summed)\n")
         print("| arch | learner process | worker processes | in all |")

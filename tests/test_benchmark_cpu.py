@@ -36,3 +36,14 @@ def test_children_cpu_counts_a_live_child_and_its_own_cpu_time():
     # margin above, a tick below
     assert own - 0.02 <= got <= own + 1.0
     assert dagger_throughput._children_cpu() - before < 0.02  # an ended child is not counted
+
+
+def test_paired_ratios_divide_within_each_repeat_and_take_the_median():
+    frames = {"ff": [100.0, 200.0, 50.0], "dnc": [60.0, 80.0, 30.0], "lstm": [50.0, 50.0, 50.0]}
+    got = dagger_throughput.paired_ratios(frames)
+    assert set(got) == {"dnc", "lstm"}
+    assert got["dnc"][0] == pytest.approx([0.6, 0.4, 0.6])
+    assert got["dnc"][1] == pytest.approx(0.6)
+    assert got["lstm"][1] == pytest.approx(0.5)  # median of 0.5, 0.25, 1.0
+    # the ratio of the best runs (80 / 200 = 0.4) is not what this reports
+    assert max(frames["dnc"]) / max(frames["ff"]) == pytest.approx(0.4)
