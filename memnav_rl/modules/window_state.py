@@ -358,18 +358,20 @@ class WindowStateCollector(Collector):
         batch = carrier.batch_size
         offset = 0
         held = None if self._held is None else self._held.state
+        rows = self._packed.view(-1, self._packed.shape[-1])
         for i, key in enumerate(self._window_keys):
-            if held is None:
-                flat = carrier.get(key).reshape(*batch, -1)
-            else:
+            source = carrier.get(key) if held is None else held[i]
+            flat = source.reshape(*batch, -1)
+            width = flat.shape[-1]
+            self._packed[..., offset : offset + width].copy_(flat)
+            if held is not None:
                 # a row starting an episode holds the last episode's state: zero, as a
-                # primer's reset leaves it
-                flat = held[i].reshape(*batch, -1)
+                # primer's reset leaves it (only those rows are written)
                 start = carrier.get(self._held_flags[key], None)
                 if start is not None and bool(start.any()):
-                    flat = torch.where(start.reshape(*batch, 1), 0, flat)
-            self._packed[..., offset : offset + flat.shape[-1]].copy_(flat)
-            offset += flat.shape[-1]
+                    starting = start.reshape(-1).nonzero().squeeze(-1)
+                    rows.narrow(-1, offset, width).index_fill_(0, starting, 0)
+            offset += width
         result = super().rollout()
         if result is None:
             return None
