@@ -12,7 +12,7 @@ mode, for collection) or over the time dim of ``[B, T]`` data under
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -338,7 +338,6 @@ class DNCModule(TensorDictModuleBase):
         prefix = _key_tuple(self.state_key)
         self._state_entries = {name: (*prefix, name) for name in self.state_names}
         self._next_entries = {name: ("next", *prefix, name) for name in self.state_names}
-        self._next_node = ("next", *prefix)
         clash = {_key_tuple(k) for k in (self.in_key, self.out_key, self.is_init_key)}
         if len(clash) < 3 or any(k[: len(prefix)] == prefix for k in clash):
             raise ValueError(
@@ -564,7 +563,6 @@ class DNCModule(TensorDictModuleBase):
             self.interface_layer.weight, state
         )
         keep = _KERNEL_RESET if kernel_reset else frozenset()
-        shapes = self.state_shapes()
         if recurrent and kernel_reset and torch.is_grad_enabled():
             # Training: the whole window as one autograd node (see _ControllerWindow).
             cell, layer = self.controller, self.interface_layer
@@ -618,15 +616,10 @@ class DNCModule(TensorDictModuleBase):
         self, tensordict: TensorDictBase, batch_shape: torch.Size, values: dict
     ) -> None:
         """Set state_t (``values``, each ``[B, ...]`` or ``[B, T, ...]`` flat over the batch
-        dims) at the ``("next", *state_key, name)`` entries: as one nested tensordict where
-        there is none yet (one ``set`` instead of one per entry), else entry by entry."""
+        dims) at the ``("next", *state_key, name)`` entries."""
         shapes = self.state_shapes()
-        values = {n: values[n].reshape(*batch_shape, *shapes[n]) for n in self.state_names}
-        node_key = self._next_node
-        if tensordict.get(node_key, None) is None:
-            tensordict.set(node_key, TensorDict(values, batch_size=batch_shape, device=tensordict.device))
-            return
-        for name, value in values.items():
+        for name in self.state_names:
+            value = values[name].reshape(*batch_shape, *shapes[name])
             tensordict.set(self._next_entries[name], value)
 
     def extra_repr(self) -> str:

@@ -113,12 +113,15 @@ def _state_numel(shapes: Sequence[torch.Size]) -> int:
     return sum(math.prod(s) for s in shapes)
 
 
-def _state_flags(policy: nn.Module) -> dict[tuple[str, ...], NestedKey]:
-    """Each recurrent state key of ``policy`` → the episode-start flag its module reads."""
-    flags: dict[tuple[str, ...], NestedKey] = {}
+def _state_flags(policy: nn.Module) -> dict[tuple[str, ...], tuple[NestedKey, bool]]:
+    """Each recurrent state key of ``policy`` → (the episode-start flag its module reads,
+    whether the module reads the state of a starting row as zero itself: a
+    :class:`~memnav_rl.modules.DNCModule`)."""
+    flags: dict[tuple[str, ...], tuple[NestedKey, bool]] = {}
     for module in policy.modules():
+        flag = getattr(module, "is_init_key", IS_INIT_KEY)
         for key in _module_state_keys(module):
-            flags.setdefault(_key_tuple(key), getattr(module, "is_init_key", IS_INIT_KEY))
+            flags.setdefault(_key_tuple(key), (flag, isinstance(module, DNCModule)))
     return flags
 
 
@@ -261,7 +264,7 @@ class WindowStateCollector(Collector):
                 "supported (use torchrl's Collector to split trajectories)"
             )
         self._held: _HeldState | None = None
-        self._held_flags: dict[tuple[str, ...], NestedKey] = {}
+        self._held_flags: dict[tuple[str, ...], tuple[NestedKey, bool]] = {}
         super().__init__(*args, **kwargs)
         policy = getattr(self, "_wrapped_policy_uncompiled", None) or self.policy
         layout = window_state_layout(policy) if isinstance(policy, nn.Module) else []
@@ -270,19 +273,12 @@ class WindowStateCollector(Collector):
         if self._held_flags:
             # the env does not carry the state: this collector holds it, zeros at first
             self._window_keys = [e.key for e in layout]
-            reads_zero = {
-                _key_tuple(k)
-                for m in policy.modules()
-                if isinstance(m, DNCModule)
-                for k in _module_state_keys(m)
-            }
             values = self._held_zeros(layout, policy, batch)
-            self._held = _HeldState(
-                policy,
-                self._window_keys,
-                [None if k in reads_zero else self._held_flags[k] for k in self._window_keys],
-                values,
-            )
+            zero_at = [
+                None if self._held_flags[k][1] else self._held_flags[k][0]
+                for k in self._window_keys
+            ]
+            self._held = _HeldState(policy, self._window_keys, zero_at, values)
             self._wrapped_policy = self._held
         else:
             self._window_keys = [e.key for e in layout if e.key in carrier.keys(True, True)]
@@ -319,8 +315,9 @@ class WindowStateCollector(Collector):
 
     def _maybe_setup_policy_env_transforms(self, env, policy):
         """Collector's, but for an env that does not carry the policy's state: then this
-        collector holds it (:class:`_HeldState`, set up in ``__init__``) and only a missing ``InitTracker`` is
-        appended (with ``auto_register_policy_transforms=True``), never the primer."""
+        collector holds it (:class:`_HeldState`, set up in ``__init__``) and only a missing
+        ``InitTracker`` is appended (with ``auto_register_policy_transforms=True``), never
+        the primer."""
         if not isinstance(policy, nn.Module):
             return super()._maybe_setup_policy_env_transforms(env, policy)
         flags = _state_flags(policy)
@@ -338,7 +335,7 @@ class WindowStateCollector(Collector):
         if self._auto_register_policy_transforms is True:
             from torchrl.envs import InitTracker
 
-            for flag in dict.fromkeys(flags.values()):
+            for flag in dict.fromkeys(f for f, _ in flags.values()):
                 if isinstance(flag, str) and (flag,) not in carried:
                     env = env.append_transform(InitTracker(init_key=flag))
                     carried = _env_keys(env)
@@ -367,7 +364,7 @@ class WindowStateCollector(Collector):
             if held is not None:
                 # a row starting an episode holds the last episode's state: zero, as a
                 # primer's reset leaves it (only those rows are written)
-                start = carrier.get(self._held_flags[key], None)
+                start = carrier.get(self._held_flags[key][0], None)
                 if start is not None and bool(start.any()):
                     starting = start.reshape(-1).nonzero().squeeze(-1)
                     rows.narrow(-1, offset, width).index_fill_(0, starting, 0)
