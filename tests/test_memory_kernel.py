@@ -113,6 +113,42 @@ def test_broadcast_and_strided_states_and_out_buffers_give_the_same_step():
     assert _kernel(mem, xi, strided, weights, out=direct)[0]["link"] is direct["link"]
 
 
+@pytest.mark.parametrize("r", [1, 2, 3])
+def test_window_steps_equal_the_reference_step_by_step(r):
+    """WindowSteps (the training window's memory: T compiled steps into [T, B, ...] buffers,
+    one backward for all) against T reference steps, each from the previous step's state
+    with the flagged rows zeroed, and each step's ∂ξ by autograd."""
+    mem = DNCMemory(6, 3, r).to(F64)
+    g = torch.Generator().manual_seed(20 + r)
+    batch, steps = 4, 3
+    start = _warm_state(mem, batch, g)
+    starts = torch.zeros(steps, batch, dtype=torch.bool)
+    starts[1, 2] = starts[2, 0] = True  # episode starts inside the window
+    xis = 2 * torch.randn(steps, batch, mem.interface_size, generator=g, dtype=F64)
+    weights = torch.randn(steps, batch, r, 3, generator=g, dtype=F64)
+    shapes = mem.state_shapes()
+    kernel_keys = [k for k in STATE_KEYS if k != "read_vectors"]
+    buffers = {k: torch.empty(steps, batch, *shapes[k], dtype=F64) for k in kernel_keys}
+    reads = torch.empty(steps, batch, r, 3, dtype=F64)
+    window = _memory_kernel.WindowSteps(start, buffers, reads, starts.numpy(), mem._epsilon)
+    for t in range(steps):
+        window.forward(t, xis[t])
+    got_grad = window.backward(weights)
+    state = dict(start)
+    for t in range(steps):
+        zeroed = {
+            k: torch.where(starts[t].view(-1, *([1] * (v.dim() - 1))), 0.0, v)
+            for k, v in state.items()
+        }
+        ref, ref_grad = _reference(mem, xis[t], zeroed, weights[t])
+        for key in kernel_keys:
+            torch.testing.assert_close(buffers[key][t], ref[key], atol=1e-12, rtol=0, msg=key)
+        torch.testing.assert_close(reads[t], ref["read_vectors"], atol=1e-12, rtol=0)
+        torch.testing.assert_close(got_grad[t], ref_grad, atol=1e-12, rtol=0)
+        state = ref
+    assert got_grad.abs().sum() > 0
+
+
 def test_the_fallback_path_detaches_the_same_way():
     """Where the compiled step cannot run (a state that requires grad, a half dtype)."""
     mem = DNCMemory(6, 3, 2).to(F64)

@@ -65,6 +65,19 @@ def _softmax_into(z, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _head_pair(rho, out, first, spare_in, spare_out):  # pragma: no cover - compiled
+    """Read heads ``first`` and ``first + 1`` of ``rho`` ``[R, N]`` and of ``out`` ``[R, N]``.
+
+    The link loops visit each row once per pair of heads (one pass of the row for the
+    default R = 2): a lone last head is paired with a zero head (``spare_in``, zeros) whose
+    results go to ``spare_out`` (scratch).
+    """
+    if first + 1 < rho.shape[0]:
+        return rho[first], rho[first + 1], out[first], out[first + 1]
+    return rho[first], spare_in, out[first], spare_out
+
+
+@njit(cache=True)
 def _zero_sample(mem0, rw0):  # pragma: no cover - compiled
     """One sample of the zero state: memory ``[N, W]``, a slot vector ``[N]`` (usage,
     precedence, write weights), link ``[N, N]``, read weights ``[R, N]``."""
@@ -109,6 +122,8 @@ def _forward(
     zero = eps - eps
     one = eps / eps
     z = np.empty(slots, dtype=mem0.dtype)
+    spare_in = np.zeros(slots, dtype=mem0.dtype)  # a zero read head (see _head_pair)
+    spare_out = np.zeros(slots, dtype=mem0.dtype)
     zeros = _zero_sample(mem0, rw0)
     for b in range(batch):
         # A state array may hold one sample for the whole batch (a broadcast zero state);
@@ -152,28 +167,34 @@ def _forward(
             total_w += w
             for k in range(width):
                 mem[b, n, k] = m0[n, k] + w * (wvec[b, k] - m0[n, k] * erase[b, k])
-        # link L_t (zero diagonal), then f = L_t ρ and b = L_tᵀ ρ with ρ = w^r_{t−1}, row by row
+        # link L_t (zero diagonal), then f = L_t ρ and b = L_tᵀ ρ with ρ = w^r_{t−1}, row by
+        # row: one pass over the row per pair of read heads (see _head_pair)
+        w = ww[b]
         for r in range(heads):
             for n in range(slots):
                 bwd[b, r, n] = zero
-        for i in range(slots):
-            wi = ww[b, i]
-            keep = one - wi
-            row0 = l0[i]
-            row = link[b, i]
-            for j in range(slots):
-                row[j] = row0[j] * keep - row0[j] * ww[b, j] + wi * p0[j]
-            row[i] = zero
-            for r in range(heads):
-                rho = r0[r]
-                acc = zero
+        for pair in range(0, heads, 2):
+            rho_a, rho_b, bwd_a, bwd_b = _head_pair(r0, bwd[b], pair, spare_in, spare_out)
+            for i in range(slots):
+                wi = w[i]
+                keep = one - wi
+                row0 = l0[i]
+                row = link[b, i]
+                c_a = rho_a[i]
+                c_b = rho_b[i]
+                f_a = zero
+                f_b = zero
                 for j in range(slots):
-                    acc += row[j] * rho[j]
-                fwd[b, r, i] = acc
-                c = rho[i]
-                out = bwd[b, r]
-                for j in range(slots):
-                    out[j] += row[j] * c
+                    v = row0[j] * (keep - w[j]) + wi * p0[j]
+                    v = zero if j == i else v
+                    row[j] = v
+                    f_a += v * rho_a[j]
+                    f_b += v * rho_b[j]
+                    bwd_a[j] += v * c_a
+                    bwd_b[j] += v * c_b
+                fwd[b, pair, i] = f_a
+                if pair + 1 < heads:
+                    fwd[b, pair + 1, i] = f_b
         for n in range(slots):
             prec[b, n] = (one - total_w) * p0[n] + ww[b, n]
         # read content on M_t
@@ -263,11 +284,11 @@ def _backward(
     g_mem = np.empty((slots, width), dtype=dtype)
     g_norm = np.empty(slots, dtype=dtype)
     g_w = np.empty(slots, dtype=dtype)
-    g_link = np.empty(slots, dtype=dtype)
     g_content = np.empty(slots, dtype=dtype)
     g_alloc = np.empty(slots, dtype=dtype)
     g_usage = np.empty(slots, dtype=dtype)
     before = np.empty(slots, dtype=dtype)
+    spare_in = np.zeros(slots, dtype=dtype)  # a zero read head (see _head_pair)
     zeros = _zero_sample(mem0, rw0)
     for b in range(batch):
         m0, _, l0, p0, r0, _ = _sample(b, reset, zeros, mem0, usage, link0, prec0, rw0, usage)
@@ -309,24 +330,26 @@ def _backward(
             scale = g_norm[n] / norm[b, n]
             for k in range(width):
                 g_mem[n, k] += scale * mem[b, n, k]
-        # link, row by row: ∂L_t[i, j] = Σ_r ∂f_ri ρ_rj + ρ_ri ∂b_rj (i ≠ j)
+        # link, row by row: ∂L_t[i, j] = Σ_r ∂f_ri ρ_rj + ρ_ri ∂b_rj (i ≠ j), a sum taken
+        # (it enters linearly) one pair of read heads per pass over the row
         for n in range(slots):
             g_w[n] = zero
-        for i in range(slots):
-            for j in range(slots):
-                g_link[j] = zero
-            for r in range(heads):
-                gf = g_fwd[r, i]
-                rho_i = r0[r, i]
+        for pair in range(0, heads, 2):
+            rho_a, rho_b, gb_a, gb_b = _head_pair(r0, g_bwd, pair, spare_in, spare_in)
+            gf_a, gf_b = g_fwd[pair], (g_fwd[pair + 1] if pair + 1 < heads else spare_in)
+            for i in range(slots):
+                fa = gf_a[i]
+                fb = gf_b[i]
+                ra = rho_a[i]
+                rb = rho_b[i]
+                row0 = l0[i]
+                acc = zero
                 for j in range(slots):
-                    g_link[j] += gf * r0[r, j] + rho_i * g_bwd[r, j]
-            g_link[i] = zero
-            row0 = l0[i]
-            acc = zero
-            for j in range(slots):
-                acc += g_link[j] * (p0[j] - row0[j])
-                g_w[j] -= g_link[j] * row0[j]
-            g_w[i] += acc
+                    g = fa * rho_a[j] + ra * gb_a[j] + fb * rho_b[j] + rb * gb_b[j]
+                    g = zero if j == i else g
+                    acc += g * (p0[j] - row0[j])
+                    g_w[j] -= g * row0[j]
+                g_w[i] += acc
         # erase-then-add
         for k in range(width):
             g_erase[b, k] = zero
@@ -573,16 +596,73 @@ def _run_forward(eps, state, dest, xi, reset):
     """
     batch, heads, width = xi.shape[0], state[4].shape[1], state[0].shape[2]
     reads = xi.new_empty(batch, heads, width)
-    xi_np = _np(xi)
-    eps = _eps_array(eps, xi.dtype)
-    mem0, usage0, link0, prec0, rw0, ww0 = (_np(t) for t in state)
-    mem, usage, link, prec, rw, ww = (_np(t) for t in dest)
-    parts, saved = _step_forward(xi_np, mem0, usage0, link0, prec0, rw0, ww0, reset, eps,
-                                 mem, usage, link, prec, rw, ww, _np(reads))  # fmt: skip
-    # numpy arrays: the state and ``dest`` may be time slices of buffers whose other slices
-    # are written later (which bumps the shared version counter); these slices themselves
-    # are never written again.
-    return reads, (xi_np, mem0, usage, link0, prec0, rw0, reset, eps, mem, rw, ww, parts, saved)
+    saved = _forward_arrays(
+        _eps_array(eps, xi.dtype),
+        tuple(_np(t) for t in state),
+        tuple(_np(t) for t in dest),
+        _np(xi),
+        reset,
+        _np(reads),
+    )
+    return reads, saved
+
+
+def _forward_arrays(eps, state, dest, xi, reset, reads):
+    """:func:`_run_forward` on numpy arrays (``reads`` receives r_t); returns the arguments
+    of ``_step_backward`` after ∂ℓ/∂r.
+
+    Numpy arrays, not tensors, are kept: the state and ``dest`` may be time slices of
+    buffers whose other slices are written later (which bumps the shared version counter);
+    these slices themselves are never written again.
+    """
+    mem0, usage0, link0, prec0, rw0, ww0 = state
+    mem, usage, link, prec, rw, ww = dest
+    parts, saved = _step_forward(xi, mem0, usage0, link0, prec0, rw0, ww0, reset, eps,
+                                 mem, usage, link, prec, rw, ww, reads)  # fmt: skip
+    return (xi, mem0, usage, link0, prec0, rw0, reset, eps, mem, rw, ww, parts, saved)
+
+
+class WindowSteps:
+    """The compiled memory steps of one ``[B, T]`` window, for a caller running its own
+    backward pass (the DNC's training window): state_t goes into ``[T, B, ...]`` buffers.
+
+    ``state``: the window-start state (the six tensors of :data:`_STATE`, detached, a
+    sample broadcast over the batch allowed); ``buffers``: contiguous ``[T, B, ...]``
+    destinations of the same entries; ``reads``: contiguous ``[T, B, R, W]`` for r_t;
+    ``resets``: ``[T, B]`` bool array, the rows read as the zero state at each step.
+    Step t reads step t − 1's slices. The arrays are taken once per window, so a step
+    costs the compiled pass and little else (no per-step tensor checks or allocations).
+    """
+
+    def __init__(self, state, buffers, reads, resets, eps: float) -> None:
+        start = [_one_or_all(state[k]) for k in _STATE]
+        start[5] = start[5][:, 0]
+        dest = [buffers[k].numpy() for k in _STATE]
+        dest[5] = dest[5][:, :, 0]
+        self._start = tuple(_np(t) for t in start)
+        self._dest = dest
+        self._reads = reads.numpy()
+        self._resets = resets
+        self._eps = _eps_array(eps, reads.dtype)
+        self._saved: list[tuple] = []
+
+    def forward(self, t: int, xi: torch.Tensor) -> None:
+        """Step ``t`` (steps run in order) from ξ_t ``[B, I]``; r_t lands in ``reads[t]``."""
+        state = self._start if t == 0 else tuple(d[t - 1] for d in self._dest)
+        dest = tuple(d[t] for d in self._dest)
+        xi_np = _np(xi.detach().contiguous())
+        self._saved.append(
+            _forward_arrays(self._eps, state, dest, xi_np, self._resets[t], self._reads[t])
+        )
+
+    def backward(self, grad_reads: torch.Tensor) -> torch.Tensor:
+        """∂ℓ/∂ξ ``[T, B, I]`` from ∂ℓ/∂r ``[T, B, R, W]`` for every step run."""
+        grads = _np(grad_reads.contiguous())
+        first = self._saved[0][0]
+        g_xi = np.empty((len(self._saved), *first.shape), dtype=first.dtype)
+        for t, saved in enumerate(self._saved):
+            _step_backward(grads[t], *saved, g_xi[t])
+        return torch.from_numpy(g_xi)
 
 
 class _MemoryStep(torch.autograd.Function):
@@ -642,31 +722,6 @@ def memory_step(
         new["read_vectors"] = _run_forward(eps, state_tensors, dest, xi, flags)[0]
     _copy_out(new, out)
     return new
-
-
-def forward_saving(
-    xi: torch.Tensor,
-    state: Mapping[str, torch.Tensor],
-    eps: float,
-    out: Mapping[str, torch.Tensor] | None = None,
-    reset: torch.Tensor | None = None,
-) -> tuple[dict[str, torch.Tensor], tuple]:
-    """:func:`memory_step` without an autograd node: (state_t, what :func:`backward_of` needs).
-
-    Every entry of state_t is a plain tensor (no gradient); ``backward_of(saved, ∂ℓ/∂r)``
-    gives ∂ℓ/∂ξ, for a caller that runs its own backward pass.
-    """
-    state_tensors, new, dest, xi, flags = _prepare(xi, state, out, reset)
-    new["read_vectors"], saved = _run_forward(eps, state_tensors, dest, xi.detach(), flags)
-    _copy_out(new, out)
-    return new, saved
-
-
-def backward_of(saved: tuple, grad_reads: torch.Tensor) -> torch.Tensor:
-    """∂ℓ/∂ξ ``[B, I]`` from ∂ℓ/∂r ``[B, R, W]``, for the step :func:`forward_saving` ran."""
-    g_xi = torch.empty_like(torch.from_numpy(saved[0]))
-    _step_backward(_np(grad_reads.contiguous()), *saved, _np(g_xi))
-    return g_xi
 
 
 def _copy_out(new: dict, out: Mapping[str, torch.Tensor] | None) -> None:

@@ -12,7 +12,7 @@ mode, for collection) or over the time dim of ``[B, T]`` data under
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -127,40 +127,39 @@ class _ControllerWindow(torch.autograd.Function):
     def forward(ctx, x_proj, weight_reads, weight_hh, w_int, b_int, h0, c0, init, state, buffers,
                 eps):  # fmt: skip
         steps = x_proj.shape[1]
-        state = dict(state)
         h, c, reads = h0, c0, state["read_vectors"]
-        hs, cs, rs, saved = [], [], [], []
-        for t in range(steps):
-            flags = init[:, t]
-            reset = bool(flags.any())
-            if reset:
+        # r_t of every step in one [T, B, R, W] buffer; the episode starts as a [T, B] array
+        all_reads = reads.new_empty(steps, *reads.shape)
+        starts = init.t().contiguous()
+        memory = _memory_kernel.WindowSteps(state, buffers, all_reads, starts.numpy(), eps)
+        any_start = starts.any(1).tolist()
+        weight_reads_t, weight_hh_t = weight_reads.t(), weight_hh.t()
+        hs, cs, saved = [], [], []
+        for t, x_t in enumerate(x_proj.unbind(1)):
+            flags = starts[t] if any_start[t] else None
+            if flags is not None:
                 keep = flags.view(-1, 1)
                 h = torch.where(keep, 0.0, h)
                 c = torch.where(keep, 0.0, c)
                 reads = torch.where(flags.view(-1, 1, 1), 0.0, reads)
-            gates = torch.addmm(x_proj[:, t], reads.flatten(1), weight_reads.t())
-            gates = torch.addmm(gates, h, weight_hh.t())
+            gates = torch.addmm(x_t, reads.flatten(1), weight_reads_t)
+            gates = torch.addmm(gates, h, weight_hh_t)
             i, f, g, o, c_new, tanh_c, h_new = _lstm_gates(gates, c)
-            xi = nn.functional.linear(h_new, w_int, b_int)
-            dest = {k: v[t] for k, v in buffers.items()}
-            new, arrays = _memory_kernel.forward_saving(
-                xi, state, eps, out=dest, reset=flags if reset else None
-            )
-            saved.append((i, f, g, o, c, tanh_c, h, reads, flags if reset else None, arrays))
-            h, c, reads = h_new, c_new, new["read_vectors"]
-            state = new
+            memory.forward(t, nn.functional.linear(h_new, w_int, b_int))
+            saved.append((i, f, g, o, c, tanh_c, h, reads, flags))
+            h, c, reads = h_new, c_new, all_reads[t]
             hs.append(h)
             cs.append(c)
-            rs.append(reads)
         # Kept as attributes, not save_for_backward: the state slices alias buffers whose
         # other slices are written meanwhile; the saved tensors are never written again.
         H = torch.stack(hs, 1)
         ctx.saved = saved
+        ctx.memory = memory
         ctx.save_for_backward(H)  # an output, never written: the interface layer's input
         ctx.weights = (weight_hh, w_int, b_int is not None)
         ctx.coefficients = _ControllerWindow._coefficients(saved)
         ctx.set_materialize_grads(False)
-        return H, torch.stack(cs, 1), torch.stack(rs, 1)
+        return H, torch.stack(cs, 1), all_reads.transpose(0, 1)
 
     @staticmethod
     def _coefficients(saved: list) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -185,9 +184,7 @@ class _ControllerWindow(torch.autograd.Function):
         if grad_r is None:
             grad_xi = H.new_zeros(batch, steps, w_int.shape[0])
         else:
-            grad_xi = torch.stack(
-                [_memory_kernel.backward_of(s[-1], grad_r[:, t]) for t, s in enumerate(saved)], 1
-            )
+            grad_xi = ctx.memory.backward(grad_r.transpose(0, 1)).transpose(0, 1)
         grad_xi_h = torch.matmul(grad_xi, w_int)
         grad_h = grad_xi_h if grad_h is None else grad_h + grad_xi_h
         grad_gates = [None] * steps
@@ -347,6 +344,8 @@ class DNCModule(TensorDictModuleBase):
             )
         self.in_keys = [self.in_key, self.is_init_key, *self._state_entries.values()]
         self.out_keys = [self.out_key, *self._next_entries.values()]
+        self._next_prefix = ("next", *prefix)
+        self._shapes = self.state_shapes()  # fixed by the sizes above
 
     @property
     def state_keys(self) -> list[tuple[str, ...]]:
@@ -403,9 +402,15 @@ class DNCModule(TensorDictModuleBase):
         recurrent = self.recurrent_mode if recurrent is None else recurrent
         state = {}
         zeros = None
-        for name, shape in self.state_shapes().items():
+        node = tensordict.get(self.state_key, None)
+        if node is not None and not is_tensor_collection(node):
+            raise ValueError(
+                f"{self.state_key!r} must hold the DNC state entries {self.state_names}, got a "
+                f"{type(node).__name__}"
+            )
+        for name, shape in self._shapes.items():
             key = self._state_entries[name]
-            value = tensordict.get(key, None)
+            value = None if node is None else node.get(name, None)
             if value is None:
                 zeros = self.initial_state(batch, x) if zeros is None else zeros
                 state[name] = zeros[name]
@@ -422,8 +427,8 @@ class DNCModule(TensorDictModuleBase):
 
     def _carry(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The state passed to the next step: memory parts detached if ``detach_memory``."""
-        if not self.detach_memory:
-            return state
+        if not self.detach_memory or not torch.is_grad_enabled():
+            return state  # (without autograd there is no graph to cut)
         return {k: (v.detach() if k in MEMORY_STATE_KEYS else v) for k, v in state.items()}
 
     def _input_projection(self, x: torch.Tensor) -> torch.Tensor:
@@ -454,8 +459,9 @@ class DNCModule(TensorDictModuleBase):
 
         The controller is ``self.controller``'s LSTM cell on ``[x_t, r_{t−1}]`` (gates i, f,
         g, o as in ``torch.nn.LSTMCell``), with the input part of the gates precomputed.
-        ``reset`` ``[B]`` bool, if given: the rows whose memory state (the entries of
-        ``_KERNEL_RESET``) the compiled memory step reads as zero (not zeroed in ``state``).
+        ``reset`` ``[B]`` bool, given when the compiled memory step applies (the caller
+        checked it and the state's shapes): the rows whose memory state (the entries of
+        ``_KERNEL_RESET``) that step reads as zero (not zeroed in ``state``).
         Returns (``[h_t, r_t]``, state_t).
         """
         weight_reads, weight_h = recurrent_weights
@@ -463,8 +469,11 @@ class DNCModule(TensorDictModuleBase):
         gates = torch.addmm(gates, state["controller_h"], weight_h)
         *_, c, _, h = _lstm_gates(gates, state["controller_c"])
         xi = self.interface_layer(h)
-        if self.detach_memory:
-            new = self.memory.truncated_step(xi, state, out=out, reset=reset)
+        if reset is not None:
+            # the compiled step (forward checked it applies, and the state's shapes)
+            new = _memory_kernel.memory_step(xi, state, self.memory._epsilon, out, reset)
+        elif self.detach_memory:
+            new = self.memory.truncated_step(xi, state, out=out)
         else:
             new = self.memory.step(self.memory.interface(xi), state, out=out)
         new["controller_h"] = h
@@ -616,10 +625,20 @@ class DNCModule(TensorDictModuleBase):
         self, tensordict: TensorDictBase, batch_shape: torch.Size, values: dict
     ) -> None:
         """Set state_t (``values``, each ``[B, ...]`` or ``[B, T, ...]`` flat over the batch
-        dims) at the ``("next", *state_key, name)`` entries."""
-        shapes = self.state_shapes()
-        for name in self.state_names:
-            value = values[name].reshape(*batch_shape, *shapes[name])
+        dims) at the ``("next", *state_key, name)`` entries.
+
+        As one new nested tensordict where there is none yet (one write instead of one per
+        entry); entry by entry into an existing one, so that its other entries stay.
+        """
+        shapes = self._shapes
+        reshaped = {
+            name: values[name].reshape(*batch_shape, *shapes[name]) for name in self.state_names
+        }
+        if tensordict.get(self._next_prefix, None) is None:
+            node = TensorDict(reshaped, batch_size=batch_shape, device=tensordict.device)
+            tensordict.set(self._next_prefix, node)
+            return
+        for name, value in reshaped.items():
             tensordict.set(self._next_entries[name], value)
 
     def extra_repr(self) -> str:
