@@ -6,7 +6,8 @@
     python benchmarks/dagger_throughput.py --footprint-only   # bytes per collected frame
 
 With ``--repeats`` above 1 it also gives each arch's frames/s over the FF's within each
-repeat (the archs of a repeat run back to back) and their median.
+repeat (the archs of a repeat run back to back, in reverse order every other repeat, so a
+steady drift of the machine's speed favours no arch) and their median.
 
 A frame is one environment step that is collected (policy acts, expert labels) *and* used
 in one learner update (recomputed logits, cross-entropy, backward, optimizer step, weight
@@ -224,8 +225,8 @@ def main() -> None:
 
     runs: dict[str, list[tuple[float, float, float]]] = {arch: [] for arch in args.arch}
     cpus: dict[str, list[dict]] = {arch: [] for arch in args.arch}
-    for _ in range(args.repeats):
-        for arch in args.arch:
+    for repeat in range(args.repeats):
+        for arch in args.arch if repeat % 2 == 0 else args.arch[::-1]:
             cpu = {} if args.cpu else None
             runs[arch].append(
                 measure(
@@ -264,7 +265,7 @@ def main() -> None:
         print(f"| {arch} | {fps:.0f} | {ratio} | {ups:.1f} | {lag:.2f} |")
     if base and args.repeats > 1:
         paired = paired_ratios({arch: [r[0] for r in runs[arch]] for arch in runs})
-        print("\n× ff within each repeat (the archs run back to back)\n")
+        print("\n× ff within each repeat (the archs run back to back, order reversed every other repeat)\n")
         print("| arch | per repeat | median |")
         print("|---|---|---|")
         for arch, (ratios, median) in paired.items():

@@ -115,18 +115,23 @@ class _ControllerWindow(torch.autograd.Function):
     and the backward is written out here, with the weights' gradients as one product over
     the window each (instead of ~15 autograd nodes per step).
 
-    Inputs: ``x_proj [B, T, 4H]`` (the gates' input part, with both biases), ``weight_reads``
-    = W_ih[:, input_size:] ``[4H, R·W]``, ``weight_hh [4H, H]``, the interface layer's weight
-    ``[I, H]`` and bias ``[I]``, the window-start ``h_0, c_0 [B, H]``, then (no gradient)
-    the episode-start flags ``init [B, T]``, the window-start memory state (a dict), the
-    ``[T, B, ...]`` destination buffers of the memory state, ε. Outputs ``H, C [B, T, H]``
-    and ``R [B, T, R, W]``; the memory state is written into the buffers.
+    Inputs: the controller's input ``x [B, T, input_size]``, the LSTM cell's ``weight_ih
+    [4H, input_size + R·W]`` (on [x_t, r_{t−1}]), ``weight_hh [4H, H]``, ``bias_ih``,
+    ``bias_hh [4H]`` (or None), the interface layer's weight ``[I, H]`` and bias ``[I]``, the
+    window-start ``h_0, c_0 [B, H]``, then (no gradient) the episode-start flags ``init [B,
+    T]``, the window-start memory state (a dict), the ``[T, B, ...]`` destination buffers of
+    the memory state, ε. Outputs ``H, C [B, T, H]`` and ``R [B, T, R, W]``; the memory state
+    is written into the buffers. The input part of the gates is one product over the window,
+    and ``weight_ih`` gets its gradient as one product on [x_t, r_{t−1}].
     """
 
     @staticmethod
-    def forward(ctx, x_proj, weight_reads, weight_hh, w_int, b_int, h0, c0, init, state, buffers,
-                eps):  # fmt: skip
-        steps = x_proj.shape[1]
+    def forward(ctx, x, weight_ih, weight_hh, bias_ih, bias_hh, w_int, b_int, h0, c0, init, state,
+                buffers, eps):  # fmt: skip
+        steps, width = x.shape[1], x.shape[2]
+        bias = None if bias_ih is None else bias_ih + bias_hh
+        x_proj = nn.functional.linear(x, weight_ih[:, :width], bias)
+        weight_reads = weight_ih[:, width:]
         h, c, reads = h0, c0, state["read_vectors"]
         # r_t of every step in one [T, B, R, W] buffer; the episode starts as a [T, B] array
         all_reads = reads.new_empty(steps, *reads.shape)
@@ -155,8 +160,10 @@ class _ControllerWindow(torch.autograd.Function):
         H = torch.stack(hs, 1)
         ctx.saved = saved
         ctx.memory = memory
-        ctx.save_for_backward(H)  # an output, never written: the interface layer's input
-        ctx.weights = (weight_hh, w_int, b_int is not None)
+        # H: an output, never written (the interface layer's input); x: the input, which the
+        # module never writes either
+        ctx.save_for_backward(H, x)
+        ctx.weights = (weight_ih, weight_hh, w_int, bias_ih is not None, b_int is not None)
         ctx.coefficients = _ControllerWindow._coefficients(saved)
         ctx.set_materialize_grads(False)
         return H, torch.stack(cs, 1), all_reads.transpose(0, 1)
@@ -176,8 +183,8 @@ class _ControllerWindow(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_h, grad_c, grad_r):
-        weight_hh, w_int, has_bias = ctx.weights
-        saved, (H,) = ctx.saved, ctx.saved_tensors
+        weight_ih, weight_hh, w_int, has_bias, has_int_bias = ctx.weights
+        saved, (H, x) = ctx.saved, ctx.saved_tensors
         coef_gates, coef_c, forget = ctx.coefficients
         batch, steps = H.shape[:2]
         # ∂r_t → ∂ξ_t at each step (the memory state is a constant to every step)
@@ -207,15 +214,20 @@ class _ControllerWindow(torch.autograd.Function):
                 dc_next = torch.where(keep, 0.0, dc_next)
         grad_gates = torch.stack(grad_gates, 1)
         flat_gates = grad_gates.reshape(batch * steps, -1)
+        width = x.shape[2]
         h_prev = torch.stack([s[6] for s in saved], 1).reshape(batch * steps, -1)
         r_prev = torch.stack([s[7].flatten(1) for s in saved], 1).reshape(batch * steps, -1)
-        grad_weight_reads = flat_gates.t() @ r_prev
+        inputs = torch.cat([x.reshape(batch * steps, width), r_prev], 1)  # [x_t, r_{t−1}]
+        grad_weight_ih = flat_gates.t() @ inputs
         grad_weight_hh = flat_gates.t() @ h_prev
+        grad_x = (flat_gates @ weight_ih[:, :width]).view(batch, steps, width)
+        grad_bias_ih = flat_gates.sum(0) if has_bias else None
+        grad_bias_hh = None if grad_bias_ih is None else grad_bias_ih.clone()
         flat_xi = grad_xi.reshape(batch * steps, -1)
         grad_w_int = flat_xi.t() @ H.reshape(batch * steps, -1)
-        grad_b_int = flat_xi.sum(0) if has_bias else None
-        return (grad_gates, grad_weight_reads, grad_weight_hh, grad_w_int, grad_b_int, dh_next,
-                dc_next, None, None, None, None)  # fmt: skip
+        grad_b_int = flat_xi.sum(0) if has_int_bias else None
+        return (grad_x, grad_weight_ih, grad_weight_hh, grad_bias_ih, grad_bias_hh, grad_w_int,
+                grad_b_int, dh_next, dc_next, None, None, None, None)  # fmt: skip
 
 
 def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: NestedKey) -> KeyError:
@@ -564,8 +576,6 @@ class DNCModule(TensorDictModuleBase):
             buffers = {
                 k: x.new_empty(steps, batch, *shapes[k]) for k in STATE_KEYS if k != "read_vectors"
             }
-        x_proj = self._input_projection(x)
-        recurrent_weights = self._recurrent_weights()
         # On the compiled memory step the reset rows of the memory state are read as zero
         # there: no zeroed copy of the N × N link and the memory at an episode start.
         kernel_reset = self.detach_memory and _memory_kernel.supports(
@@ -576,9 +586,11 @@ class DNCModule(TensorDictModuleBase):
             # Training: the whole window as one autograd node (see _ControllerWindow).
             cell, layer = self.controller, self.interface_layer
             h, c, r = _ControllerWindow.apply(
-                x_proj,
-                cell.weight_ih[:, self.input_size :],
+                x,
+                cell.weight_ih,
                 cell.weight_hh,
+                cell.bias_ih,
+                cell.bias_hh,
                 layer.weight,
                 layer.bias,
                 state["controller_h"],
@@ -595,6 +607,8 @@ class DNCModule(TensorDictModuleBase):
             values.update({k: v.transpose(0, 1) for k, v in buffers.items()})
             self._write_next(tensordict, batch_shape, values)
             return tensordict
+        x_proj = self._input_projection(x)
+        recurrent_weights = self._recurrent_weights()
         outputs, states = [], []
         for t in range(steps):
             flags = init[:, t]
