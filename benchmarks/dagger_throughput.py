@@ -5,6 +5,13 @@
     python benchmarks/dagger_throughput.py --keep-full-state  # every step's state stored
     python benchmarks/dagger_throughput.py --footprint-only   # bytes per collected frame
 
+With ``--turns N`` the archs' trainers run side by side instead, in N turns each with the
+other trainers' workers paused (Linux), and each arch's frames/s and CPU per update are
+taken over all its turns: on a machine whose speed drifts, the ratio to the FF's is then
+steadier than between runs made one after the other.
+
+    python benchmarks/dagger_throughput.py --arch ff dnc --turns 20 --frames 20000
+
 With ``--repeats`` above 1 it also gives each arch's frames/s over the FF's within each
 repeat (the archs of a repeat run back to back, in reverse order every other repeat, so a
 steady drift of the machine's speed favours no arch) and their median.
@@ -27,8 +34,10 @@ does. The footprint table gives the bytes per frame of one collected window both
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import os
+import signal
 import statistics
 import time
 from collections.abc import Callable
@@ -37,6 +46,7 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType
+from tqdm import tqdm
 
 from memnav_rl.envs import GridNavEnv, map_set
 from memnav_rl.experts import AStarExpert
@@ -104,6 +114,130 @@ def _children_cpu() -> float:
     return sum(times[p] for p in mine)
 
 
+def _trainer(
+    arch: str,
+    workers: int,
+    envs: int,
+    window: int,
+    total_frames: int,
+    mode: str,
+    keep_full_state: bool = False,
+    backend: str = "local",
+    backend_options: dict | None = None,
+) -> AsyncDAgger:
+    """The trainer one run times: ``arch`` from seed 0, the paper's RMSProp."""
+    torch.manual_seed(0)
+    policy = make_policy(arch)
+    return AsyncDAgger(
+        policy,
+        functools.partial(_env, envs),
+        num_workers=workers,
+        frames_per_batch=envs * window,
+        total_frames=total_frames,
+        mode=mode,
+        optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
+        progress_bar=False,
+        keep_full_state=keep_full_state,
+        backend=backend,
+        backend_options=backend_options,
+    )
+
+
+def _cpu_of(pids: list[int]) -> float:
+    """CPU seconds (user + system) used so far by the live processes ``pids`` (``/proc``)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # ended
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def measure_in_turns(
+    archs: list[str],
+    workers: int,
+    envs: int,
+    window: int,
+    frames: int,
+    warmup: int,
+    turns: int,
+    mode: str = "async",
+    keep_full_state: bool = False,
+) -> dict[str, dict[str, float]]:
+    """Every arch's trainer alive side by side, run in turns; per arch: frames/s and the CPU
+    ms per update of the learner process and of its workers, over all its turns.
+
+    Each arch gets ``turns`` turns of ``frames / turns`` frames (whole windows), the order
+    reversed every other round; the trainers not running have their worker processes
+    paused (``SIGSTOP``), so a turn has the machine to itself, and a drift of the
+    machine's speed, which moves runs made a minute apart by ±30 % here, falls on every
+    arch alike. Linux (``/proc`` and POSIX signals).
+    """
+    if not os.path.isdir("/proc") or not hasattr(signal, "SIGSTOP"):
+        raise RuntimeError("--turns needs Linux (/proc and SIGSTOP / SIGCONT)")
+    fpb = envs * window
+    per_turn = max(1, round(frames / (turns * fpb)))
+    total = fpb * (warmup + per_turn * turns + 2)
+    stats = {a: {"frames": 0, "seconds": 0.0, "updates": 0, "learner": 0.0, "workers": 0.0}
+             for a in archs}  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        trainers = {}
+        for arch in archs:
+            trainers[arch] = stack.enter_context(
+                _trainer(arch, workers, envs, window, total, mode, keep_full_state)
+            )
+        streams = {a: t.collect() for a, t in trainers.items()}
+        pids = {a: [p.pid for p in getattr(t.collector, "procs", [])] for a, t in trainers.items()}
+
+        def signal_all(arch: str, sig: int) -> None:
+            for pid in pids[arch]:
+                os.kill(pid, sig)
+
+        def run(arch: str, updates: int) -> int:
+            frames_done = 0
+            for _ in range(updates):
+                batch = next(streams[arch])
+                trainers[arch].update(batch)
+                trainers[arch].push_weights()
+                frames_done += batch.numel()
+            return frames_done
+
+        for arch in archs:
+            signal_all(arch, signal.SIGSTOP)
+        stack.callback(lambda: [signal_all(a, signal.SIGCONT) for a in archs])
+        for arch in archs:
+            signal_all(arch, signal.SIGCONT)
+            run(arch, warmup)
+            signal_all(arch, signal.SIGSTOP)
+        for turn in tqdm(range(turns), desc="turns", leave=False):
+            for arch in archs if turn % 2 == 0 else archs[::-1]:
+                signal_all(arch, signal.SIGCONT)
+                t0, cpu0, workers0 = time.perf_counter(), time.process_time(), _cpu_of(pids[arch])
+                done = run(arch, per_turn)
+                entry = stats[arch]
+                entry["seconds"] += time.perf_counter() - t0
+                entry["learner"] += time.process_time() - cpu0
+                entry["workers"] += _cpu_of(pids[arch]) - workers0
+                entry["frames"] += done
+                entry["updates"] += per_turn
+                signal_all(arch, signal.SIGSTOP)
+        for arch in archs:
+            signal_all(arch, signal.SIGCONT)
+            streams[arch].close()
+    return {
+        a: {
+            "frames_per_s": e["frames"] / e["seconds"],
+            "learner_ms": 1e3 * e["learner"] / e["updates"],
+            "workers_ms": 1e3 * e["workers"] / e["updates"],
+        }
+        for a, e in stats.items()
+    }
+
+
 def measure(
     arch: str,
     workers: int,
@@ -126,22 +260,11 @@ def measure(
     dict, it receives the CPU milliseconds per timed update of the learner process
     (``"learner_ms"``) and of the worker processes together (``"workers_ms"``).
     """
-    torch.manual_seed(0)
-    policy = make_policy(arch)
     fpb = envs * window
-    trainer = AsyncDAgger(
-        policy,
-        functools.partial(_env, envs),
-        num_workers=workers,
-        frames_per_batch=fpb,
-        total_frames=fpb * warmup + frames,
-        mode=mode,
-        optimizer=torch.optim.RMSprop(policy.parameters(), lr=1e-4),
-        progress_bar=False,
-        keep_full_state=keep_full_state,
-        backend=backend,
-        backend_options=backend_options,
-    )
+    trainer = _trainer(
+        arch, workers, envs, window, fpb * warmup + frames, mode, keep_full_state, backend,
+        backend_options,
+    )  # fmt: skip
     lags: list[float] = []
     t_start = None
     timed_frames = 0
@@ -206,6 +329,13 @@ def main() -> None:
         action="store_true",
         help="store every step's recurrent state (TorchRL's Collector) instead of each window's start",
     )
+    parser.add_argument(
+        "--turns",
+        type=int,
+        default=0,
+        help="run the archs' trainers side by side in this many turns each, the others' "
+        "workers paused (Linux): the ratio a drift of the machine's speed does not move",
+    )
     parser.add_argument("--footprint-only", action="store_true", help="only the bytes/frame table")
     parser.add_argument(
         "--cpu",
@@ -221,6 +351,27 @@ def main() -> None:
         full, slim = footprint(arch, args.envs, args.window)
         print(f"| {arch} | {full:,.0f} | {slim:,.0f} |", flush=True)
     if args.footprint_only:
+        return
+    if args.turns > 0:
+        results = measure_in_turns(
+            list(args.arch), args.workers, args.envs, args.window, args.frames, args.warmup,
+            args.turns, args.mode, args.keep_full_state,
+        )  # fmt: skip
+        print(
+            f"\nAsync DAgger training throughput in turns ({args.mode}, {args.workers} workers x "
+            f"{args.envs} envs, window {args.window}, torch {torch.__version__}, 1 torch thread "
+            f"per process; {args.turns} turns of about {args.frames // args.turns} frames per "
+            "arch, the other archs' workers paused)\n"
+        )
+        print("| arch | frames/s | × ff | CPU per update: learner (ms) | workers (ms) | in all |")
+        print("|---|---|---|---|---|---|")
+        base = results.get("ff", {}).get("frames_per_s")
+        for arch, r in results.items():
+            ratio = f"{r['frames_per_s'] / base:.2f}" if base else "–"
+            print(
+                f"| {arch} | {r['frames_per_s']:.0f} | {ratio} | {r['learner_ms']:.1f} | "
+                f"{r['workers_ms']:.1f} | {r['learner_ms'] + r['workers_ms']:.1f} |"
+            )
         return
 
     runs: dict[str, list[tuple[float, float, float]]] = {arch: [] for arch in args.arch}

@@ -47,3 +47,17 @@ def test_paired_ratios_divide_within_each_repeat_and_take_the_median():
     assert got["lstm"][1] == pytest.approx(0.5)  # median of 0.5, 0.25, 1.0
     # the ratio of the best runs (80 / 200 = 0.4) is not what this reports
     assert max(frames["dnc"]) / max(frames["ff"]) == pytest.approx(0.4)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_measure_in_turns_gives_every_arch_its_turns_of_whole_windows():
+    # mode "single": no worker processes to pause, so this checks the bookkeeping: each
+    # arch runs turns x per-turn updates of B x T frames, timed, with its learner's CPU
+    got = dagger_throughput.measure_in_turns(
+        ["ff", "lstm"], workers=1, envs=2, window=3, frames=36, warmup=1, turns=3, mode="single"
+    )
+    assert set(got) == {"ff", "lstm"}
+    for figures in got.values():
+        assert figures["frames_per_s"] > 0
+        assert figures["learner_ms"] > 0
+        assert figures["workers_ms"] == 0  # no worker process in mode "single"

@@ -99,7 +99,8 @@ def test_a_collector_holding_the_state_collects_the_batches_of_an_env_carrying_i
 
 
 def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
-    """The env's steps get no state entry, and no primer is registered on the env."""
+    """The env's steps get no state entry, nor the empty "next" its update leaves (TorchRL
+    merges a given "next" into every step's output), and no primer is on the env."""
     from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType
 
@@ -115,7 +116,7 @@ def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
     step = env.step
 
     def spy(td):
-        seen.append(set(td.keys(True, True)))
+        seen.append(set(td.keys(True)))  # leaves and nodes
         return step(td)
 
     env.step = spy
@@ -129,6 +130,7 @@ def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
     assert len(batches) == 2 and len(seen) >= 6
     state = set(policy.state_keys) | {("next", *k) for k in policy.state_keys}
     assert all(not (keys & state) for keys in seen)
+    assert all("next" not in keys and "dnc" not in keys for keys in seen)
     assert "AStarExpert" in transforms and "TensorDictPrimer" not in transforms, transforms
 
 

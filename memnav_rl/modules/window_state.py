@@ -222,6 +222,11 @@ class _HeldState:
                     node = out.get((*root, *prefix[:depth]), None)
                     if node is not None and not len(node.keys()):
                         out.del_((*root, *prefix[:depth]))
+        node = out.get("next", None)
+        if node is not None and not len(node.keys()):
+            # "next" held the state update only: the env's step gets no "next" (TorchRL
+            # would merge an empty one into every step's output)
+            out.del_("next")
         if out is not tensordict:
             for key in self.keys:
                 tensordict.pop(key, None)
