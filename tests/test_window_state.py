@@ -131,6 +131,11 @@ def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
     state = set(policy.state_keys) | {("next", *k) for k in policy.state_keys}
     assert all(not (keys & state) for keys in seen)
     assert all("next" not in keys and "dnc" not in keys for keys in seen)
+    # nor the inner layers' outputs, which the windows leave out too
+    assert policy.intermediate_keys == [("hidden", "fc2"), ("hidden", "dnc")]
+    assert all("hidden" not in keys for keys in seen)
+    assert all("hidden" not in batch.keys() for batch in batches)
+    assert all("features" in batch.keys() and "logits" in batch.keys() for batch in batches)
     assert "AStarExpert" in transforms and "TensorDictPrimer" not in transforms, transforms
 
 
@@ -155,7 +160,8 @@ def test_a_partly_carried_state_is_refused():
 
 def test_slim_dnc_frame_holds_the_window_start_state_once():
     """Bytes per frame: the full storage holds the state twice per step; the slim one
-    holds it once per window (S / T per frame), the rest of the frame is unchanged."""
+    holds it once per window (S / T per frame) and leaves out the inner layers' outputs
+    (fc2, H wide, and the DNC's, H + R·W); the rest of the frame is unchanged."""
     from torchrl.collectors import Collector
 
     from memnav_rl.modules import WindowStateCollector
@@ -168,7 +174,8 @@ def test_slim_dnc_frame_holds_the_window_start_state_once():
     n, w, r, h = 12, 6, 2, 24
     assert state == n * w + n + n * n + n + r * n + n + r * w + 2 * h
     f, s = _bytes_per_frame(full[0]), _bytes_per_frame(slim[0])
-    assert f - s == pytest.approx(2 * 4 * state - 4 * math.ceil(state / 5) - 2)  # + int16 step
+    inner = 4 * (h + h + r * w)
+    assert f - s == pytest.approx(2 * 4 * state - 4 * math.ceil(state / 5) - 2 + inner)  # int16
 
 
 def test_unpacking_refuses_a_batch_that_is_not_whole_windows():

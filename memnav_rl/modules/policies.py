@@ -389,7 +389,9 @@ class MemoryPolicy(ProbabilisticActor):
     ``"scale"`` instead, with a ``Bounded`` spec on ``[action_low, action_high]``.
     Built by :func:`make_policy`; ``config`` holds the keyword arguments that rebuild it
     (``make_policy(**policy.config)``), ``arch`` its architecture name, ``recurrent``
-    whether it carries state, :attr:`state_keys` the keys of that state. ``l2_lambda`` and
+    whether it carries state, :attr:`state_keys` the keys of that state,
+    :attr:`intermediate_keys` the outputs of its inner layers (under ``hidden_key``, which
+    training recomputes and :class:`WindowStateCollector` leaves out). ``l2_lambda`` and
     :meth:`regularized_parameters` give the L2 group (empty, λ = 0 for every arch but
     ``"dnc_reg"``); :meth:`penalty` is ``l2_lambda · Σ_θ ‖θ‖²`` over that group. With
     ``return_log_prob=True`` the actor also writes the log-probability of the action it
@@ -406,6 +408,7 @@ class MemoryPolicy(ProbabilisticActor):
         recurrent_modules: tuple[nn.Module, ...] = (),
         regularized: tuple[nn.Module, ...] = (),
         l2_lambda: float = 0.0,
+        intermediate_keys: tuple[NestedKey, ...] = (),
         logits_key: NestedKey = LOGITS_KEY,
         action_key: NestedKey = "action",
         return_log_prob: bool = False,
@@ -444,6 +447,7 @@ class MemoryPolicy(ProbabilisticActor):
         self._recurrent_modules = recurrent_modules
         self._regularized_modules = regularized
         self.state_keys: list[NestedKey] = recurrent_state_keys(backbone)
+        self.intermediate_keys: list[NestedKey] = list(intermediate_keys)
 
     @property
     def recurrent(self) -> bool:
@@ -691,6 +695,7 @@ def make_policy(
             arch=arch,
             config=config,
             recurrent_modules=(lstm,),
+            intermediate_keys=(fc2_k,),
             **actor_kwargs,
         )
 
@@ -728,6 +733,7 @@ def make_policy(
         recurrent_modules=(core,),
         regularized=regularized,
         l2_lambda=l2_lambda,
+        intermediate_keys=(fc2_k, dnc_out_k),
         **actor_kwargs,
     )
 
@@ -752,6 +758,7 @@ def _beyond_paper_policy(
             hidden, hidden, in_key=fc2_k, out_key=feat_k, state_key=state_k, is_init_key=is_init_k
         )
         modules = (fc, core, readout)
+        intermediate = (fc2_k,)
     else:
         cls = _PolicyTransformerModule if arch == "transformer" else _PolicyLRUModule
         core = cls(
@@ -766,11 +773,13 @@ def _beyond_paper_policy(
             nn.Sequential(nn.Linear(core.output_size, hidden), nn.ReLU()), [core_out_k], [feat_k]
         )
         modules = (fc, core, fourth, readout)
+        intermediate = (fc2_k, core_out_k)
     return MemoryPolicy(
         TensorDictSequential(*modules),
         arch=arch,
         config=config,
         recurrent_modules=(core,),
+        intermediate_keys=intermediate,
         **actor_kwargs,
     )
 

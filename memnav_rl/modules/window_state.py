@@ -9,12 +9,14 @@ just that: the state of each env at the start of the window, flattened and split
 window's ``T`` steps, ``[*B, T, ceil(S / T)]`` under ``("window_state", "packed")`` for a
 state of ``S`` numbers per env, so a frame costs ``S / T`` numbers (17 KiB for the DNC at
 ``T = 5``). :func:`unpack_window_state` gives the state entries back for training
-(:class:`~memnav_rl.objectives.DAggerLoss` calls it itself).
+(:class:`~memnav_rl.objectives.DAggerLoss` calls it itself). The outputs of a
+:class:`~memnav_rl.modules.MemoryPolicy`'s inner layers (its ``intermediate_keys``, under
+``hidden_key``), which training recomputes too, are left out of the windows as well.
 
 Where the env does not carry the state (no primer on it), :class:`WindowStateCollector`
 holds the state itself between steps: the env and TorchRL's step bookkeeping then see no
 recurrent state at all (no partial-reset merge of the link and the memory, no copy of
-``"next"`` to the root). The collected batches are those of an env with the primer, bit
+``"next"`` to the root), nor the inner layers' outputs. The collected batches are those of an env with the primer, bit
 for bit.
 
 To keep every step's state (for analysis), use TorchRL's ``Collector`` as usual; the
@@ -135,6 +137,28 @@ def _env_keys(env) -> set:
     return keys
 
 
+def _whole_nodes(tensordict: TensorDictBase, keys: Sequence[tuple[str, ...]]) -> list:
+    """``keys`` to remove from ``tensordict``, a nested tensordict that holds nothing else
+    named by its own key (so that no empty node is left behind)."""
+    below: dict[tuple[str, ...], set[str]] = {}
+    for key in keys:
+        below.setdefault(key[:-1], set()).add(key[-1])
+    out = []
+    for prefix, leaves in below.items():
+        node = tensordict.get(prefix, None) if prefix else None
+        if node is not None and set(node.keys()) == leaves:
+            out.append(prefix)
+        else:
+            out.extend((*prefix, leaf) for leaf in sorted(leaves))
+    return out
+
+
+def _intermediate_keys(policy) -> list[tuple[str, ...]]:
+    """The policy's inner-layer outputs (``MemoryPolicy.intermediate_keys``; none for
+    another policy): training recomputes them, so a window leaves them out."""
+    return [_key_tuple(k) for k in getattr(policy, "intermediate_keys", ())]
+
+
 class _HeldState:
     """The policy call of a :class:`WindowStateCollector` that holds the recurrent state.
 
@@ -148,6 +172,8 @@ class _HeldState:
 
     A nested tensordict that holds nothing but such entries (the DNC's ``"dnc"``) moves
     as one piece: the policy's ``("next", "dnc")`` becomes the next call's ``"dnc"``.
+    The policy's ``intermediate`` outputs (its inner layers', which training recomputes)
+    are taken out after each call too: the env's steps do not carry them along.
     """
 
     def __init__(
@@ -156,10 +182,13 @@ class _HeldState:
         keys: Sequence[tuple[str, ...]],
         zero_at: Sequence[NestedKey | None],
         state: Sequence[torch.Tensor],
+        intermediate: Sequence[tuple[str, ...]] = (),
     ) -> None:
         self.policy = policy
         self.keys = list(keys)
         self.zero_at = list(zero_at)
+        self.intermediate = list(intermediate)
+        self._dropped: list[tuple[str, ...]] = []  # what goes after each call (set at 1st)
         self._single = list(range(len(self.keys)))  # entries moved one by one
         self._nodes: list[tuple[tuple[str, ...], list[int]]] | None = None  # set at 1st call
         self._values: dict[int, torch.Tensor] = dict(enumerate(state))
@@ -179,6 +208,7 @@ class _HeldState:
         groups: dict[tuple[str, ...], list[int]] = {}
         for i, key in enumerate(self.keys):
             groups.setdefault(key[:-1], []).append(i)
+        self._dropped = _whole_nodes(out, self.intermediate)
         self._nodes, single = [], []
         for prefix, members in groups.items():
             node = out.get(("next", *prefix), None) if prefix else None
@@ -216,6 +246,8 @@ class _HeldState:
             key = self.keys[i]
             self._values[i] = out.pop(("next", *key))
             out.del_(key)
+        for key in self._dropped:
+            out.pop(key, None)
         for prefix in {self.keys[i][:-1] for i in self._single if len(self.keys[i]) > 1}:
             for depth in range(len(prefix), 0, -1):  # the nested tensordicts left empty
                 for root in ((), ("next",)):
@@ -283,7 +315,9 @@ class WindowStateCollector(Collector):
                 None if self._held_flags[k][1] else self._held_flags[k][0]
                 for k in self._window_keys
             ]
-            self._held = _HeldState(policy, self._window_keys, zero_at, values)
+            self._held = _HeldState(
+                policy, self._window_keys, zero_at, values, _intermediate_keys(policy)
+            )
             self._wrapped_policy = self._held
         else:
             self._window_keys = [e.key for e in layout if e.key in carrier.keys(True, True)]
@@ -302,6 +336,8 @@ class WindowStateCollector(Collector):
         self._window_steps = steps
         self._packed = torch.zeros(*batch, steps * width, dtype=values[0].dtype)
         drop = [*self._window_keys, *[("next", *k) for k in self._window_keys]]
+        rollout = getattr(self, "_final_rollout", None)
+        drop += _whole_nodes(carrier if rollout is None else rollout, _intermediate_keys(policy))
         if getattr(self, "_final_rollout", None) is not None:
             rollout = self._final_rollout
             names = rollout.names
