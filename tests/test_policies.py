@@ -568,3 +568,19 @@ def test_continuous_policy_drives_the_se2_env(arch):
     assert bool(env.action_spec.is_in(td["action"][:, 0]))
     assert bool((td["next", "pose"] != td["pose"]).any())  # the robot moved
     assert bool(policy.regularized_parameters()) == (arch == "dnc_reg")
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_intermediate_keys_are_the_outputs_under_hidden_key(arch):
+    """What a call writes under the hidden prefix, found by running it, renamed with it."""
+    for hidden_key, prefix in (("hidden", ("hidden",)), (("inner", "layers"), ("inner", "layers"))):
+        policy = make_policy(arch, hidden=16, hidden_key=hidden_key)
+        td = TensorDict(
+            {"observation": torch.randn(3, 145), "is_init": torch.ones(3, 1, dtype=torch.bool)},
+            [3],
+        )
+        with torch.no_grad():
+            out = policy(td)
+        written = sorted(k for k in out.keys(True, True) if k[: len(prefix)] == prefix)
+        assert sorted(policy.intermediate_keys) == written
+        assert (arch == "ff") == (written == [])

@@ -527,7 +527,8 @@ def make_policy(
         log_prob_key: where ``return_log_prob`` writes (default ``"<action_key>_log_prob"``,
             ``"action_log_prob"``: the key TorchRL's PPO losses read by default).
         hidden_key: prefix of the intermediate layers' outputs (default ``"hidden"``:
-            ``("hidden", "fc2")`` and, for the DNC, ``("hidden", "dnc")``).
+            ``("hidden", "fc2")`` and, for the DNC, ``("hidden", "dnc")``), listed in
+            ``policy.intermediate_keys``; ``WindowStateCollector`` leaves them out.
         state_key: prefix of the recurrent state. Default: the LSTM's state at the root
             (``"recurrent_state_h"``, ``"recurrent_state_c"``, ``LSTMModule``'s own keys),
             the GRU's at ``"recurrent_state"`` (``GRUModule``'s), the DNC's under ``"dnc"``,
