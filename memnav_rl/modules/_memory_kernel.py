@@ -169,14 +169,14 @@ def _forward(
                 mem[b, n, k] = m0[n, k] + w * (wvec[b, k] - m0[n, k] * erase[b, k])
         # link L_t (zero diagonal), then f = L_t ρ and b = L_tᵀ ρ with ρ = w^r_{t−1}, row by
         # row: one pass over the row per pair of read heads (see _head_pair)
-        w = ww[b]
+        w_t = ww[b]
         for r in range(heads):
             for n in range(slots):
                 bwd[b, r, n] = zero
         for pair in range(0, heads, 2):
             rho_a, rho_b, bwd_a, bwd_b = _head_pair(r0, bwd[b], pair, spare_in, spare_out)
             for i in range(slots):
-                wi = w[i]
+                wi = w_t[i]
                 keep = one - wi
                 row0 = l0[i]
                 row = link[b, i]
@@ -185,7 +185,7 @@ def _forward(
                 f_a = zero
                 f_b = zero
                 for j in range(slots):
-                    v = row0[j] * (keep - w[j]) + wi * p0[j]
+                    v = row0[j] * (keep - w_t[j]) + wi * p0[j]
                     v = zero if j == i else v
                     row[j] = v
                     f_a += v * rho_a[j]

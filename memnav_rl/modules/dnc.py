@@ -104,6 +104,13 @@ def _lstm_gates(gates: torch.Tensor, c_prev: torch.Tensor):
     return i, f, g, o, c, tanh_c, o * tanh_c
 
 
+def _input_part(x: torch.Tensor, weight_ih: torch.Tensor, bias_ih, bias_hh) -> torch.Tensor:
+    """The LSTM gates' part that does not depend on the recurrence: ``x [..., D]`` →
+    ``W_ih[:, :D] x + b_ih + b_hh`` ``[..., 4H]`` (one product for every step at once)."""
+    bias = None if bias_ih is None else bias_ih + bias_hh
+    return nn.functional.linear(x, weight_ih[:, : x.shape[-1]], bias)
+
+
 class _ControllerWindow(torch.autograd.Function):
     """The DNC over a ``[B, T]`` window in one autograd node (detached memory, compiled step).
 
@@ -129,8 +136,7 @@ class _ControllerWindow(torch.autograd.Function):
     def forward(ctx, x, weight_ih, weight_hh, bias_ih, bias_hh, w_int, b_int, h0, c0, init, state,
                 buffers, eps):  # fmt: skip
         steps, width = x.shape[1], x.shape[2]
-        bias = None if bias_ih is None else bias_ih + bias_hh
-        x_proj = nn.functional.linear(x, weight_ih[:, :width], bias)
+        x_proj = _input_part(x, weight_ih, bias_ih, bias_hh)
         weight_reads = weight_ih[:, width:]
         h, c, reads = h0, c0, state["read_vectors"]
         # r_t of every step in one [T, B, R, W] buffer; the episode starts as a [T, B] array
@@ -443,16 +449,6 @@ class DNCModule(TensorDictModuleBase):
             return state  # (without autograd there is no graph to cut)
         return {k: (v.detach() if k in MEMORY_STATE_KEYS else v) for k, v in state.items()}
 
-    def _input_projection(self, x: torch.Tensor) -> torch.Tensor:
-        """The controller gates' part that does not depend on the recurrence, for all steps.
-
-        ``x [B, T, input_size]`` → ``W_ih[:, :input_size] x_t + b_ih + b_hh``, ``[B, T, 4H]``:
-        one matrix product over the whole window instead of one per step.
-        """
-        cell = self.controller
-        bias = None if cell.bias_ih is None else cell.bias_ih + cell.bias_hh
-        return nn.functional.linear(x, cell.weight_ih[:, : self.input_size], bias)
-
     def _recurrent_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(W_ih[:, input_size:]ᵀ, W_hhᵀ)``, ``[R·W, 4H]`` and ``[H, 4H]``: the gates'
         weights on r_{t−1} and on h_{t−1} (views, no copy)."""
@@ -607,7 +603,8 @@ class DNCModule(TensorDictModuleBase):
             values.update({k: v.transpose(0, 1) for k, v in buffers.items()})
             self._write_next(tensordict, batch_shape, values)
             return tensordict
-        x_proj = self._input_projection(x)
+        cell = self.controller
+        x_proj = _input_part(x, cell.weight_ih, cell.bias_ih, cell.bias_hh)  # every step at once
         recurrent_weights = self._recurrent_weights()
         outputs, states = [], []
         for t in range(steps):

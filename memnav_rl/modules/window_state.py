@@ -16,8 +16,8 @@ state of ``S`` numbers per env, so a frame costs ``S / T`` numbers (17 KiB for t
 Where the env does not carry the state (no primer on it), :class:`WindowStateCollector`
 holds the state itself between steps: the env and TorchRL's step bookkeeping then see no
 recurrent state at all (no partial-reset merge of the link and the memory, no copy of
-``"next"`` to the root), nor the inner layers' outputs. The collected batches are those of an env with the primer, bit
-for bit.
+``"next"`` to the root), nor the inner layers' outputs. The collected batches are those of
+an env with the primer, bit for bit.
 
 To keep every step's state (for analysis), use TorchRL's ``Collector`` as usual; the
 trainer's flag is ``AsyncDAgger(..., keep_full_state=True)``.
@@ -338,8 +338,7 @@ class WindowStateCollector(Collector):
         drop = [*self._window_keys, *[("next", *k) for k in self._window_keys]]
         rollout = getattr(self, "_final_rollout", None)
         drop += _whole_nodes(carrier if rollout is None else rollout, _intermediate_keys(policy))
-        if getattr(self, "_final_rollout", None) is not None:
-            rollout = self._final_rollout
+        if rollout is not None:
             names = rollout.names
             rollout = rollout.exclude(*drop)
             rollout.set(
