@@ -23,8 +23,9 @@ first-call costs are left out; the best of ``--repeats`` runs is reported (the m
 be shared). The archs are interleaved in each repeat, so background load hits them alike.
 
 ``--cpu`` adds the CPU time per update of the learner process and of all worker processes
-together (Linux: from ``/proc``, over the timed part). Unlike frames/s, CPU time barely
-moves with other load on the machine, so it compares runs made at different times.
+together (Linux: from ``/proc``, over the timed part). It is not spent waiting, but on a
+shared machine it still drifts with the machine's speed (the FF's moved from 14 to 27 ms
+per update in one hour here), so compare archs with ``--turns``, not across runs.
 
 The collected windows keep only each window's start state (``WindowStateCollector``, the
 trainer's default); ``--keep-full-state`` stores every step's, as TorchRL's ``Collector``
