@@ -83,6 +83,17 @@ def footprint(arch: str, envs: int, window: int) -> tuple[float, float]:
     return sizes[0], sizes[1]
 
 
+def _proc_stat(pid: int | str) -> tuple[int, float] | None:
+    """(parent pid, CPU seconds user + system so far) of a live process, from ``/proc``;
+    None once it has ended."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:  # the process ended meanwhile
+        return None
+    return int(fields[1]), (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _children_cpu() -> float:
     """CPU seconds (user + system) used so far by this process's live descendants.
 
@@ -92,17 +103,10 @@ def _children_cpu() -> float:
         return 0.0
     parents: dict[int, int] = {}
     times: dict[int, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
     for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:  # the process ended meanwhile
-            continue
-        parents[int(entry)] = int(fields[1])
-        times[int(entry)] = (int(fields[11]) + int(fields[12])) / tick
+        stat = _proc_stat(entry) if entry.isdigit() else None
+        if stat is not None:
+            parents[int(entry)], times[int(entry)] = stat
     mine = {os.getpid()}
     grew = True
     while grew:
@@ -146,16 +150,7 @@ def _trainer(
 
 def _cpu_of(pids: list[int]) -> float:
     """CPU seconds (user + system) used so far by the live processes ``pids`` (``/proc``)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0.0
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:  # ended
-            continue
-        total += (int(fields[11]) + int(fields[12])) / tick
-    return total
+    return sum(stat[1] for stat in map(_proc_stat, pids) if stat is not None)
 
 
 def measure_in_turns(

@@ -568,9 +568,10 @@ class DNCModule(TensorDictModuleBase):
         # step's state): no per-step allocation, no stacking; returned as [B, T, ...] views.
         buffers = {}
         if recurrent and self.detach_memory:
-            shapes = self.memory.state_shapes()
             buffers = {
-                k: x.new_empty(steps, batch, *shapes[k]) for k in STATE_KEYS if k != "read_vectors"
+                k: x.new_empty(steps, batch, *self._shapes[k])
+                for k in STATE_KEYS
+                if k != "read_vectors"
             }
         # On the compiled memory step the reset rows of the memory state are read as zero
         # there: no zeroed copy of the N × N link and the memory at an episode start.

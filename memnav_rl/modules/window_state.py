@@ -396,6 +396,7 @@ class WindowStateCollector(Collector):
         offset = 0
         held = None if self._held is None else self._held.state
         rows = self._packed.view(-1, self._packed.shape[-1])
+        starting: dict = {}  # per episode-start flag: the rows it sets (found once)
         for i, key in enumerate(self._window_keys):
             source = carrier.get(key) if held is None else held[i]
             flat = source.reshape(*batch, -1)
@@ -404,10 +405,16 @@ class WindowStateCollector(Collector):
             if held is not None:
                 # a row starting an episode holds the last episode's state: zero, as a
                 # primer's reset leaves it (only those rows are written)
-                start = carrier.get(self._held_flags[key][0], None)
-                if start is not None and bool(start.any()):
-                    starting = start.reshape(-1).nonzero().squeeze(-1)
-                    rows.narrow(-1, offset, width).index_fill_(0, starting, 0)
+                flag = self._held_flags[key][0]
+                if flag not in starting:
+                    start = carrier.get(flag, None)
+                    starting[flag] = (
+                        start.reshape(-1).nonzero().squeeze(-1)
+                        if start is not None and bool(start.any())
+                        else None
+                    )
+                if starting[flag] is not None:
+                    rows.narrow(-1, offset, width).index_fill_(0, starting[flag], 0)
             offset += width
         result = super().rollout()
         if result is None:
