@@ -28,6 +28,7 @@ import contextlib
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import sys
@@ -162,7 +163,7 @@ def _evaluate(
 
     torch.set_num_threads(1)
     best = run_dir / "checkpoints" / "best.pt"
-    policy, _ = load_policy(best)
+    policy, _ = load_policy(run_dir / study.POLICY_FILE)
     counters = load_checkpoint(run_dir / "checkpoints" / "last.pt")["counters"]
     status["frames"] = int(counters.get("frames", 0))
     status["updates"] = int(counters.get("updates", 0))
@@ -203,6 +204,49 @@ def _evaluate(
     status["vc_wall_s"] = time.perf_counter() - start
 
 
+def _keep_policy(run: study.Run, run_dir: Path) -> Path:
+    """``policy.pt``: best.pt's weights and config, without the optimizer; written once."""
+    import torch
+
+    from memnav_rl.trainers.checkpoint import load_checkpoint, load_policy, save_checkpoint
+
+    target = run_dir / study.POLICY_FILE
+    if target.is_file():
+        return target  # written once: a committed policy is never rewritten
+    best = run_dir / "checkpoints" / "best.pt"
+    policy, config = load_policy(best)
+    counters = {k: v for k, v in load_checkpoint(best)["counters"].items() if isinstance(v, (int, float))}
+    if any(t.dtype != torch.float32 for t in policy.state_dict().values() if t.is_floating_point()):
+        raise ValueError(f"{run.key}: best.pt holds weights that are not float32")
+    config = {**config, "model": dict(policy.config), "study": {"run": run.key, "overrides": list(run.overrides)}}
+    return save_checkpoint(target, policy, None, config, counters)
+
+
+def _clear_legacy(run_dir: Path) -> None:
+    """Empty the folder of a run finished before runs kept their policy (it is redone at
+    this code version; the old files stay in the project's history)."""
+    for child in run_dir.iterdir():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+
+
+def _link_alias(run: study.Run, out: Path) -> dict:
+    """Point an alias's folder at its canonical run's (a relative symbolic link)."""
+    canonical = study.run_by_key(run.alias_of)
+    if not study.is_done(canonical, out):
+        raise RuntimeError(f"{run.key} is {run.alias_of}, which is not done yet")
+    link, target = run.dir(out), canonical.dir(out)
+    if link.is_symlink():
+        link.unlink()
+    elif link.exists():
+        shutil.rmtree(link)  # the alias's own training from before runs kept their policy
+    link.parent.mkdir(parents=True, exist_ok=True)
+    link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
+    return study.read_status(run, out)
+
+
 def run_one(
     run: study.Run, out: Path, extra: Sequence[str] = (), max_maps: int | None = None,
     vc_episodes: int = study.VC_EPISODES,
@@ -212,11 +256,20 @@ def run_one(
     ``extra`` (Hydra overrides appended to the run's own), ``max_maps`` and ``vc_episodes``
     shrink a run for tests; the study leaves them at their defaults.
     """
+    if run.alias_of is not None:
+        return _link_alias(run, out)
     run_dir = run.dir(out)
+    if run_dir.is_symlink():  # an alias once; now a run of its own
+        run_dir.unlink()
     run_dir.mkdir(parents=True, exist_ok=True)
     status = study.read_status(run, out)
+    if status.get("state") == "done" and not study.is_done(run, out):
+        status = {}  # finished before runs kept their policy: redone at this code version
     if status.get("state") == "done":
         return status
+    if not status.get("trained") and not (run_dir / "checkpoints" / "last.pt").is_file():
+        _clear_legacy(run_dir)  # nothing to resume from: start clean (no appended logs)
+        status = {}
     status.update(
         protocol=run.protocol, name=run.name, arch=run.arch, seed=run.seed,
         overrides=list(run.overrides), variant=run.variant, planned_frames=run.frames,
@@ -227,6 +280,7 @@ def run_one(
         _train(run, run_dir, status, extra)
         status["trained"] = True
         _write_status(run_dir, {**status, "state": "evaluating"})
+    _keep_policy(run, run_dir)
     _evaluate(run, run_dir, status, max_maps, vc_episodes)
     status["state"] = "done"
     status["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -236,6 +290,13 @@ def run_one(
 
 def _one_subprocess(run: study.Run, args: argparse.Namespace) -> tuple[study.Run, int]:
     out = args.out
+    if run.alias_of is not None:  # nothing to train: a link to its canonical run
+        try:
+            _link_alias(run, out)
+        except RuntimeError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return run, 1
+        return run, 0
     cmd = [sys.executable, __file__, "one", run.protocol, run.name, str(run.seed), "--out", str(out),
            *_shrink_flags(args)]
     log = run.dir(out)
@@ -256,7 +317,7 @@ def _shrink_flags(args: argparse.Namespace) -> list[str]:
 
 def cmd_plan(args: argparse.Namespace) -> list[study.Run]:
     runs = study.plan(args.protocols, args.archs, args.seeds)
-    todo = [r for r in runs if study.read_status(r, args.out).get("state") != "done"]
+    todo = [r for r in runs if not study.is_done(r, args.out)]
     frames = sum(r.frames for r in todo)
     print(f"{len(runs)} runs planned, {len(runs) - len(todo)} done, {len(todo)} to do "
           f"({frames:,} training frames)")

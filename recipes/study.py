@@ -9,8 +9,21 @@ of its selected checkpoint on the paper's test sets and its VC estimate. Runs ar
         logs/scalars/     the trainer's CSV logs (validation success against frames, ...)
         episodes.csv      one row per (test set, draw, map): the selected checkpoint's episodes
         vc.csv            Table II rows (radius, eta_est, margin, nSV, training error per action)
-        fig4_pca.png      the features' PCA (seed 0 of each arch only)
-        checkpoints/      best.pt, last.pt (not committed; the zoo keeps weights only)
+        pca.csv           the features' PCA (seed 0 of each arch only)
+        policy.pt         the selected policy: weights (float32) and config, no optimizer;
+                          ``load_policy`` reads it. Written once, committed.
+        measures.csv      every generalization measure of the policy (``measure`` writes it
+                          from policy.pt alone, so it can be recomputed from the committed files)
+        checkpoints/      best.pt, last.pt (not committed)
+
+A run is *done* when its status says so and its ``policy.pt`` exists: a run finished before
+runs kept their policy is redone from scratch (its folder is cleared first).
+
+Some runs of one protocol are the same training as a run of another (the same arch, seed
+and effective settings): ``reg_sweep``'s point at the front door's lambda, ``confirm`` and
+``beyond``'s GRU are runs of ``fast``. Such a run is an *alias*: it is trained once, under
+its canonical key, and its folder is a relative symbolic link to the canonical one, so each
+protocol's tables read it where they always did and the pooled analysis counts it once.
 
 ``best.pt`` is selected by greedy validation on every second map of the *training* set
 (``env.val_maps=train``, ``env.val_stride=2``): no test map is ever looked at before the
@@ -28,6 +41,11 @@ from pathlib import Path
 ARCHS = ("ff", "lstm", "dnc", "dnc_reg")
 # Beyond the paper (reported apart, never mixed into the paper's tables).
 BEYOND_ARCHS = ("gru", "transformer", "lru")
+# The fast protocol's archs: the paper's four and the GRU (a second gated memory for the
+# pooled analysis of the generalization measures).
+FAST_ARCHS = (*ARCHS, "gru")
+FAST_SEEDS = tuple(range(10))
+PAPER_SEEDS = tuple(range(5))
 
 # The L2 normalisation kept for the paper protocol's lambda = 0.1 (settled by the reg_norm
 # protocol: see docs/reproduction.md, "The regularization question").
@@ -37,12 +55,13 @@ PAPER_L2_NORM = "mean"
 # under the mean. The sweep spans four decades from the paper's 0.1 up past that.
 L2_SWEEP = (0.1, 1.0, 10.0, 100.0, 1000.0)
 NORMS = ("sum", "half_sum", "mean", "decoupled")
-# The fast protocol's dnc_reg penalty: the front door's default when those runs were made.
-# The sweep then moved the default to lambda = 10 under the mean (the reg_sweep runs of
-# lambda = 10 are that default's runs); pinned so the committed fast results stay true.
+# The fast protocol's dnc_reg penalty in the runs made before runs kept their policy:
+# the front door's default then. The sweep moved the default to lambda = 10 under the mean;
+# fast's dnc_reg now runs at the front door's default (read from its config).
 FAST_DNC_REG_L2 = ("loss.l2_lambda=0.001", "loss.l2_norm=sum")
 # The sweep picked dnc_reg's default from seeds 0-2 by their extrapolation success, so
-# that figure is optimistic; the confirm protocol runs the default on fresh seeds.
+# that figure is optimistic; the confirm protocol reads the default on fresh seeds (fast's
+# dnc_reg runs of those seeds).
 CONFIRM_SEEDS = (3, 4, 5, 6, 7)
 
 # Evaluation: every selected checkpoint on three draws of each test set (seeds of the set
@@ -63,6 +82,7 @@ class Run:
     overrides: tuple[str, ...]
     frames: int  # planned training frames
     variant: dict = dataclasses.field(default_factory=dict, compare=False, hash=False)
+    alias_of: str | None = None  # the key of the run that trains it (see the module doc)
 
     @property
     def key(self) -> str:
@@ -75,13 +95,19 @@ class Run:
         """Relative compute (frames weighted by the arch's measured cost per frame)."""
         per_frame = {"ff": 0.45, "lstm": 0.7, "dnc": 1.0, "dnc_reg": 1.0, "gru": 0.7,
                      "transformer": 1.5, "lru": 0.8}[self.arch]
+        if self.alias_of is not None:
+            return 0.0  # trained under its canonical key
         return self.frames * per_frame + 60_000  # + evaluation and VC
 
 
 def _fast(arch: str, seed: int, extra: Sequence[str] = (), name: str | None = None,
-          protocol: str = "fast", variant: dict | None = None) -> Run:
+          protocol: str = "fast", variant: dict | None = None, alias_of: str | None = None) -> Run:
     overrides = (f"model.arch={arch}", f"env.seed={seed}", *extra)
-    return Run(protocol, name or arch, arch, seed, overrides, 300_000, variant or {})
+    return Run(protocol, name or arch, arch, seed, overrides, 300_000, variant or {}, alias_of)
+
+
+def _fast_key(arch: str, seed: int) -> str:
+    return f"fast/{arch}/seed{seed}"
 
 
 def _paper(arch: str, seed: int, frames: int = 1_000_000) -> Run:
@@ -102,12 +128,13 @@ def _lam(value: float) -> str:
 
 def protocol_runs(protocol: str) -> list[Run]:
     """Every run of ``protocol``, seeds outermost (a partial study covers every arch)."""
-    if protocol == "fast":  # dnc_reg: the front door's default when the study ran it
-        return [_fast(a, s, FAST_DNC_REG_L2 if a == "dnc_reg" else ()) for s in range(5) for a in ARCHS]
+    if protocol == "fast":  # every arch at the front door's defaults
+        return [_fast(a, s) for s in FAST_SEEDS for a in FAST_ARCHS]
     if protocol == "paper":
-        return [_paper(a, s) for s in range(3) for a in ARCHS]
+        return [_paper(a, s) for s in PAPER_SEEDS for a in ARCHS]
     if protocol == "beyond":  # the fast protocol for the memories the paper did not have
-        return [_fast(a, s, protocol="beyond") for s in range(3) for a in BEYOND_ARCHS]
+        return [_fast(a, s, protocol="beyond", alias_of=_fast_key(a, s) if a in FAST_ARCHS else None)
+                for s in range(3) for a in BEYOND_ARCHS]
     if protocol == "reg_norm":
         runs = []
         for norm in NORMS:
@@ -122,14 +149,17 @@ def protocol_runs(protocol: str) -> list[Run]:
         for s in range(3):
             for lam in L2_SWEEP:
                 extra = (f"loss.l2_lambda={lam}", f"loss.l2_norm={PAPER_L2_NORM}", *group)
+                # dnc_reg at the front door's default is fast's dnc_reg run of that seed
+                same = arch == "dnc_reg" and (lam, PAPER_L2_NORM) == default_l2()
                 runs.append(_fast(arch, s, extra, f"{arch}-l2={_lam(lam)}", protocol,
-                                  {"l2_lambda": lam, "l2_norm": PAPER_L2_NORM}))
+                                  {"l2_lambda": lam, "l2_norm": PAPER_L2_NORM},
+                                  _fast_key("dnc_reg", s) if same else None))
         return runs
     if protocol == "confirm":  # the front door's dnc_reg default on seeds the sweep never saw
         lam, norm = default_l2()
         extra = (f"loss.l2_lambda={lam}", f"loss.l2_norm={norm}")
         return [_fast("dnc_reg", s, extra, f"dnc_reg-l2={_lam(lam)}-{norm}", protocol,
-                      {"l2_lambda": lam, "l2_norm": norm}) for s in CONFIRM_SEEDS]
+                      {"l2_lambda": lam, "l2_norm": norm}, _fast_key("dnc_reg", s)) for s in CONFIRM_SEEDS]
     raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
 
 
@@ -161,7 +191,36 @@ def plan(
         for run in protocol_runs(protocol):
             if (archs is None or run.arch in archs) and (seeds is None or run.seed in seeds):
                 runs.append(run)
-    return runs
+    # An alias needs its canonical run: it joins the plan (once, before the first alias).
+    planned = {r.key for r in runs}
+    out = []
+    for run in runs:
+        if run.alias_of is not None and run.alias_of not in planned:
+            out.append(run_by_key(run.alias_of))
+            planned.add(run.alias_of)
+        out.append(run)
+    # Canonical runs first, so that each alias finds its run trained.
+    return [r for r in out if r.alias_of is None] + [r for r in out if r.alias_of is not None]
+
+
+def run_by_key(key: str) -> Run:
+    """The run named ``<protocol>/<name>/seed<k>``; ``KeyError`` if the study has none."""
+    protocol = key.split("/", 1)[0]
+    if protocol not in PROTOCOLS:
+        raise KeyError(f"no protocol {protocol!r} in run key {key!r}; protocols: {PROTOCOLS}")
+    for run in protocol_runs(protocol):
+        if run.key == key:
+            return run
+    raise KeyError(f"no run {key!r} in the study")
+
+
+POLICY_FILE = "policy.pt"
+MEASURES_FILE = "measures.csv"
+
+
+def is_done(run: Run, out: Path) -> bool:
+    """The run finished (status ``done``) and kept its policy (``policy.pt``)."""
+    return read_status(run, out).get("state") == "done" and (run.dir(out) / POLICY_FILE).is_file()
 
 
 def read_status(run: Run, out: Path) -> dict:
