@@ -3,6 +3,7 @@
     python recipes/reproduce_paper.py plan --protocols fast paper       # what would run, and its cost
     python recipes/reproduce_paper.py run --protocols fast              # run (resumes; skips what is done)
     python recipes/reproduce_paper.py run --protocols fast --archs lstm --seeds 0 1 --budget-hours 2
+    python recipes/reproduce_paper.py measure                           # measures.csv of every run from its policy.pt
     python recipes/reproduce_paper.py report                            # docs/reproduction.md from results/
     python recipes/reproduce_paper.py zoo                               # weights-only checkpoints, one per arch
 
@@ -288,6 +289,59 @@ def run_one(
     return status
 
 
+def _train_success(policy) -> dict[str, float]:
+    """Greedy success (%) on every training map, and on its cul-de-sacs (the baseline a
+    user already has: the training set itself)."""
+    from memnav_rl.envs import map_set
+    from memnav_rl.evaluation import INTERP_MAX_STEPS, evaluate
+
+    episodes = evaluate(policy, map_set("train"), max_steps=INTERP_MAX_STEPS).episodes
+    cds = [e for e in episodes if e["kind"] == "cul_de_sac"]
+    return {"success": 100.0 * sum(e["success"] for e in episodes) / len(episodes),
+            "cds_success": 100.0 * sum(e["success"] for e in cds) / len(cds)}
+
+
+def measure_run(run_dir: Path, episodes: int = study.VC_EPISODES) -> Path:
+    """``measures.csv`` of one run from its ``policy.pt`` alone: every measure of
+    :func:`memnav_rl.evaluation.generalization.generalization_measures`, one row each
+    (``measure,value``, values written in full precision). Deterministic: the same file on
+    every call."""
+    import torch
+
+    from memnav_rl.evaluation.generalization import generalization_measures
+    from memnav_rl.trainers.checkpoint import load_policy
+
+    torch.set_num_threads(1)
+    policy, _ = load_policy(run_dir / study.POLICY_FILE)
+    values = generalization_measures(policy, episodes=episodes, seed=0, train_success=_train_success)
+    target = run_dir / study.MEASURES_FILE
+    tmp = target.with_suffix(".csv.tmp")
+    tmp.write_text("measure,value\n" + "".join(f"{k},{float(v)!r}\n" for k, v in values.items()))
+    os.replace(tmp, target)
+    return target
+
+
+def cmd_measure(args: argparse.Namespace) -> int:
+    """measures.csv for every done run that has none (``--force``: recompute them all)."""
+    from tqdm.auto import tqdm
+
+    seen, todo = set(), []
+    for run in study.plan(args.protocols, args.archs, args.seeds):
+        if run.alias_of is not None or not study.is_done(run, args.out):
+            continue
+        run_dir = run.dir(args.out).resolve()
+        if run_dir in seen or (not args.force and (run_dir / study.MEASURES_FILE).is_file()):
+            continue
+        seen.add(run_dir)
+        todo.append(run)
+    print(f"{len(todo)} runs to measure")
+    for run in tqdm(todo, desc="measures", unit="run"):
+        start = time.perf_counter()
+        measure_run(run.dir(args.out), args.vc_episodes)
+        tqdm.write(f"measured {run.key} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
 def _one_subprocess(run: study.Run, args: argparse.Namespace) -> tuple[study.Run, int]:
     out = args.out
     if run.alias_of is not None:  # nothing to train: a link to its canonical run
@@ -439,6 +493,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("name")
     p.add_argument("seed", type=int)
     shrink(p)
+    p = sub.add_parser("measure", help="measures.csv of every done run, from its policy.pt")
+    common(p)
+    p.add_argument("--protocols", nargs="+", choices=study.PROTOCOLS, default=list(study.PROTOCOLS))
+    p.add_argument("--archs", nargs="+", choices=study.ARCHS + study.BEYOND_ARCHS, default=None)
+    p.add_argument("--seeds", nargs="+", type=int, default=None)
+    p.add_argument("--force", action="store_true", help="recompute runs that have their file")
+    p.add_argument("--vc-episodes", type=int, default=study.VC_EPISODES)
     p = sub.add_parser("report")
     common(p)
     p.add_argument("--doc", type=Path, default=ROOT / "docs" / "reproduction.md")
@@ -455,7 +516,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    handler = {"plan": cmd_plan, "run": cmd_run, "one": cmd_one, "report": cmd_report, "zoo": cmd_zoo}
+    handler = {"plan": cmd_plan, "run": cmd_run, "one": cmd_one, "measure": cmd_measure,
+               "report": cmd_report, "zoo": cmd_zoo}
     result = handler[args.command](args)
     return result if isinstance(result, int) else 0
 

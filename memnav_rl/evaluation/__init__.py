@@ -5,11 +5,17 @@ accuracy, A* ratio), :class:`EvalResult` aggregates the episodes as in Tables II
 Fig. 5, :func:`interpolation_set` / :func:`extrapolation_set` are the paper's fixed sets.
 :func:`evaluate_se2` and :class:`SE2EvalResult` are the same for the SE(2) robot (success,
 collision rate, path-length ratio against the expert, time to goal, per length).
+
+The VC estimate and the other generalization measures (paper §VI) live in the sub-package
+:mod:`memnav_rl.evaluation.generalization`; their old module paths
+(``memnav_rl.evaluation.vc``, ``.svm``, ``.enclosing_ball``, ``.proxqp``) name the same
+module objects, so imports and monkeypatches written against them keep working.
 """
+
+import sys as _sys
 
 # --- metrics (paper §VII) ---
 from memnav_rl.evaluation.confidence import bootstrap_interval, seed_interval, wilson_interval
-from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball  # VC (paper §VI)
 from memnav_rl.evaluation.eval_sets import (
     EXTRAP_MAX_STEPS,
     INTERP_MAX_STEPS,
@@ -17,6 +23,18 @@ from memnav_rl.evaluation.eval_sets import (
     eval_set,
     extrapolation_set,
     interpolation_set,
+)
+from memnav_rl.evaluation.generalization import (  # the VC estimate (paper §VI)
+    Ball,
+    SVMResult,
+    VCClassEstimate,
+    VCDataset,
+    VCEstimate,
+    collect_vc_dataset,
+    estimate_vc,
+    linear_svm,
+    min_enclosing_ball,
+    vc_table,
 )
 from memnav_rl.evaluation.metrics import evaluate
 from memnav_rl.evaluation.paper_tables import PAPER_RESULTS, paper_table
@@ -26,7 +44,7 @@ from memnav_rl.evaluation.results import (
     comparison_markdown,
     write_rows_csv,
 )
-from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (issue 14, beyond the paper)
+from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (beyond the paper)
     EXPLORATIONS,
     SE2_MAX_STEPS,
     SE2EvalResult,
@@ -35,15 +53,11 @@ from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (issue 14, beyond
     se2_eval_set,
     se2_labelled_env,
 )
-from memnav_rl.evaluation.svm import SVMResult, linear_svm  # VC estimate (paper §VI)
-from memnav_rl.evaluation.vc import (
-    VCClassEstimate,
-    VCDataset,
-    VCEstimate,
-    collect_vc_dataset,
-    estimate_vc,
-    vc_table,
-)
+
+# The modules' paths from before the sub-package: the same objects under the old names.
+for _name in ("enclosing_ball", "proxqp", "svm", "vc"):
+    _sys.modules[f"{__name__}.{_name}"] = _sys.modules[f"{__name__}.generalization.{_name}"]
+del _name
 
 __all__ = [
     "EXPLORATIONS",

@@ -42,7 +42,7 @@ import scipy.linalg
 import scipy.optimize
 import threadpoolctl
 
-from memnav_rl.evaluation.proxqp import solve_dense
+from memnav_rl.evaluation.generalization.proxqp import solve_dense
 
 __all__ = ["SVMResult", "linear_svm"]
 

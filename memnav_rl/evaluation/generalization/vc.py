@@ -10,6 +10,18 @@ classes, `min_enclosing_ball`) and w₀ the weights of the soft-margin linear SV
 penalty C = 1, `linear_svm`) separating the class from the others, with margin Δ = 1/|w₀|.
 `estimate_vc` computes the per-class table; `collect_vc_dataset` records the features of a
 policy along expert-driven episodes (the same data for every architecture).
+
+What η_est measures. For a network whose last upstream layer is Linear + ReLU (FF, DNC,
+regularized DNC), scaling that layer by s > 0 and the readout's columns by 1/s leaves every
+logit unchanged (ReLU is positively homogeneous), yet scales Ψ, and so R, by s. The C = 1
+SVM on s·Ψ is the SVM of penalty C·s² on Ψ, so η_est moves with s while the policy does not:
+the paper's η_est depends on the scale of the features as much as on their geometry.
+``normalize`` gives two invariant forms: ``"radius"`` rescales Ψ to unit radius about the
+enclosing ball's centre (invariant to a global scale and a translation), ``"per_unit"``
+standardizes each unit over the data set and then rescales to unit radius (invariant to a
+positive scale per unit, to a translation and to a permutation of the units). ``C=math.inf``
+reads the hard-margin SVM, whose η = R²/Δ² is invariant to a global scale by itself, where
+the classes are linearly separable (``VCClassEstimate.separable`` says where they are not).
 """
 
 from __future__ import annotations
@@ -25,9 +37,9 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from memnav_rl.envs import MapSpec, map_set
-from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball
+from memnav_rl.evaluation.generalization.enclosing_ball import Ball, min_enclosing_ball
+from memnav_rl.evaluation.generalization.svm import SVMResult, linear_svm
 from memnav_rl.evaluation.metrics import labelled_env
-from memnav_rl.evaluation.svm import linear_svm
 
 __all__ = [
     "ACTION_NAMES",
@@ -40,6 +52,47 @@ __all__ = [
 ]
 
 ACTION_NAMES = ("down", "right", "up", "left")
+NORMALIZE = (None, "radius", "per_unit")
+# The hard-margin reading (C = inf): a linear program first says whether the class is
+# linearly separable (a (w, b) with yᵢ(w·xᵢ + b) >= 1 exists); if it is, the soft-margin SVM
+# equals the hard one as soon as C exceeds the hard solution's largest dual variable, so C
+# grows by 100× (in the units where the features span about 1) until no point is left
+# inside its margin.
+_HARD_C = tuple(10.0**k for k in range(2, 13, 2))
+_HARD_SLACK = 1e-6  # yᵢf(xᵢ) >= 1 − this counts as on or outside the margin
+
+
+def _separable(x: np.ndarray, y: np.ndarray) -> bool:
+    """Whether some (w, b) has yᵢ(w·xᵢ + b) >= 1 for all i (an LP feasibility problem)."""
+    import scipy.optimize
+
+    n, dim = x.shape
+    a_ub = -(y[:, None] * np.hstack([x, np.ones((n, 1))]))
+    res = scipy.optimize.linprog(np.zeros(dim + 1), A_ub=a_ub, b_ub=-np.ones(n),
+                                 bounds=(None, None), method="highs")
+    if res.status not in (0, 2):
+        raise RuntimeError(f"the separability LP did not finish: {res.message}")
+    return res.status == 0
+
+
+def _hard_margin_svm(x: np.ndarray, y: np.ndarray) -> SVMResult | None:
+    """The hard-margin SVM of separable (x, y) [N, D], [N] in ±1; ``None`` if not separable."""
+    if not _separable(x, y):
+        return None
+    span = float(np.abs(x).max()) or 1.0
+    last_error: Exception | None = None
+    for c in _HARD_C:
+        try:
+            svm = linear_svm(x, y, C=c / (span * span))
+        except RuntimeError as err:  # a penalty too large for the solver's certificate
+            last_error = err
+            continue
+        if float(np.min(y * svm.decision_function(x))) >= 1.0 - _HARD_SLACK:
+            return svm
+    raise RuntimeError(
+        f"the hard-margin SVM of separable data did not converge for C up to {_HARD_C[-1]:g} "
+        f"(in units of the features' span){f': {last_error}' if last_error else ''}"
+    )
 
 
 @dataclass(frozen=True)
@@ -54,6 +107,9 @@ class VCClassEstimate:
         margin: Δ = 1/|w₀|, in feature units.
         n_support: number of support vectors.
         train_error: training error of the SVM in percent (0..100).
+        separable: for the hard-margin reading (``C=math.inf``), whether the class is
+            linearly separable from the others (``eta`` and ``margin`` are NaN where it is
+            not); ``None`` for a soft-margin SVM.
     """
 
     name: str
@@ -63,6 +119,7 @@ class VCClassEstimate:
     margin: float
     n_support: int
     train_error: float
+    separable: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -74,8 +131,13 @@ class VCEstimate:
         ball: the `Ball` itself (centre, support, certificate).
         classes: per-class estimates, in label order.
         n_samples: N.
-        dim: D, the feature dimension.
-        C: the SVM slack penalty used.
+        dim: D, the feature dimension (of the features given, before any unit is dropped).
+        C: the SVM slack penalty used (``inf``: the hard-margin reading).
+        normalize: the normalization the SVMs saw (``None``, ``"radius"``, ``"per_unit"``);
+            ``radius`` and ``ball`` are those of the normalized features (radius 1 for both
+            normalized forms).
+        dropped_units: units left out by ``"per_unit"`` because they are constant over the
+            data set (dead ReLU units, say): they carry no information and have no scale.
     """
 
     radius: float
@@ -84,6 +146,8 @@ class VCEstimate:
     n_samples: int
     dim: int
     C: float
+    normalize: str | None = None
+    dropped_units: int = 0
 
     def __getitem__(self, name: str) -> VCClassEstimate:
         for row in self.classes:
@@ -178,19 +242,52 @@ def _as_labels(labels: Any, n: int, num_classes: int) -> np.ndarray:
     return arr.astype(np.int64)
 
 
+def _normalized(x: np.ndarray, normalize: str | None) -> tuple[np.ndarray, int]:
+    """The features the SVMs see under ``normalize``, and the number of units dropped.
+
+    ``"radius"``: (x − c)/R with c, R the enclosing ball of x. ``"per_unit"``: each unit
+    centred and divided by its standard deviation over the N samples (units whose values are
+    all equal are dropped), then the same rescaling to unit radius.
+    """
+    dropped = 0
+    if normalize == "per_unit":
+        mean = x.mean(axis=0)
+        centred = x - mean
+        std = np.sqrt((centred * centred).mean(axis=0))
+        # constant: every value equal to the unit's first one (a dead unit is exactly 0)
+        keep = np.any(x != x[:1], axis=0) & (std > 0.0)
+        dropped = int((~keep).sum())
+        if not keep.any():
+            raise ValueError(
+                "normalize='per_unit' needs at least one feature unit that varies over the "
+                f"data set; all {x.shape[1]} units are constant"
+            )
+        x = centred[:, keep] / std[keep]
+    ball = min_enclosing_ball(x)
+    if ball.radius == 0.0:
+        raise ValueError(f"normalize={normalize!r} needs features that are not all equal (radius 0)")
+    return (x - ball.center) / ball.radius, dropped
+
+
 def estimate_vc(
     features: Any,
     labels: Any,
     C: float = 1.0,
     class_names: Sequence[str] = ACTION_NAMES,
+    normalize: str | None = None,
 ) -> VCEstimate:
     """η_est = R²·|w₀|² per class (one-vs-all linear SVMs) on features Ψ [N, D].
 
     Args:
         features: [N, D] finite real array or tensor, the last upstream layer of a network.
         labels: [N] integers in 0..K−1 (K = len(class_names)), e.g. the expert's actions.
-        C: SVM slack penalty (the paper's C = 1).
+        C: SVM slack penalty (the paper's C = 1); ``math.inf`` reads the hard-margin SVM
+            (each class's ``separable`` then says whether it is linearly separable).
         class_names: the K class names, in label order (default the four actions).
+        normalize: ``None`` (the paper's, on Ψ as it is), ``"radius"`` (Ψ rescaled to unit
+            radius about the ball's centre: invariant to a global scale) or ``"per_unit"``
+            (each unit standardized over the data set, constant units dropped, then unit
+            radius: invariant to a positive scale per unit and to permuting the units).
 
     Returns:
         `VCEstimate` with the shared radius R and per class η_est, margin, nSV and training
@@ -205,14 +302,27 @@ def estimate_vc(
     >>> est = estimate_vc(feats, [0, 0, 1, 1], class_names=("near", "far"))
     >>> est.radius, round(est["near"].margin, 6), round(est["near"].eta, 6)
     (2.0, 1.0, 4.0)
+    >>> big = estimate_vc(10 * feats, [0, 0, 1, 1], class_names=("near", "far"))
+    >>> round(big["near"].eta, 6)  # the same hyperplanes, ten times the scale
+    100.0
+    >>> unit = estimate_vc(10 * feats, [0, 0, 1, 1], class_names=("near", "far"), normalize="radius")
+    >>> unit.radius, round(unit["near"].eta, 6)  # on unit radius, whatever the scale
+    (1.0, 4.0)
     """
     names = tuple(str(name) for name in class_names)
     if len(names) < 2 or len(set(names)) != len(names):
         raise ValueError(f"class_names must be at least 2 distinct names, got {class_names!r}")
+    if normalize not in NORMALIZE:
+        raise ValueError(f"normalize must be one of {NORMALIZE}, got {normalize!r}")
+    hard = isinstance(C, (int, float, np.floating)) and not isinstance(C, bool) and C == math.inf
     ball = min_enclosing_ball(features)  # validates features: finite [N, D]
     x = features.detach().cpu().numpy() if hasattr(features, "detach") else features
     x = np.asarray(x, dtype=np.float64)
     n, dim = x.shape
+    dropped = 0
+    if normalize is not None:
+        x, dropped = _normalized(x, normalize)
+        ball = min_enclosing_ball(x)
     y = _as_labels(labels, n, len(names))
     counts = np.bincount(y, minlength=len(names))
     for label, name in enumerate(names):
@@ -226,7 +336,15 @@ def estimate_vc(
     x = x - ball.center  # translation invariant; keeps the SVM QPs well conditioned
     rows = []
     for label, name in enumerate(names):
-        svm = linear_svm(x, np.where(y == label, 1, -1), C=C)
+        y_pm = np.where(y == label, 1, -1)
+        if hard:
+            svm = _hard_margin_svm(x, y_pm.astype(np.float64))
+            if svm is None:  # not linearly separable: no hard margin
+                rows.append(VCClassEstimate(name, label, int(counts[label]), math.nan, math.nan,
+                                            0, math.nan, separable=False))
+                continue
+        else:
+            svm = linear_svm(x, y_pm, C=C)
         # (R·|w₀|)², not R²·|w₀|²: with huge (or tiny) features R² or |w₀|² alone can
         # overflow (or underflow) where their product is an ordinary number.
         peak = float(np.abs(svm.weights).max())
@@ -241,6 +359,7 @@ def estimate_vc(
                 margin=svm.margin,
                 n_support=svm.n_support,
                 train_error=100.0 * svm.train_error,
+                separable=True if hard else None,
             )
         )
     return VCEstimate(
@@ -250,6 +369,8 @@ def estimate_vc(
         n_samples=n,
         dim=dim,
         C=float(C),
+        normalize=normalize,
+        dropped_units=dropped,
     )
 
 
@@ -264,6 +385,8 @@ class VCDataset:
         episode: [N] int64, index (into ``maps``) of the episode of each sample.
         step: [N] int64, the step of each sample within its episode (0 = after reset).
         maps: the map of each episode, in order.
+        logits: [N, K] float32, the policy's ``"logits"`` at every counted step (``None``
+            for a policy that writes none, e.g. a continuous head).
     """
 
     features: torch.Tensor
@@ -272,6 +395,7 @@ class VCDataset:
     episode: torch.Tensor
     step: torch.Tensor
     maps: tuple[MapSpec, ...]
+    logits: torch.Tensor | None = None
 
 
 def _episode_maps(maps: Sequence[MapSpec] | str, episodes: int, seed: int) -> list[MapSpec]:
@@ -301,15 +425,16 @@ def _drive_expert(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """One expert-driven episode per map, batched; the policy reads every step in order.
 
-    Returns (features [B, T, D], actions [B, T], observations [B, T, 145], counted [B, T]),
-    where ``counted`` marks the steps of each episode up to and including its last action.
+    Returns (features [B, T, D], actions [B, T], observations [B, T, 145], counted [B, T],
+    logits [B, T, K] or ``None``), where ``counted`` marks the steps of each episode up to and
+    including its last action.
     """
     env = labelled_env(policy, maps, max_steps, device, seed)
     batch = len(maps)
     try:
         td = env.reset()
         active = torch.ones(batch, dtype=torch.bool, device=device)
-        features, actions, observations, counted = [], [], [], []
+        features, actions, observations, counted, logits = [], [], [], [], []
         for _ in range(max_steps):
             td = policy(td)  # reads "observation", "is_init" and its carried state
             if "features" not in td.keys():
@@ -319,6 +444,8 @@ def _drive_expert(
                 )
             label = td.get("expert_action").reshape(batch)
             features.append(td.get("features").reshape(batch, -1).detach().float().clone())
+            if "logits" in td.keys():
+                logits.append(td.get("logits").reshape(batch, -1).detach().float().clone())
             observations.append(td.get("observation").reshape(batch, -1).clone())
             actions.append(label.clone())
             counted.append(active.clone())
@@ -336,6 +463,7 @@ def _drive_expert(
         torch.stack(actions, 1).cpu(),
         torch.stack(observations, 1).cpu(),
         torch.stack(counted, 1).cpu(),
+        torch.stack(logits, 1).cpu() if len(logits) == len(features) else None,
     )
 
 
@@ -398,16 +526,17 @@ def collect_vc_dataset(
         chunks_iter = tqdm(chunks, desc="VC data set", unit="batch")
     else:
         chunks_iter = chunks
-    feats, acts, obs, episode, step = [], [], [], [], []
+    feats, acts, obs, episode, step, logits = [], [], [], [], [], []
     training = policy.training if isinstance(policy, torch.nn.Module) else None
     if training:
         policy.eval()
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for c, chunk in enumerate(chunks_iter):
-                f, a, o, counted = _drive_expert(policy, chunk, max_steps, device, int(seed) + c)
+                f, a, o, counted, lg = _drive_expert(policy, chunk, max_steps, device, int(seed) + c)
                 rows, cols = counted.nonzero(as_tuple=True)  # episode-major, steps in order
                 feats.append(f[rows, cols])
+                logits.append(None if lg is None else lg[rows, cols])
                 acts.append(a[rows, cols])
                 obs.append(o[rows, cols])
                 episode.append(rows + c * batch_size)
@@ -422,4 +551,5 @@ def collect_vc_dataset(
         episode=torch.cat(episode).to(torch.int64),
         step=torch.cat(step).to(torch.int64),
         maps=tuple(maps),
+        logits=None if any(lg is None for lg in logits) else torch.cat(logits),
     )

@@ -27,7 +27,7 @@ import numpy as np
 import qpsolvers
 import threadpoolctl
 
-from memnav_rl.evaluation.proxqp import solve_dense
+from memnav_rl.evaluation.generalization.proxqp import solve_dense
 
 __all__ = ["Ball", "min_enclosing_ball"]
 
