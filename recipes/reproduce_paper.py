@@ -304,8 +304,9 @@ def _train_success(policy) -> dict[str, float]:
 def measure_run(run_dir: Path, episodes: int = study.VC_EPISODES) -> Path:
     """``measures.csv`` of one run from its ``policy.pt`` alone: every measure of
     :func:`memnav_rl.evaluation.generalization.generalization_measures`, one row each
-    (``measure,value``, values written in full precision). Deterministic: the same file on
-    every call."""
+    (``measure,value``), each value to 10 significant digits: the SVM and ball solvers' last
+    bits can depend on the solves before them, so the file is the same on every call (the
+    hard-margin η to about 1e-6 relative: its solver is iterated to a tolerance)."""
     import torch
 
     from memnav_rl.evaluation.generalization import generalization_measures
@@ -316,7 +317,7 @@ def measure_run(run_dir: Path, episodes: int = study.VC_EPISODES) -> Path:
     values = generalization_measures(policy, episodes=episodes, seed=0, train_success=_train_success)
     target = run_dir / study.MEASURES_FILE
     tmp = target.with_suffix(".csv.tmp")
-    tmp.write_text("measure,value\n" + "".join(f"{k},{float(v)!r}\n" for k, v in values.items()))
+    tmp.write_text("measure,value\n" + "".join(f"{k},{float(v):.10g}\n" for k, v in values.items()))
     os.replace(tmp, target)
     return target
 

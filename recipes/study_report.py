@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import study
+import study_measures
 
 from memnav_rl.evaluation import seed_interval, write_rows_csv
 from memnav_rl.evaluation.paper_tables import ARCH_NAMES, KIND_NAMES, PAPER_RESULTS, PAPER_TABLE_II
@@ -93,6 +94,12 @@ def load_runs(out: Path, protocols: Iterable[str] = study.PROTOCOLS) -> list[Run
             if status.get("state") != "done":
                 continue
             run_dir = status_path.parent
+            if run_dir.is_symlink():  # an alias: this protocol's name and variant for that run
+                try:
+                    alias = study.run_by_key(f"{protocol}/{run_dir.parent.name}/{run_dir.name}")
+                except KeyError:
+                    continue  # a link the study no longer defines
+                status = {**status, "protocol": protocol, "name": alias.name, "variant": alias.variant}
             episodes = _read_csv(run_dir / "episodes.csv")
             for e in episodes:
                 e["success"] = e["success"] == "True"
@@ -769,7 +776,8 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
         "",
     ]
     for protocol, title in (("fast", "`fast`: the front door's small default (Adam 1e-3, clipping, β schedule, "
-                                     "300k frames; dnc_reg with λ = 1e-3 under Σθ²)"),
+                                     "300k frames; dnc_reg at the front door's λ, which each run's `run.json` "
+                                     "names: λ = 1e-3 under Σθ² in the runs made before runs kept their policy)"),
                             ("paper", "`paper`: RMSProp 1e-4, β = 0 from the first frame, no clipping, 1M frames, "
                                       f"λ = 0.1 under the `{study.PAPER_L2_NORM}` normalisation")):
         if not any(r.protocol == protocol for r in runs):
@@ -827,7 +835,8 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
     sweep = sweep_figure(runs, figs / "l2_sweep.png")
     if sweep is not None:
         md += [f"![λ sweep]({_rel(sweep, doc)})", ""]
-    md += [*_choice_lines(runs), "## Wall time per run", "", _wall_table(runs), ""]
+    md += [*_choice_lines(runs), *study_measures.section(runs, out, doc, _rel),
+           "## Wall time per run", "", _wall_table(runs), ""]
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text("\n".join(md))
     if readme is not None and readme.is_file():

@@ -27,8 +27,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from memnav_rl.evaluation.paper_tables import PAPER_TABLE_II
 from memnav_rl.evaluation.vc import (
     ACTION_NAMES,
     VCDataset,
@@ -37,6 +35,8 @@ from memnav_rl.evaluation.vc import (
     estimate_vc,
     vc_table,
 )
+
+from memnav_rl.evaluation.paper_tables import PAPER_TABLE_II
 from memnav_rl.modules import ARCHS, make_policy
 from memnav_rl.trainers.checkpoint import ensure_writable_dir, load_policy
 

@@ -15,7 +15,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-__all__ = ["bootstrap_interval", "seed_interval", "wilson_interval"]
+__all__ = ["bootstrap_interval", "rank_correlation_interval", "seed_interval", "wilson_interval"]
 
 
 def _check_confidence(confidence: float) -> None:
@@ -162,3 +162,85 @@ def seed_interval(
             raise ValueError(f"bounds must be (low, high) with low <= high, got {bounds!r}")
         low, high = min(max(low, floor), ceiling), max(min(high, ceiling), floor)
     return mean, low, high
+
+
+def _tau_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Kendall's τ_b of each row pair of x, y [M, n] (ties as in scipy's ``kendalltau``)."""
+    sx = np.sign(x[:, :, None] - x[:, None, :])
+    sy = np.sign(y[:, :, None] - y[:, None, :])
+    num = (sx * sy).sum(axis=(1, 2))
+    den = np.sqrt((sx * sx).sum(axis=(1, 2)) * (sy * sy).sum(axis=(1, 2)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman's ρ of each row pair of x, y [M, n]: Pearson's r of the average ranks."""
+    from scipy.stats import rankdata
+
+    rx, ry = rankdata(x, axis=1), rankdata(y, axis=1)
+    rx -= rx.mean(axis=1, keepdims=True)
+    ry -= ry.mean(axis=1, keepdims=True)
+    den = np.sqrt((rx * rx).sum(axis=1) * (ry * ry).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, (rx * ry).sum(axis=1) / np.where(den > 0, den, 1.0), np.nan)
+
+
+def rank_correlation_interval(
+    x: Sequence[float] | np.ndarray,
+    y: Sequence[float] | np.ndarray,
+    method: str = "spearman",
+    confidence: float = 0.95,
+    n_resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float, float, int]:
+    """A rank correlation of paired items and its percentile-bootstrap interval.
+
+    Args:
+        x, y: ``[n]`` paired values (e.g. one measure and one test success per trained run);
+            a pair with a NaN in either is dropped; ``±inf`` ranks as the extreme it is.
+        method: ``"spearman"`` (ρ) or ``"kendall"`` (τ_b).
+        confidence: two-sided coverage of the interval.
+        n_resamples: bootstrap resamples of the pairs (with replacement); resamples whose
+            x or y is constant (no correlation defined) are left out of the percentiles.
+        seed: seeds the resampling (``numpy.random.default_rng(seed)``).
+
+    Returns:
+        ``(estimate, low, high, n)``: the coefficient on all pairs, the interval, and the number
+        of pairs used; NaN where fewer than 3 pairs remain or x or y is constant.
+
+    >>> rho, lo, hi, n = rank_correlation_interval([1, 2, 3, 4, 5], [2, 1, 4, 3, 5])
+    >>> round(rho, 3), n
+    (0.8, 5)
+    >>> rank_correlation_interval([1, 2, 3, 4], [4, 3, 2, 1], method="kendall")[0]
+    -1.0
+    """
+    if method not in ("spearman", "kendall"):
+        raise ValueError(f"method must be 'spearman' or 'kendall', got {method!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    xa = np.asarray(x, dtype=np.float64).ravel()
+    ya = np.asarray(y, dtype=np.float64).ravel()
+    if xa.shape != ya.shape:
+        raise ValueError(f"x and y must pair up, got {xa.size} and {ya.size} values")
+    keep = ~(np.isnan(xa) | np.isnan(ya))
+    xa, ya = xa[keep], ya[keep]
+    n = int(xa.size)
+    stat = _spearman if method == "spearman" else _tau_b
+    if n < 3:
+        return math.nan, math.nan, math.nan, n
+    est = float(stat(xa[None], ya[None])[0])
+    if math.isnan(est):
+        return est, math.nan, math.nan, n
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(n_resamples, n))
+    chunk = max(1, 2_000_000 // (n * n))  # bounds the τ_b sign matrices' memory
+    boot = np.concatenate([stat(xa[idx[i : i + chunk]], ya[idx[i : i + chunk]])
+                           for i in range(0, n_resamples, chunk)])
+    boot = boot[np.isfinite(boot)]
+    if boot.size == 0:
+        return est, math.nan, math.nan, n
+    alpha = (1.0 - confidence) / 2.0
+    return est, float(np.quantile(boot, alpha)), float(np.quantile(boot, 1.0 - alpha)), n

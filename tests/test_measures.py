@@ -1,0 +1,127 @@
+"""The generalization measures beside η_est, each against a hand-worked case or an
+independent computation."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from memnav_rl.evaluation.generalization import (
+    cross_entropy,
+    generalization_measures,
+    logit_margins,
+    normalized_margins,
+    quantiles,
+    rescale_features,
+    sharpness,
+    spectral_complexity,
+    weight_matrices,
+    weight_norm,
+)
+from memnav_rl.modules import make_policy
+
+
+def test_logit_margins_by_hand():
+    logits = [[3.0, 1.0, 2.5], [0.0, 0.0, 1.0], [-1.0, 4.0, 4.0]]
+    assert logit_margins(logits, [0, 2, 1]).tolist() == [0.5, 1.0, 0.0]
+
+
+def test_normalized_margins_against_a_brute_force_distance_to_the_decision_regions():
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(30, 2))
+    a, bias = rng.normal(size=(3, 2)), rng.normal(size=3)
+    logits = feats @ a.T + bias
+    labels = logits.argmax(1)  # every point classified right: positive distances
+    got = normalized_margins(feats, logits, labels, a)
+    spread = math.sqrt(feats.var(axis=0).sum())
+    # brute force: the nearest point of a fine grid where another class wins
+    g = np.stack(np.meshgrid(np.linspace(-8, 8, 801), np.linspace(-8, 8, 801)), -1).reshape(-1, 2)
+    grid_label = (g @ a.T + bias).argmax(1)
+    for i in range(0, 30, 6):
+        other = g[grid_label != labels[i]]
+        nearest = np.sqrt(((other - feats[i]) ** 2).sum(1)).min()
+        assert got[i] * spread == pytest.approx(nearest, abs=0.03)
+
+
+def test_normalized_margins_are_invariant_to_a_global_rescaling_of_the_features():
+    rng = np.random.default_rng(1)
+    feats, a = rng.normal(size=(20, 4)), rng.normal(size=(3, 4))
+    logits, labels = feats @ a.T, rng.integers(0, 3, 20)
+    base = normalized_margins(feats, logits, labels, a)
+    np.testing.assert_allclose(normalized_margins(7 * feats, logits, labels, a / 7), base, rtol=1e-12)
+
+
+def test_quantiles_and_cross_entropy_by_hand():
+    assert quantiles([4.0, 0.0, 2.0, 1.0, 3.0]) == {"q05": 0.2, "q25": 1.0, "q50": 2.0, "q75": 3.0, "q95": 3.8}
+    # -log softmax: [log(1 + e^-2), log(1 + e^2)] for logits (2, 0) against labels 0, 1
+    want = (math.log1p(math.exp(-2)) + math.log1p(math.exp(2))) / 2
+    assert cross_entropy([[2.0, 0.0], [2.0, 0.0]], [0, 1]) == pytest.approx(want, rel=1e-12)
+
+
+def test_sharpness_of_a_linear_model_against_its_own_perturbations():
+    torch.manual_seed(0)
+    net = nn.Linear(3, 2)
+    x = torch.randn(40, 3, generator=torch.Generator().manual_seed(1))
+    y = (x[:, 0] > 0).long()
+
+    def logits_of(m):
+        return m(x).detach(), y
+
+    got = sharpness(net, logits_of, sigma=0.2, draws=3, seed=5)
+    base = cross_entropy(net(x).detach(), y)
+    rises = []
+    for k in range(3):  # the documented noise: θ(1 + σε), ε from Generator(seed + k), in order
+        gen = torch.Generator().manual_seed(5 + k)
+        w = net.weight.detach() * (1 + 0.2 * torch.randn(net.weight.shape, generator=gen, dtype=torch.float64)).float()
+        b = net.bias.detach() * (1 + 0.2 * torch.randn(net.bias.shape, generator=gen, dtype=torch.float64)).float()
+        rises.append(cross_entropy(x @ w.T + b, y) - base)
+    assert got.base == pytest.approx(base) and got.rise == pytest.approx(np.mean(rises), rel=1e-9)
+    assert got.rise_std == pytest.approx(np.std(rises, ddof=1), rel=1e-9)
+    assert torch.equal(logits_of(net)[0], net(x).detach())  # the net itself is unchanged
+
+
+def test_norms_by_hand_and_their_dependence_on_the_parametrization():
+    net = nn.Sequential(nn.Linear(2, 2, bias=False), nn.ReLU(), nn.Linear(2, 1, bias=False))
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor([[3.0, 0.0], [0.0, 1.0]]))  # spectral 3, Frobenius √10
+        net[2].weight.copy_(torch.tensor([[0.0, 2.0]]))  # spectral 2, Frobenius 2
+    assert [n for n, _ in weight_matrices(net)] == ["0.weight", "2.weight"]
+    assert weight_norm(net) == pytest.approx(math.sqrt(14.0))
+    got = spectral_complexity(net, margin=0.5)
+    assert got["log10_spectral_product"] == pytest.approx(math.log10(6.0))
+    assert got["log10_spectral_over_margin"] == pytest.approx(math.log10(12.0))
+    assert spectral_complexity(net, margin=-1.0)["log10_spectral_over_margin"] == math.inf
+    # a global rescaling keeps the spectral product, a per-unit one does not
+    policy = make_policy("ff")
+    prod = spectral_complexity(policy, 1.0)["log10_spectral_product"]
+    assert spectral_complexity(rescale_features(policy, 10.0), 1.0)["log10_spectral_product"] == pytest.approx(prod, abs=1e-5)
+    skew = torch.exp(torch.linspace(-2, 2, 128))
+    assert abs(spectral_complexity(rescale_features(policy, skew), 1.0)["log10_spectral_product"] - prod) > 0.1
+
+
+def test_complex_lru_matrices_are_one_matrix_each():
+    names = [n for n, _ in weight_matrices(make_policy("lru"))]
+    assert any(n.endswith("lru.B") for n in names) and not any(n.endswith(("_real", "_imag")) for n in names)
+
+
+def test_generalization_measures_of_an_untrained_dnc_are_consistent_and_deterministic():
+    torch.manual_seed(3)
+    policy = make_policy("dnc_reg")
+    kw = dict(episodes=3, seed=1, sharpness_draws=2)
+    a = generalization_measures(policy, **kw)
+    b = generalization_measures(policy, **kw)
+    assert a.keys() == b.keys()
+    # exactly, except the hard-margin reading: its solver's last digits vary between calls
+    assert all(a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])) for k in a if k != "eta_hard")
+    assert a["eta_hard"] == pytest.approx(b["eta_hard"], rel=1e-6, nan_ok=True)
+    # the rescaled policies act the same; their radius scales, the invariant forms do not move
+    assert a["reparam_10_max_logit_change"] < 1e-4 and a["reparam_per_unit_max_logit_change"] < 1e-4
+    assert a["reparam_10_radius"] == pytest.approx(10 * a["radius"], rel=1e-5)
+    assert a["reparam_0.1_radius"] == pytest.approx(0.1 * a["radius"], rel=1e-5)
+    assert a["reparam_10_eta_est_radius"] == pytest.approx(a["eta_est_radius"], rel=1e-4)
+    assert a["reparam_per_unit_eta_est_per_unit"] == pytest.approx(a["eta_est_per_unit"], rel=1e-4)
+    assert a["logit_margin_q05"] <= a["logit_margin_q50"] <= a["logit_margin_q95"]
+    lstm = generalization_measures(make_policy("lstm"), **kw)
+    assert not any(k.startswith("reparam_") for k in lstm)  # no rescaling exists there

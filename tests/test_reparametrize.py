@@ -1,0 +1,58 @@
+"""rescale_features: the rescaled policy's logits equal the original's on the same episodes,
+its features are exactly scaled, and the archs without a Linear + ReLU feature layer refuse."""
+
+import numpy as np
+import pytest
+import torch
+
+from memnav_rl.evaluation import collect_vc_dataset, estimate_vc
+from memnav_rl.evaluation.generalization import feature_layers, rescale_features
+from memnav_rl.modules import make_policy
+
+
+@pytest.mark.parametrize("arch", ["ff", "dnc_reg"])
+def test_rescaled_policy_acts_the_same_and_its_features_scale(arch):
+    torch.manual_seed(1)
+    policy = make_policy(arch)
+    per_unit = torch.exp(torch.linspace(-2.0, 2.0, 128, dtype=torch.float64))
+    base = collect_vc_dataset(policy, episodes=3, seed=2)
+    for scale, factor in ((10.0, torch.full((128,), 10.0)), (per_unit, per_unit.float())):
+        twin = collect_vc_dataset(rescale_features(policy, scale), episodes=3, seed=2)
+        # same states (the expert drives), same logits up to float rounding
+        assert torch.equal(twin.observations, base.observations)
+        torch.testing.assert_close(twin.logits, base.logits, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(twin.features, base.features * factor, rtol=1e-5, atol=1e-6)
+    # the original is untouched
+    again = collect_vc_dataset(policy, episodes=3, seed=2)
+    assert torch.equal(again.features, base.features)
+
+
+def test_the_papers_eta_moves_under_the_rescaling_and_the_radius_with_it():
+    torch.manual_seed(0)
+    policy = make_policy("ff")
+    data = collect_vc_dataset(policy, episodes=4, seed=0)
+    big = collect_vc_dataset(rescale_features(policy, 10.0), episodes=4, seed=0)
+    a, b = estimate_vc(data.features, data.actions), estimate_vc(big.features, big.actions)
+    assert b.radius == pytest.approx(10 * a.radius, rel=1e-5)
+    assert np.mean([c.eta for c in b.classes]) > 2 * np.mean([c.eta for c in a.classes])
+    na = estimate_vc(data.features, data.actions, normalize="radius")
+    nb = estimate_vc(big.features, big.actions, normalize="radius")
+    np.testing.assert_allclose([c.eta for c in nb.classes], [c.eta for c in na.classes], rtol=1e-4)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "gru"])
+def test_bounded_recurrent_features_have_no_rescaling(arch):
+    upstream, readout = feature_layers(make_policy(arch))
+    assert upstream is None and readout.out_features == 4
+    with pytest.raises(ValueError, match="not the output of a Linear \\+ ReLU"):
+        rescale_features(make_policy(arch), 2.0)
+
+
+def test_bad_scales_are_named():
+    policy = make_policy("ff")
+    with pytest.raises(ValueError, match="> 0"):
+        rescale_features(policy, -1.0)
+    with pytest.raises(ValueError, match="shape"):
+        rescale_features(policy, torch.ones(3))
+    with pytest.raises(ValueError, match="linear readout"):
+        feature_layers(torch.nn.Linear(2, 2))
