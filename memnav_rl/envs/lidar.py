@@ -30,6 +30,8 @@ import math
 
 import torch
 
+from memnav_rl._checks import _positive_float, _positive_int
+
 __all__ = ["MAX_RANGE", "NUM_BEAMS", "BeamTable", "beam_angles", "beam_table", "lidar_scan"]
 
 #: Number of lidar beams, evenly spaced over 360° (2.5° apart).
@@ -78,13 +80,8 @@ def beam_angles(num_beams: int = NUM_BEAMS) -> torch.Tensor:
     >>> a.shape, round(math.degrees(a[1].item()), 4)
     (torch.Size([144]), 2.5)
     """
-    _check_num_beams(num_beams)
+    num_beams = _positive_int("num_beams", num_beams)
     return torch.arange(num_beams, dtype=torch.float64).mul(2 * math.pi / num_beams).float()
-
-
-def _check_num_beams(num_beams: int) -> None:
-    if isinstance(num_beams, bool) or not isinstance(num_beams, int) or num_beams < 1:
-        raise ValueError(f"num_beams must be a positive int, got {num_beams!r}")
 
 
 def _direction(k: int, num_beams: int) -> tuple[float, float]:
@@ -173,10 +170,9 @@ def beam_table(
     >>> t.offsets[18, :3].tolist()   # 45°: both edge neighbours and the diagonal cell
     [[0, 1], [1, 0], [1, 1]]
     """
-    _check_num_beams(num_beams)
-    if not (isinstance(max_range, (int, float)) and math.isfinite(max_range) and max_range > 0):
-        raise ValueError(f"max_range must be a positive finite number, got {max_range!r}")
-    table = _cpu_table(num_beams, float(max_range))
+    num_beams = _positive_int("num_beams", num_beams)
+    max_range = _positive_float("max_range", max_range)
+    table = _cpu_table(num_beams, max_range)
     return table if device is None else table.to(device)
 
 

@@ -36,6 +36,8 @@ from typing import Literal
 
 import numpy as np
 
+from memnav_rl._checks import _int_at_least
+
 __all__ = ["KINDS", "MAP_SETS", "ORIENTATIONS", "MapSpec", "map_set"]
 
 #: Obstacle kinds: a closed U (cul-de-sac) and an open one (parallel walls).
@@ -49,14 +51,6 @@ _TRAIN_LENGTHS = tuple(range(2, 21, 2))
 _INTERP_LENGTHS = tuple(range(3, 20, 2))
 _EXTRAP_LENGTHS = tuple(range(20, 121))
 _INTERP_SIZE = 100
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"MapSpec.{name} must be an int >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"MapSpec.{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +90,7 @@ class MapSpec:
         if self.kind not in KINDS:
             raise ValueError(f"MapSpec.kind must be one of {KINDS}, got {self.kind!r}")
         set_ = object.__setattr__
-        set_(self, "length", _check_int("length", self.length, 1))
+        set_(self, "length", _int_at_least("MapSpec.length", self.length, 1))
         if (
             isinstance(self.orientation, bool)
             or not isinstance(self.orientation, (int, np.integer))
@@ -107,10 +101,10 @@ class MapSpec:
                 f"got {self.orientation!r}"
             )
         set_(self, "orientation", int(self.orientation))
-        set_(self, "width", _check_int("width", self.width, 1))
-        set_(self, "start_offset", _check_int("start_offset", self.start_offset, 1))
-        set_(self, "goal_offset", _check_int("goal_offset", self.goal_offset, 1))
-        set_(self, "margin", _check_int("margin", self.margin, 2))
+        set_(self, "width", _int_at_least("MapSpec.width", self.width, 1))
+        set_(self, "start_offset", _int_at_least("MapSpec.start_offset", self.start_offset, 1))
+        set_(self, "goal_offset", _int_at_least("MapSpec.goal_offset", self.goal_offset, 1))
+        set_(self, "margin", _int_at_least("MapSpec.margin", self.margin, 2))
 
     @property
     def cul_de_sac(self) -> bool:

@@ -31,6 +31,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from memnav_rl._checks import _int_at_least
 from memnav_rl.envs import GridNavEnv, MapSpec
 from memnav_rl.evaluation.results import EvalResult, Trajectory
 from memnav_rl.experts import AStarExpert, ExpertPolicy
@@ -74,15 +75,6 @@ def _check_maps(maps: object) -> list[MapSpec]:
             f"maps must hold MapSpec instances only; item {bad[0]} is {type(maps[bad[0]]).__name__}"
         )
     return maps
-
-
-def _check_positive_int(name: str, value: object, allow_none: bool = False) -> int | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        accepted = "an int >= 1" + (" or None" if allow_none else "")
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-    return int(value)
 
 
 def _policy_device(policy: object) -> torch.device | None:
@@ -376,8 +368,8 @@ def evaluate(
     """
     _check_policy(policy)
     maps = _check_maps(maps)
-    max_steps = _check_positive_int("max_steps", max_steps)
-    batch_size = _check_positive_int("batch_size", batch_size, allow_none=True) or len(maps)
+    max_steps = _int_at_least("max_steps", max_steps)
+    batch_size = _int_at_least("batch_size", batch_size, allow_none=True) or len(maps)
     batch_size = min(batch_size, len(maps))
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an int, got {seed!r}")

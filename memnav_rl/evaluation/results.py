@@ -10,15 +10,15 @@ markdown. :func:`comparison_markdown` sets our numbers beside the paper's.
 from __future__ import annotations
 
 import csv
-import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from memnav_rl._checks import _fmt_ci, _nanmean
 from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
 from memnav_rl.evaluation.paper_tables import ARCH_NAMES, KIND_NAMES, PAPER_RESULTS
 
@@ -67,11 +67,6 @@ class Trajectory:
     positions: np.ndarray
     actions: np.ndarray
     expert_actions: np.ndarray
-
-
-def _nanmean(values: Iterable[float]) -> float:
-    arr = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
-    return float(arr.mean()) if arr.size else math.nan
 
 
 @dataclass
@@ -261,15 +256,11 @@ class EvalResult:
 
 
 def _fmt_pct(value: float, ci: tuple[float, float]) -> str:
-    if math.isnan(value):
-        return "n/a"
-    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]"
+    return _fmt_ci(value, ci, 1)
 
 
 def _fmt_ratio(value: float, ci: tuple[float, float]) -> str:
-    if math.isnan(value):
-        return "n/a"
-    return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+    return _fmt_ci(value, ci, 3)
 
 
 def write_rows_csv(

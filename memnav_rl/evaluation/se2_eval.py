@@ -45,6 +45,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from memnav_rl._checks import _fmt, _int_at_least, _nanmean
 from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
 from memnav_rl.evaluation.confidence import wilson_interval
 from memnav_rl.evaluation.eval_sets import EVAL_SET_NAMES, EvalSet
@@ -106,12 +107,6 @@ def _check_maps(maps: object) -> list[MapSpec]:
     if bad:
         raise ValueError(f"maps must hold MapSpec only; item {bad[0]} is {type(maps[bad[0]]).__name__}")
     return list(maps)
-
-
-def _check_positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 def se2_labelled_env(
@@ -238,7 +233,7 @@ class SE2Validation:
     ) -> None:
         self.maps = _check_maps(maps)
         self.action = _check_action(action)
-        self.max_steps = _check_positive_int("max_steps", max_steps)
+        self.max_steps = _int_at_least("max_steps", max_steps)
         self.env_kwargs = dict(env_kwargs or {})
         self.tolerance = float(tolerance)
         self.seed = int(seed)
@@ -314,8 +309,8 @@ def evaluate_se2(
         raise TypeError(f"policy must be callable on a TensorDict, got {type(policy).__name__}")
     action = _check_action(action)
     maps = _check_maps(maps)
-    max_steps = _check_positive_int("max_steps", max_steps)
-    batch_size = len(maps) if batch_size is None else _check_positive_int("batch_size", batch_size)
+    max_steps = _int_at_least("max_steps", max_steps)
+    batch_size = len(maps) if batch_size is None else _int_at_least("batch_size", batch_size)
     if exploration not in EXPLORATIONS:
         raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
     sample_seed = int(sample_seed)
@@ -386,11 +381,6 @@ def evaluate_se2(
         extra["sample_seed"] = sample_seed
     return SE2EvalResult(episodes, max_steps=max_steps, action=action, dt=dt, label=label,
                          extra=extra)
-
-
-def _nanmean(values: Sequence[float]) -> float:
-    vals = [v for v in values if not math.isnan(v)]
-    return float(np.mean(vals)) if vals else math.nan
 
 
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -507,5 +497,3 @@ class SE2EvalResult:
                    data.get("extra") or {})
 
 
-def _fmt(value: float, digits: int) -> str:
-    return "–" if math.isnan(value) else f"{value:.{digits}f}"

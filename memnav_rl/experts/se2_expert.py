@@ -55,6 +55,7 @@ from torch import nn
 from torchrl.data import Binary, Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
+from memnav_rl._checks import _positive_float
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN
 from memnav_rl.experts.planner import _UNSEEN, _bfs, _read_out
 
@@ -318,14 +319,6 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
                                        n_samples, heading_weight)
 
 
-def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-        math.isfinite(value) and value > 0
-    ):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
 class SE2Expert(Transform):
     """Continuous-lidar occupancy mapping + grid planning + pure pursuit, on every reset and step.
 
@@ -363,8 +356,8 @@ class SE2Expert(Transform):
         heading_weight: float = 0.5,
     ) -> None:
         super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
-        self.lookahead = _positive("lookahead", lookahead)
-        self.turn_angle = _positive("turn_angle", turn_angle)
+        self.lookahead = _positive_float("lookahead", lookahead)
+        self.turn_angle = _positive_float("turn_angle", turn_angle)
         if self.turn_angle > math.pi:
             raise ValueError(f"turn_angle must be in (0, pi] radians, got {turn_angle!r}")
         if inflation is not None and (
@@ -373,7 +366,7 @@ class SE2Expert(Transform):
         ):
             raise ValueError(f"inflation must be None or a finite number >= 0, got {inflation!r}")
         self.inflation = None if inflation is None else float(inflation)
-        self.heading_weight = _positive("heading_weight", heading_weight)
+        self.heading_weight = _positive_float("heading_weight", heading_weight)
         self._state: dict | None = None
 
     # ------------------------------------------------------------------ specs

@@ -55,6 +55,8 @@ from torch import nn
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
+from memnav_rl._checks import _positive_int
+
 __all__ = [
     "BACKENDS",
     "LAUNCHERS",
@@ -85,12 +87,6 @@ def require_ray():
             f"{_RAY_HINT} (or pip install ray)"
         ) from err
     return ray
-
-
-def _positive_int(name: str, value: Any) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
 
 
 class _WorkerEnvMaker:
