@@ -21,12 +21,12 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Bounded, Categorical, Composite
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite
 
+from memnav_rl.envs._mapset import _MapSetEnv, _State
 from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS, _trace, beam_table, lidar_scan
-from memnav_rl.envs.maps import MapSpec, map_set
+from memnav_rl.envs.maps import MapSpec
 
 __all__ = ["ACTIONS", "FLOAT_DTYPES", "LIDAR_CACHE_BYTES", "GridNavEnv"]
 
@@ -39,24 +39,8 @@ LIDAR_CACHE_BYTES: int = 128 * 2**20
 #: The dtypes ``GridNavEnv(dtype=...)`` accepts for its floating-point entries.
 FLOAT_DTYPES: tuple[torch.dtype, ...] = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 
-_SAMPLINGS = ("random", "cycle")
 
-
-def _as_maps(maps: Sequence[MapSpec] | str) -> list[MapSpec]:
-    if isinstance(maps, str):
-        return map_set(maps)
-    if isinstance(maps, MapSpec):
-        return [maps]
-    maps = list(maps)
-    if not maps or not all(isinstance(m, MapSpec) for m in maps):
-        raise ValueError(
-            "maps must be a map-set name or a non-empty sequence of MapSpec, got "
-            f"{[type(m).__name__ for m in maps] if maps else maps!r}"
-        )
-    return maps
-
-
-class GridNavEnv(EnvBase):
+class GridNavEnv(_MapSetEnv):
     """Batched U-obstacle navigation with lidar (paper §VI-A); every env on its own map.
 
     Args:
@@ -112,8 +96,6 @@ class GridNavEnv(EnvBase):
     ([[4, 4], [13, 4]], [0.0, 0.0])
     """
 
-    batch_locked = True
-
     def __init__(
         self,
         maps: Sequence[MapSpec] | str,
@@ -125,11 +107,6 @@ class GridNavEnv(EnvBase):
         lidar_cache: bool | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
-        if sampling not in _SAMPLINGS:
-            raise ValueError(f"sampling must be one of {_SAMPLINGS}, got {sampling!r}")
         if lidar_cache not in (None, True, False):
             raise ValueError(f"lidar_cache must be None, True or False, got {lidar_cache!r}")
         if not isinstance(dtype, torch.dtype) or dtype not in FLOAT_DTYPES:
@@ -137,46 +114,15 @@ class GridNavEnv(EnvBase):
                 f"dtype must be one of {', '.join(map(str, FLOAT_DTYPES))} (a torch.dtype), "
                 f"got {dtype!r}"
             )
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
-            raise ValueError(f"seed must be None or an int, got {seed!r}")
-        super().__init__(device=device if device is not None else "cpu", batch_size=batch_size)
-        self._maps = _as_maps(maps)
-        self.sampling = sampling
         self._dtype = dtype
-        n_env = batch_size[0]
-        self._max_steps = self._as_max_steps(max_steps, n_env)
+        super().__init__(maps, batch_size, max_steps, device, seed, sampling)
         self._build_static(lidar_cache)
         self._make_specs()
-        self._gen = torch.Generator(device=self.device)
-        if seed is None:
-            seed = int(torch.randint(0, 2**62, ()).item())
-        self._set_seed(seed)
-        dev = self.device
-        self._s = _State()
-        self._s.map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._s.cell = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._s.resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._s.step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
-        self._env_arange = torch.arange(n_env, device=dev)
-        self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
-        self._s.resets.zero_()  # the first reset() is reset number 0
+        state = _GridState()
+        state.cell = torch.zeros(self.batch_size[0], dtype=torch.int64, device=self.device)
+        self._start(seed, state)
 
     # ----------------------------------------------------------------- construction
-    def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
-        if isinstance(max_steps, (int, np.integer)):
-            values = [max_steps] * n_env
-        elif isinstance(max_steps, (str, bytes)) or not hasattr(max_steps, "__iter__"):
-            values = []  # refused below, with the value named
-        else:
-            values = [v.item() if isinstance(v, torch.Tensor) else v for v in max_steps]
-        if len(values) != n_env or any(
-            isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in values
-        ):
-            raise ValueError(
-                f"max_steps must be an int >= 1 or {n_env} such ints, got {max_steps!r}"
-            )
-        return torch.tensor(values, dtype=torch.int64, device=self.device).unsqueeze(-1)
-
     def _build_static(self, lidar_cache: bool | None) -> None:
         """Everything that does not change during a run, indexed by a global cell id.
 
@@ -184,23 +130,17 @@ class GridNavEnv(EnvBase):
         dynamics are tables over ``id * 4 + action``: the id after the move (the same id on
         a collision) and the reward (-1 collision, +1 goal, 0 otherwise).
         """
-        built = [spec.build() for spec in self._maps]
-        h = max(g.shape[0] for g, _, _ in built)
-        w = max(g.shape[1] for g, _, _ in built)
-        self.canvas_shape = (h, w)
-        canvases = np.ones((len(built), h, w), dtype=np.bool_)
+        built, _ = self._build_canvas()
         sizes = [g.size for g, _, _ in built]
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         positions, nexts, rewards = [], [], []
         for m, (grid, _, goal) in enumerate(built):
-            canvases[m, : grid.shape[0], : grid.shape[1]] = grid
             pos, nxt, rew = _transitions(grid, goal)
             positions.append(pos)
             nexts.append(nxt + offsets[m])
             rewards.append(rew)
         dev = self.device
         as_t = functools.partial(torch.as_tensor, device=dev)
-        self._canvases = as_t(canvases)
         self._canvas_flat = self._canvases.reshape(-1)
         self._cell_pos = as_t(np.concatenate(positions))
         self._next_cell = as_t(np.concatenate(nexts))
@@ -208,9 +148,6 @@ class GridNavEnv(EnvBase):
         self._start_cells = as_t(
             [offsets[m] + s[0] * g.shape[1] + s[1] for m, (g, s, _) in enumerate(built)]
         )
-        self._goals = as_t([goal for _, _, goal in built])
-        self._lengths = as_t([s.length for s in self._maps]).unsqueeze(-1)
-        self._culs = as_t([s.cul_de_sac for s in self._maps]).unsqueeze(-1)
         self._beams = beam_table(device=dev)
         if lidar_cache is None:
             itemsize = torch.empty((), dtype=self._dtype).element_size()
@@ -232,8 +169,6 @@ class GridNavEnv(EnvBase):
     def _make_specs(self) -> None:
         bs = self.batch_size
         dev, dt = self.device, self._dtype
-        h, w = self.canvas_shape
-        cell_high = torch.tensor([h - 1, w - 1], dtype=torch.int64)
         # bounds in float32, then rounded to dtype as the values are (float32's pi exceeds
         # float64's, so a float64 bound of math.pi would refuse the heading pi)
         obs_low = torch.zeros(NUM_BEAMS + 1)
@@ -248,51 +183,18 @@ class GridNavEnv(EnvBase):
             observation=Bounded(
                 obs_low.expand(*bs, -1), obs_high.expand(*bs, -1), (*bs, NUM_BEAMS + 1), dev, dt
             ),
-            position=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
-            goal=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
-            obstacle_length=Bounded(1, max(s.length for s in self._maps), (*bs, 1), dev,
-                                    torch.int64),
-            cul_de_sac=Binary(1, (*bs, 1), dev, torch.bool),
-            step_count=Bounded(0, int(self._max_steps.max()), (*bs, 1), dev, torch.int64),
-            is_init=Binary(1, (*bs, 1), dev, torch.bool),
+            **self._episode_specs(),
             shape=bs,
             device=dev,
         )
         self.action_spec = Categorical(len(ACTIONS), bs, dev, torch.int64)
-        self.reward_spec = Bounded(-1.0, 1.0, (*bs, 1), dev, dt)
-        self.full_done_spec = Composite(
-            done=Categorical(2, (*bs, 1), dev, torch.bool),
-            terminated=Categorical(2, (*bs, 1), dev, torch.bool),
-            truncated=Categorical(2, (*bs, 1), dev, torch.bool),
-            shape=bs,
-            device=dev,
-        )
+        self._set_reward_and_done_specs(dt)
 
     # ----------------------------------------------------------------- public state
     @property
     def dtype(self) -> torch.dtype:
         """The dtype of the floating-point entries (``dtype=`` of the constructor)."""
         return self._dtype
-
-    @property
-    def maps(self) -> list[MapSpec]:
-        """The maps episodes are drawn from."""
-        return list(self._maps)
-
-    @property
-    def map_specs(self) -> list[MapSpec]:
-        """The :class:`MapSpec` each env currently runs (length ``B``)."""
-        return [self._maps[i] for i in self._s.map_idx.tolist()]
-
-    @property
-    def map_index(self) -> torch.Tensor:
-        """``[B]`` int64: index into :attr:`maps` of each env's current map."""
-        return self._s.map_idx.clone()
-
-    @property
-    def grid(self) -> torch.Tensor:
-        """``[B, H, W]`` bool: each env's current map on the common canvas (padding = wall)."""
-        return self._canvases[self._s.map_idx]
 
     @property
     def position(self) -> torch.Tensor:
@@ -326,36 +228,8 @@ class GridNavEnv(EnvBase):
 
     def _assign(self, mask: torch.Tensor) -> None:
         """Start a new episode, on a newly drawn map, in every env where ``mask`` [B] is True."""
-        n_env, n_maps = self.batch_size[0], len(self._maps)
-        if self.sampling == "random":
-            drawn = torch.randint(n_maps, (n_env,), generator=self._gen, device=self.device)
-        else:
-            drawn = (self._env_arange + self._s.resets * n_env) % n_maps
-        self._s.resets = self._s.resets + mask
-        idx = torch.where(mask, drawn, self._s.map_idx)
-        self._s.map_idx = idx
+        _, idx = self._draw(mask)
         self._s.cell = torch.where(mask, self._start_cells[idx], self._s.cell)
-        self._s.step_count = torch.where(mask[:, None], 0, self._s.step_count)
-        self._s.goal = self._goals[idx]
-        self._s.length = self._lengths[idx]
-        self._s.cul = self._culs[idx]
-
-    def _pack(self, out: dict[str, torch.Tensor]) -> TensorDictBase:
-        # every value is a fresh tensor of the right batch size and device, built above;
-        # the unchecked constructor skips per-key validation on this hot path
-        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        else:
-            mask = mask.reshape(self.batch_size)
-        self._assign(mask)
-        out = self._observe()
-        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        out.update(is_init=~false, done=false, terminated=false, truncated=false)
-        return self._pack(out)
 
     def _check_action(self, action: torch.Tensor | None) -> None:
         if not isinstance(action, torch.Tensor):
@@ -388,22 +262,7 @@ class GridNavEnv(EnvBase):
             self._s.cell = torch.where(stepping, self._next_cell[move], self._s.cell)
             self._s.step_count = self._s.step_count + stepping.unsqueeze(-1)
             reward = reward * stepping.unsqueeze(-1)
-        terminated = reward != 0
-        truncated = (self._s.step_count >= self._max_steps) & ~terminated
-        out = self._observe()
-        out.update(
-            reward=reward,
-            done=terminated | truncated,
-            terminated=terminated,
-            truncated=truncated,
-            is_init=torch.zeros_like(terminated),
-        )
-        return self._pack(out)
-
-    def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.randint(0, 2**62, ()).item())
-        self._gen.manual_seed(int(seed))
+        return self._step_result(reward, reward != 0)
 
 
 _CANONICAL_LIDAR: dict[MapSpec, np.ndarray] = {}
@@ -462,15 +321,10 @@ def _map_lidar(spec: MapSpec) -> np.ndarray:
     return np.ascontiguousarray(turned).reshape(-1, NUM_BEAMS)
 
 
-class _State:
-    """The per-env dynamic state (a plain holder: no ``nn.Module`` attribute machinery).
+class _GridState(_State):
+    """The map-set state plus ``cell`` [B], the global cell id of each robot."""
 
-    ``map_idx`` [B] map of each env, ``cell`` [B] global cell id of each robot, ``resets``
-    [B] resets so far, ``step_count`` [B, 1], and the episode constants ``goal`` [B, 2],
-    ``length`` [B, 1], ``cul`` [B, 1] of the current maps.
-    """
-
-    __slots__ = ("cell", "cul", "goal", "length", "map_idx", "resets", "step_count")
+    __slots__ = ("cell",)
 
 
 def _heading(pos: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

@@ -29,15 +29,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import ClassVar
 
-import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from memnav_rl.envs.gridnav import GridNavEnv, _as_maps
+from memnav_rl._checks import _int_at_least
+from memnav_rl.envs._gym_face import _MapSetGymEnv, _register
+from memnav_rl.envs.gridnav import GridNavEnv
 from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS
-from memnav_rl.envs.maps import KINDS, MapSpec
+from memnav_rl.envs.maps import MapSpec
 from memnav_rl.envs.render import frame_ansi, render_frame
 
 __all__ = ["GYM_IDS", "GridNavGymEnv", "register_envs"]
@@ -56,19 +57,8 @@ GYM_IDS: dict[str, dict] = {
     "memnav_rl/GridNavExtrap-v0": {"kwargs": {"maps": "extrap"}, "max_episode_steps": 500},
 }
 
-#: The inner env's step limit when the gym face has none of its own (``max_steps=None``).
-_NO_LIMIT = 2**62
 
-
-def _check_int(name: str, value, low: int, none: bool = False) -> None:
-    if none and value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        accepted = f"None or an int >= {low}" if none else f"an int >= {low}"
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-
-
-class GridNavGymEnv(gymnasium.Env):
+class GridNavGymEnv(_MapSetGymEnv):
     """One grid-world navigation env with the Gymnasium API (``reset``/``step``/``render``).
 
     Args:
@@ -105,37 +95,16 @@ class GridNavGymEnv(gymnasium.Env):
         render_mode: str | None = None,
         cell_px: int = 8,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        if kind is not None and kind not in KINDS:
-            raise ValueError(f"kind must be None or one of {KINDS}, got {kind!r}")
-        _check_int("max_steps", max_steps, 1, none=True)
-        _check_int("cell_px", cell_px, 2)
-        specs = _as_maps(maps)
-        if kind is not None:
-            kept = [s for s in specs if s.kind == kind]
-            if not kept:
-                raise ValueError(
-                    f"kind={kind!r} keeps none of the {len(specs)} maps of maps={maps!r}; "
-                    f"their kinds are {sorted({s.kind for s in specs})}"
-                )
-            specs = kept
-        self.max_steps = max_steps
-        limit = _NO_LIMIT if max_steps is None else int(max_steps)
+        _int_at_least("cell_px", cell_px, 2)
+        specs, limit = self._choose_maps(maps, kind, max_steps, render_mode)
         # seed 0 only for the draw at construction: reset() reseeds from np_random
         self._env = GridNavEnv(specs, batch_size=[1], max_steps=limit, seed=0)
-        self.render_mode = render_mode
         self.cell_px = int(cell_px)
         low = np.zeros(NUM_BEAMS + 1, dtype=np.float32)
         high = np.full(NUM_BEAMS + 1, MAX_RANGE, dtype=np.float32)
         low[-1], high[-1] = -np.pi, np.pi
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Discrete(4)
-        self._td = None
-        self._path: list[tuple[int, int]] = []
 
     @property
     def spec(self) -> EnvSpec | None:
@@ -157,49 +126,15 @@ class GridNavGymEnv(gymnasium.Env):
                 )
         self._spec = value
 
-    def _result(self, td) -> tuple[np.ndarray, dict]:
-        self._td = td
-        pos = tuple(td["position"][0].tolist())
-        self._path.append(pos)
-        info = {
-            "position": pos,
-            "goal": tuple(td["goal"][0].tolist()),
-            "obstacle_length": int(td["obstacle_length"][0]),
-            "cul_de_sac": bool(td["cul_de_sac"][0]),
-            "map": self._env.map_specs[0],
-        }
-        return td["observation"][0].numpy().copy(), info
-
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[np.ndarray, dict]:
-        """Start an episode on a map drawn with ``np_random`` (``seed`` reseeds it)."""
-        super().reset(seed=seed)
-        self._env.set_seed(int(self.np_random.integers(2**62)), static_seed=True)
-        self._path = []
-        return self._result(self._env.reset())
-
-    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
-        """Move one cell; returns ``(obs, reward, terminated, truncated, info)``."""
-        if self._td is None:
-            raise RuntimeError("call reset() before step()")
+    def _action_tensor(self, action: object) -> torch.Tensor:
+        """``[1]`` int64 from an int (or 0-d array) in 0..3: one cell down, right, up, left."""
         if isinstance(action, np.ndarray) and action.shape == ():
             action = action.item()
         if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
             raise ValueError(f"action must be an int in 0..3, got {action!r}")
         if not 0 <= int(action) <= 3:
             raise ValueError(f"action must be an int in 0..3, got {action!r}")
-        td = self._td.select(*self._env.observation_keys)
-        td["action"] = torch.tensor([int(action)])
-        nxt = self._env.step(td)["next"]
-        obs, info = self._result(nxt)
-        return (
-            obs,
-            float(nxt["reward"][0]),
-            bool(nxt["terminated"][0]),
-            bool(nxt["truncated"][0]),
-            info,
-        )
+        return torch.tensor([int(action)])
 
     def render(self) -> np.ndarray | str | None:
         """The current frame in ``render_mode`` (``None`` when it is ``None``)."""
@@ -209,9 +144,9 @@ class GridNavGymEnv(gymnasium.Env):
         grid = self._env.grid[0, :h, :w]  # the map itself, without the canvas padding
         pos, goal = self._td["position"][0], self._td["goal"][0]
         if self.render_mode == "ansi":
-            return frame_ansi(grid, pos, goal, self._path[:-1])
+            return frame_ansi(grid, pos, goal, self._trail[:-1])
         return render_frame(
-            grid, pos, goal, self._td["lidar"][0], self._path[:-1], self.cell_px,
+            grid, pos, goal, self._td["lidar"][0], self._trail[:-1], self.cell_px,
             canvas=self._env.canvas_shape,
         )
 
@@ -219,11 +154,6 @@ class GridNavGymEnv(gymnasium.Env):
 def register_envs() -> None:
     """Register :data:`GYM_IDS` with Gymnasium (idempotent)."""
     for env_id, entry in GYM_IDS.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(
-                id=env_id,
-                entry_point="memnav_rl.envs.gym:GridNavGymEnv",
-                # no limit of the env's own: the TimeLimit of max_episode_steps truncates
-                kwargs={**entry["kwargs"], "max_steps": None},
-                max_episode_steps=entry["max_episode_steps"],
-            )
+        # no limit of the env's own: the TimeLimit of max_episode_steps truncates
+        _register(env_id, "memnav_rl.envs.gym:GridNavGymEnv",
+                  {**entry["kwargs"], "max_steps": None}, entry["max_episode_steps"])

@@ -1,4 +1,4 @@
-"""Velocity-actuated navigation in SE(2) on the paper's U-obstacle maps (issue 14, beyond §VII).
+"""Velocity-actuated navigation in SE(2) on the paper's U-obstacle maps (beyond §VII).
 
 The paper's closing line names its next step: "robot systems with higher state, control,
 and measurement dimensions such as velocity-actuated ground robots in SE(2)".
@@ -27,11 +27,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Bounded, Categorical, Composite
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite
 
-from memnav_rl.envs.gridnav import _as_maps
+from memnav_rl._checks import _int_at_least, _positive_float
+from memnav_rl.envs._mapset import _MapSetEnv, _State
 from memnav_rl.envs.lidar import MAX_RANGE, NUM_BEAMS
 from memnav_rl.envs.maps import MapSpec
 
@@ -58,7 +58,6 @@ DEFAULT_PRIMITIVES: tuple[tuple[float, float], ...] = (
 #: Accepted values of ``SE2NavEnv(action=...)``.
 SE2_ACTIONS: tuple[str, ...] = ("continuous", "primitives")
 
-_SAMPLINGS = ("random", "cycle")
 _START_HEADINGS = ("goal", "random")
 _OBS_EXTRA = 2  # goal distance, goal bearing
 
@@ -322,8 +321,8 @@ def se2_lidar_scan(
             f"pose must be a [B, 3] = [{grid.shape[0]}, 3] float tensor, got "
             f"{tuple(pose.shape)} {pose.dtype}"
         )
-    _check_positive_int("num_beams", num_beams)
-    _check_positive("max_range", max_range)
+    _int_at_least("num_beams", num_beams)
+    _positive_float("max_range", max_range)
     b, h, w = grid.shape
     pad = _crossings(max_range) + 2
     padded = torch.nn.functional.pad(grid, (pad, pad, pad, pad), value=True)
@@ -344,23 +343,8 @@ def _far_table(occupied: torch.Tensor, max_range: float) -> torch.Tensor:
     return torch.where(occupied, 0.0, max_range).to(torch.float32)
 
 
-# --------------------------------------------------------------------------- validation
-def _check_positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _check_positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
-
-
 # --------------------------------------------------------------------------- the env
-class SE2NavEnv(EnvBase):
+class SE2NavEnv(_MapSetEnv):
     """Batched unicycle navigation with an egocentric lidar on the U-obstacle maps.
 
     Every env runs its own :class:`MapSpec` map; all maps sit at the top-left of one
@@ -431,8 +415,6 @@ class SE2NavEnv(EnvBase):
     [[4.0, 4.5, 0.0]]
     """
 
-    batch_locked = True
-
     def __init__(
         self,
         maps: Sequence[MapSpec] | str,
@@ -453,50 +435,34 @@ class SE2NavEnv(EnvBase):
         num_beams: int = NUM_BEAMS,
         max_range: float = MAX_RANGE,
     ) -> None:
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
-        if sampling not in _SAMPLINGS:
-            raise ValueError(f"sampling must be one of {_SAMPLINGS}, got {sampling!r}")
         if action not in SE2_ACTIONS:
             raise ValueError(f"action must be one of {SE2_ACTIONS}, got {action!r}")
         if start_heading not in _START_HEADINGS:
             raise ValueError(f"start_heading must be one of {_START_HEADINGS}, got {start_heading!r}")
-        self.dt = _check_positive("dt", dt)
-        self.v_max = _check_positive("v_max", v_max)
-        self.w_max = _check_positive("w_max", w_max)
-        self.goal_radius = _check_positive("goal_radius", goal_radius)
-        self.robot_radius = _check_positive("robot_radius", robot_radius)
+        self.dt = _positive_float("dt", dt)
+        self.v_max = _positive_float("v_max", v_max)
+        self.w_max = _positive_float("w_max", w_max)
+        self.goal_radius = _positive_float("goal_radius", goal_radius)
+        self.robot_radius = _positive_float("robot_radius", robot_radius)
         if self.robot_radius >= 0.5:
             raise ValueError(
                 f"robot_radius must be in (0, 0.5) metres so the robot fits the 1-m corridors, "
                 f"got {robot_radius!r}"
             )
-        spacing = _check_positive("collision_spacing", collision_spacing)
-        self.num_beams = _check_positive_int("num_beams", num_beams)
-        self.max_range = _check_positive("max_range", max_range)
+        spacing = _positive_float("collision_spacing", collision_spacing)
+        self.num_beams = _int_at_least("num_beams", num_beams)
+        self.max_range = _positive_float("max_range", max_range)
         self.action_mode = action
-        self.sampling = sampling
         self.start_heading = start_heading
         self.primitives = self._as_primitives(primitives)
         self.collision_substeps = max(1, math.ceil(self.v_max * self.dt / spacing - 1e-9))
-        super().__init__(device=device if device is not None else "cpu", batch_size=batch_size)
-        self._maps = _as_maps(maps)
-        n_env = batch_size[0]
-        self._max_steps = self._as_max_steps(max_steps, n_env)
+        super().__init__(maps, batch_size, max_steps, device, seed, sampling)
         self._build_static()
         self._make_specs()
-        self._gen = torch.Generator(device=self.device)
-        self._set_seed(seed)
-        dev = self.device
-        self._map_idx = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._pose = torch.zeros(n_env, 3, dtype=torch.float64, device=dev)
-        self._resets = torch.zeros(n_env, dtype=torch.int64, device=dev)
-        self._step_count = torch.zeros(n_env, 1, dtype=torch.int64, device=dev)
-        self._env_arange = torch.arange(n_env, device=dev)
-        self._lidar: torch.Tensor | None = None
-        self._assign(torch.ones(n_env, dtype=torch.bool, device=dev))
-        self._resets.zero_()
+        state = _SE2State()
+        state.pose = torch.zeros(self.batch_size[0], 3, dtype=torch.float64, device=self.device)
+        state.lidar = None
+        self._start(seed, state)
 
     # ----------------------------------------------------------------- construction
     def _as_primitives(self, primitives: Sequence[Sequence[float]] | None) -> torch.Tensor:
@@ -521,28 +487,13 @@ class SE2NavEnv(EnvBase):
             )
         return torch.tensor(table, dtype=torch.float32)
 
-    def _as_max_steps(self, max_steps: int | Sequence[int], n_env: int) -> torch.Tensor:
-        values = [max_steps] * n_env if isinstance(max_steps, (int, np.integer)) else max_steps
-        values = list(values)
-        if len(values) != n_env or any(
-            isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in values
-        ):
-            raise ValueError(f"max_steps must be an int >= 1 or {n_env} such ints, got {max_steps!r}")
-        return torch.tensor(values, dtype=torch.int64, device=self.device).unsqueeze(-1)
-
     def _build_static(self) -> None:
-        built = [spec.build() for spec in self._maps]
-        h = max(g.shape[0] for g, _, _ in built)
-        w = max(g.shape[1] for g, _, _ in built)
-        self.canvas_shape = (h, w)
+        built, canvases = self._build_canvas()
+        h, w = self.canvas_shape
         pad = _crossings(self.max_range) + 2
         self._pad = pad
         self._padded_shape = (h + 2 * pad, w + 2 * pad)
-        canvases = np.ones((len(built), h, w), dtype=np.bool_)
-        for m, (grid, _, _) in enumerate(built):
-            canvases[m, : grid.shape[0], : grid.shape[1]] = grid
         dev = self.device
-        self._canvases = torch.as_tensor(canvases, device=dev)
         padded = np.pad(canvases, ((0, 0), (pad, pad), (pad, pad)), constant_values=True)
         self._occupied = torch.as_tensor(padded, device=dev).reshape(-1)
         self._far = _far_table(self._occupied, self.max_range)
@@ -550,12 +501,9 @@ class SE2NavEnv(EnvBase):
         start = np.array([s for _, s, _ in built], dtype=np.float64)
         goal = np.array([g for _, _, g in built], dtype=np.int64)
         self._start_xy = torch.as_tensor(start[:, ::-1] + 0.5, device=dev)
-        self._goals = torch.as_tensor(goal, device=dev)
         self._goal_xy = torch.as_tensor(goal[:, ::-1] + 0.5, dtype=torch.float64, device=dev)
         axis = goal[:, ::-1] + 0.5 - (start[:, ::-1] + 0.5)
         self._start_theta = torch.as_tensor(np.arctan2(axis[:, 1], axis[:, 0]), device=dev)
-        self._lengths = torch.as_tensor([s.length for s in self._maps], device=dev).unsqueeze(-1)
-        self._culs = torch.as_tensor([s.cul_de_sac for s in self._maps], device=dev).unsqueeze(-1)
         self._beam_offsets = _beam_offsets(self.num_beams, dev)
         self._fractions = torch.arange(
             1, self.collision_substeps + 1, dtype=torch.float64, device=dev
@@ -567,7 +515,6 @@ class SE2NavEnv(EnvBase):
         h, w = self.canvas_shape
         k = self.num_beams
         pi = math.pi
-        cell_high = torch.tensor([h - 1, w - 1], dtype=torch.int64)
         obs_low = torch.zeros(k + _OBS_EXTRA)
         obs_high = torch.full((k + _OBS_EXTRA,), self.max_range)
         obs_high[k] = math.hypot(h, w)
@@ -586,13 +533,7 @@ class SE2NavEnv(EnvBase):
                 torch.tensor([float(w), float(h), pi]).expand(*bs, 3), (*bs, 3), dev,
                 torch.float32,
             ),
-            position=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
-            goal=Bounded(0, cell_high.expand(*bs, 2), (*bs, 2), dev, torch.int64),
-            obstacle_length=Bounded(1, max(s.length for s in self._maps), (*bs, 1), dev,
-                                    torch.int64),
-            cul_de_sac=Binary(1, (*bs, 1), dev, torch.bool),
-            step_count=Bounded(0, int(self._max_steps.max()), (*bs, 1), dev, torch.int64),
-            is_init=Binary(1, (*bs, 1), dev, torch.bool),
+            **self._episode_specs(),
             shape=bs,
             device=dev,
         )
@@ -602,66 +543,41 @@ class SE2NavEnv(EnvBase):
             self.action_spec = Bounded(low, high, (*bs, 2), dev, torch.float32)
         else:
             self.action_spec = Categorical(len(self.primitives), bs, dev, torch.int64)
-        self.reward_spec = Bounded(-1.0, 1.0, (*bs, 1), dev, torch.float32)
-        self.full_done_spec = Composite(
-            done=Categorical(2, (*bs, 1), dev, torch.bool),
-            terminated=Categorical(2, (*bs, 1), dev, torch.bool),
-            truncated=Categorical(2, (*bs, 1), dev, torch.bool),
-            shape=bs,
-            device=dev,
-        )
+        self._set_reward_and_done_specs(torch.float32)
 
     # ----------------------------------------------------------------- public state
     @property
-    def maps(self) -> list[MapSpec]:
-        """The maps episodes are drawn from."""
-        return list(self._maps)
-
-    @property
-    def map_specs(self) -> list[MapSpec]:
-        """The :class:`MapSpec` each env currently runs (length ``B``)."""
-        return [self._maps[i] for i in self._map_idx.tolist()]
-
-    @property
-    def map_index(self) -> torch.Tensor:
-        """``[B]`` int64: index into :attr:`maps` of each env's current map."""
-        return self._map_idx.clone()
-
-    @property
-    def grid(self) -> torch.Tensor:
-        """``[B, H, W]`` bool: each env's current map on the common canvas (padding = wall)."""
-        return self._canvases[self._map_idx]
-
-    @property
     def pose(self) -> torch.Tensor:
         """``[B, 3]`` float64 ``(x, y, θ)`` of each robot (the env's own precision)."""
-        return self._pose.clone()
+        return self._s.pose.clone()
 
     # ----------------------------------------------------------------- dynamics
     def _scan(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``[B, K]`` lidar at the current poses; with ``rows`` (env indices) only those envs
         are traced, the others keep their last reading (their pose has not changed)."""
-        if rows is None or self._lidar is None:
-            base = self._map_base.index_select(0, self._map_idx)
-            lidar = _cast(self._far, base, self._pose, self._padded_shape, self._pad,
+        s = self._s
+        if rows is None or s.lidar is None:
+            base = self._map_base.index_select(0, s.map_idx)
+            lidar = _cast(self._far, base, s.pose, self._padded_shape, self._pad,
                           self._beam_offsets, self.max_range)
         else:
-            lidar = self._lidar.clone()  # the last reading went out in a tensordict
+            lidar = s.lidar.clone()  # the last reading went out in a tensordict
             if rows.numel():
-                base = self._map_base.index_select(0, self._map_idx.index_select(0, rows))
-                traced = _cast(self._far, base, self._pose.index_select(0, rows),
+                base = self._map_base.index_select(0, s.map_idx.index_select(0, rows))
+                traced = _cast(self._far, base, s.pose.index_select(0, rows),
                                self._padded_shape, self._pad, self._beam_offsets, self.max_range)
                 lidar.index_copy_(0, rows, traced)
-        self._lidar = lidar
+        s.lidar = lidar
         return lidar
 
     def _observe(self, rows: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        pose = self._pose
+        s = self._s
+        pose = s.pose
         lidar = self._scan(rows)
-        delta = self._goal_xy_env - pose[:, :2]
+        delta = s.goal_xy - pose[:, :2]
         dist = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
         bearing = _wrap(torch.atan2(delta[:, 1:], delta[:, :1]) - pose[:, 2:])
-        away = pose[:, :2] - self._goal_xy_env  # the grid env's atan2(y - y_g, x - x_g)
+        away = pose[:, :2] - s.goal_xy  # the grid env's atan2(y - y_g, x - x_g)
         heading = torch.atan2(away[:, 1:], away[:, :1])
         dist32, bearing32 = dist.float(), bearing.float()
         pose32 = pose.float()
@@ -674,50 +590,29 @@ class SE2NavEnv(EnvBase):
             "observation": torch.cat([lidar, dist32, bearing32], dim=-1),
             "pose": pose32,
             "position": cell,
-            "goal": self._goal_cell,
-            "obstacle_length": self._length,
-            "cul_de_sac": self._cul,
-            "step_count": self._step_count,
+            "goal": s.goal,
+            "obstacle_length": s.length,
+            "cul_de_sac": s.cul,
+            "step_count": s.step_count,
         }
 
     def _assign(self, mask: torch.Tensor) -> None:
         """New episode, on a newly drawn map, in every env where ``mask`` [B] is True."""
-        n_env, n_maps = self.batch_size[0], len(self._maps)
-        if self.sampling == "random":
-            drawn = torch.randint(n_maps, (n_env,), generator=self._gen, device=self.device)
-        else:
-            drawn = (self._env_arange + self._resets * n_env) % n_maps
+        n_env = self.batch_size[0]
+        drawn, idx = self._draw(mask)  # the maps first: the heading draw follows it
         if self.start_heading == "random":
             theta = torch.rand(n_env, generator=self._gen, device=self.device, dtype=torch.float64)
             theta = theta * (2 * math.pi) - math.pi
         else:
             theta = self._start_theta[drawn]
-        self._resets = self._resets + mask
-        idx = torch.where(mask, drawn, self._map_idx)
-        self._map_idx = idx
+        s = self._s
         start = torch.cat([self._start_xy[drawn], theta[:, None]], dim=-1)
-        self._pose = torch.where(mask[:, None], start, self._pose)
-        self._step_count = torch.where(mask[:, None], 0, self._step_count)
-        self._goal_cell = self._goals[idx]
-        self._goal_xy_env = self._goal_xy[idx]
-        self._length = self._lengths[idx]
-        self._cul = self._culs[idx]
+        s.pose = torch.where(mask[:, None], start, s.pose)
+        s.goal_xy = self._goal_xy[idx]
 
-    def _pack(self, out: dict[str, torch.Tensor]) -> TensorDictBase:
-        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        else:
-            mask = mask.reshape(self.batch_size)
-        partial = tensordict is not None and tensordict.get("_reset", None) is not None
-        self._assign(mask)
-        out = self._observe(torch.nonzero(mask).squeeze(-1) if partial else None)
-        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        out.update(is_init=~false, done=false, terminated=false, truncated=false)
-        return self._pack(out)
+    def _observe_after_reset(self, mask: torch.Tensor, partial: bool) -> dict[str, torch.Tensor]:
+        # a partial reset traces the lidar only where the robots moved
+        return self._observe(torch.nonzero(mask).squeeze(-1) if partial else None)
 
     def _velocities(self, action: object) -> torch.Tensor:
         """``[B, 2]`` float64 ``(v, ω)`` from a validated ``"action"``."""
@@ -754,7 +649,8 @@ class SE2NavEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         vw = self._velocities(tensordict.get("action", None))
-        pose = self._pose
+        st = self._s
+        pose = st.pose
         # the arc sampled at fractions s of the step (s = 1 is the end pose)
         s = self._fractions
         phi = vw[:, 1:] * (self.dt * s)  # [B, S]
@@ -763,7 +659,7 @@ class SE2NavEnv(EnvBase):
         xy = torch.stack(
             [pose[:, :1] + chord * torch.cos(mid), pose[:, 1:2] + chord * torch.sin(mid)], dim=-1
         )  # [B, S, 2]
-        base = self._map_base.index_select(0, self._map_idx)
+        base = self._map_base.index_select(0, st.map_idx)
         w_pad = self._padded_shape[1]
         collided = _disc_hits(self._occupied, base, xy, w_pad, self._pad, self.robot_radius).any(
             -1, keepdim=True
@@ -775,26 +671,18 @@ class SE2NavEnv(EnvBase):
             stepping = stepping.reshape(*self.batch_size, 1)
             moving = moving & stepping
             collided = collided & stepping
-        self._pose = torch.where(moving, new_pose, pose)
+        st.pose = torch.where(moving, new_pose, pose)
         reached = moving & (
-            torch.linalg.vector_norm(self._pose[:, :2] - self._goal_xy_env, dim=-1, keepdim=True)
+            torch.linalg.vector_norm(st.pose[:, :2] - st.goal_xy, dim=-1, keepdim=True)
             <= self.goal_radius
         )
-        self._step_count = self._step_count + (1 if stepping is None else stepping)
+        st.step_count = st.step_count + (1 if stepping is None else stepping)
         reward = reached.to(torch.float32) - collided.to(torch.float32)
-        terminated = reached | collided
-        truncated = (self._step_count >= self._max_steps) & ~terminated
-        out = self._observe()
-        out.update(
-            reward=reward,
-            done=terminated | truncated,
-            terminated=terminated,
-            truncated=truncated,
-            is_init=torch.zeros_like(terminated),
-        )
-        return self._pack(out)
+        return self._step_result(reward, reached | collided)
 
-    def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.randint(0, 2**62, ()).item())
-        self._gen.manual_seed(int(seed))
+
+class _SE2State(_State):
+    """The map-set state plus ``pose`` [B, 3] float64, the last ``lidar`` [B, K] (``None``
+    before the first scan) and the goal centre ``goal_xy`` [B, 2] float64 of each env."""
+
+    __slots__ = ("goal_xy", "lidar", "pose")

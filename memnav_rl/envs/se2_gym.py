@@ -27,12 +27,13 @@ import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+from tensordict import TensorDictBase
 
-from memnav_rl.envs.maps import KINDS, MapSpec, map_set
+from memnav_rl.envs._gym_face import _MapSetGymEnv, _register
+from memnav_rl.envs.maps import MapSpec
 from memnav_rl.envs.se2 import SE2NavEnv
 
 __all__ = ["SE2_GYM_IDS", "SE2NavGymEnv", "register_se2_envs", "render_se2_frame"]
@@ -52,7 +53,6 @@ _COLORS = {
     "wall": (60, 60, 60), "free": (245, 245, 245), "goal": (40, 170, 60), "robot": (220, 30, 30),
     "trail": (40, 90, 220), "beam": (250, 160, 40), "heading": (255, 255, 255),
 }
-_NO_LIMIT = 2**62
 
 
 def _disc(img: np.ndarray, cx: float, cy: float, radius: float, color) -> None:
@@ -126,7 +126,7 @@ def render_se2_frame(
     return img
 
 
-class SE2NavGymEnv(gymnasium.Env):
+class SE2NavGymEnv(_MapSetGymEnv):
     """One SE(2) navigation env with the Gymnasium API (``reset``/``step``/``render``).
 
     Args:
@@ -163,26 +163,10 @@ class SE2NavGymEnv(gymnasium.Env):
         cell_px: int = 16,
         **env_kwargs: Any,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        if kind is not None and kind not in KINDS:
-            raise ValueError(f"kind must be None or one of {KINDS}, got {kind!r}")
-        if max_steps is not None and (
-            isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1
-        ):
-            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
-        specs = map_set(maps) if isinstance(maps, str) else list(maps)
-        if kind is not None:
-            specs = [s for s in specs if s.kind == kind]
-        if not specs:
-            raise ValueError(f"maps={maps!r} with kind={kind!r} leaves no map")
-        self._env = SE2NavEnv(specs, batch_size=[1], seed=0, action=action,
-                              max_steps=_NO_LIMIT if max_steps is None else max_steps,
+        specs, limit = self._choose_maps(maps, kind, max_steps, render_mode)
+        # seed 0 only for the draw at construction: reset() reseeds from np_random
+        self._env = SE2NavEnv(specs, batch_size=[1], seed=0, action=action, max_steps=limit,
                               **env_kwargs)
-        self.render_mode = render_mode
         self.cell_px = cell_px
         if render_mode is not None:
             render_se2_frame(np.zeros((1, 1), bool), (0.5, 0.5, 0.0), (0, 0), cell_px=cell_px)
@@ -200,49 +184,24 @@ class SE2NavGymEnv(gymnasium.Env):
             )
         else:
             self.action_space = spaces.Discrete(len(e.primitives))
-        self._td = None
-        self._trail: list[tuple[float, float]] = []
 
     @property
     def env(self) -> SE2NavEnv:
         """The batched TorchRL env underneath (batch size 1)."""
         return self._env
 
-    def _result(self, td) -> tuple[np.ndarray, dict]:
-        self._td = td
+    def _trail_point(self, td: TensorDictBase) -> tuple[float, float]:
         pose = td["pose"][0].tolist()
-        self._trail.append((pose[0], pose[1]))
-        info = {
-            "pose": np.asarray(pose, np.float32),
-            "position": tuple(td["position"][0].tolist()),
-            "goal": tuple(td["goal"][0].tolist()),
-            "obstacle_length": int(td["obstacle_length"].item()),
-            "cul_de_sac": bool(td["cul_de_sac"].item()),
-            "map": self._env.map_specs[0],
-        }
-        return td["observation"][0].numpy().copy(), info
+        return pose[0], pose[1]
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode on a map drawn from ``np_random``: ``(observation, info)``."""
-        super().reset(seed=seed)
-        self._env.set_seed(int(self.np_random.integers(2**62)))
-        self._trail = []
-        return self._result(self._env.reset())
+    def _info(self, td: TensorDictBase, info: dict) -> dict:
+        return {"pose": np.asarray(td["pose"][0].tolist(), np.float32), **info}
 
-    def step(self, action):
-        """One step: ``(observation, reward, terminated, truncated, info)``."""
-        if self._td is None:
-            raise RuntimeError("call reset() before step()")
+    def _action_tensor(self, action: Any) -> torch.Tensor:
+        """``[1, 2]`` float32 ``(v, ω)`` (continuous) or ``[1]`` int64 (a primitive)."""
         if self._env.action_mode == "continuous":
-            act = torch.as_tensor(np.asarray(action, np.float32).reshape(1, 2))
-        else:
-            act = torch.tensor([int(action)], dtype=torch.int64)
-        td = self._td.clone(False)
-        td["action"] = act
-        out = self._env.step(td)["next"]
-        obs, info = self._result(out)
-        return (obs, float(out["reward"].item()), bool(out["terminated"].item()),
-                bool(out["truncated"].item()), info)
+            return torch.as_tensor(np.asarray(action, np.float32).reshape(1, 2))
+        return torch.tensor([int(action)], dtype=torch.int64)
 
     def render(self) -> np.ndarray | None:
         """The current frame (``render_mode="rgb_array"``), else ``None``."""
@@ -259,9 +218,6 @@ class SE2NavGymEnv(gymnasium.Env):
 def register_se2_envs() -> None:
     """Register :data:`SE2_GYM_IDS` with Gymnasium (idempotent)."""
     for env_id, kwargs in SE2_GYM_IDS.items():
-        if env_id in gymnasium.registry:
-            continue
         kw = dict(kwargs)
         limit = kw.pop("max_episode_steps")
-        gymnasium.register(env_id, entry_point=SE2NavGymEnv, kwargs=kw,
-                           max_episode_steps=limit)
+        _register(env_id, SE2NavGymEnv, kw, limit)
