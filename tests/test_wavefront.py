@@ -424,3 +424,34 @@ def test_auto_picks_the_torch_planner_on_cuda_and_agrees_with_numba():
     assert a2.device.type == "cuda"
     np.testing.assert_array_equal(a2.cpu().numpy(), a1)
     np.testing.assert_array_equal(ok2.cpu().numpy(), ok1)
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "message"),
+    [
+        ((0, (6, 7)), {}, "batch_size must be a positive int, got 0"),
+        ((True, (6, 7)), {}, "batch_size must be a positive int, got True"),
+        ((2, (6,)), {}, r"canvas_shape must be a pair \(H, W\), got \(6,\)"),
+        ((2, (0, 7)), {}, r"canvas_shape must be positive, got \(0, 7\)"),
+    ],
+)
+def test_both_planners_refuse_the_same_construction(args, kwargs, message):
+    for cls in (IncrementalPlanner, WavefrontPlanner):
+        with pytest.raises(ValueError, match=f"^{message}$"):
+            cls(*args, **kwargs)
+
+
+def test_both_planners_refuse_the_same_observation_shapes():
+    lidar, pos = torch.full((2, 144), 5.0), torch.tensor([[1, 1], [2, 2]])
+    goal = torch.tensor([[3, 3], [4, 4]])
+    cases = [
+        ((lidar[:, :3], pos), {}, r"lidar must have shape \[2, 144\], got \(2, 3\)"),
+        ((lidar, pos[:1]), {}, r"position must have shape \[2, 2\], got \(1, 2\)"),
+        ((lidar, pos, goal), {"reset": [True]}, r"reset must have 2 entries, got \(1,\)"),
+        ((lidar, pos, goal), {"reset": [True, True], "active": [True] * 3},
+         r"active must have 2 entries, got \(3,\)"),
+    ]
+    for cls in (IncrementalPlanner, WavefrontPlanner):
+        for args, kwargs, message in cases:
+            with pytest.raises(ValueError, match=f"^{message}$"):
+                cls(2, (6, 7)).observe(*args, **kwargs)

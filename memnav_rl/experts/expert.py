@@ -20,21 +20,18 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.data import Binary, Categorical, Composite
-from torchrl.envs.transforms import Transform
 
+from memnav_rl.experts._expert_frame import _CopyLabel, _ExpertTransform
 from memnav_rl.experts.planner import IncrementalPlanner
 from memnav_rl.experts.wavefront import WavefrontPlanner
 
 __all__ = ["AStarExpert", "ExpertPolicy"]
 
-_IN_KEYS = ["lidar", "position", "goal"]
-_OUT_KEYS = ["expert_action", "expert_reachable"]
 _PLANNERS = ("auto", "numba", "torch")
 
 
-class AStarExpert(Transform):
+class AStarExpert(_ExpertTransform):
     """Occupancy-grid mapping + A* labels on every reset and step (paper §III).
 
     Reads ``"lidar"`` ``[B, 144]`` (metres), ``"position"`` and ``"goal"`` ``[B, 2]``
@@ -74,10 +71,15 @@ class AStarExpert(Transform):
     1.0
     """
 
+    _IN_KEYS = ("lidar", "position", "goal")
+    _OUT_KEYS = ("expert_action", "expert_reachable")
+    _ENV_ATTRS = ("canvas_shape", "maps", "map_index")
+    _ENV_NAME = "a GridNavEnv"
+
     def __init__(self, planner: str = "auto") -> None:
         if not isinstance(planner, str) or planner not in _PLANNERS:
             raise ValueError(f"planner must be one of {_PLANNERS}, got {planner!r}")
-        super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
+        super().__init__()
         self.planner_kind = planner
         self._planner: IncrementalPlanner | WavefrontPlanner | None = None
         self._shapes: np.ndarray | None = None
@@ -115,19 +117,6 @@ class AStarExpert(Transform):
             return occupancy.clone()
         return torch.from_numpy(occupancy.copy())
 
-    def _base_env(self):
-        parent = self.parent
-        if parent is None:
-            raise RuntimeError("AStarExpert must be appended to an env (TransformedEnv)")
-        base = parent.base_env
-        for name in ("canvas_shape", "maps", "map_index"):
-            if not hasattr(base, name):
-                raise TypeError(
-                    f"AStarExpert needs a GridNavEnv-like base env with '{name}', got "
-                    f"{type(base).__name__}"
-                )
-        return base
-
     def _ensure_planner(self, batch_size: int):
         base = self._base_env()
         device = torch.device(base.device if base.device is not None else "cpu")
@@ -156,10 +145,8 @@ class AStarExpert(Transform):
         active: torch.Tensor | None,
         extent: np.ndarray | torch.Tensor | None,
     ) -> TensorDictBase:
-        missing = [k for k in _IN_KEYS if k not in data.keys()]
-        if missing:
-            raise KeyError(f"AStarExpert needs {_IN_KEYS} in the env's output, missing {missing}")
-        lidar, position, goal = (data.get(k) for k in _IN_KEYS)
+        self._check_inputs(data)
+        lidar, position, goal = (data.get(k) for k in self._IN_KEYS)
         n = self.planner.batch_size
         if isinstance(self.planner, WavefrontPlanner):  # on the env's device throughout
             action, reachable = self.planner.observe(
@@ -183,17 +170,10 @@ class AStarExpert(Transform):
         data.set("expert_reachable", torch.from_numpy(reachable.copy()).to(device).unsqueeze(-1))
         return data
 
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    def _label_reset(
+        self, tensordict_reset: TensorDictBase, n: int, mask: torch.Tensor | None
     ) -> TensorDictBase:
-        if tensordict_reset.batch_dims != 1:
-            raise ValueError(
-                f"AStarExpert needs a batched env with batch_size [B], got "
-                f"{list(tensordict_reset.batch_size)}"
-            )
-        n = int(tensordict_reset.batch_size[0])
         base = self._ensure_planner(n)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
         if isinstance(self.planner, WavefrontPlanner):
             if mask is None:
                 mask = torch.ones(n, dtype=torch.bool, device=self.planner.device)
@@ -206,22 +186,10 @@ class AStarExpert(Transform):
         extent[:, 2:] = self._shapes[base.map_index.cpu().numpy()]
         return self._label(tensordict_reset, mask, None, extent)
 
-    def _step(
-        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    def _label_step(
+        self, next_tensordict: TensorDictBase, stepping: torch.Tensor | None
     ) -> TensorDictBase:
-        return self._label(next_tensordict, None, tensordict.get("_step", None), None)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Not available: the expert is stateful; append it to an env instead."""
-        raise RuntimeError(
-            "AStarExpert labels from the history of an episode; append it to a GridNavEnv "
-            "with TransformedEnv(env, AStarExpert()) instead of calling it on a tensordict"
-        )
-
-
-class _CopyLabel(nn.Module):
-    def forward(self, expert_action: torch.Tensor) -> torch.Tensor:
-        return expert_action.clone()
+        return self._label(next_tensordict, None, stepping, None)
 
 
 class ExpertPolicy(TensorDictModule):

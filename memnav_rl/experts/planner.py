@@ -47,6 +47,7 @@ import numpy as np
 import torch
 from numba import njit
 
+from memnav_rl._checks import _positive_int
 from memnav_rl.envs.lidar import BeamTable
 from memnav_rl.experts.occupancy import (
     OCCUPIED,
@@ -64,6 +65,32 @@ UNREACHABLE_ACTION: int = 0
 _UNSEEN = -1  # distance of a cell the last search did not reach
 _DR = np.array([1, 0, -1, 0], dtype=np.int64)
 _DC = np.array([0, 1, 0, -1], dtype=np.int64)
+
+
+def _check_batch(batch_size: object, canvas_shape: object) -> tuple[int, tuple[int, int]]:
+    """``(B, (H, W))`` of a planner, checked (both planners take the same two)."""
+    n = _positive_int("batch_size", batch_size)
+    try:
+        h, w = (int(x) for x in canvas_shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"canvas_shape must be a pair (H, W), got {canvas_shape!r}") from None
+    if h < 1 or w < 1:
+        raise ValueError(f"canvas_shape must be positive, got {canvas_shape!r}")
+    return n, (h, w)
+
+
+def _check_observation(
+    n: int, num_beams: int, lidar: tuple, position: tuple, reset: tuple | None,
+    active: tuple | None,
+) -> None:
+    """The shapes of one ``observe`` call's arrays (numpy or torch), against ``B = n``."""
+    if lidar != (n, num_beams):
+        raise ValueError(f"lidar must have shape [{n}, {num_beams}], got {lidar}")
+    if position != (n, 2):
+        raise ValueError(f"position must have shape [{n}, 2], got {position}")
+    for name, shape in (("reset", reset), ("active", active)):
+        if shape is not None and shape != (n,):
+            raise ValueError(f"{name} must have {n} entries, got {shape}")
 
 
 @njit(cache=True)
@@ -105,6 +132,8 @@ def _read_out(occ, dist, r, c, extent, buf):
     n += 1
     d = dist[r, c]
     while d > 0:
+        # the first action (down < right < up < left) one step closer wins: this tie-break
+        # makes the path the lexicographically smallest shortest one, astar's label
         for a in range(4):
             rr, cc = r + _DR[a], c + _DC[a]
             if r0 <= rr < r1 and c0 <= cc < c1 and dist[rr, cc] == d - 1:
@@ -248,15 +277,7 @@ class IncrementalPlanner:
         canvas_shape: tuple[int, int],
         table: BeamTable | None = None,
     ) -> None:
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
-        try:
-            h, w = (int(x) for x in canvas_shape)
-        except (TypeError, ValueError):
-            raise ValueError(f"canvas_shape must be a pair (H, W), got {canvas_shape!r}") from None
-        if h < 1 or w < 1:
-            raise ValueError(f"canvas_shape must be positive, got {canvas_shape!r}")
-        self.batch_size = int(batch_size)
+        self.batch_size, (h, w) = _check_batch(batch_size, canvas_shape)
         self.canvas_shape = (h, w)
         self._table = table_arrays(table)
         n = self.batch_size
@@ -310,18 +331,10 @@ class IncrementalPlanner:
         n = self.batch_size
         scans = _np(lidar, np.float32, "lidar")
         positions = _np(position, np.int64, "position")
-        if scans.shape != (n, self._table[2].shape[0]):
-            raise ValueError(
-                f"lidar must have shape [{n}, {self._table[2].shape[0]}], got {scans.shape}"
-            )
-        if positions.shape != (n, 2):
-            raise ValueError(f"position must have shape [{n}, 2], got {positions.shape}")
         resets = self._none if reset is None else _np(reset, np.bool_, "reset").reshape(-1)
         actives = self._all if active is None else _np(active, np.bool_, "active").reshape(-1)
-        if resets.shape != (n,) or actives.shape != (n,):
-            raise ValueError(
-                f"reset and active must have {n} entries, got {resets.shape} and {actives.shape}"
-            )
+        _check_observation(n, self._table[2].shape[0], scans.shape, positions.shape,
+                           resets.shape, actives.shape)
         if reset is not None:
             actives = actives | resets
             self._start_episodes(resets, goal, extent)

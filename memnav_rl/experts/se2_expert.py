@@ -1,4 +1,4 @@
-"""The expert of the SE(2) robot: continuous-lidar mapping, grid planning, pure pursuit (issue 14).
+"""The expert of the SE(2) robot: continuous-lidar mapping, grid planning, pure pursuit.
 
 :class:`SE2Expert` is the :class:`~memnav_rl.experts.expert.AStarExpert` of
 :class:`~memnav_rl.envs.se2.SE2NavEnv`. It never reads the true map. Per env, on every reset
@@ -51,18 +51,15 @@ import torch
 from numba import njit
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.data import Binary, Bounded, Categorical, Composite
-from torchrl.envs.transforms import Transform
 
 from memnav_rl._checks import _positive_float
+from memnav_rl.experts._expert_frame import _CopyLabel, _ExpertTransform
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN
 from memnav_rl.experts.planner import _UNSEEN, _bfs, _read_out
 
 __all__ = ["SE2Expert", "SE2ExpertPolicy"]
 
-_IN_KEYS = ["lidar", "pose", "goal"]
-_OUT_KEYS = ["expert_action", "expert_primitive", "expert_reachable"]
 _TOL = 1e-4
 _MAX_TOUCH = 64  # cells one beam can touch within 5 m is far below this
 
@@ -319,7 +316,7 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
                                        n_samples, heading_weight)
 
 
-class SE2Expert(Transform):
+class SE2Expert(_ExpertTransform):
     """Continuous-lidar occupancy mapping + grid planning + pure pursuit, on every reset and step.
 
     Args:
@@ -348,6 +345,12 @@ class SE2Expert(Transform):
     (1.0, 0.0)
     """
 
+    _IN_KEYS = ("lidar", "pose", "goal")
+    _OUT_KEYS = ("expert_action", "expert_primitive", "expert_reachable")
+    _ENV_ATTRS = ("canvas_shape", "maps", "map_index", "v_max", "w_max", "dt", "primitives",
+                 "robot_radius", "num_beams", "max_range")
+    _ENV_NAME = "an SE2NavEnv"
+
     def __init__(
         self,
         lookahead: float = 0.6,
@@ -355,7 +358,7 @@ class SE2Expert(Transform):
         inflation: float | None = None,
         heading_weight: float = 0.5,
     ) -> None:
-        super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
+        super().__init__()
         self.lookahead = _positive_float("lookahead", lookahead)
         self.turn_angle = _positive_float("turn_angle", turn_angle)
         if self.turn_angle > math.pi:
@@ -384,20 +387,6 @@ class SE2Expert(Transform):
         return observation_spec
 
     # ------------------------------------------------------------------ state
-    def _base_env(self):
-        parent = self.parent
-        if parent is None:
-            raise RuntimeError("SE2Expert must be appended to an env (TransformedEnv)")
-        base = parent.base_env
-        for name in ("canvas_shape", "maps", "map_index", "v_max", "w_max", "dt", "primitives",
-                     "robot_radius", "num_beams", "max_range"):
-            if not hasattr(base, name):
-                raise TypeError(
-                    f"SE2Expert needs an SE2NavEnv-like base env with '{name}', got "
-                    f"{type(base).__name__}"
-                )
-        return base
-
     def _ensure_state(self, n: int):
         base = self._base_env()
         if self._state is None or self._state["occ"].shape[0] != n:
@@ -444,9 +433,7 @@ class SE2Expert(Transform):
 
     # ------------------------------------------------------------------ labelling
     def _label(self, data: TensorDictBase, reset: np.ndarray, active: np.ndarray) -> TensorDictBase:
-        missing = [k for k in _IN_KEYS if k not in data.keys()]
-        if missing:
-            raise KeyError(f"SE2Expert needs {_IN_KEYS} in the env's output, missing {missing}")
+        self._check_inputs(data)
         st = self._state
         pending = active & ~reset
         if pending.any() and not st["seen"][pending].all():
@@ -470,42 +457,22 @@ class SE2Expert(Transform):
         )
         return data
 
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    def _label_reset(
+        self, tensordict_reset: TensorDictBase, n: int, mask: torch.Tensor | None
     ) -> TensorDictBase:
-        if tensordict_reset.batch_dims != 1:
-            raise ValueError(
-                f"SE2Expert needs a batched env with batch_size [B], got "
-                f"{list(tensordict_reset.batch_size)}"
-            )
-        n = int(tensordict_reset.batch_size[0])
         base = self._ensure_state(n)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
         reset = np.ones(n, np.bool_) if mask is None else mask.reshape(n).cpu().numpy()
         st = self._state
         shapes = st["shapes"][base.map_index.cpu().numpy()]
         st["extent"][reset, 2:] = shapes[reset]
         return self._label(tensordict_reset, reset, reset.copy())
 
-    def _step(
-        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    def _label_step(
+        self, next_tensordict: TensorDictBase, stepping: torch.Tensor | None
     ) -> TensorDictBase:
         n = self._state["occ"].shape[0]
-        stepping = tensordict.get("_step", None)
         active = np.ones(n, np.bool_) if stepping is None else stepping.reshape(n).cpu().numpy()
         return self._label(next_tensordict, np.zeros(n, np.bool_), active)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Not available: the expert is stateful; append it to an env instead."""
-        raise RuntimeError(
-            "SE2Expert labels from the history of an episode; append it to an SE2NavEnv "
-            "with TransformedEnv(env, SE2Expert()) instead of calling it on a tensordict"
-        )
-
-
-class _Copy(nn.Module):
-    def forward(self, label: torch.Tensor) -> torch.Tensor:
-        return label.clone()
 
 
 class SE2ExpertPolicy(TensorDictModule):
@@ -525,4 +492,4 @@ class SE2ExpertPolicy(TensorDictModule):
         keys = {"continuous": "expert_action", "primitives": "expert_primitive"}
         if action not in keys:
             raise ValueError(f"action must be one of {tuple(keys)}, got {action!r}")
-        super().__init__(_Copy(), in_keys=[keys[action]], out_keys=["action"])
+        super().__init__(_CopyLabel(), in_keys=[keys[action]], out_keys=["action"])

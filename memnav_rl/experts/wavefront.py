@@ -57,7 +57,7 @@ import torch
 
 from memnav_rl.envs.lidar import BeamTable
 from memnav_rl.experts.occupancy import _TOL, FREE, OCCUPIED, UNKNOWN, table_arrays
-from memnav_rl.experts.planner import UNREACHABLE_ACTION
+from memnav_rl.experts.planner import UNREACHABLE_ACTION, _check_batch, _check_observation
 
 __all__ = ["WavefrontPlanner", "wavefront_distance"]
 
@@ -156,13 +156,16 @@ class WavefrontPlanner:
     int64.
 
     >>> from memnav_rl.envs.lidar import lidar_scan
-    >>> grid = torch.zeros(1, 6, 7, dtype=torch.bool)
-    >>> grid[0, 1:5, 3] = True                     # a wall between robot and goal
-    >>> pos, goal = torch.tensor([[2, 1]]), torch.tensor([[2, 5]])
-    >>> planner = WavefrontPlanner(1, (6, 7))
-    >>> action, ok = planner.observe(lidar_scan(grid, pos), pos, goal, reset=[True])
-    >>> action.tolist(), ok.tolist()   # round the wall's upper end; right comes before up
-    ([1], [True])
+    >>> from memnav_rl.experts.planner import IncrementalPlanner
+    >>> grid = torch.zeros(2, 5, 6, dtype=torch.bool)
+    >>> grid[:, 2, 1:5] = True                   # a wall across the middle of both maps
+    >>> pos, goal = torch.tensor([[0, 2], [4, 3]]), torch.tensor([[4, 2], [0, 3]])
+    >>> scans = lidar_scan(grid, pos)
+    >>> action, ok = WavefrontPlanner(2, (5, 6)).observe(scans, pos, goal, reset=[True, True])
+    >>> action.tolist(), ok.tolist()   # down ties with left on the way round: down first
+    ([0, 1], [True, True])
+    >>> IncrementalPlanner(2, (5, 6)).observe(scans, pos, goal, reset=[True, True])[0].tolist()
+    [0, 1]
     """
 
     def __init__(
@@ -172,19 +175,12 @@ class WavefrontPlanner:
         table: BeamTable | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
-        try:
-            h, w = (int(x) for x in canvas_shape)
-        except (TypeError, ValueError):
-            raise ValueError(f"canvas_shape must be a pair (H, W), got {canvas_shape!r}") from None
-        if h < 1 or w < 1:
-            raise ValueError(f"canvas_shape must be positive, got {canvas_shape!r}")
+        n, (h, w) = _check_batch(batch_size, canvas_shape)
         try:
             dev = torch.device("cpu" if device is None else device)
         except (TypeError, RuntimeError):
             raise ValueError(f"device must be a torch device or its name, got {device!r}") from None
-        self.batch_size = n = int(batch_size)
+        self.batch_size = n
         self.canvas_shape = (h, w)
         self.device = dev
         d_row, d_col, entry, n_valid, max_range = table_arrays(table)
@@ -269,18 +265,11 @@ class WavefrontPlanner:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Map one scan per env and return the labels.
 
-        Args:
-            lidar: ``[B, num_beams]`` readings in metres at ``position``.
-            position: ``[B, 2]`` ``(row, col)`` robot cells.
-            goal: ``[B, 2]`` goal cells; read for the envs being reset (default: keep).
-            extent: ``[B, 4]`` ``(row0, col0, H, W)`` of each env's map on the canvas; read
-                for the envs being reset (default: keep; initially the whole canvas).
-            reset: ``[B]`` bool, envs starting a new episode (their map is cleared first).
-                An env's first observation must be a reset.
-            active: ``[B]`` bool, envs to update (default all); the others keep their
-                previous label.
-
-        Inputs on another device (or numpy) are moved to the planner's device.
+        The arguments are those of
+        :meth:`IncrementalPlanner.observe <memnav_rl.experts.planner.IncrementalPlanner.observe>`
+        (``lidar`` ``[B, num_beams]``, ``position`` ``[B, 2]``, ``goal`` ``[B, 2]``,
+        ``extent`` ``[B, 4]``, ``reset`` and ``active`` ``[B]`` bool); inputs on another
+        device (or numpy) are moved to the planner's device.
 
         Returns:
             ``(action [B] int64, reachable [B] bool)`` on the planner's device, owned by
@@ -289,17 +278,13 @@ class WavefrontPlanner:
         n = self.batch_size
         scans = self._as(lidar, torch.float32, "lidar")
         pos = self._as(position, torch.int64, "position")
-        if scans.shape != (n, self._num_beams):
-            raise ValueError(
-                f"lidar must have shape [{n}, {self._num_beams}], got {tuple(scans.shape)}"
-            )
-        if pos.shape != (n, 2):
-            raise ValueError(f"position must have shape [{n}, 2], got {tuple(pos.shape)}")
         resets = None if reset is None else self._as(reset, torch.bool, "reset").reshape(-1)
         actives = None if active is None else self._as(active, torch.bool, "active").reshape(-1)
-        for name, mask in (("reset", resets), ("active", actives)):
-            if mask is not None and mask.shape != (n,):
-                raise ValueError(f"{name} must have {n} entries, got {tuple(mask.shape)}")
+        _check_observation(
+            n, self._num_beams, tuple(scans.shape), tuple(pos.shape),
+            None if resets is None else tuple(resets.shape),
+            None if actives is None else tuple(actives.shape),
+        )
         if actives is None:
             actives = torch.ones(n, dtype=torch.bool, device=self.device)
         if resets is not None:
@@ -419,6 +404,8 @@ class WavefrontPlanner:
         on_canvas = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
         nxt = plan_flat.gather(1, nr.clamp(0, h - 1) * w + nc.clamp(0, w - 1)).long()
         follows = on_canvas & (nxt == (j + 1)[:, None])
+        # one neighbour follows on the plan; argmax returns the first maximum, so where
+        # none does (no plan, at the goal) it is action 0, overwritten by the label below
         a = follows.to(torch.uint8).argmax(1)
         label = torch.where((length > 0) & (j < length - 1), a, UNREACHABLE_ACTION)
         self.action.copy_(torch.where(act, label, self.action))
@@ -528,7 +515,10 @@ class WavefrontPlanner:
         flat = torch.arange(h * w, device=self.device).view(1, h, w)
         succ = flat.expand(m, h, w).clone()
         one_less = dist - 1
-        for a in reversed(range(4)):  # the lowest action is written last, so it wins
+        # the lowest action (down < right < up < left) one step closer is the successor, as
+        # in the numba read-out: written last, it wins; the path is then the
+        # lexicographically smallest shortest one, the label astar gives
+        for a in reversed(range(4)):
             dr, dc = _DELTAS[a]
             closer = (_shift(dist, dr, dc, -2) == one_less) & (dist > 0)
             succ = torch.where(closer, flat + (dr * w + dc), succ)
