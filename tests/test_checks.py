@@ -78,11 +78,11 @@ def test_as_labels_checks_shape_dtype_and_range():
     assert got.dtype == np.int64 and got.tolist() == [3, 0, 1]
     with pytest.raises(ValueError, match=r"labels must have shape \[N\] = \(2,\) to match features"):
         _as_labels("labels", [0, 1, 1], 2, 4)
-    with pytest.raises(TypeError, match="labels must be integers in 0..3, got dtype bool"):
+    with pytest.raises(TypeError, match=r"labels must be integers in 0\.\.3, got dtype bool"):
         _as_labels("labels", np.array([True, False]), 2, 4)
     with pytest.raises(TypeError, match="got dtype float64"):
         _as_labels("labels", [0.0, 1.0], 2, 4)
-    with pytest.raises(ValueError, match="must lie in 0..3 .* got values from -1 to 2"):
+    with pytest.raises(ValueError, match=r"must lie in 0\.\.3 .* got values from -1 to 2"):
         _as_labels("labels", [2, -1], 2, 4)
     with pytest.raises(ValueError, match="got values from 0 to 4"):
         _as_labels("labels", [0, 4], 2, 4)
