@@ -261,7 +261,8 @@ def test_greedy_validation_scores_the_expert_perfect_and_a_wall_walker_zero():
     maps = TRAIN[::8]
     val = GreedyValidation(functools.partial(_env, len(maps), maps, "cycle", 0), max_steps=100)
     res = val(ExpertPolicy())
-    assert res == {"success": 1.0, "accuracy": 1.0, "episodes": float(len(maps))}
+    assert res == {"success": 1.0, "accuracy": 1.0, "accuracy_steps": 1.0,
+                   "accuracy_episodes": 1.0, "episodes": float(len(maps))}
 
     class AlwaysUp(torch.nn.Module):
         in_keys, out_keys = ["observation"], ["action"]

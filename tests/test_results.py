@@ -106,3 +106,31 @@ def test_write_rows_csv_splits_intervals(tmp_path):
     header = text[0].split(",")
     assert "success_pct_ci_low" in header and "success_pct_ci_high" in header
     assert len(text) == 3
+
+
+def test_both_weightings_are_named_columns_and_count_only_scored_steps(tmp_path):
+    """``accuracy_episodes_pct`` / ``accuracy_steps_pct`` beside ``class_acc_pct``; the
+    pooled one weighs each episode by its counted steps (``scored_steps``), a row without
+    them (read from CSV) by ``steps``; an episode with nothing counted (NaN) is left out."""
+    rows = [
+        {**_row("cul_de_sac", 20, False, 10, 3), "scored_steps": 6, "class_accuracy": 3 / 6},
+        {**_row("cul_de_sac", 20, True, 4, 4), "scored_steps": 4, "class_accuracy": 1.0},
+        {**_row("cul_de_sac", 30, False, 5, 0), "scored_steps": 0, "agree_steps": 0,
+         "class_accuracy": math.nan},
+    ]
+    result = EvalResult(rows, max_steps=500)
+    (row,) = result.table()
+    assert row["accuracy_episodes_pct"] == pytest.approx(100 * (0.5 + 1.0) / 2)
+    assert row["accuracy_steps_pct"] == pytest.approx(100 * 7 / 10)
+    assert row["class_acc_pct"] == row["accuracy_episodes_pct"]
+    assert result.table(accuracy="step")[0]["class_acc_pct"] == row["accuracy_steps_pct"]
+    (by20, by30) = result.by_length()
+    assert by20["accuracy_steps_pct"] == pytest.approx(70.0) and math.isnan(by30["accuracy_steps_pct"])
+    # the markdown names the weighting of its accuracy column
+    assert "Class. Acc, mean of episodes (%)" in result.to_markdown().splitlines()[0]
+    assert "Class. Acc, steps pooled (%)" in result.to_markdown(accuracy="step").splitlines()[0]
+    assert "Class. Acc % (mean of episodes)" in comparison_markdown({"dnc": result})
+    # the CSV has no scored_steps column (on the paper's maps it equals steps), so read
+    # back every step weighs: (0.5 * 10 + 1.0 * 4) / (10 + 4) on the rows with an accuracy
+    back = EvalResult.from_csv(result.to_csv(tmp_path / "e.csv"), max_steps=500)
+    assert back.table()[0]["accuracy_steps_pct"] == pytest.approx(100 * (0.5 * 10 + 4) / 14)

@@ -13,6 +13,7 @@ from memnav_rl.evaluation import (
     SE2EvalResult,
     SE2Validation,
     eval_set,
+    evaluate,
     evaluate_se2,
     se2_eval_set,
 )
@@ -139,7 +140,8 @@ def test_json_round_trip_keeps_nan(tmp_path):
 def test_validation_scores_expert_and_straight_driver():
     val = SE2Validation(MAPS, action="primitives", max_steps=300)
     assert val(SE2ExpertPolicy("primitives")) == {
-        "success": 1.0, "accuracy": 1.0, "collision": 0.0, "episodes": 3.0
+        "success": 1.0, "accuracy": 1.0, "accuracy_steps": 1.0, "accuracy_episodes": 1.0,
+        "collision": 0.0, "episodes": 3.0,
     }
     # straight ahead: into the closed end of both U's, through the parallel walls' gap
     straight = val(_constant(0))
@@ -149,12 +151,28 @@ def test_validation_scores_expert_and_straight_driver():
 def test_bad_arguments_name_the_argument():
     with pytest.raises(ValueError, match=r"action must be one of \('primitives', 'continuous'\), got 'grid'"):
         evaluate_se2(_constant(0), MAPS, 10, action="grid")
-    with pytest.raises(ValueError, match="maps must be a non-empty sequence"):
+    with pytest.raises(TypeError, match="maps must be a non-empty sequence"):
         evaluate_se2(_constant(0), "interp", 10)
     with pytest.raises(ValueError, match="max_steps must be an int >= 1, got 0"):
         evaluate_se2(_constant(0), MAPS, 0)
     with pytest.raises(ValueError, match=r"'action' must be \[1, 2\] float"):
         evaluate_se2(_constant(0), MAPS[:1], 10, action="continuous")
+
+
+@pytest.mark.parametrize(
+    "maps, error, match",
+    [("interp", TypeError, "maps must be a non-empty sequence of MapSpec"),
+     ([1, 2], TypeError, "maps must hold MapSpec instances only; item 0 is int"),
+     ([], ValueError, "maps must hold at least one MapSpec")],
+)
+def test_a_bad_maps_argument_raises_what_evaluate_raises(maps, error, match):
+    """The grid's evaluate and the SE(2) evaluation (and its validator) refuse the same
+    bad ``maps`` with the same error type and a message naming the argument."""
+    for call in (lambda: evaluate_se2(_constant(0), maps, 10),
+                 lambda: SE2Validation(maps),
+                 lambda: evaluate(_constant(0), maps, 10)):
+        with pytest.raises(error, match=match):
+            call()
 
 
 def _biased(p_straight: float):
@@ -206,3 +224,22 @@ def test_sampled_evaluation_is_seeded_leaves_the_callers_stream_and_follows_the_
     assert SE2EvalResult.from_json(one.to_json(tmp_path / "s.json")).extra == one.extra
     with pytest.raises(ValueError, match=r"exploration must be one of \('greedy', 'sampled'\), got 'mean'"):
         evaluate_se2(_biased(0.6), CULS, 10, exploration="mean")
+
+
+def test_agreement_is_reported_under_both_weightings():
+    """``agreement`` (mean of episodes) and ``agreement_steps`` (counted steps pooled),
+    hand-counted; rows without the counts (older JSON) are rebuilt from agreement·steps."""
+    rows = [
+        {"kind": "cul_de_sac", "length": 3, "success": False, "collision": True, "truncated": False,
+         "path_ratio": math.nan, "time_to_goal": math.nan, "steps": 10, "scored_steps": 8,
+         "agree_steps": 2, "agreement": 0.25, "action_error": math.nan},
+        {"kind": "cul_de_sac", "length": 3, "success": True, "collision": False, "truncated": False,
+         "path_ratio": 1.0, "time_to_goal": 2.0, "steps": 2, "scored_steps": 2,
+         "agree_steps": 2, "agreement": 1.0, "action_error": math.nan},
+    ]
+    row = SE2EvalResult(rows, max_steps=400, action="primitives").summary()
+    assert row["agreement"] == pytest.approx((0.25 + 1.0) / 2)
+    assert row["agreement_steps"] == pytest.approx(4 / 10)
+    old = [{k: v for k, v in r.items() if k not in ("scored_steps", "agree_steps")} for r in rows]
+    # without the counts every step weighs: (0.25 * 10 + 1.0 * 2) / 12
+    assert SE2EvalResult(old, 400, "primitives").summary()["agreement_steps"] == pytest.approx(4.5 / 12)

@@ -10,8 +10,14 @@ of the policy's *own* trajectory carries the expert's label for that history. Pe
 - ``expert_steps``: steps of the expert itself (:class:`~memnav_rl.experts.ExpertPolicy`
   driving) on the same map — the paper's "A*" path, which on a cul-de-sac enters, sees
   the closed end and turns back.
-- ``class_accuracy``: share of the policy's steps whose greedy action equals the expert's
-  label for the history the policy itself drove.
+- ``scored_steps``: the steps that count toward accuracy: those where the expert had a
+  path to the goal (``"expert_reachable"``; :mod:`memnav_rl.evaluation.rollout`). On the
+  grid maps of :class:`~memnav_rl.envs.MapSpec` that is every step.
+- ``agree_steps``: counted steps whose greedy action equals the expert's label for the
+  history the policy itself drove; ``class_accuracy``: ``agree_steps / scored_steps``
+  (NaN when no step counted). The table's ``class_acc_pct`` is the mean of these over
+  episodes (``accuracy_episodes_pct``) unless ``accuracy="step"`` pools the steps
+  (``accuracy_steps_pct``); both are in every row.
 - ``astar_ratio``: ``steps / expert_steps`` for successful episodes, NaN otherwise.
 
 :class:`~memnav_rl.evaluation.results.EvalResult` holds the rows and aggregates them per
@@ -22,17 +28,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.envs import GridNavEnv, MapSpec
 from memnav_rl.evaluation.results import EvalResult, Trajectory
+from memnav_rl.evaluation.rollout import REACHABLE_KEY, Rollout, rollout_episodes
 from memnav_rl.experts import AStarExpert, ExpertPolicy
 
 __all__ = ["NUM_ACTIONS", "evaluate"]
@@ -42,16 +48,6 @@ NUM_ACTIONS = 4
 
 # Expert path lengths already measured: (MapSpec, max_steps) -> (steps, success).
 _EXPERT_CACHE: dict[tuple[MapSpec, int], tuple[int, bool]] = {}
-
-
-@dataclass
-class _Rollout:
-    success: np.ndarray
-    collision: np.ndarray
-    truncated: np.ndarray
-    steps: np.ndarray
-    agree: np.ndarray
-    trajectories: list[Trajectory]
 
 
 # ---------------------------------------------------------------------------------------
@@ -137,14 +133,6 @@ def _with_expert(base: EnvBase, expert: Any, policy: object) -> TransformedEnv:
     return TransformedEnv(base, Compose(*transforms))
 
 
-def _missing_in_keys(policy: object, td: TensorDictBase) -> list[Any]:
-    in_keys = getattr(policy, "in_keys", None) or []
-    present = set(td.keys(include_nested=True, leaves_only=False))
-    # A one-element tuple key ("observation",) names the root key "observation".
-    flat = [k[0] if isinstance(k, tuple) and len(k) == 1 else k for k in in_keys]
-    return [k for k, f in zip(in_keys, flat) if f not in present]
-
-
 def _read_action(td: TensorDictBase, batch: int) -> torch.Tensor:
     if "action" not in td.keys():
         raise ValueError(
@@ -169,127 +157,44 @@ def _read_action(td: TensorDictBase, batch: int) -> torch.Tensor:
     return action
 
 
-def _act(
-    policy: Callable[[TensorDictBase], TensorDictBase],
-    td: TensorDictBase,
-    active: torch.Tensor,
-    buffers: dict[Any, torch.Tensor],
-) -> TensorDictBase:
-    """Call the policy on the envs still running only and scatter its outputs to ``[B]``.
-
-    Finished envs are dropped from the policy's batch, so a long tail of a few running
-    episodes costs the network a few rows, not the whole batch. Their rows of the outputs
-    keep stale values (``buffers`` holds one ``[B, ...]`` tensor per output key, reused
-    from step to step); the env ignores them under ``"_step"`` and they are never counted.
-    """
-    if bool(active.all()):
-        return policy(td)
-    idx = active.nonzero().squeeze(-1)
-    in_keys = getattr(policy, "in_keys", None)
-    source = td.select(*in_keys, strict=False) if in_keys else td
-    sub = policy(source[idx])
-    keys = getattr(policy, "out_keys", None) or list(sub.keys(True, True))
-    leaves = []
-    for key in keys:
-        value = sub.get(key, None)
-        if isinstance(value, TensorDictBase):
-            leaves += [(_join(key, k), value.get(k)) for k in value.keys(True, True)]
-        elif isinstance(value, torch.Tensor):
-            leaves.append((key, value))
-    batch = td.batch_size[0]
-    for key, value in leaves:
-        full = buffers.get(key)
-        if full is None or full.shape[1:] != value.shape[1:] or full.dtype != value.dtype:
-            full = torch.zeros((batch, *value.shape[1:]), dtype=value.dtype, device=value.device)
-            buffers[key] = full
-        full[idx] = value
-        td.set(key, full)
-    return td
-
-
-def _join(prefix: Any, key: Any) -> tuple:
-    head = prefix if isinstance(prefix, tuple) else (prefix,)
-    return head + (key if isinstance(key, tuple) else (key,))
-
-
 def _rollout_chunk(
     env: TransformedEnv,
     policy: Callable[[TensorDictBase], TensorDictBase],
     max_steps: int,
     bar: Any = None,
-) -> _Rollout:
-    """One greedy episode in each env of ``env`` (a fresh reset); all arrays ``[B]``."""
+) -> tuple[Rollout, list[Trajectory]]:
+    """One greedy episode in each env of ``env`` (a fresh reset) and the paths driven."""
     batch = env.batch_size[0]
-    device = env.device
-    td = env.reset()
-    missing = _missing_in_keys(policy, td)
-    if missing:
-        raise ValueError(
-            f"policy reads keys the evaluation env does not provide: {missing}; "
-            f"available: {sorted(str(k) for k in td.keys(True))}"
+    positions: list[torch.Tensor] = []
+    actions, labels, reachable = [], [], []
+
+    def agree(td: TensorDictBase) -> torch.Tensor:
+        return _read_action(td, batch) == td.get("expert_action").reshape(batch)
+
+    def record(td: TensorDictBase, active: torch.Tensor) -> None:
+        if not positions:
+            positions.append(td.get("position").reshape(batch, 2).clone())
+        positions.append(td.get(("next", "position")).reshape(batch, 2).clone())
+        actions.append(td.get("action").reshape(batch).clone())
+        labels.append(td.get("expert_action").reshape(batch).clone())
+        flag = td.get(REACHABLE_KEY, None)
+        reachable.append(
+            torch.ones_like(active) if flag is None else flag.reshape(batch).bool().clone()
         )
-    active = torch.ones(batch, dtype=torch.bool, device=device)
-    success = torch.zeros(batch, dtype=torch.bool, device=device)
-    collision = torch.zeros_like(success)
-    steps = torch.zeros(batch, dtype=torch.long, device=device)
-    agree = torch.zeros_like(steps)
-    positions = [td.get("position").reshape(batch, 2).clone()]
-    actions, labels = [], []
-    buffers: dict[Any, torch.Tensor] = {}
-    for _ in range(max_steps):
-        td = _act(policy, td, active, buffers)
-        action = _read_action(td, batch)
-        label = td.get("expert_action").reshape(batch)
-        actions.append(action.clone())
-        labels.append(label.clone())
-        # Only the envs still running step (TorchRL's partial steps): a finished env
-        # neither moves nor feeds the expert anything after its episode's end.
-        td.set("_step", active.clone())
-        td = env.step(td)
-        nxt = td.get("next")
-        done = nxt.get("done").reshape(batch)
-        terminated = nxt.get("terminated").reshape(batch)
-        reward = nxt.get("reward").reshape(batch)
-        positions.append(nxt.get("position").reshape(batch, 2).clone())
-        steps += active.long()
-        agree += (active & (action == label)).long()
-        ended = active & done
-        success |= ended & terminated & (reward > 0)
-        collision |= ended & terminated & (reward < 0)
-        active = active & ~done
         if bar is not None:
             bar.update(1)
-        if not bool(active.any()):
-            break
-        td = step_mdp(td, exclude_done=False)
-    truncated = ~(success | collision)
-    steps_np = steps.cpu().numpy()
+
+    run = rollout_episodes(env, policy, max_steps, agree=agree, on_step=record, active_only=True)
     pos = torch.stack(positions, 1).cpu().numpy()  # [B, T + 1, 2]
     act = torch.stack(actions, 1).cpu().numpy()  # [B, T]
     lab = torch.stack(labels, 1).cpu().numpy()
+    ok = torch.stack(reachable, 1).cpu().numpy()
+    n = run.steps
     trajectories = [
-        Trajectory(pos[i, : steps_np[i] + 1], act[i, : steps_np[i]], lab[i, : steps_np[i]])
+        Trajectory(pos[i, : n[i] + 1], act[i, : n[i]], lab[i, : n[i]], ok[i, : n[i]])
         for i in range(batch)
     ]
-    return _Rollout(
-        success=success.cpu().numpy(),
-        collision=collision.cpu().numpy(),
-        truncated=truncated.cpu().numpy(),
-        steps=steps_np,
-        agree=agree.cpu().numpy(),
-        trajectories=trajectories,
-    )
-
-
-def _concat(parts: list[_Rollout]) -> _Rollout:
-    return _Rollout(
-        success=np.concatenate([p.success for p in parts]),
-        collision=np.concatenate([p.collision for p in parts]),
-        truncated=np.concatenate([p.truncated for p in parts]),
-        steps=np.concatenate([p.steps for p in parts]),
-        agree=np.concatenate([p.agree for p in parts]),
-        trajectories=[t for p in parts for t in p.trajectories],
-    )
+    return run, trajectories
 
 
 def _run(
@@ -301,7 +206,7 @@ def _run(
     seed: int,
     progress: bool,
     desc: str,
-) -> tuple[_Rollout, list[tuple[int, bool]]]:
+) -> tuple[Rollout, list[Trajectory], list[tuple[int, bool]]]:
     """The policy's rollouts and the expert's ``(steps, success)`` on every map.
 
     Each chunk of ``batch_size`` maps gets one env (one env per map, ``sampling="cycle"``,
@@ -316,7 +221,7 @@ def _run(
         except ImportError as err:  # tqdm is an optional (recipes) dependency
             raise ValueError("progress=True needs tqdm (pip install memnav_rl[recipes])") from err
         bar = tqdm(total=len(chunks) * max_steps, desc=desc, unit="step", leave=False)
-    parts = []
+    parts, trajectories = [], []
     expert = ExpertPolicy()
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -324,10 +229,12 @@ def _run(
                 env = labelled_env(policy, chunk, max_steps, device, seed)
                 try:
                     if any((m, max_steps) not in _EXPERT_CACHE for m in chunk):
-                        ref = _rollout_chunk(env, expert, max_steps)
+                        ref, _ = _rollout_chunk(env, expert, max_steps)
                         for spec, n, ok in zip(chunk, ref.steps, ref.success):
                             _EXPERT_CACHE[(spec, max_steps)] = (int(n), bool(ok))
-                    parts.append(_rollout_chunk(env, policy, max_steps, bar))
+                    run, paths = _rollout_chunk(env, policy, max_steps, bar)
+                    parts.append(run)
+                    trajectories += paths
                 finally:
                     env.close()
                 if bar is not None:
@@ -336,7 +243,7 @@ def _run(
     finally:
         if bar is not None:
             bar.close()
-    return _concat(parts), [_EXPERT_CACHE[(m, max_steps)] for m in maps]
+    return Rollout.concat(parts), trajectories, [_EXPERT_CACHE[(m, max_steps)] for m in maps]
 
 
 def evaluate(
@@ -385,9 +292,10 @@ def evaluate(
         device = _policy_device(policy) or torch.device("cpu")
     device = torch.device(device)
 
-    run, expert = _run(
+    run, trajectories, expert = _run(
         policy, maps, max_steps, batch_size, device, int(seed), progress, label or "evaluate"
     )
+    accuracy = run.accuracy()
     episodes = []
     for i, spec in enumerate(maps):
         steps = int(run.steps[i])
@@ -407,9 +315,10 @@ def evaluate(
                 "steps": steps,
                 "expert_steps": expert_steps,
                 "expert_success": expert_ok,
-                "agree_steps": int(run.agree[i]),
-                "class_accuracy": int(run.agree[i]) / steps if steps else math.nan,
+                "scored_steps": int(run.scored_steps[i]),
+                "agree_steps": int(run.agree_steps[i]),
+                "class_accuracy": float(accuracy[i]),
                 "astar_ratio": ratio,
             }
         )
-    return EvalResult(episodes, max_steps=max_steps, trajectories=run.trajectories, label=label)
+    return EvalResult(episodes, max_steps=max_steps, trajectories=trajectories, label=label)

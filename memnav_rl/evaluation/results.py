@@ -50,6 +50,8 @@ EPISODE_FIELDS: tuple[str, ...] = (
 _INT_FIELDS = ("index", "length", "orientation", "width", "steps", "expert_steps", "agree_steps")
 _BOOL_FIELDS = ("success", "collision", "truncated", "expert_success")
 _FLOAT_FIELDS = ("class_accuracy", "astar_ratio")
+# How a printed accuracy is weighted, by the ``accuracy`` argument of EvalResult.table.
+_WEIGHTING_NAMES = {"episode": "mean of episodes", "step": "steps pooled"}
 
 # Expert path lengths already measured: (MapSpec, max_steps) -> (steps, success).
 
@@ -62,16 +64,38 @@ class Trajectory:
         positions: ``[T + 1, 2]`` int64 ``(row, col)`` cells, the start first.
         actions: ``[T]`` int64 actions of the policy.
         expert_actions: ``[T]`` int64 labels of the expert for the same history.
+        expert_reachable: ``[T]`` bool, whether the expert had a path to the goal at each
+            step (the steps that count toward accuracy); ``None`` when not recorded.
     """
 
     positions: np.ndarray
     actions: np.ndarray
     expert_actions: np.ndarray
+    expert_reachable: np.ndarray | None = None
 
 
 def _nanmean(values: Iterable[float]) -> float:
     arr = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
     return float(arr.mean()) if arr.size else math.nan
+
+
+def _accuracies(episodes: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode ``class_accuracy`` and its weight in the step-pooled accuracy.
+
+    The weight is ``scored_steps`` (the steps that counted); rows read from CSV or written
+    by hand may lack it and weigh ``steps``, the same number on the grid's maps, where the
+    expert always has a path. Episodes whose accuracy is NaN (no step counted) get weight 0.
+    """
+    acc = np.array([e["class_accuracy"] for e in episodes], dtype=np.float64)
+    w = np.array([e.get("scored_steps", e["steps"]) for e in episodes], dtype=np.float64)
+    w[np.isnan(acc)] = 0.0
+    return acc, w
+
+
+def _pooled(acc: np.ndarray, weights: np.ndarray) -> float:
+    """``accuracy_steps``: ``sum(w * acc) / sum(w)`` over the episodes that counted."""
+    keep = weights > 0
+    return float(np.average(acc[keep], weights=weights[keep])) if keep.any() else math.nan
 
 
 @dataclass
@@ -120,14 +144,18 @@ class EvalResult:
 
         Args:
             confidence: coverage of the intervals.
-            accuracy: ``"episode"`` (mean of per-episode accuracies, each map weighs the
-                same) or ``"step"`` (all steps pooled, long episodes weigh more).
+            accuracy: the weighting of ``class_acc_pct``: ``"episode"`` (mean of
+                per-episode accuracies, each map weighs the same; ``accuracy_episodes``)
+                or ``"step"`` (the counted steps of all episodes pooled, long episodes
+                weigh more; ``accuracy_steps``).
             n_resamples, seed: of the episode bootstrap.
 
         Returns:
             Rows (Parallel Walls first) with ``kind``, ``map_type``, ``episodes``,
             ``successes``, ``success_pct`` and ``success_pct_ci`` (Wilson, percent),
-            ``class_acc_pct`` and ``class_acc_pct_ci`` (bootstrap over episodes, percent),
+            ``class_acc_pct`` and ``class_acc_pct_ci`` (bootstrap over episodes, percent,
+            weighted as ``accuracy`` says), ``accuracy_episodes_pct`` and
+            ``accuracy_steps_pct`` (both weightings, percent),
             ``astar_ratio`` (mean over successful episodes; NaN if none) and
             ``astar_ratio_ci`` (bootstrap over them).
         """
@@ -139,10 +167,10 @@ class EvalResult:
             n = len(eps)
             k = sum(bool(e["success"]) for e in eps)
             lo, hi = wilson_interval(k, n, confidence)
-            acc = np.array([e["class_accuracy"] for e in eps], dtype=np.float64)
-            weights = np.array([e["steps"] for e in eps], dtype=np.float64)
+            acc, weights = _accuracies(eps)
+            by_episode, by_step = _nanmean(acc), _pooled(acc, weights)
             w = None if accuracy == "episode" else weights
-            acc_mean = float(np.average(acc, weights=w))
+            acc_mean = by_episode if accuracy == "episode" else by_step
             acc_lo, acc_hi = bootstrap_interval(acc, w, confidence, n_resamples, seed)
             ratios = np.array([e["astar_ratio"] for e in eps], dtype=np.float64)
             ratio_mean = _nanmean(ratios)
@@ -157,6 +185,8 @@ class EvalResult:
                     "success_pct_ci": (100.0 * lo, 100.0 * hi),
                     "class_acc_pct": 100.0 * acc_mean,
                     "class_acc_pct_ci": (100.0 * acc_lo, 100.0 * acc_hi),
+                    "accuracy_episodes_pct": 100.0 * by_episode,
+                    "accuracy_steps_pct": 100.0 * by_step,
                     "astar_ratio": ratio_mean,
                     "astar_ratio_ci": (r_lo, r_hi),
                 }
@@ -172,8 +202,9 @@ class EvalResult:
 
         Returns:
             Rows with ``length``, ``kind`` (``"all"`` when pooled), ``episodes``,
-            ``success_pct``, ``class_acc_pct`` (mean of per-episode accuracies) and
-            ``astar_ratio`` (mean over successful episodes, NaN if none).
+            ``success_pct``, ``class_acc_pct`` (mean of per-episode accuracies, also as
+            ``accuracy_episodes_pct``), ``accuracy_steps_pct`` (the counted steps pooled)
+            and ``astar_ratio`` (mean over successful episodes, NaN if none).
 
         >>> rows = [dict(kind="cul_de_sac", length=20, success=False, steps=9,
         ...              class_accuracy=0.5, astar_ratio=float("nan")),
@@ -188,13 +219,16 @@ class EvalResult:
         out = []
         for length in sorted({int(e["length"]) for e in eps}):
             group = [e for e in eps if int(e["length"]) == length]
+            acc, weights = _accuracies(group)
             out.append(
                 {
                     "length": length,
                     "kind": kind or "all",
                     "episodes": len(group),
                     "success_pct": 100.0 * sum(bool(e["success"]) for e in group) / len(group),
-                    "class_acc_pct": 100.0 * _nanmean(e["class_accuracy"] for e in group),
+                    "class_acc_pct": 100.0 * _nanmean(acc),
+                    "accuracy_episodes_pct": 100.0 * _nanmean(acc),
+                    "accuracy_steps_pct": 100.0 * _pooled(acc, weights),
                     "astar_ratio": _nanmean(e["astar_ratio"] for e in group),
                 }
             )
@@ -203,14 +237,18 @@ class EvalResult:
     def to_markdown(self, confidence: float = 0.95, accuracy: str = "episode") -> str:
         """The per-map-type table as GitHub markdown, intervals in brackets.
 
+        The accuracy column's header names its weighting (``accuracy``, as in :meth:`table`).
+
         >>> rows = [dict(kind="parallel_walls", length=3, success=True, steps=8,
         ...              class_accuracy=1.0, astar_ratio=1.0)]
         >>> print(EvalResult(rows, max_steps=200).to_markdown().splitlines()[2])
         | Parallel Walls | 1 | 100.0 [20.7, 100.0] | 100.0 [100.0, 100.0] | 1.000 [1.000, 1.000] |
         """
         pct = round(100 * confidence)
+        weighting = _WEIGHTING_NAMES.get(accuracy, accuracy)
         lines = [
-            f"| Map Type | Episodes | Success (%) [{pct}% CI] | Class. Acc (%) [{pct}% CI] "
+            f"| Map Type | Episodes | Success (%) [{pct}% CI] "
+            f"| Class. Acc, {weighting} (%) [{pct}% CI] "
             f"| A* Ratio [{pct}% CI] |",
             "|---|---|---|---|---|",
         ]
@@ -227,6 +265,9 @@ class EvalResult:
         """Write the episode rows (columns :data:`EPISODE_FIELDS`, after ``extra``'s keys).
 
         ``extra`` adds constant columns, e.g. ``{"arch": "dnc", "test_set": "extrap"}``.
+        ``scored_steps`` is not a column: on the grid maps of
+        :class:`~memnav_rl.envs.MapSpec` the expert always has a path, so it equals
+        ``steps``, which rows read back weigh by.
         """
         extra = dict(extra or {})
         if self.label is not None:
@@ -340,12 +381,16 @@ def comparison_markdown(
     paper = PAPER_RESULTS.get(test_set, {}) if test_set else {}
     if test_set:
         head = (
-            "| Model | Map Type | Success % (ours) | Success % (paper) | Class. Acc % (ours) "
+            "| Model | Map Type | Success % (ours) | Success % (paper) "
+            f"| Class. Acc % (ours, {_WEIGHTING_NAMES['episode']}) "
             "| Class. Acc % (paper) | A* Ratio (ours) | A* Ratio (paper) |"
         )
         sep = "|---|---|---|---|---|---|---|---|"
     else:
-        head = "| Model | Map Type | Success % | Class. Acc % | A* Ratio |"
+        head = (
+            f"| Model | Map Type | Success % | Class. Acc % ({_WEIGHTING_NAMES['episode']}) "
+            "| A* Ratio |"
+        )
         sep = "|---|---|---|---|---|"
     lines = [head, sep]
     for label, result in results.items():

@@ -19,10 +19,13 @@ episodes (:data:`SE2_MAX_STEPS`). Per episode:
   itself (:class:`~memnav_rl.experts.SE2ExpertPolicy`) on the same map.
 - ``path_ratio``: ``path_length / expert_path_length`` when both succeed (NaN
   otherwise), the SE(2) reading of the paper's A* ratio.
-- ``agreement``: the share of the policy's steps whose action matches the expert's label
-  for that history: the same primitive, or, for continuous actions, ``(v, ω)`` within
-  ``tolerance`` in both components. ``action_error``: the mean ``|a − a_expert|`` over
-  steps and components (continuous only; NaN for primitives).
+- ``scored_steps``: the steps that count toward agreement: those where the expert had a
+  path (``"expert_reachable"``; the rule of :mod:`memnav_rl.evaluation.rollout`).
+- ``agree_steps``, ``agreement``: the counted steps whose action matches the expert's
+  label for that history (the same primitive, or, for continuous actions, ``(v, ω)``
+  within ``tolerance`` in both components), and their share of ``scored_steps`` (NaN
+  when none counted). ``action_error``: the mean ``|a − a_expert|`` over the counted
+  steps and the components (continuous only; NaN for primitives).
 
 :class:`SE2EvalResult` aggregates the episodes per map type (as Tables III–IV) and per
 obstacle length (as Fig. 5). :class:`SE2Validation` is the cheap version used during
@@ -43,12 +46,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
 from memnav_rl.evaluation.confidence import wilson_interval
 from memnav_rl.evaluation.eval_sets import EVAL_SET_NAMES, EvalSet
-from memnav_rl.evaluation.metrics import _with_expert
+from memnav_rl.evaluation.metrics import _check_maps, _with_expert
+from memnav_rl.evaluation.rollout import REACHABLE_KEY, Rollout, accuracy_steps, rollout_episodes
 from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
 
 __all__ = [
@@ -96,18 +100,6 @@ def _check_action(action: object) -> str:
     return str(action)
 
 
-def _check_maps(maps: object) -> list[MapSpec]:
-    if isinstance(maps, (str, bytes)) or not isinstance(maps, Sequence) or not maps:
-        raise ValueError(
-            f"maps must be a non-empty sequence of MapSpec (e.g. se2_eval_set('interp').maps), "
-            f"got {maps!r:.80}"
-        )
-    bad = [i for i, m in enumerate(maps) if not isinstance(m, MapSpec)]
-    if bad:
-        raise ValueError(f"maps must hold MapSpec only; item {bad[0]} is {type(maps[bad[0]]).__name__}")
-    return list(maps)
-
-
 def _check_positive_int(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -132,13 +124,12 @@ def se2_labelled_env(
 
 
 @dataclass
-class _Rollout:
-    success: np.ndarray
-    collision: np.ndarray
-    steps: np.ndarray
-    agree: np.ndarray
-    abs_error: np.ndarray
-    path: np.ndarray
+class _Run:
+    """A :class:`~memnav_rl.evaluation.rollout.Rollout` with the SE(2) extras, arrays ``[B]``."""
+
+    counts: Rollout
+    abs_error: np.ndarray  # sum over counted steps of the mean |a - a_expert| (continuous)
+    path: np.ndarray  # metres driven
 
 
 def _rollout(
@@ -147,21 +138,14 @@ def _rollout(
     action: str,
     max_steps: int,
     tolerance: float,
-) -> _Rollout:
-    """The first episode of every env of ``env``; arrays ``[B]``."""
+) -> _Run:
+    """The first episode of every env of ``env``, scored against ``action``'s label."""
     batch = env.batch_size[0]
     label_key = _LABEL_KEYS[action]
-    td = env.reset()
-    active = torch.ones(batch, dtype=torch.bool)
-    success = torch.zeros(batch, dtype=torch.bool)
-    collision = torch.zeros(batch, dtype=torch.bool)
-    steps = torch.zeros(batch, dtype=torch.long)
-    agree = torch.zeros(batch, dtype=torch.long)
     abs_error = torch.zeros(batch, dtype=torch.float64)
     path = torch.zeros(batch, dtype=torch.float64)
-    xy = td.get("pose")[:, :2].double()
-    for _ in range(max_steps):
-        td = policy(td)
+
+    def agree(td: TensorDictBase) -> torch.Tensor:
         act = td.get("action", None)
         if act is None:
             raise ValueError(f"policy did not write 'action' (keys: {sorted(map(str, td.keys()))})")
@@ -180,32 +164,23 @@ def _rollout(
                     f"with action='continuous' the policy's 'action' must be [{batch}, 2] float, "
                     f"got {act.dtype} {tuple(act.shape)}"
                 )
-            diff = (act.detach().double() - label.double()).abs()
-            match = (diff <= tolerance).all(-1)
-            abs_error += torch.where(active, diff.mean(-1), torch.zeros_like(abs_error))
+            match = ((act.detach().double() - label.double()).abs() <= tolerance).all(-1)
         td.set("action", act.detach())
-        td.set("_step", active.clone())
-        td = env.step(td)
-        nxt = td.get("next")
-        done = nxt.get("done").reshape(batch)
-        terminated = nxt.get("terminated").reshape(batch)
-        reward = nxt.get("reward").reshape(batch)
-        new_xy = nxt.get("pose")[:, :2].double()
-        path += torch.where(active, torch.linalg.vector_norm(new_xy - xy, dim=-1), 0.0)
-        xy = new_xy
-        steps += active.long()
-        agree += (active & match).long()
-        ended = active & done
-        success |= ended & terminated & (reward > 0)
-        collision |= ended & terminated & (reward < 0)
-        active = active & ~done
-        if not bool(active.any()):
-            break
-        td = step_mdp(td, exclude_done=False)
-    return _Rollout(
-        success.numpy(), collision.numpy(), steps.numpy(), agree.numpy(), abs_error.numpy(),
-        path.numpy(),
-    )
+        return match
+
+    def record(td: TensorDictBase, active: torch.Tensor) -> None:
+        xy = td.get("pose")[:, :2].double()
+        new_xy = td.get(("next", "pose"))[:, :2].double()
+        path.add_(torch.where(active, torch.linalg.vector_norm(new_xy - xy, dim=-1), 0.0))
+        if action == "continuous":
+            # the action error follows the accuracy rule: counted steps only
+            flag = td.get(REACHABLE_KEY, None)
+            counted = active if flag is None else active & flag.reshape(batch).bool()
+            diff = (td.get("action").double() - td.get(label_key).double()).abs()
+            abs_error.add_(torch.where(counted, diff.mean(-1), 0.0))
+
+    counts = rollout_episodes(env, policy, max_steps, agree=agree, on_step=record)
+    return _Run(counts, abs_error.numpy(), path.numpy())
 
 
 def _freeze(kwargs: Mapping[str, Any] | None) -> tuple:
@@ -216,15 +191,20 @@ class SE2Validation:
     """Greedy success rate and agreement with the SE(2) expert on fixed maps.
 
     The ``validator`` of :class:`~memnav_rl.trainers.AsyncDAgger` for ``SE2NavEnv``: each
-    map is driven once; ``"accuracy"`` is the agreement of :func:`evaluate_se2` (same
-    primitive, or ``(v, ω)`` within ``tolerance``) over all steps driven.
+    map is driven once; the accuracy is the agreement of :func:`evaluate_se2` (same
+    primitive, or ``(v, ω)`` within ``tolerance``) over the steps that count (the expert
+    had a path; :mod:`memnav_rl.evaluation.rollout`).
 
-    Returns ``{"success", "accuracy", "collision", "episodes"}`` (fractions, and a count).
+    Returns ``{"success", "accuracy", "accuracy_steps", "accuracy_episodes", "collision",
+    "episodes"}`` (fractions, and a count): ``"accuracy_steps"`` pools the counted steps
+    of all maps, ``"accuracy_episodes"`` is the mean of the per-map accuracies, and
+    ``"accuracy"`` (what the trainer ranks checkpoints by) is ``"accuracy_steps"``, or 0.0
+    where no step counted.
 
     >>> from memnav_rl.experts import SE2ExpertPolicy
     >>> val = SE2Validation([MapSpec("cul_de_sac", 4, 0)], action="primitives", max_steps=200)
     >>> val(SE2ExpertPolicy("primitives"))
-    {'success': 1.0, 'accuracy': 1.0, 'collision': 0.0, 'episodes': 1.0}
+    {'success': 1.0, 'accuracy': 1.0, 'accuracy_steps': 1.0, 'accuracy_episodes': 1.0, 'collision': 0.0, 'episodes': 1.0}
     """
 
     def __init__(
@@ -256,10 +236,15 @@ class SE2Validation:
             env.close()
             if isinstance(policy, torch.nn.Module) and was_training is not None:
                 policy.train(was_training)
+        counts = run.counts
+        pooled = counts.accuracy_steps
         return {
-            "success": float(run.success.mean()),
-            "accuracy": float(run.agree.sum() / max(int(run.steps.sum()), 1)),
-            "collision": float(run.collision.mean()),
+            "success": float(counts.success.mean()),
+            # the step-pooled accuracy; 0.0 when no step counted, so it stays ordered
+            "accuracy": 0.0 if math.isnan(pooled) else pooled,
+            "accuracy_steps": pooled,
+            "accuracy_episodes": counts.accuracy_episodes,
+            "collision": float(counts.collision.mean()),
             "episodes": float(len(self.maps)),
         }
 
@@ -322,7 +307,7 @@ def evaluate_se2(
     env_kwargs = dict(env_kwargs or {})
     dt = float(env_kwargs.get("dt", 0.5))
     frozen = _freeze(env_kwargs)
-    parts: list[_Rollout] = []
+    parts: list[_Run] = []
     was_training = policy.training if isinstance(policy, torch.nn.Module) else None
     if was_training is not None:
         policy.eval()
@@ -337,7 +322,9 @@ def evaluate_se2(
                         ref = _rollout(env, SE2ExpertPolicy(action), action, max_steps, tolerance)
                     finally:
                         env.close()
-                    for k, n, ok, length in zip(keys, ref.steps, ref.success, ref.path):
+                    for k, n, ok, length in zip(
+                        keys, ref.counts.steps, ref.counts.success, ref.path
+                    ):
                         _EXPERT_CACHE[k] = (int(n), bool(ok), float(length))
                 env = se2_labelled_env(chunk, action, max_steps, policy, seed, env_kwargs)
                 try:
@@ -351,7 +338,10 @@ def evaluate_se2(
     finally:
         if was_training is not None:
             policy.train(was_training)
-    run = _Rollout(*(np.concatenate([getattr(p, f) for p in parts]) for f in _Rollout.__annotations__))
+    run = Rollout.concat([p.counts for p in parts])
+    path = np.concatenate([p.path for p in parts])
+    abs_error = np.concatenate([p.abs_error for p in parts])
+    agreement = run.accuracy()
     episodes = []
     for i, spec in enumerate(maps):
         steps = int(run.steps[i])
@@ -368,16 +358,18 @@ def evaluate_se2(
                 "truncated": not (success or collision),
                 "steps": steps,
                 "time_to_goal": steps * dt if success else math.nan,
-                "path_length": float(run.path[i]),
+                "path_length": float(path[i]),
                 "expert_steps": expert_steps,
                 "expert_success": expert_ok,
                 "expert_path_length": expert_path,
-                "path_ratio": float(run.path[i]) / expert_path
+                "path_ratio": float(path[i]) / expert_path
                 if success and expert_ok and expert_path > 0
                 else math.nan,
-                "agreement": int(run.agree[i]) / steps if steps else math.nan,
-                "action_error": float(run.abs_error[i]) / steps
-                if action == "continuous" and steps
+                "scored_steps": int(run.scored_steps[i]),
+                "agree_steps": int(run.agree_steps[i]),
+                "agreement": float(agreement[i]),
+                "action_error": float(abs_error[i]) / int(run.scored_steps[i])
+                if action == "continuous" and run.scored_steps[i]
                 else math.nan,
             }
         )
@@ -393,6 +385,22 @@ def _nanmean(values: Sequence[float]) -> float:
     return float(np.mean(vals)) if vals else math.nan
 
 
+def _pooled_agreement(rows: list[dict[str, Any]]) -> float:
+    """``accuracy_steps`` of the rows; rows read from older JSON lack the counts and are
+    rebuilt from ``agreement`` and ``steps`` (NaN where a row has neither)."""
+    agree, scored = [], []
+    for r in rows:
+        if "scored_steps" in r:
+            agree.append(r["agree_steps"])
+            scored.append(r["scored_steps"])
+        elif "steps" in r and not math.isnan(r["agreement"]):
+            agree.append(r["agreement"] * r["steps"])
+            scored.append(r["steps"])
+        else:
+            return math.nan
+    return accuracy_steps(agree, scored)
+
+
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(rows)
     wins = sum(r["success"] for r in rows)
@@ -406,6 +414,7 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "path_ratio": _nanmean([r["path_ratio"] for r in rows]),
         "time_to_goal": _nanmean([r["time_to_goal"] for r in rows]),
         "agreement": _nanmean([r["agreement"] for r in rows]),
+        "agreement_steps": _pooled_agreement(rows),
         "action_error": _nanmean([r["action_error"] for r in rows]),
     }
 
@@ -427,7 +436,9 @@ class SE2EvalResult:
     Aggregates (:meth:`summary`, :meth:`table`, :meth:`by_length`) give ``success``,
     ``collision`` and ``truncated`` as fractions of episodes (``success_ci``: the 95 %
     Wilson interval), ``path_ratio`` and ``time_to_goal`` (seconds) as means over the
-    successful episodes, ``agreement`` and ``action_error`` as means over episodes.
+    successful episodes, ``agreement`` and ``action_error`` as means over episodes
+    (``accuracy_episodes``), and ``agreement_steps``: the counted steps of all episodes
+    pooled (``accuracy_steps``).
     """
 
     episodes: list[dict[str, Any]]
@@ -460,7 +471,7 @@ class SE2EvalResult:
 
     def to_markdown(self) -> str:
         """The per-kind table as Markdown."""
-        head = "| Map type | Episodes | Success % | Collision % | Path ratio | Time to goal (s) | Agreement % |"
+        head = "| Map type | Episodes | Success % | Collision % | Path ratio | Time to goal (s) | Agreement, mean of episodes % |"
         lines = [head, "|---|---|---|---|---|---|---|"]
         for row in self.table():
             name = _KIND_NAMES.get(row["kind"], "All")

@@ -43,6 +43,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
+from memnav_rl._rollout import rollout_episodes
 from memnav_rl.modules.window_state import WindowStateCollector
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.trainers.backends import CollectorBackend, make_backend
@@ -330,11 +331,15 @@ class GreedyValidation:
 
     Each environment of ``env_fn()`` (a batched env with the ``AStarExpert`` transform,
     e.g. ``GridNavEnv(maps, batch_size=[len(maps)], sampling="cycle")``) runs its first
-    episode with ``argmax`` actions; later episodes are ignored.
+    episode with ``argmax`` actions, in the loop of :func:`evaluate`
+    (:func:`memnav_rl.evaluation.rollout.rollout_episodes`), so both count the same steps.
 
     Returns ``{"success": fraction of episodes ending in the goal (reward +1),
-    "accuracy": fraction of steps with a reachable goal whose action equals the expert's,
-    "episodes": number of environments}``.
+    "accuracy_steps": fraction of the counted steps (the expert had a path) whose action
+    equals the expert's, pooled over episodes, "accuracy_episodes": the mean of the
+    per-episode fractions (``evaluate``'s table weighting), "accuracy": what checkpoints
+    are ranked by, ``accuracy_steps`` (0.0 where no step counted), "episodes": number of
+    environments}``.
 
     >>> from torchrl.envs import TransformedEnv
     >>> from memnav_rl.envs import GridNavEnv, MapSpec
@@ -343,7 +348,7 @@ class GreedyValidation:
     >>> val = GreedyValidation(lambda: TransformedEnv(
     ...     GridNavEnv(maps, batch_size=[2], sampling="cycle"), AStarExpert()), max_steps=100)
     >>> val(ExpertPolicy())
-    {'success': 1.0, 'accuracy': 1.0, 'episodes': 2.0}
+    {'success': 1.0, 'accuracy': 1.0, 'accuracy_steps': 1.0, 'accuracy_episodes': 1.0, 'episodes': 2.0}
     """
 
     def __init__(self, env_fn: Callable[[], EnvBase], max_steps: int = 200) -> None:
@@ -363,35 +368,16 @@ class GreedyValidation:
         policy.eval()
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                td = env.reset()
-                n = int(td.batch_size.numel())
-                alive = torch.ones(td.batch_size, dtype=torch.bool)
-                success = torch.zeros(td.batch_size, dtype=torch.bool)
-                correct = torch.zeros((), dtype=torch.long)
-                counted = torch.zeros((), dtype=torch.long)
-                for _ in range(self.max_steps):
-                    td = policy(td)
-                    expert = td.get("expert_action")
-                    valid = alive.clone()
-                    reachable = td.get("expert_reachable", default=None)
-                    if reachable is not None:
-                        valid &= reachable.reshape(valid.shape)
-                    correct += ((td.get("action") == expert) & valid).sum()
-                    counted += valid.sum()
-                    td, td_next = env.step_and_maybe_reset(td)
-                    done = td.get(("next", "done")).reshape(alive.shape)
-                    reward = td.get(("next", "reward")).reshape(alive.shape)
-                    success |= alive & done & (reward > 0)
-                    alive &= ~done
-                    if not alive.any():
-                        break
-                    td = td_next
+                run = rollout_episodes(env, policy, self.max_steps)
         finally:
             policy.train(was_training)
+        pooled = run.accuracy_steps
         return {
-            "success": float(success.float().mean()),
-            "accuracy": float(correct) / max(int(counted), 1),
-            "episodes": float(n),
+            "success": float(run.success.mean()),
+            "accuracy": 0.0 if math.isnan(pooled) else pooled,
+            "accuracy_steps": pooled,
+            "accuracy_episodes": run.accuracy_episodes,
+            "episodes": float(len(run.steps)),
         }
 
     def close(self) -> None:

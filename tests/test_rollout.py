@@ -1,0 +1,247 @@
+"""Tests for memnav_rl._rollout (public as memnav_rl.evaluation.rollout): the one greedy
+rollout loop under validation, ``evaluate`` and ``evaluate_se2``, and its accuracy rule."""
+
+import ast
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import memnav_rl
+from memnav_rl.envs import GridNavEnv, MapSpec
+from memnav_rl.evaluation import SE2Validation, eval_set, evaluate, evaluate_se2
+from memnav_rl.evaluation.rollout import (
+    Rollout,
+    accuracy_episodes,
+    accuracy_steps,
+    rollout_episodes,
+)
+from memnav_rl.experts import AStarExpert, ExpertPolicy
+from memnav_rl.modules import make_policy
+from memnav_rl.trainers import GreedyValidation
+
+MAX_STEPS = 60
+
+
+class _WalledGoal(MapSpec):
+    """A paper map with a wall across the whole map one cell before the goal.
+
+    The goal cannot be reached. The expert counts unknown cells as free, so it has a path
+    until its scans have shown it the whole wall; from then on ``"expert_reachable"`` is
+    False and its label is the fixed one. The override is on ``build_canonical`` so that
+    the env's lidar (traced on the canonical map, then turned) sees the wall too.
+    """
+
+    def build_canonical(self):
+        grid, start, goal = super().build_canonical()
+        grid[:, goal[1] - 1] = True
+        return grid, start, goal
+
+
+PAPER_MAPS = [
+    MapSpec("parallel_walls", 3, 0),
+    MapSpec("cul_de_sac", 5, 90),
+    MapSpec("cul_de_sac", 3, 180),
+    MapSpec("parallel_walls", 7, 270),
+]
+# the scripted walker below heads for the wall on the first two, the expert on all three
+WALLED = [
+    _WalledGoal("parallel_walls", 2, 0),
+    _WalledGoal("parallel_walls", 4, 0),
+    _WalledGoal("cul_de_sac", 3, 90),
+]
+MAPS = PAPER_MAPS + WALLED
+
+
+class _Script(torch.nn.Module):
+    """The action at step ``t`` is ``actions[min(t, len - 1)]`` (read from ``"step_count"``)."""
+
+    def __init__(self, actions):
+        super().__init__()
+        self.register_buffer("actions", torch.tensor(actions, dtype=torch.int64))
+
+    def forward(self, step_count):
+        return self.actions[step_count.reshape(-1).clamp(max=len(self.actions) - 1)]
+
+
+def _script():
+    # a detour up and back, a step left, then straight on (the axis' direction on a turned
+    # map differs, so each map sees a different mix of agreeing and disagreeing steps)
+    return TensorDictModule(_Script([1, 1, 2, 0, 1, 3, 1]), ["step_count"], ["action"])
+
+
+def _lstm():
+    torch.manual_seed(0)
+    return make_policy("lstm", hidden=16)
+
+
+POLICIES = {"expert": ExpertPolicy, "script": _script, "lstm": _lstm}
+
+
+def _env(maps, max_steps):
+    return TransformedEnv(
+        GridNavEnv(maps, batch_size=[len(maps)], max_steps=max_steps, seed=0, sampling="cycle"),
+        AStarExpert(),
+    )
+
+
+def _alone(spec, policy, max_steps):
+    """An independent run of one map: TorchRL's own ``env.rollout`` until the episode ends."""
+    primer = getattr(policy, "make_tensordict_primer", lambda: None)()
+    transforms = [AStarExpert()] + ([primer] if primer is not None else [])
+    env = TransformedEnv(GridNavEnv([spec], batch_size=[1], max_steps=max_steps, seed=0),
+                         Compose(*transforms))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(max_steps, policy)
+    return (td["action"][0].numpy(), td["expert_action"][0].numpy(),
+            td["expert_reachable"][0, :, 0].numpy(), float(td["next", "reward"][0, -1]))
+
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_validation_and_evaluate_give_the_same_success_and_accuracy(name):
+    """On paper maps and walled-goal maps (steps without an expert path), the trainer's
+    validation and ``evaluate`` agree on success and on the accuracy under each
+    weighting, and both equal a hand count from the episodes' recorded actions, labels
+    and reachability, which an independent per-map ``env.rollout`` reproduces."""
+    policy = POLICIES[name]()
+    result = evaluate(policy, MAPS, MAX_STEPS)
+    val = GreedyValidation(functools.partial(_env, MAPS, MAX_STEPS), MAX_STEPS)(policy)
+
+    agree, scored, wins = [], [], []
+    for spec, e, tr in zip(MAPS, result.episodes, result.trajectories):
+        actions, labels, reachable, last_reward = _alone(spec, policy, MAX_STEPS)
+        np.testing.assert_array_equal(tr.actions, actions)
+        np.testing.assert_array_equal(tr.expert_actions, labels)
+        np.testing.assert_array_equal(tr.expert_reachable, reachable)
+        hits = int(((actions == labels) & reachable).sum())
+        assert (e["steps"], e["scored_steps"], e["agree_steps"]) == (
+            len(actions), int(reachable.sum()), hits)
+        if reachable.any():
+            assert e["class_accuracy"] == pytest.approx(hits / reachable.sum())
+        else:
+            assert math.isnan(e["class_accuracy"])
+        assert e["success"] == (last_reward > 0)
+        agree.append(hits)
+        scored.append(int(reachable.sum()))
+        wins.append(last_reward > 0)
+
+    assert val["episodes"] == len(MAPS)
+    assert val["success"] == pytest.approx(np.mean(wins))
+    pooled = sum(agree) / sum(scored)
+    per_episode = np.mean([a / s for a, s in zip(agree, scored) if s])
+    assert val["accuracy_steps"] == pytest.approx(pooled) == val["accuracy"]
+    assert val["accuracy_episodes"] == pytest.approx(per_episode)
+    # the table's columns under both weightings, per kind, from the same hand count
+    for row in result.table():
+        idx = [i for i, m in enumerate(MAPS) if m.kind == row["kind"]]
+        a, s = [agree[i] for i in idx], [scored[i] for i in idx]
+        assert row["accuracy_steps_pct"] == pytest.approx(100 * sum(a) / sum(s))
+        assert row["accuracy_episodes_pct"] == pytest.approx(
+            100 * np.mean([x / y for x, y in zip(a, s) if y]))
+        assert row["class_acc_pct"] == row["accuracy_episodes_pct"]
+    assert result.table(accuracy="step")[0]["class_acc_pct"] == pytest.approx(
+        result.table()[0]["accuracy_steps_pct"])
+
+
+def test_the_walled_goal_maps_have_steps_without_an_expert_path_and_the_rule_matters():
+    """The maps above do exercise the rule: on the walled-goal maps some steps do not
+    count, and counting them would change the scripted walker's accuracy."""
+    n = len(PAPER_MAPS)
+    result = evaluate(_script(), MAPS, MAX_STEPS)
+    walled = result.episodes[n : n + 2]
+    assert all(0 < e["scored_steps"] < e["steps"] for e in walled)
+    assert all(e["scored_steps"] == e["steps"] for e in result.episodes[:n])
+    every_step = [float((tr.actions == tr.expert_actions).mean()) for tr in result.trajectories[n : n + 2]]
+    assert every_step != pytest.approx([e["class_accuracy"] for e in walled])
+    # the expert walks up to the wall on every walled map, and agrees with its own labels
+    expert = evaluate(ExpertPolicy(), WALLED, MAX_STEPS)
+    assert all(0 < e["scored_steps"] < e["steps"] for e in expert.episodes)
+    assert [e["class_accuracy"] for e in expert.episodes] == [1.0] * len(WALLED)
+    assert not any(e["success"] for e in expert.episodes)
+
+
+def test_on_the_paper_maps_every_step_counts():
+    """The expert's map holds only walls it saw and a paper map's free space is
+    connected, so it always has a path: on the interpolation set every step counts and
+    ``class_accuracy`` is ``agree_steps / steps`` as before the rule was written down."""
+    torch.manual_seed(0)
+    s = eval_set("interp")
+    result = evaluate(make_policy("ff", hidden=16), s.maps, s.max_steps)
+    assert all(e["scored_steps"] == e["steps"] for e in result.episodes)
+    assert [e["class_accuracy"] for e in result.episodes] == [
+        e["agree_steps"] / e["steps"] for e in result.episodes
+    ]
+    assert len({e["class_accuracy"] for e in result.episodes}) > 3  # not a trivial policy
+
+
+def test_se2_validation_and_evaluation_give_the_same_success_and_accuracy():
+    maps = [MapSpec("cul_de_sac", 4, 0), MapSpec("parallel_walls", 4, 90)]
+    straight = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], dtype=torch.int64),
+                                ["observation"], ["action"])
+    val = SE2Validation(maps, action="primitives", max_steps=100)(straight)
+    result = evaluate_se2(straight, maps, 100, action="primitives")
+    eps = result.episodes
+    assert val["success"] == pytest.approx(np.mean([e["success"] for e in eps]))
+    agree, scored = [e["agree_steps"] for e in eps], [e["scored_steps"] for e in eps]
+    assert val["accuracy_steps"] == pytest.approx(sum(agree) / sum(scored))
+    assert val["accuracy_episodes"] == pytest.approx(np.nanmean([e["agreement"] for e in eps]))
+    assert result.summary()["agreement_steps"] == pytest.approx(val["accuracy_steps"])
+    assert 0 < val["accuracy_steps"] < 1
+
+
+def test_rollout_accuracies_under_both_weightings_by_hand():
+    run = Rollout(
+        success=np.array([True, False, False]),
+        collision=np.array([False, True, False]),
+        truncated=np.array([False, False, True]),
+        steps=np.array([4, 10, 3]),
+        scored_steps=np.array([4, 6, 0]),
+        agree_steps=np.array([4, 3, 0]),
+    )
+    np.testing.assert_array_equal(run.accuracy(), [1.0, 0.5, np.nan])
+    assert run.accuracy_steps == pytest.approx(7 / 10)
+    assert run.accuracy_episodes == pytest.approx(0.75)  # the episode with nothing counted is left out
+    both = Rollout.concat([run, run])
+    assert both.steps.tolist() == [4, 10, 3, 4, 10, 3] and both.accuracy_steps == run.accuracy_steps
+    assert math.isnan(accuracy_steps([0], [0])) and math.isnan(accuracy_episodes([0], [0]))
+
+
+def test_only_running_envs_step_and_later_episodes_never_start():
+    """A finished env stays where its episode ended (partial steps): its step count and
+    position do not move while the others run on."""
+    maps = [MapSpec("parallel_walls", 3, 0), MapSpec("cul_de_sac", 9, 0)]
+    env = _env(maps, 200)
+    last = {}
+
+    def record(td, active):
+        last["count"] = td.get(("next", "step_count")).reshape(-1).clone()
+
+    with torch.no_grad():
+        run = rollout_episodes(env, ExpertPolicy(), 200, on_step=record)
+    assert run.success.tolist() == [True, True] and run.steps[0] < run.steps[1]
+    assert last["count"].tolist() == run.steps.tolist()
+
+
+def test_the_primitive_sits_below_every_wing_and_the_trainers_do_not_import_evaluation():
+    """The import chain runs one way: ``_rollout`` imports no memnav_rl module, and no
+    trainer module imports ``memnav_rl.evaluation``."""
+    root = Path(memnav_rl.__file__).parent
+
+    def imports(path):
+        names = []
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.append(node.module)
+            elif isinstance(node, ast.Import):
+                names += [a.name for a in node.names]
+        return names
+
+    assert not [n for n in imports(root / "_rollout.py") if n.startswith("memnav_rl")]
+    for path in (root / "trainers").glob("*.py"):
+        assert not [n for n in imports(path) if n.startswith("memnav_rl.evaluation")], path
