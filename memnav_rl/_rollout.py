@@ -128,6 +128,19 @@ class Rollout:
         """Mean of the per-episode accuracies (:func:`accuracy_episodes`)."""
         return accuracy_episodes(self.agree_steps, self.scored_steps)
 
+    def scores(self) -> dict[str, float]:
+        """What the validators report: ``{"success", "accuracy", "accuracy_steps",
+        "accuracy_episodes"}``. ``"success"`` is the fraction of episodes that reached the
+        goal; ``"accuracy"``, what the trainer ranks checkpoints by, is ``accuracy_steps``,
+        or 0.0 where no step counted, so that ranking stays a total order."""
+        pooled = self.accuracy_steps
+        return {
+            "success": float(self.success.mean()),
+            "accuracy": 0.0 if np.isnan(pooled) else pooled,
+            "accuracy_steps": pooled,
+            "accuracy_episodes": self.accuracy_episodes,
+        }
+
     @staticmethod
     def concat(parts: Sequence[Rollout]) -> Rollout:
         """The rollouts of consecutive chunks of envs, as one."""

@@ -210,6 +210,13 @@ def test_rollout_accuracies_under_both_weightings_by_hand():
     both = Rollout.concat([run, run])
     assert both.steps.tolist() == [4, 10, 3, 4, 10, 3] and both.accuracy_steps == run.accuracy_steps
     assert math.isnan(accuracy_steps([0], [0])) and math.isnan(accuracy_episodes([0], [0]))
+    assert run.scores() == pytest.approx(
+        {"success": 1 / 3, "accuracy": 0.7, "accuracy_steps": 0.7, "accuracy_episodes": 0.75})
+    # nothing counted: the ranked "accuracy" is 0.0, the named weightings say NaN
+    none = Rollout.concat([Rollout(*(getattr(run, f)[2:] for f in Rollout.__dataclass_fields__))])
+    scores = none.scores()
+    assert scores["accuracy"] == 0.0 and math.isnan(scores["accuracy_steps"])
+    assert math.isnan(scores["accuracy_episodes"])
 
 
 def test_only_running_envs_step_and_later_episodes_never_start():

@@ -236,15 +236,9 @@ class SE2Validation:
             env.close()
             if isinstance(policy, torch.nn.Module) and was_training is not None:
                 policy.train(was_training)
-        counts = run.counts
-        pooled = counts.accuracy_steps
         return {
-            "success": float(counts.success.mean()),
-            # the step-pooled accuracy; 0.0 when no step counted, so it stays ordered
-            "accuracy": 0.0 if math.isnan(pooled) else pooled,
-            "accuracy_steps": pooled,
-            "accuracy_episodes": counts.accuracy_episodes,
-            "collision": float(counts.collision.mean()),
+            **run.counts.scores(),
+            "collision": float(run.counts.collision.mean()),
             "episodes": float(len(self.maps)),
         }
 

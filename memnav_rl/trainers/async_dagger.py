@@ -371,14 +371,7 @@ class GreedyValidation:
                 run = rollout_episodes(env, policy, self.max_steps)
         finally:
             policy.train(was_training)
-        pooled = run.accuracy_steps
-        return {
-            "success": float(run.success.mean()),
-            "accuracy": 0.0 if math.isnan(pooled) else pooled,
-            "accuracy_steps": pooled,
-            "accuracy_episodes": run.accuracy_episodes,
-            "episodes": float(len(run.steps)),
-        }
+        return {**run.scores(), "episodes": float(len(run.steps))}
 
     def close(self) -> None:
         if self._env is not None and not self._env.is_closed:
