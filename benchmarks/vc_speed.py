@@ -22,9 +22,9 @@ import time
 import numpy as np
 import qpsolvers
 
-from memnav_rl.evaluation.enclosing_ball import min_enclosing_ball
-from memnav_rl.evaluation.svm import linear_svm
-from memnav_rl.evaluation.vc import estimate_vc
+from memnav_rl.evaluation.generalization.enclosing_ball import min_enclosing_ball
+from memnav_rl.evaluation.generalization.svm import linear_svm
+from memnav_rl.evaluation.generalization.vc import estimate_vc
 
 COUNTS = (492, 588, 600, 500)  # paper Table II: down, right, up, left
 

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from memnav_rl.evaluation.vc import (
+
+from memnav_rl.evaluation.generalization.vc import (
     ACTION_NAMES,
     VCDataset,
     VCEstimate,
@@ -35,7 +36,6 @@ from memnav_rl.evaluation.vc import (
     estimate_vc,
     vc_table,
 )
-
 from memnav_rl.evaluation.paper_tables import PAPER_TABLE_II
 from memnav_rl.modules import ARCHS, make_policy
 from memnav_rl.trainers.checkpoint import ensure_writable_dir, load_policy

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from memnav_rl.evaluation.enclosing_ball import Ball, min_enclosing_ball
+from memnav_rl.evaluation.generalization.enclosing_ball import Ball, min_enclosing_ball
 
 
 def _check_ball(ball: Ball, points: np.ndarray, rtol: float = 1e-8) -> None:

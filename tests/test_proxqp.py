@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import qpsolvers
 
-from memnav_rl.evaluation.proxqp import solve_dense
+from memnav_rl.evaluation.generalization.proxqp import solve_dense
 
 
 def test_equality_constrained_qp_matches_the_kkt_solution():

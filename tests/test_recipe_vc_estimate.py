@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from memnav_rl.evaluation.vc import collect_vc_dataset, estimate_vc
+from memnav_rl.evaluation.generalization.vc import collect_vc_dataset, estimate_vc
 from memnav_rl.modules import make_policy
 from memnav_rl.trainers.checkpoint import save_checkpoint
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 from sklearn.svm import SVC
 
-from memnav_rl.evaluation.svm import SVMResult, linear_svm
+from memnav_rl.evaluation.generalization.svm import SVMResult, linear_svm
 
 
 def _primal(res_w: np.ndarray, res_b: float, x: np.ndarray, y: np.ndarray, c: float) -> float:
@@ -263,7 +263,7 @@ def test_features_too_large_for_float64_name_the_scale():
 
 
 def test_dual_and_active_set_routes_give_the_same_answer(monkeypatch):
-    import memnav_rl.evaluation.svm as svm
+    import memnav_rl.evaluation.generalization.svm as svm
 
     x, y = _blobs(300, 5, 1.5, 3)
     dual = linear_svm(x, y)  # C·spread² in [1, 1e4]: ProxQP's decomposition goes first
@@ -304,7 +304,7 @@ def test_repeated_points_at_a_large_scale_are_solved():
 
 
 def test_merged_active_set_equals_the_dual_and_sklearn_on_repeated_points(monkeypatch):
-    import memnav_rl.evaluation.svm as svm
+    import memnav_rl.evaluation.generalization.svm as svm
 
     x, y = _repeated(300, 4, 40, 2, signal=2.0)
     dual = linear_svm(x, y)
@@ -327,7 +327,7 @@ def test_a_degenerate_bias_only_optimum_by_hand(monkeypatch):
     and b = the majority's sign, where F = ½|w|² + C·Σ hinge = 2C·(minority count). A whole
     class then sits on its margin, more held points than coordinates, and the least-norm
     multipliers leave [0, C]: the active set cycled there (RuntimeError after 1200 rounds)."""
-    import memnav_rl.evaluation.svm as svm
+    import memnav_rl.evaluation.generalization.svm as svm
 
     def failing(*args, **kwargs):
         raise RuntimeError("failed")

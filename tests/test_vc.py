@@ -9,9 +9,14 @@ from tensordict.nn import TensorDictModule
 from torchrl.modules import set_recurrent_mode
 
 from memnav_rl.envs import map_set
-from memnav_rl.evaluation.enclosing_ball import min_enclosing_ball
+from memnav_rl.evaluation.generalization.enclosing_ball import min_enclosing_ball
+from memnav_rl.evaluation.generalization.vc import (
+    VCEstimate,
+    collect_vc_dataset,
+    estimate_vc,
+    vc_table,
+)
 from memnav_rl.evaluation.metrics import evaluate
-from memnav_rl.evaluation.vc import VCEstimate, collect_vc_dataset, estimate_vc, vc_table
 from memnav_rl.experts import ExpertPolicy
 from memnav_rl.modules import make_policy
 

@@ -118,3 +118,15 @@ def test_bad_normalize_and_all_constant_units_are_named():
         estimate_vc(x, y, class_names=NAMES, normalize="unit")
     with pytest.raises(ValueError, match="all 2 units are constant"):
         estimate_vc(np.ones((6, 2)), np.arange(6) % 3, class_names=NAMES, normalize="per_unit")
+
+
+def test_the_modules_old_paths_name_the_same_modules():
+    import memnav_rl.evaluation.enclosing_ball as old_ball
+    import memnav_rl.evaluation.proxqp as old_qp
+    import memnav_rl.evaluation.svm as old_svm
+    import memnav_rl.evaluation.vc as old_vc
+    from memnav_rl.evaluation import generalization
+
+    assert old_vc is generalization.vc and old_svm is generalization.svm
+    assert old_ball is generalization.enclosing_ball and old_qp is generalization.proxqp
+    assert old_vc.estimate_vc is estimate_vc
