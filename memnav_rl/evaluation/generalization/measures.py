@@ -103,8 +103,9 @@ def normalized_margins(features: Any, logits: Any, labels: Any, readout_weight: 
 
     >>> feats = [[0.0], [2.0]]
     >>> A = [[1.0], [-1.0]]  # logits (x, -x): boundary at x = 0
-    >>> normalized_margins(feats, [[0.0, 0.0], [2.0, -2.0]], [0, 0], A).tolist()  # spread 1
-    [0.0, 1.0]
+    >>> # x = 2 lies 2 from the boundary; the features' spread (their std) is 1
+    >>> normalized_margins(feats, [[0.0, 0.0], [2.0, -2.0]], [0, 0], A).tolist()
+    [0.0, 2.0]
     """
     f = _as_logits(logits)
     y = _labels_for(f, labels)

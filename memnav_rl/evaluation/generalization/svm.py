@@ -42,6 +42,7 @@ import scipy.linalg
 import scipy.optimize
 import threadpoolctl
 
+from memnav_rl._checks import _as_signs
 from memnav_rl.evaluation.generalization.proxqp import solve_dense
 
 __all__ = ["SVMResult", "linear_svm"]
@@ -100,24 +101,6 @@ def _as_matrix(x: Any) -> np.ndarray:
         raise ValueError(f"X must be finite; X[{bad[0]}, {bad[1]}] = {arr[bad[0], bad[1]]}")
     return arr
 
-
-def _as_labels(y: Any, n: int) -> np.ndarray:
-    if hasattr(y, "detach"):
-        y = y.detach().cpu().numpy()
-    arr = np.asarray(y)
-    if arr.shape != (n,):
-        raise ValueError(f"y must have shape [N] = ({n},) to match X, got shape {arr.shape}")
-    if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number):
-        raise TypeError(f"y must hold the numbers -1 and +1, got dtype {arr.dtype}")
-    values = np.unique(arr)
-    if not np.all(np.isin(values, (-1, 1))):
-        raise ValueError(f"y must contain only -1 and +1, got values {values[:10].tolist()}")
-    if values.size < 2:
-        raise ValueError(
-            f"y must contain both classes -1 and +1, got only {values.tolist()} "
-            "(a one-class SVM has no separating hyperplane)"
-        )
-    return arr.astype(np.float64)
 
 
 def _solve_dual(
@@ -596,7 +579,7 @@ def linear_svm(
         if not (isinstance(value, (int, float)) and 0.0 < value < 1.0):
             raise ValueError(f"{name} must be a float in (0, 1), got {value!r}")
     x = _as_matrix(X)
-    labels = _as_labels(y, x.shape[0])
+    labels = _as_signs("y", y, x.shape[0])
     n, dim = x.shape
     xn, mean, k = _normalise(x)
     log_c = math.log10(float(C)) + 2 * k * math.log10(2.0)

@@ -36,6 +36,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from memnav_rl._checks import _as_labels, _fmt, _int_at_least
 from memnav_rl.envs import MapSpec, map_set
 from memnav_rl.evaluation.generalization.enclosing_ball import Ball, min_enclosing_ball
 from memnav_rl.evaluation.generalization.svm import SVMResult, linear_svm
@@ -183,11 +184,6 @@ class VCEstimate:
         return vc_table({model: self})
 
 
-def _fmt(value: float, digits: int) -> str:
-    if math.isinf(value):
-        return "inf"
-    return f"{value:,.{digits}f}"
-
 
 def vc_table(estimates: dict[str, VCEstimate]) -> str:
     """Markdown Table II for several models: ``{model name: VCEstimate}``.
@@ -219,27 +215,12 @@ def vc_table(estimates: dict[str, VCEstimate]) -> str:
             values = ["absent" if cell is None else get(cell) for cell in cells]
             return f"| {label} | " + " | ".join(values) + " |"
 
-        lines.append(row(f"{model} ({est.radius:.2f}) | η_est", lambda r: _fmt(r.eta, 1)))
-        lines.append(row(" | margin", lambda r: _fmt(r.margin, 2)))
+        lines.append(row(f"{model} ({est.radius:.2f}) | η_est", lambda r: _fmt(r.eta, 1, missing="nan", grouping=True)))
+        lines.append(row(" | margin", lambda r: _fmt(r.margin, 2, missing="nan", grouping=True)))
         lines.append(row(" | nSV", lambda r: str(r.n_support)))
         lines.append(row(" | Training Err. (%)", lambda r: f"{r.train_error:.1f}"))
     return "\n".join(lines)
 
-
-def _as_labels(labels: Any, n: int, num_classes: int) -> np.ndarray:
-    if hasattr(labels, "detach"):
-        labels = labels.detach().cpu().numpy()
-    arr = np.asarray(labels)
-    if arr.shape != (n,):
-        raise ValueError(f"labels must have shape [N] = ({n},) to match features, got {arr.shape}")
-    if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"labels must be integers in 0..{num_classes - 1}, got dtype {arr.dtype}")
-    if arr.size and (arr.min() < 0 or arr.max() >= num_classes):
-        raise ValueError(
-            f"labels must lie in 0..{num_classes - 1} (one per class name), "
-            f"got values from {arr.min()} to {arr.max()}"
-        )
-    return arr.astype(np.int64)
 
 
 def _normalized(x: np.ndarray, normalize: str | None) -> tuple[np.ndarray, int]:
@@ -302,12 +283,12 @@ def estimate_vc(
     >>> est = estimate_vc(feats, [0, 0, 1, 1], class_names=("near", "far"))
     >>> est.radius, round(est["near"].margin, 6), round(est["near"].eta, 6)
     (2.0, 1.0, 4.0)
-    >>> big = estimate_vc(10 * feats, [0, 0, 1, 1], class_names=("near", "far"))
-    >>> round(big["near"].eta, 6)  # the same hyperplanes, ten times the scale
-    100.0
-    >>> unit = estimate_vc(10 * feats, [0, 0, 1, 1], class_names=("near", "far"), normalize="radius")
-    >>> unit.radius, round(unit["near"].eta, 6)  # on unit radius, whatever the scale
-    (1.0, 4.0)
+    >>> small = estimate_vc(0.1 * feats, [0, 0, 1, 1], class_names=("near", "far"))
+    >>> round(small["near"].eta, 6)  # the same classes, a tenth of the scale: C = 1 is now soft
+    0.0144
+    >>> [round(estimate_vc(s * feats, [0, 0, 1, 1], class_names=("near", "far"),
+    ...                    normalize="radius")["near"].eta, 6) for s in (0.1, 1.0, 10.0)]
+    [1.0, 1.0, 1.0]
     """
     names = tuple(str(name) for name in class_names)
     if len(names) < 2 or len(set(names)) != len(names):
@@ -323,7 +304,7 @@ def estimate_vc(
     if normalize is not None:
         x, dropped = _normalized(x, normalize)
         ball = min_enclosing_ball(x)
-    y = _as_labels(labels, n, len(names))
+    y = _as_labels("labels", labels, n, len(names))
     counts = np.bincount(y, minlength=len(names))
     for label, name in enumerate(names):
         if counts[label] == 0 or counts[label] == n:
@@ -409,11 +390,6 @@ def _episode_maps(maps: Sequence[MapSpec] | str, episodes: int, seed: int) -> li
         order.extend(rng.permutation(len(pool)).tolist())
     return [pool[i] for i in order[:episodes]]
 
-
-def _positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 def _drive_expert(
@@ -509,9 +485,9 @@ def collect_vc_dataset(
     """
     if not callable(policy):
         raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
-    episodes = _positive_int("episodes", episodes)
-    max_steps = _positive_int("max_steps", max_steps)
-    batch_size = min(_positive_int("batch_size", batch_size), episodes)
+    episodes = _int_at_least("episodes", episodes)
+    max_steps = _int_at_least("max_steps", max_steps)
+    batch_size = min(_int_at_least("batch_size", batch_size), episodes)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an int, got {seed!r}")
     if device is None:
