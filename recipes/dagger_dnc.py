@@ -20,14 +20,22 @@ architecture, NaN weights), is refused before any work with a one-line error and
 code 2. A changed ``optim.lr`` (or other optimizer setting) on resume is applied, and said;
 so is an L2 setting (``loss.l2_lambda``, ``l2_norm``, ``l2_group``) of a policy with an L2
 group that differs from the checkpoint's, with the override that keeps the checkpoint's value.
+A config value the recipe cannot run with (``env.seed=abc``, ``model.arch=foo``) is refused
+the same way, before any work: one line naming the key, the value and what is accepted,
+exit code 2; ``HYDRA_FULL_ERROR=1`` shows the traceback instead.
+
+The ``env`` config group picks the env's builder module once (:data:`ENVS`): the same
+functions (``make_env``, ``make_validator``, ``make_evaluator``, ...) for every robot.
 """
 
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import NoReturn
 
 import hydra
@@ -36,7 +44,6 @@ import torch
 import utils  # recipes/utils.py: the builders (the script's folder is on sys.path)
 from omegaconf import DictConfig, OmegaConf
 
-from memnav_rl.objectives import DAggerLoss
 from memnav_rl.trainers import (
     AsyncDAgger,
     WorkerError,
@@ -46,11 +53,28 @@ from memnav_rl.trainers import (
 )
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143, "worker": 1}
+#: The builder module of each ``env`` config group (``config/env/<name>.yaml``'s ``name``).
+ENVS: dict[str, ModuleType] = {"grid": utils, "se2": se2_utils}
 
 
-def _fail(message: str) -> NoReturn:
+def _fail(message: str, err: BaseException | None = None) -> NoReturn:
+    """One line on stderr and exit code 2; with ``HYDRA_FULL_ERROR=1``, ``err`` is raised
+    instead, so Hydra prints its whole traceback."""
+    if err is not None and os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise err
     print(f"dagger_dnc.py: error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def _checked(cfg: DictConfig) -> ModuleType:
+    """The env's builder module, once every config value has been checked."""
+    try:
+        env = ENVS[utils.check_choice("env.name", cfg.env.get("name", "grid"), tuple(ENVS))]
+        utils.check_config(cfg)
+        env.check_env(cfg.env)
+    except utils.ConfigError as err:
+        _fail(str(err), err)
+    return env
 
 
 def _resume_command(last: Path) -> str:
@@ -76,65 +100,28 @@ def _backend_options(collector: DictConfig) -> dict:
     return section
 
 
-@hydra.main(version_base="1.3", config_path="config", config_name="dagger_dnc")
-def main(cfg: DictConfig) -> None:
-    t0 = time.perf_counter()
-    torch.manual_seed(cfg.env.seed)
-    run_dir = Path(cfg.logger.log_dir).absolute() / (cfg.logger.exp_name or f"dagger_{cfg.model.arch}")
-    # Fail now, not at the first validation, if the outputs cannot be written.
-    try:
-        ensure_writable_dir(run_dir / "checkpoints", "logger.log_dir")
-        if cfg.logger.backend:
-            ensure_writable_dir(run_dir / "logs", "logger.log_dir")
-    except ValueError as err:
-        _fail(str(err))
+def _make_trainer(cfg: DictConfig, env: ModuleType, run_dir: Path) -> AsyncDAgger:
+    """Algorithm 1's pieces: the global parameters theta (the policy), the loss and its
+    optimizer, the learners' envs on the workers, the validator and the logger."""
     config = OmegaConf.to_container(cfg, resolve=True)
-    se2 = cfg.env.get("name", "grid") == "se2"  # env=se2: SE2NavEnv + SE2Expert
-
-    # Global shared parameters theta: the policy; J, the update counter, lives in the trainer.
-    policy = utils.make_policy({**cfg.model, **se2_utils.policy_kwargs(cfg.env)} if se2 else cfg.model)
-    config["model"] = dict(policy.config)
-    # L2 acts on a group: dnc_reg's own memory/LSTM group (loss.l2_group=auto) or the LSTM
-    # layer (l2_group=lstm); archs without a group ignore loss.l2_lambda. l2_norm=decoupled
-    # moves the penalty from the loss into the optimizer (AdamW weight decay on the group).
-    l2_norm = str(cfg.loss.get("l2_norm", "mean"))
-    group = utils.l2_group(policy, str(cfg.loss.get("l2_group", "auto")))
-    decoupled = l2_norm == "decoupled"
-    objective = se2_utils.loss_kwargs(cfg.env, cfg.loss) if se2 else {}
-    loss = DAggerLoss(
-        policy,
-        l2_lambda=cfg.loss.l2_lambda if group else None,
-        l2_params=group or None,
-        l2_norm="sum" if decoupled else l2_norm,
-        mask_unreachable=cfg.loss.mask_unreachable,
-        reduction=cfg.loss.reduction,
-        **objective,
-    )
-    weight_decay = 0.0
-    if decoupled and group:
-        weight_decay = float(loss.l2_lambda)  # loss.l2_lambda, or the policy's own (null)
-        loss = DAggerLoss(
-            policy,
-            l2_lambda=0.0,
-            l2_params=group,
-            mask_unreachable=cfg.loss.mask_unreachable,
-            reduction=cfg.loss.reduction,
-            **objective,
+    try:  # settings that clash (l2_group=lstm on an FF, decoupled decay with RMSProp): one line
+        policy = utils.make_policy({**cfg.model, **env.policy_kwargs(cfg.env)})
+        loss, group, weight_decay = utils.make_loss(
+            policy, cfg.loss, **env.loss_kwargs(cfg.env, cfg.loss), label_key=env.label_key(cfg.env)
         )
-    if se2:  # the label the loss fits (and the expert mixing copies)
-        loss.set_keys(expert_action=se2_utils.label_key(cfg.env))
-    optimizer = utils.make_optimizer(policy, cfg.optim, decay_params=group, weight_decay=weight_decay)
-    window = cfg.collector.window
-    try:  # an unknown backend, or ray not installed: one line, before any work
+        optimizer = utils.make_optimizer(policy, cfg.optim, decay_params=group, weight_decay=weight_decay)
+    except ValueError as err:
+        _fail(str(err), err)
+    config["model"] = dict(policy.config)
+    try:  # ray not installed, or bad backend options: one line, before any work
         backend = make_backend(cfg.collector.get("backend", "local"), **_backend_options(cfg.collector))
     except (ValueError, ImportError) as err:
-        _fail(f"collector.backend: {err}")
-    trainer = AsyncDAgger(
+        _fail(f"collector.backend: {err}", err)
+    return AsyncDAgger(
         policy,
-        se2_utils.make_env(cfg.env) if se2
-        else utils.make_env(cfg.env.train_maps, cfg.env.envs_per_worker, cfg.env.max_steps),
+        env.make_env(cfg.env),
         num_workers=cfg.collector.num_workers,
-        frames_per_batch=cfg.env.envs_per_worker * window,  # B learners x j_max steps
+        frames_per_batch=cfg.env.envs_per_worker * cfg.collector.window,  # B learners x j_max steps
         total_frames=cfg.collector.total_frames,
         mode=cfg.collector.mode,
         backend=backend,
@@ -142,9 +129,7 @@ def main(cfg: DictConfig) -> None:
         optimizer=optimizer,
         beta=utils.make_beta(cfg.loss.beta),
         max_grad_norm=cfg.optim.max_grad_norm,
-        validator=se2_utils.make_validator(cfg.env) if se2 else utils.make_validator(
-            utils.maps_from(cfg.env.val_maps, cfg.env.val_stride), cfg.env.val_max_steps
-        ),
+        validator=env.make_validator(cfg.env),
         validate_every=cfg.logger.validate_every,
         checkpoint_dir=run_dir / "checkpoints",
         config=config,
@@ -153,19 +138,68 @@ def main(cfg: DictConfig) -> None:
         progress_bar=cfg.logger.progress_bar,
         seed=cfg.env.seed,
     )
+
+
+def _resume(trainer: AsyncDAgger, cfg: DictConfig) -> None:
+    """Continue from ``+resume=<checkpoint>``, saying what differs from the checkpoint."""
+    try:  # refused before any worker starts: another optimizer, arch, NaN weights, ...
+        ckpt = trainer.resume(cfg.resume)
+    except (ValueError, FileNotFoundError) as err:
+        _fail(f"cannot resume from +resume={cfg.resume}: {err}", err)
+    for change in ckpt["optimizer_changes"]:
+        print(f"resume: optimizer {change['key']} = {change['applied']!r} applied "
+              f"(the checkpoint had {change['checkpoint']!r})")
+    # archs without an L2 group ignore the loss.l2_* settings: nothing to say for them
+    has_group = bool(utils.l2_group(trainer.policy, str(cfg.loss.get("l2_group", "auto"))))
+    saved_loss = (ckpt.get("config") or {}).get("loss") or {} if has_group else {}
+    for key in ("l2_lambda", "l2_norm", "l2_group"):  # a default may have moved since
+        if key in saved_loss and saved_loss[key] != cfg.loss.get(key):
+            print(f"resume: loss.{key} = {cfg.loss.get(key)!r} applied (the checkpoint had "
+                  f"{saved_loss[key]!r}; pass loss.{key}={saved_loss[key]} to keep it)")
+
+
+def _stop(trainer: AsyncDAgger, err: BaseException) -> NoReturn:
+    """A stop signal or a failed worker: say where the run stopped and how to resume it."""
+    if trainer.stop_reason == "worker":
+        print(f"\n{err}", file=sys.stderr)
+    frames = int(trainer.counters["frames"])
+    where = trainer.stop_checkpoint
+    print(f"dagger_dnc.py: stopped by {trainer.stop_reason} at {frames:,} frames "
+          f"({int(trainer.counters['updates']):,} updates); "
+          + (f"resume with: {_resume_command(where)}" if where else "no checkpoint written"),
+          file=sys.stderr, flush=True)
+    sys.exit(EXIT_CODES[trainer.stop_reason])
+
+
+def _evaluate(cfg: DictConfig, env: ModuleType, run_dir: Path) -> None:
+    """The best checkpoint on ``eval.set``: the paper-style table, and its episodes on disk."""
+    try:
+        policy, _ = load_policy(run_dir / "checkpoints" / "best.pt")
+        result = env.make_evaluator(cfg.env, cfg.eval.set)(policy, label=cfg.model.arch)
+    except KeyboardInterrupt:
+        print(f"\ndagger_dnc.py: final evaluation interrupted; training is complete "
+              f"(checkpoints in {run_dir / 'checkpoints'})", file=sys.stderr)
+        sys.exit(130)
+    print(f"\n{cfg.model.arch} on the {cfg.eval.set} maps (best checkpoint):\n")
+    print(result.to_markdown())
+    print(f"\nepisodes:    {env.save_result(result, run_dir / f'eval_{cfg.eval.set}')}")
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="dagger_dnc")
+def main(cfg: DictConfig) -> None:
+    t0 = time.perf_counter()
+    env = _checked(cfg)  # env=grid | se2: its builders; every value checked before any work
+    torch.manual_seed(cfg.env.seed)
+    run_dir = Path(cfg.logger.log_dir).absolute() / (cfg.logger.exp_name or f"dagger_{cfg.model.arch}")
+    try:  # fail now, not at the first validation, if the outputs cannot be written
+        ensure_writable_dir(run_dir / "checkpoints", "logger.log_dir")
+        if cfg.logger.backend:
+            ensure_writable_dir(run_dir / "logs", "logger.log_dir")
+    except ValueError as err:
+        _fail(str(err), err)
+    trainer = _make_trainer(cfg, env, run_dir)  # theta; J, the update counter, lives in the trainer
     if cfg.get("resume"):
-        try:  # refused before any worker starts: another optimizer, arch, NaN weights, ...
-            ckpt = trainer.resume(cfg.resume)
-        except (ValueError, FileNotFoundError) as err:
-            _fail(f"cannot resume from +resume={cfg.resume}: {err}")
-        for change in ckpt["optimizer_changes"]:
-            print(f"resume: optimizer {change['key']} = {change['applied']!r} applied "
-                  f"(the checkpoint had {change['checkpoint']!r})")
-        saved_loss = (ckpt.get("config") or {}).get("loss") or {} if group else {}
-        for key in ("l2_lambda", "l2_norm", "l2_group"):  # a default may have moved since
-            if key in saved_loss and saved_loss[key] != cfg.loss.get(key):
-                print(f"resume: loss.{key} = {cfg.loss.get(key)!r} applied (the checkpoint had "
-                      f"{saved_loss[key]!r}; pass loss.{key}={saved_loss[key]} to keep it)")
+        _resume(trainer, cfg)
     frames_before = int(trainer.counters["frames"])
 
     # Algorithm 1, for every learner at once.
@@ -180,39 +214,16 @@ def main(cfg: DictConfig) -> None:
     except (KeyboardInterrupt, WorkerError, SystemError) as err:
         if trainer.stop_reason is None:
             raise
-        if trainer.stop_reason == "worker":
-            print(f"\n{err}", file=sys.stderr)
-        frames = int(trainer.counters["frames"])
-        where = trainer.stop_checkpoint
-        print(f"dagger_dnc.py: stopped by {trainer.stop_reason} at {frames:,} frames "
-              f"({int(trainer.counters['updates']):,} updates); "
-              + (f"resume with: {_resume_command(where)}" if where else "no checkpoint written"),
-              file=sys.stderr, flush=True)
-        sys.exit(EXIT_CODES[trainer.stop_reason])
-    train_s = time.perf_counter() - t0
+        _stop(trainer, err)
 
+    train_s = time.perf_counter() - t0
     frames_now = int(trainer.counters["frames"]) - frames_before
     print(f"\ntrained {frames_now:,} frames ({int(trainer.counters['frames']):,} in all, "
           f"{int(trainer.counters['updates']):,} updates) in {train_s:.0f} s "
           f"({frames_now / train_s:.0f} frames/s overall)")
     print(f"validation: {trainer.last_validation}")
-    best = run_dir / "checkpoints" / "best.pt"
     if cfg.eval.enabled:
-        try:
-            policy_best, _ = load_policy(best)
-            evaluator = (
-                se2_utils.make_evaluator(cfg.env, cfg.eval.set, cfg.env.get("eval_kind"))
-                if se2 else utils.make_evaluator(cfg.eval.set)
-            )
-            result = evaluator(policy_best, label=cfg.model.arch)
-        except KeyboardInterrupt:
-            print(f"\ndagger_dnc.py: final evaluation interrupted; training is complete "
-                  f"(checkpoints in {run_dir / 'checkpoints'})", file=sys.stderr)
-            sys.exit(130)
-        print(f"\n{cfg.model.arch} on the {cfg.eval.set} maps (best checkpoint):\n")
-        print(result.to_markdown())
-        if se2:
-            print(f"\nepisodes:    {result.to_json(run_dir / f'eval_{cfg.eval.set}.json')}")
+        _evaluate(cfg, env, run_dir)
     print(f"\ncheckpoints: {run_dir / 'checkpoints'} (best.pt, last.pt)")
     print(f"logs:        {run_dir / 'logs'}")
     print(f"total time:  {time.perf_counter() - t0:.0f} s")

@@ -1,5 +1,6 @@
 """The SE(2) table of docs/se2.md: short ``env=se2`` DAgger runs of FF, LSTM and DNC on
-cul-de-sacs, each evaluated on the interpolation set's cul-de-sacs (issue 14, "done when").
+cul-de-sacs, each evaluated on the interpolation set's cul-de-sacs (does memory help the
+velocity-actuated robot as it helps the grid robot?).
 
     python recipes/se2_table.py                          # 3 archs x 3 seeds, then the table
     python recipes/se2_table.py --seeds 0 --archs ff lstm
@@ -104,7 +105,7 @@ def sampled_eval(run_dir: Path, draws: int) -> list[Path]:
         return paths
     cfg = yaml.safe_load((run_dir / "hydra" / ".hydra" / "config.yaml").read_text())
     policy, _ = load_policy(run_dir / "checkpoints" / "best.pt")
-    evaluate = se2_utils.make_evaluator(cfg["env"], cfg["eval"]["set"], cfg["env"].get("eval_kind"))
+    evaluate = se2_utils.make_evaluator(cfg["env"], cfg["eval"]["set"])  # env.eval_kind's maps
     for k, path in enumerate(paths):
         if not path.is_file():
             evaluate(policy, label=cfg["model"]["arch"], exploration="sampled", sample_seed=k).to_json(path)
@@ -140,7 +141,7 @@ def _mean_success(out: Path, arch: str, seeds: list[int], sampled: bool) -> floa
 
 def _versus_ff(out: Path, archs: list[str], seeds: list[int], draws: int) -> str:
     """Whether each memory arch's mean success over seeds is above the FF's (greedy, and
-    sampled with ``draws``): the issue's "done when"."""
+    sampled with ``draws``): the question the table answers."""
     if "ff" not in archs:
         return ""
     parts = []

@@ -1,29 +1,49 @@
-"""Builders of the DAgger recipe for ``env=se2``: the SE(2) robot of issue 14.
+"""Builders of the DAgger recipe for ``env=se2``: the velocity-actuated robot in SE(2)
+(docs/se2.md).
 
-The counterparts of ``recipes/utils.py``'s grid builders: a picklable worker env
-(``SE2NavEnv`` + ``SE2Expert``), the policy's action head and sizes, the loss's label and
-objective, the validator and the final evaluator. Each takes the ``env`` config section
+The same functions as ``recipes/utils.py``'s grid builders, with the same signatures (that
+module's docstring lists them), for ``SE2NavEnv`` + ``SE2Expert``: a picklable worker env,
+the policy's action head and sizes, the loss's label and objective, the validator, the
+final evaluator and where its episodes go. Each takes the ``env`` config section
 (``recipes/config/env/se2.yaml``).
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
 from torchrl.envs import EnvBase, TransformedEnv
+from utils import (  # recipes/utils.py: the checks and the map filter every env shares
+    check_choice,
+    check_int,
+    check_kind,
+    check_map_set,
+    check_number,
+    check_seed,
+    maps_from,
+    select_kind,
+)
 
-from memnav_rl.envs import MapSpec, SE2NavEnv, map_set
+from memnav_rl.envs import KINDS, MapSpec, SE2NavEnv
 from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
 from memnav_rl.evaluation import SE2Validation, evaluate_se2, se2_eval_set
 from memnav_rl.experts import SE2Expert
 
 ACTIONS = ("primitives", "continuous")
-KINDS = ("cul_de_sac", "parallel_walls")
+#: ``SE2NavEnv``'s start headings: towards the goal, or drawn uniformly.
+START_HEADINGS = ("goal", "random")
+#: ``loss.continuous``: the objectives of the ``(v, ω)`` head.
+CONTINUOUS_OBJECTIVES = ("gaussian_nll", "mse")
 #: The ``env`` keys passed to ``SE2NavEnv`` as they are.
 ENV_KEYS = ("dt", "v_max", "w_max", "robot_radius", "goal_radius", "start_heading")
+
+__all__ = ["ACTIONS", "ENV_KEYS", "KINDS", "action_of", "check_env", "env_kwargs", "label_key",
+           "loss_kwargs", "make_env", "make_evaluator", "make_validator", "maps_of",
+           "policy_kwargs", "save_result"]
 
 
 def action_of(env_cfg: Mapping[str, Any]) -> str:
@@ -34,19 +54,32 @@ def action_of(env_cfg: Mapping[str, Any]) -> str:
     return action
 
 
+def check_env(env_cfg: Mapping[str, Any]) -> None:
+    """Check the ``env=se2`` section (``recipes/config/env/se2.yaml``)."""
+    check_choice("env.action", env_cfg.get("action", "primitives"), ACTIONS)
+    check_seed("env.seed", env_cfg.get("seed", 0))
+    for key in ("train_maps", "val_maps"):
+        check_map_set(f"env.{key}", env_cfg.get(key, "train"))
+    for key in ("train_kind", "eval_kind"):
+        check_kind(f"env.{key}", env_cfg.get(key))
+    for key in ("envs_per_worker", "max_steps", "val_stride", "val_max_steps"):
+        if key in env_cfg:
+            check_int(f"env.{key}", env_cfg[key])
+    for key in ("dt", "v_max", "w_max", "robot_radius", "goal_radius"):
+        check_number(f"env.{key}", env_cfg.get(key), optional=True)
+    if env_cfg.get("start_heading") is not None:
+        check_choice("env.start_heading", env_cfg["start_heading"], START_HEADINGS)
+
+
 def env_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
     """The ``SE2NavEnv`` keyword arguments of ``env_cfg`` (those set, not null)."""
     return {k: env_cfg[k] for k in ENV_KEYS if env_cfg.get(k) is not None}
 
 
 def maps_of(name: str, kind: str | None = None, stride: int = 1) -> list[MapSpec]:
-    """A map set by name, optionally one ``kind`` only, every ``stride``-th map."""
-    if kind is not None and kind not in KINDS:
-        raise ValueError(f"the map kind must be one of {KINDS} or null, got {kind!r}")
-    if not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"stride must be a positive int, got {stride!r}")
-    maps = [m for m in map_set(name) if kind is None or m.kind == kind]
-    return maps[::stride]
+    """A map set by name, optionally one ``kind`` only, every ``stride``-th map
+    (``utils.maps_from``)."""
+    return maps_from(name, stride, kind=kind)
 
 
 def _build_env(maps: list[MapSpec], batch_size: int, max_steps: int, action: str,
@@ -94,7 +127,8 @@ def loss_kwargs(env_cfg: Mapping[str, Any], loss_cfg: Mapping[str, Any]) -> dict
     primitives, ``loss.continuous`` on ``(v, ω)``)."""
     if action_of(env_cfg) == "primitives":
         return {"objective": "cross_entropy"}
-    return {"objective": str(loss_cfg.get("continuous") or "gaussian_nll")}
+    objective = str(loss_cfg.get("continuous") or "gaussian_nll")
+    return {"objective": check_choice("loss.continuous", objective, CONTINUOUS_OBJECTIVES)}
 
 
 def label_key(env_cfg: Mapping[str, Any]) -> str:
@@ -111,20 +145,24 @@ def make_validator(env_cfg: Mapping[str, Any]) -> SE2Validation:
                          env_kwargs(env_cfg))
 
 
-def make_evaluator(env_cfg: Mapping[str, Any], set_name: str = "interp",
-                   kind: str | None = None) -> Callable[..., Any]:
-    """``policy -> SE2EvalResult`` on a test set's maps (of one ``kind``, or all); the
-    returned function also takes ``exploration`` and ``sample_seed`` (:func:`evaluate_se2`)."""
+def make_evaluator(env_cfg: Mapping[str, Any], set_name: str = "interp") -> Callable[..., Any]:
+    """``(policy, label=None) -> SE2EvalResult`` on a test set's maps of ``env.eval_kind``
+    (null: both kinds), with the SE(2) step limits; the returned function also takes
+    ``exploration`` and ``sample_seed`` (:func:`evaluate_se2`)."""
     test = se2_eval_set(set_name)
-    maps: Sequence[MapSpec] = [m for m in test.maps if kind is None or m.kind == kind]
-    if not maps:
-        raise ValueError(f"eval kind {kind!r} leaves no map of set {set_name!r}")
+    maps = select_kind(test.maps, env_cfg.get("eval_kind"), set_name)
     action, kwargs = action_of(env_cfg), env_kwargs(env_cfg)
 
     def run(policy: torch.nn.Module, label: str | None = None, exploration: str = "greedy",
             sample_seed: int = 0):
-        return evaluate_se2(policy, list(maps), test.max_steps, action=action,
+        return evaluate_se2(policy, maps, test.max_steps, action=action,
                             env_kwargs=kwargs, label=label, exploration=exploration,
                             sample_seed=sample_seed)
 
     return run
+
+
+def save_result(result: Any, path_stem: Path) -> Path:
+    """The evaluation's episodes at ``path_stem.json`` (``SE2EvalResult.to_json``; the
+    SE(2) table of ``recipes/se2_table.py`` reads it back)."""
+    return result.to_json(Path(path_stem).with_suffix(".json"))

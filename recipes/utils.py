@@ -1,36 +1,213 @@
-"""Builders for the DAgger recipe: environments, policy, optimizer, beta, validator, logger.
+"""Builders for the DAgger recipe: the grid env's builders, and the policy, optimizer, beta,
+logger and config checks every env shares.
 
-Each takes plain values (or a Hydra config section) and returns a ready TorchRL object, so
+Each takes plain values or a Hydra config section and returns a ready TorchRL object, so
 ``recipes/dagger_dnc.py`` reads like Algorithm 1 and these pieces stay reusable.
+
+An env config group (``recipes/config/env/<name>.yaml``) has one builder module with the
+same functions, each taking that ``env`` section: this one for ``env=grid`` (``GridNavEnv`` +
+``AStarExpert``), ``recipes/se2_utils.py`` for ``env=se2``.
+
+- ``check_env(env_cfg)``: every key of the section checked (:class:`ConfigError`);
+- ``make_env(env_cfg)``: a picklable factory of one worker's env;
+- ``policy_kwargs(env_cfg)``: the ``make_policy`` arguments the env fixes;
+- ``loss_kwargs(env_cfg, loss_cfg)``: the ``DAggerLoss`` objective of the env's action;
+- ``label_key(env_cfg)``: the expert label the loss fits;
+- ``make_validator(env_cfg)``: greedy validation on the section's validation maps;
+- ``make_evaluator(env_cfg, set_name)``: ``(policy, label=None) -> result`` on a test set;
+- ``save_result(result, path_stem)``: the evaluation's episodes on disk.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 from torchrl.envs import EnvBase, TransformedEnv
 
-from memnav_rl.envs import GridNavEnv, MapSpec, map_set
+from memnav_rl.envs import KINDS, MAP_SETS, GridNavEnv, MapSpec, map_set
+from memnav_rl.evaluation.eval_sets import EVAL_SET_NAMES
 from memnav_rl.experts import AStarExpert
+from memnav_rl.modules import ARCHS
 from memnav_rl.modules import make_policy as _make_policy
-from memnav_rl.trainers import GreedyValidation, LinearBeta
+from memnav_rl.objectives import DAggerLoss
+from memnav_rl.objectives.dagger import L2_NORMS
+from memnav_rl.trainers import BACKENDS, GreedyValidation, LinearBeta
 
 OPTIMIZERS = ("rmsprop", "adam")
+#: ``collector.mode``: ``AsyncDAgger``'s modes.
+MODES = ("async", "sync", "single")
+#: ``loss.l2_norm``: the loss's normalisations, or the penalty moved into AdamW.
+L2_SETTINGS = (*L2_NORMS, "decoupled")
+L2_GROUPS = ("auto", "lstm")
+#: ``loss.reduction``: ``DAggerLoss``'s reductions.
+REDUCTIONS = ("window", "step")
+#: ``logger.backend``: TorchRL's loggers, or ``""`` for none.
+LOGGERS = ("csv", "tensorboard", "wandb", "")
 
 
-def maps_from(name: str, stride: int = 1, max_length: int | None = None) -> list[MapSpec]:
-    """A map set by name, every ``stride``-th map, optionally only lengths <= ``max_length``."""
+# ---------------------------------------------------------------- config checks
+class ConfigError(ValueError):
+    """A config value the recipe cannot run with; the message names the key, the value
+    received and what is accepted (``recipes/dagger_dnc.py`` prints it as one line).
+
+    >>> str(ConfigError("model.arch", "foo", "one of ('ff', 'lstm')"))
+    "model.arch must be one of ('ff', 'lstm'), got 'foo'"
+    """
+
+    def __init__(self, key: str, value: Any, accepted: str) -> None:
+        super().__init__(f"{key} must be {accepted}, got {value!r}")
+        self.key, self.value, self.accepted = key, value, accepted
+
+
+def check_choice(key: str, value: Any, allowed: Sequence[Any]) -> Any:
+    """``value`` if it is one of ``allowed``, else :class:`ConfigError`."""
+    # ``True in (1,)`` holds in Python: a bool is only accepted where a bool is allowed.
+    if not any(value == a and type(value) is type(a) for a in allowed):
+        raise ConfigError(key, value, f"one of {tuple(allowed)}")
+    return value
+
+
+def check_int(key: str, value: Any, minimum: int = 1) -> int:
+    """``value`` if it is an int ``>= minimum`` (not a bool), else :class:`ConfigError`."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(key, value, f"an int >= {minimum}")
+    return value
+
+
+def check_number(key: str, value: Any, positive: bool = True, optional: bool = False) -> float | None:
+    """``value`` as a float if it is a finite number ``> 0`` (``>= 0`` with
+    ``positive=False``; ``None`` too with ``optional``), else :class:`ConfigError`."""
+    if value is None and optional:
+        return None
+    accepted = f"a finite number {'> 0' if positive else '>= 0'}" + (" or null" if optional else "")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(key, value, accepted)
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        raise ConfigError(key, value, accepted)
+    return float(value)
+
+
+def check_flag(key: str, value: Any) -> bool:
+    """``value`` if it is a bool, else :class:`ConfigError`."""
+    return check_choice(key, value, (True, False))
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    """Check the sections every env shares (``collector``, ``model``, ``optim``, ``loss``,
+    ``logger``, ``eval``); the env's builder module checks ``env`` (``check_env``).
+
+    >>> try:
+    ...     check_config({"model": {"arch": "foo"}})
+    ... except ConfigError as err:
+    ...     print(err)
+    model.arch must be one of ('ff', 'lstm', 'dnc', 'dnc_reg', 'gru', 'transformer', 'lru'), got 'foo'
+    """
+    section = functools.partial(_section, cfg)
+    collector, model, optim = section("collector"), section("model"), section("optim")
+    loss, logger, evaluation = section("loss"), section("logger"), section("eval")
+    check_choice("model.arch", model.get("arch", "dnc_reg"), ARCHS)
+    if model.get("hidden") is not None:
+        check_int("model.hidden", model["hidden"])
+    check_choice("collector.mode", collector.get("mode", "async"), MODES)
+    check_choice("collector.backend", collector.get("backend", "local"), BACKENDS)
+    for key in ("num_workers", "window", "total_frames"):
+        if key in collector:
+            check_int(f"collector.{key}", collector[key])
+    check_choice("optim.name", str(optim.get("name", "rmsprop")).lower(), OPTIMIZERS)
+    check_number("optim.lr", optim.get("lr", 1e-4))
+    check_number("optim.max_grad_norm", optim.get("max_grad_norm"), optional=True)
+    check_number("loss.l2_lambda", loss.get("l2_lambda"), positive=False, optional=True)
+    check_choice("loss.l2_norm", loss.get("l2_norm", "mean"), L2_SETTINGS)
+    check_choice("loss.l2_group", loss.get("l2_group", "auto"), L2_GROUPS)
+    check_choice("loss.reduction", loss.get("reduction", "window"), REDUCTIONS)
+    check_flag("loss.mask_unreachable", loss.get("mask_unreachable", True))
+    beta = loss.get("beta")
+    if isinstance(beta, Mapping):
+        for key in ("start", "end"):
+            value = check_number(f"loss.beta.{key}", beta.get(key, 0.0), positive=False)
+            if value > 1:
+                raise ConfigError(f"loss.beta.{key}", beta[key], "a number in [0, 1]")
+        check_int("loss.beta.frames", beta.get("frames", 1))
+    elif beta is not None and not 0 <= check_number("loss.beta", beta, positive=False) <= 1:
+        raise ConfigError("loss.beta", beta, "a number in [0, 1] or {start, end, frames}")
+    check_choice("logger.backend", logger.get("backend", "csv") or "", LOGGERS)
+    for key in ("log_every", "validate_every"):
+        if key in logger:
+            check_int(f"logger.{key}", logger[key])
+    check_flag("logger.progress_bar", logger.get("progress_bar", True))
+    check_choice("eval.set", evaluation.get("set", "interp"), EVAL_SET_NAMES)
+    check_flag("eval.enabled", evaluation.get("enabled", True))
+
+
+def _section(cfg: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    section = cfg.get(name)
+    if section is None:
+        return {}
+    if not isinstance(section, Mapping):
+        raise ConfigError(name, section, "a config section")
+    return section
+
+
+def check_seed(key: str, value: Any) -> int:
+    """A seed: an int >= 0 (torch, numpy and the map sets all take it)."""
+    return check_int(key, value, minimum=0)
+
+
+def check_map_set(key: str, value: Any) -> str:
+    """A map set's name (:data:`memnav_rl.envs.MAP_SETS`)."""
+    return check_choice(key, value, MAP_SETS)
+
+
+def check_kind(key: str, value: Any) -> str | None:
+    """An obstacle kind (:data:`memnav_rl.envs.KINDS`) or ``None`` (both kinds)."""
+    return check_choice(key, value, (*KINDS, None))
+
+
+# ---------------------------------------------------------------- maps
+def maps_from(
+    name: str, stride: int = 1, max_length: int | None = None, kind: str | None = None
+) -> list[MapSpec]:
+    """A map set by name, optionally only lengths <= ``max_length`` and one ``kind``, then
+    every ``stride``-th map.
+
+    >>> [(m.kind, m.length) for m in maps_from("train", stride=20, kind="cul_de_sac")]
+    [('cul_de_sac', 2), ('cul_de_sac', 12)]
+    """
     if not isinstance(stride, int) or stride < 1:
         raise ValueError(f"stride must be a positive int, got {stride!r}")
-    maps = map_set(name)
+    if kind is not None and kind not in KINDS:
+        raise ValueError(f"the map kind must be one of {KINDS} or null, got {kind!r}")
+    maps = [m for m in map_set(name) if kind is None or m.kind == kind]
     if max_length is not None:
         maps = [m for m in maps if m.length <= max_length]
         if not maps:
             raise ValueError(f"max_length={max_length} leaves no map of set {name!r}")
     return maps[::stride]
+
+
+def select_kind(maps: Sequence[MapSpec], kind: str | None, set_name: str) -> list[MapSpec]:
+    """The maps of one ``kind`` (all with ``None``); an empty result is refused."""
+    chosen = [m for m in maps if kind is None or m.kind == kind]
+    if not chosen:
+        raise ValueError(f"eval kind {kind!r} leaves no map of set {set_name!r}")
+    return chosen
+
+
+# ---------------------------------------------------------------- the grid env's builders
+def check_env(env_cfg: Mapping[str, Any]) -> None:
+    """Check the ``env=grid`` section (``recipes/config/env/grid.yaml``)."""
+    check_seed("env.seed", env_cfg.get("seed", 0))
+    for key in ("train_maps", "val_maps"):
+        check_map_set(f"env.{key}", env_cfg.get(key, "train"))
+    for key in ("envs_per_worker", "max_steps", "val_stride", "val_max_steps"):
+        if key in env_cfg:
+            check_int(f"env.{key}", env_cfg[key])
+    check_kind("env.eval_kind", env_cfg.get("eval_kind"))
 
 
 def _build_env(
@@ -40,24 +217,65 @@ def _build_env(
     return TransformedEnv(env, AStarExpert())
 
 
-def make_env(
-    maps: Sequence[MapSpec] | str = "train",
-    batch_size: int = 16,
-    max_steps: int = 200,
-    sampling: str = "random",
-    seed: int | None = None,
-) -> Callable[[], EnvBase]:
-    """A picklable factory of one worker's env: ``GridNavEnv`` + ``AStarExpert``.
+def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
+    """A picklable factory of one worker's env: ``GridNavEnv`` on ``env.train_maps``
+    (``env.envs_per_worker`` envs, ``env.max_steps``) + ``AStarExpert``.
 
-    >>> env = make_env("train", batch_size=2)()
-    >>> sorted(k for k in env.reset().keys() if k.startswith("expert"))
-    ['expert_action', 'expert_reachable']
+    >>> env = make_env({"train_maps": "train", "envs_per_worker": 2})()
+    >>> env.batch_size, sorted(k for k in env.reset().keys() if k.startswith("expert"))
+    (torch.Size([2]), ['expert_action', 'expert_reachable'])
     """
-    if isinstance(maps, str):
-        maps = map_set(maps)
-    return functools.partial(_build_env, list(maps), batch_size, max_steps, sampling, seed)
+    maps = maps_from(str(env_cfg.get("train_maps", "train")))
+    return functools.partial(_build_env, maps, int(env_cfg.get("envs_per_worker", 16)),
+                             int(env_cfg.get("max_steps", 200)), "random", None)
 
 
+def policy_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``make_policy`` arguments the grid env fixes: none (the defaults are its 145-d
+    observation and 4 actions)."""
+    return {}
+
+
+def loss_kwargs(env_cfg: Mapping[str, Any], loss_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``DAggerLoss`` arguments for the grid's 4 actions: cross-entropy."""
+    return {"objective": "cross_entropy"}
+
+
+def label_key(env_cfg: Mapping[str, Any]) -> str:
+    """The expert label the loss fits and the mixing copies: ``"expert_action"``."""
+    return "expert_action"
+
+
+def make_validator(env_cfg: Mapping[str, Any]) -> GreedyValidation:
+    """Greedy success rate and accuracy on ``env.val_maps``, every ``env.val_stride``-th
+    map, each env running one map once (``env.val_max_steps``)."""
+    maps = maps_from(str(env_cfg.get("val_maps", "train")), int(env_cfg.get("val_stride", 1)))
+    max_steps = int(env_cfg.get("val_max_steps", 200))
+    return GreedyValidation(
+        functools.partial(_build_env, maps, len(maps), max_steps, "cycle", 0), max_steps
+    )
+
+
+def make_evaluator(env_cfg: Mapping[str, Any], set_name: str = "interp") -> Callable[..., Any]:
+    """``(policy, label=None) -> EvalResult`` on one of the paper's test sets, its maps of
+    ``env.eval_kind`` (null: both kinds), with the set's step limit (``memnav_rl.evaluation``)."""
+    from memnav_rl.evaluation import eval_set, evaluate
+
+    test = eval_set(set_name)
+    maps = select_kind(test.maps, env_cfg.get("eval_kind"), set_name)
+
+    def run(policy: torch.nn.Module, label: str | None = None):
+        return evaluate(policy, maps, max_steps=test.max_steps, label=label)
+
+    return run
+
+
+def save_result(result: Any, path_stem: Path) -> Path:
+    """The evaluation's episodes at ``path_stem.csv`` (``EvalResult.to_csv``)."""
+    return result.to_csv(Path(path_stem).with_suffix(".csv"))
+
+
+# ---------------------------------------------------------------- shared by every env
 def make_policy(model_cfg: Mapping[str, Any]) -> torch.nn.Module:
     """``memnav_rl.modules.make_policy(**model_cfg)`` (keys: ``arch`` and its sizes)."""
     cfg = {k: v for k, v in dict(model_cfg).items() if v is not None}
@@ -80,6 +298,45 @@ def l2_group(policy: torch.nn.Module, group: str = "auto") -> list[torch.nn.Para
             raise ValueError(f"l2_group='lstm' but the policy ({getattr(policy, 'arch', '?')}) has no LSTM layer")
         return params
     raise ValueError(f"loss.l2_group must be 'auto' or 'lstm', got {group!r}")
+
+
+def make_loss(
+    policy: torch.nn.Module,
+    loss_cfg: Mapping[str, Any],
+    objective: str = "cross_entropy",
+    label_key: str = "expert_action",
+) -> tuple[DAggerLoss, list[torch.nn.Parameter], float]:
+    """The DAgger loss H(mu_J, e_mu) of paper §V, its L2 group and the group's decoupled
+    weight decay.
+
+    L2 acts on a group (:func:`l2_group`: ``dnc_reg``'s own memory/LSTM group with
+    ``loss.l2_group=auto``, the LSTM layer with ``lstm``); archs without a group ignore
+    ``loss.l2_lambda``. ``loss.l2_norm=decoupled`` moves the penalty from the loss into
+    the optimizer: the loss then has ``lambda = 0`` on the group and the returned weight
+    decay is ``lambda`` (for :func:`make_optimizer`); otherwise it is 0.
+
+    >>> loss, group, decay = make_loss(make_policy({"arch": "lstm", "hidden": 8}),
+    ...                                {"l2_lambda": 0.1, "l2_group": "lstm", "l2_norm": "decoupled"})
+    >>> (float(loss.l2_lambda), len(group), decay)
+    (0.0, 4, 0.1)
+    """
+    norm = str(loss_cfg.get("l2_norm", "mean"))
+    group = l2_group(policy, str(loss_cfg.get("l2_group", "auto")))
+    common = {
+        "mask_unreachable": bool(loss_cfg.get("mask_unreachable", True)),
+        "reduction": str(loss_cfg.get("reduction", "window")),
+        "objective": objective,
+    }
+    l2_lambda = loss_cfg.get("l2_lambda") if group else None
+    loss = DAggerLoss(policy, l2_lambda=l2_lambda, l2_params=group or None,
+                      l2_norm="sum" if norm == "decoupled" else norm, **common)
+    weight_decay = 0.0
+    if norm == "decoupled" and group:
+        # loss.l2_lambda, or the policy's own (null) as the first loss resolved it
+        weight_decay = float(loss.l2_lambda)
+        loss = DAggerLoss(policy, l2_lambda=0.0, l2_params=group, **common)
+    loss.set_keys(expert_action=label_key)  # the label the loss fits (and the mixing copies)
+    return loss, group, weight_decay
 
 
 def make_optimizer(
@@ -135,12 +392,6 @@ def make_beta(beta_cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:
     return LinearBeta(start, end, int(beta_cfg.get("frames", 1)))
 
 
-def make_validator(maps: Sequence[MapSpec], max_steps: int = 200) -> GreedyValidation:
-    """Greedy success rate and accuracy on ``maps``, each env running one map once."""
-    maps = list(maps)
-    return GreedyValidation(make_env(maps, len(maps), max_steps, "cycle", seed=0), max_steps)
-
-
 def make_logger(logger_cfg: Mapping[str, Any], exp_name: str, log_dir: str):
     """A TorchRL logger: ``csv`` (default), ``tensorboard`` or ``wandb`` (when installed)."""
     from torchrl.record.loggers import get_logger
@@ -152,15 +403,3 @@ def make_logger(logger_cfg: Mapping[str, Any], exp_name: str, log_dir: str):
     if backend == "wandb":
         kwargs["wandb_kwargs"] = {"project": logger_cfg.get("project", "memnav_rl")}
     return get_logger(backend, logger_name=log_dir, experiment_name=exp_name, **kwargs)
-
-
-def make_evaluator(set_name: str = "interp") -> Callable[[torch.nn.Module], Any]:
-    """``policy -> EvalResult`` on one of the paper's test sets (``memnav_rl.evaluation``)."""
-    from memnav_rl.evaluation import eval_set, evaluate
-
-    test = eval_set(set_name)
-
-    def run(policy: torch.nn.Module, label: str | None = None):
-        return evaluate(policy, list(test.maps), max_steps=test.max_steps, label=label)
-
-    return run

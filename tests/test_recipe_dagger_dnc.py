@@ -1,5 +1,7 @@
-"""The front-door recipe end to end on a tiny budget: trains, checkpoints, evaluates, prints."""
+"""The front-door recipe end to end on a tiny budget: trains, checkpoints, evaluates, prints;
+and what it says when a config value is wrong."""
 
+import os
 import re
 import subprocess
 import sys
@@ -10,6 +12,65 @@ import pytest
 from memnav_rl.trainers import load_checkpoint, load_policy
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "dagger_dnc.py"
+NESTED_WARNING = "Nested TransformedEnvs"
+
+
+def _refused(tmp_path, *overrides, **env):
+    cmd = [sys.executable, str(RECIPE), *overrides, f"logger.log_dir={tmp_path / 'runs'}",
+           f"hydra.run.dir={tmp_path / 'hydra'}"]
+    environ = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False,
+                          env={**environ, **env})
+
+
+@pytest.mark.parametrize("override, message", [
+    ("env.seed=abc", "env.seed must be an int >= 0, got 'abc'"),
+    ("model.arch=foo", "model.arch must be one of ('ff', 'lstm', 'dnc', 'dnc_reg', 'gru', "
+                       "'transformer', 'lru'), got 'foo'"),
+])
+def test_a_bad_config_value_is_one_line_naming_the_key_and_exit_code_2(tmp_path, override, message):
+    out = _refused(tmp_path, override)
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert out.stderr.splitlines() == [f"dagger_dnc.py: error: {message}"]
+    assert not (tmp_path / "runs").exists()  # refused before any work: no run folder
+
+
+def test_settings_that_clash_are_one_line_too(tmp_path):
+    # dnc_reg has an L2 group; decoupled weight decay on it needs Adam
+    out = _refused(tmp_path, "optim.name=rmsprop", "loss.l2_norm=decoupled")
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert out.stderr.splitlines() == [
+        "dagger_dnc.py: error: decoupled weight decay (loss.l2_norm=decoupled) needs "
+        "optim.name=adam, got 'rmsprop'"
+    ]
+    assert not (tmp_path / "runs" / "dagger_dnc_reg" / "checkpoints" / "last.pt").exists()
+
+
+def test_hydra_full_error_shows_the_traceback_of_a_bad_value(tmp_path):
+    out = _refused(tmp_path, "env.seed=abc", HYDRA_FULL_ERROR="1")
+    assert out.returncode == 1
+    assert "Traceback (most recent call last)" in out.stderr
+    assert out.stderr.strip().splitlines()[-1] == "utils.ConfigError: env.seed must be an int >= 0, got 'abc'"
+
+
+def test_the_validator_wraps_the_expert_env_without_torchrls_nested_env_warning(monkeypatch):
+    """The validator appends the policy's primer to the expert's TransformedEnv; TorchRL warns
+    once per process when it unwraps such a nesting by default, so the flag is reset here."""
+    import warnings
+
+    import torchrl.envs.transforms._base as transforms_base
+
+    sys.path.insert(0, str(RECIPE.parent))
+    import utils
+
+    from memnav_rl.modules import make_policy
+
+    monkeypatch.setattr(transforms_base, "_AUTO_UNWRAP_WARNING_EMITTED", False)
+    validator = utils.make_validator({"val_stride": 40, "val_max_steps": 5})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = validator(make_policy("lstm", hidden=8))
+    assert result["episodes"] == 2
 
 
 @pytest.mark.slow
@@ -30,6 +91,8 @@ def test_tiny_run_writes_checkpoints_and_prints_the_paper_table(tmp_path):
     ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-3000:]
+    assert NESTED_WARNING not in out.stderr
+    assert (tmp_path / "tiny" / "eval_interp.csv").is_file()
     # The paper-style table: one row per map type with success, accuracy and A* ratio.
     rows = [
         line
@@ -83,6 +146,7 @@ def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action
     ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-3000:]
+    assert NESTED_WARNING not in out.stderr
     rows = [line for line in out.stdout.splitlines() if re.match(r"\| (Cul-de-sac|All) \|", line)]
     assert len(rows) == 2, out.stdout  # eval_kind=cul_de_sac: the 50 interp cul-de-sacs
     assert rows[0].split("|")[2].strip() == "50"

@@ -41,4 +41,10 @@ def test_bad_settings_name_the_key():
     with pytest.raises(ValueError, match="map kind must be one of"):
         se2_utils.maps_of("train", "u_turn")
     with pytest.raises(ValueError, match="eval kind 'u_turn' leaves no map of set 'interp'"):
-        se2_utils.make_evaluator({}, "interp", kind="u_turn")
+        se2_utils.make_evaluator({"eval_kind": "u_turn"}, "interp")
+    with pytest.raises(ValueError, match=r"loss.continuous must be one of \('gaussian_nll', 'mse'\), got 'l1'"):
+        se2_utils.loss_kwargs({"action": "continuous"}, {"continuous": "l1"})
+    with pytest.raises(ValueError, match=r"env.start_heading must be one of \('goal', 'random'\), got 'north'"):
+        se2_utils.check_env({"start_heading": "north"})
+    with pytest.raises(ValueError, match=r"env.v_max must be a finite number > 0 or null, got 0"):
+        se2_utils.check_env({"v_max": 0})

@@ -317,7 +317,10 @@ class _EnvMaker:
                 env.full_state_spec.keys(True, True)
             )
             if not keys <= have:
-                env = TransformedEnv(env, self.primer.clone())
+                # env_fn's env is usually a TransformedEnv already (the expert): the primer
+                # joins its transforms (one Compose over the base env), said explicitly so
+                # that TorchRL does not warn that it unwraps the nested env by default.
+                env = TransformedEnv(env, self.primer.clone(), auto_unwrap=True)
         if self.error_dir is None:
             return env
         wrapped = _ReportingEnv(env, auto_unwrap=False)

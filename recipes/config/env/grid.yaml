@@ -6,4 +6,5 @@ max_steps: 200           # step limit of a training episode
 val_maps: train          # greedy validation on a fixed set of maps
 val_stride: 2            # every 2nd map of that set (40 maps)
 val_max_steps: 200
+eval_kind: null          # the final evaluation on one kind only: cul_de_sac | parallel_walls (null: both)
 seed: 0
