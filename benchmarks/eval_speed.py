@@ -1,4 +1,4 @@
-"""Wall-clock of evaluating one DNC policy on both test sets (paper §VII; issue target ≤ 30 s).
+"""Wall-clock of evaluating one DNC policy on both test sets (paper §VII; the aim: ≤ 30 s).
 
 Runs an untrained ``make_policy("dnc")`` (the network's cost does not depend on training)
 on the interpolation set (100 maps, 200 steps) and the extrapolation set (202 maps,

@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
-# GPU checks of issue 12, for a session that has a CUDA device (at most about 8 minutes:
-# every step has its own time limit, 470 s in all).
+# The GPU checks of docs/scaling.md ("A GPU"), for a session that has a CUDA device (at
+# most about 8 minutes: every step has its own time limit, 470 s in all).
 #
 #   bash benchmarks/gpu_check.sh            # PYTHON=... to pick another interpreter
 #
 # 1. the CUDA-marked tests: torch planner == numba planner on cuda (random worlds, every
 #    train and interp map under a 30%-random driver), and env + lidar + expert + DNC policy
 #    with every tensor on cuda and no host copy in the step path;
-# 2. env + lidar steps/s at B = 65,536 (issue target: >= 1,000,000), the lidar read from
+# 2. env + lidar steps/s at B = 65,536 (the goal of docs/scaling.md: >= 1,000,000), the lidar read from
 #    the per-cell observation table (the env's default for these maps) and traced per step;
 # 3. labelled steps/s (env + lidar + torch planner + 30%-random driver) at B = 65,536
-#    (issue target: >= 250,000);
+#    (the goal of docs/scaling.md: >= 250,000);
 # 4. the policies' step on cuda (forward + backward of a [B, T] batch, and one collection
 #    step), for reference.
 # It stops at the first failure. Without a CUDA device it says so and exits 2: no figure

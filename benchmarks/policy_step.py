@@ -1,4 +1,4 @@
-"""Forward + backward time per time step of each policy (issue target: DNC within 5× LSTM).
+"""Forward + backward time per time step of each policy (the aim: the DNC within 5× the LSTM).
 
 Every arch of ``ARCHS`` by default, the paper's four and those beyond it (GRU, windowed
 transformer, LRU); ``--archs`` picks some (the LSTM, the baseline, is always timed).

@@ -107,7 +107,8 @@ def main() -> None:
             f"| SVM {row.name} vs rest | {t:.3f} | margin {row.margin:.4f}, nSV {row.n_support}, "
             f"err {row.train_error:.1f} % |"
         )
-    # Wide features (D > N): solved in the N coordinates of the points (issue 15: 33 s before).
+    # Wide features (D > N): solved in the N coordinates of the points; the solve in the D
+    # coordinates it replaced took 14-33 s here (docs/vc.md, "Linear SVM", "Speed").
     rng = np.random.default_rng(args.seed)
     wide = np.maximum(rng.normal(size=(50, 4096)), 0.0)
     wide_y = np.where(rng.random(50) < 0.3, 1, -1)
@@ -116,7 +117,8 @@ def main() -> None:
         f"| SVM, D = 4,096, N = 50 (ReLU features) | {t_wide:.3f} | margin "
         f"{wide_svm.margin:.4f}, nSV {wide_svm.n_support} |"
     )
-    # Real-scale features: N(0, 100²), random labels (issue 15: ProxQP failed after ~22 s).
+    # Real-scale features: N(0, 100²), random labels; ProxQP on the unscaled dual failed on
+    # them ("ProxQP returned no solution", docs/vc.md "Linear SVM").
     big = rng.normal(size=(2000, 128)) * 100.0
     big_y = np.where(rng.random(2000) < 0.5, 1, -1)
     t_big, big_svm = _best(lambda: linear_svm(big, big_y), args.repeats)

@@ -1,4 +1,4 @@
-# The velocity-actuated robot in SE(2) (issue 14): SE2NavEnv + SE2Expert on the same maps.
+# The velocity-actuated robot in SE(2) (docs/se2.md): SE2NavEnv + SE2Expert on the same maps.
 # `env=se2` trains on it; the final evaluation uses evaluate_se2 on eval.set's maps with the
 # SE(2) step limits (interp 400, extrap 1500).
 name: se2
