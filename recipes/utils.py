@@ -36,7 +36,7 @@ from memnav_rl.modules import ARCHS
 from memnav_rl.modules import make_policy as _make_policy
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.objectives.dagger import L2_NORMS
-from memnav_rl.trainers import BACKENDS, GreedyValidation, LinearBeta
+from memnav_rl.trainers import GreedyValidation, LinearBeta
 
 OPTIMIZERS = ("rmsprop", "adam")
 #: ``collector.mode``: ``AsyncDAgger``'s modes.
@@ -99,7 +99,8 @@ def check_flag(key: str, value: Any) -> bool:
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Check the sections every env shares (``collector``, ``model``, ``optim``, ``loss``,
-    ``logger``, ``eval``); the env's builder module checks ``env`` (``check_env``).
+    ``logger``, ``eval``); the env's builder module checks ``env`` (``check_env``), and
+    ``make_backend`` ``collector.backend`` and its options.
 
     >>> try:
     ...     check_config({"model": {"arch": "foo"}})
@@ -114,7 +115,6 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     if model.get("hidden") is not None:
         check_int("model.hidden", model["hidden"])
     check_choice("collector.mode", collector.get("mode", "async"), MODES)
-    check_choice("collector.backend", collector.get("backend", "local"), BACKENDS)
     for key in ("num_workers", "window", "total_frames"):
         if key in collector:
             check_int(f"collector.{key}", collector[key])

@@ -154,7 +154,6 @@ def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides)
     ("model.arch=foo", "model.arch must be one of ('ff', 'lstm', 'dnc', 'dnc_reg', 'gru', "
                        "'transformer', 'lru'), got 'foo'"),
     ("collector.mode=parallel", "collector.mode must be one of ('async', 'sync', 'single'), got 'parallel'"),
-    ("collector.backend=mpi", "collector.backend must be one of ('local', 'ray', 'distributed'), got 'mpi'"),
     ("collector.total_frames=0", "collector.total_frames must be an int >= 1, got 0"),
     ("env.envs_per_worker=2.5", "env.envs_per_worker must be an int >= 1, got 2.5"),
     ("env.val_maps=test", "env.val_maps must be one of ('train', 'interp', 'extrap'), got 'test'"),
