@@ -121,12 +121,11 @@ def test_bad_normalize_and_all_constant_units_are_named():
 
 
 def test_the_modules_old_paths_name_the_same_modules():
-    import memnav_rl.evaluation.enclosing_ball as old_ball
-    import memnav_rl.evaluation.proxqp as old_qp
-    import memnav_rl.evaluation.svm as old_svm
-    import memnav_rl.evaluation.vc as old_vc
+    import importlib
+
     from memnav_rl.evaluation import generalization
 
-    assert old_vc is generalization.vc and old_svm is generalization.svm
-    assert old_ball is generalization.enclosing_ball and old_qp is generalization.proxqp
-    assert old_vc.estimate_vc is estimate_vc
+    for name in ("enclosing_ball", "proxqp", "svm", "vc"):
+        old = importlib.import_module(f"memnav_rl.evaluation.{name}")
+        assert old is getattr(generalization, name)
+    assert importlib.import_module("memnav_rl.evaluation.vc").estimate_vc is estimate_vc
