@@ -7,6 +7,11 @@
     python recipes/reproduce_paper.py report                            # docs/reproduction.md from results/
     python recipes/reproduce_paper.py zoo                               # weights-only checkpoints, one per arch
 
+The study that keeps every run's policy runs under ``results/next`` until it is complete
+(``recipes/study.py``): ``run --out results/next --protocols fast reg_sweep lstm_reg beyond
+reg_norm confirm paper``, then ``measure --out results/next`` and ``report --out results/next
+--doc docs/reproduction_next.md``.
+
 Protocols (``recipes/study.py``): ``fast`` (the front door's small default, 5 seeds),
 ``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
 ``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
