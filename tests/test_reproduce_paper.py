@@ -103,7 +103,7 @@ def test_the_plan_lists_each_protocol_and_selects_archs_and_seeds():
     assert [r.key for r in runs] == ["fast/dnc/seed0", "fast/dnc/seed2", "paper/dnc/seed0", "paper/dnc/seed2"]
     paper = runs[2]
     assert "preset=paper" in paper.overrides and paper.frames == 1_000_000
-    assert len(study.protocol_runs("fast")) == 20 and len(study.protocol_runs("reg_sweep")) == 15
+    assert len(study.protocol_runs("fast")) == 50 and len(study.protocol_runs("reg_sweep")) == 15
     with pytest.raises(ValueError, match=r"archs must come from .*got \['no_such_arch'\]"):
         study.plan(["fast"], archs=["no_such_arch"])
 
@@ -216,8 +216,9 @@ def test_the_front_doors_dnc_reg_default_is_the_committed_sweeps_choice():
     c = study_report.sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg")
     assert c["complete"]
     assert study.default_l2() == (c["best"], study.PAPER_L2_NORM)
-    fast = [r for r in study.protocol_runs("fast") if r.arch == "dnc_reg"]
-    assert all(r.overrides[-2:] == study.FAST_DNC_REG_L2 for r in fast)  # the committed fast runs' penalty
+    # the study that keeps every policy runs fast's dnc_reg at the front door's default
+    assert all(r.overrides == ("model.arch=dnc_reg", f"env.seed={r.seed}")
+               for r in study.protocol_runs("fast") if r.arch == "dnc_reg")
 
 
 def test_the_confirm_protocol_runs_the_default_on_seeds_the_sweep_never_used():
