@@ -12,6 +12,7 @@ from memnav_rl.envs import GridNavEnv, MapSpec, SE2NavEnv, map_set  # noqa: I001
 
 # --- experts (paper §III) ---
 from memnav_rl.experts import AStarExpert, ExpertPolicy, SE2Expert, SE2ExpertPolicy, astar
+from memnav_rl.experts import SE2LatticeExpert
 
 # --- modules (paper §IV) ---
 from memnav_rl.modules import DNCMemory, DNCModule, make_policy
@@ -40,4 +41,4 @@ from memnav_rl.evaluation import (
     min_enclosing_ball,
 )
 
-__all__ = ["AStarExpert", "AsyncDAgger", "Ball", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "SE2Expert", "SE2ExpertPolicy", "SE2NavEnv", "SVMResult", "__version__", "astar", "collect_vc_dataset", "estimate_vc", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "linear_svm", "load_policy", "make_policy", "map_set", "min_enclosing_ball", "save_checkpoint"]
+__all__ = ["AStarExpert", "AsyncDAgger", "Ball", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "SE2Expert", "SE2ExpertPolicy", "SE2LatticeExpert", "SE2NavEnv", "SVMResult", "__version__", "astar", "collect_vc_dataset", "estimate_vc", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "linear_svm", "load_policy", "make_policy", "map_set", "min_enclosing_ball", "save_checkpoint"]

@@ -5,6 +5,7 @@ from memnav_rl.experts.expert import AStarExpert, ExpertPolicy
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN, update_occupancy
 from memnav_rl.experts.planner import UNREACHABLE_ACTION, IncrementalPlanner
 from memnav_rl.experts.se2_expert import SE2Expert, SE2ExpertPolicy
+from memnav_rl.experts.se2_lattice import SE2LatticeExpert, lattice_plan
 from memnav_rl.experts.wavefront import WavefrontPlanner, wavefront_distance
 
 __all__ = [
@@ -18,8 +19,10 @@ __all__ = [
     "IncrementalPlanner",
     "SE2Expert",
     "SE2ExpertPolicy",
+    "SE2LatticeExpert",
     "WavefrontPlanner",
     "astar",
+    "lattice_plan",
     "path_actions",
     "update_occupancy",
     "wavefront_distance",

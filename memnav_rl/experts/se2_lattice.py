@@ -1,0 +1,873 @@
+"""Hybrid A* over the SE(2) robot's motion primitives: an expert that plans in the policy's actions.
+
+:class:`SE2LatticeExpert` is a second expert of :class:`~memnav_rl.envs.se2.SE2NavEnv`,
+beside the pure-pursuit :class:`~memnav_rl.experts.se2_expert.SE2Expert`, with the same keys.
+Its label is not a primitive that approximates a continuous command: it is the first
+primitive of a plan made of the env's primitives, so the label is something the policy can
+execute exactly. Per env, on every reset and step:
+
+1. **Mapping.** The occupancy grid of :class:`SE2Expert` (the same scan update, imported
+   from it): unknown / free / occupied, never read from the true map.
+2. **Planning** (hybrid A*, Dolgov et al. 2008), only when needed (below). The search
+   starts from the robot's exact pose (the ``"pose"`` it observes) and expands a node with
+   each primitive ``(v, ω)`` integrated as the env integrates it (the arc of
+   :func:`~memnav_rl.envs.se2.unicycle_step`, from the same float64 constants). A
+   successor is kept when the robot's disc clears every *known* obstacle (unknown counts
+   as free, cells outside the map as obstacles) at the env's collision points: the
+   ``collision_substeps`` evenly spaced points of the arc, its end included, with the
+   env's exact disc–square test. Every step costs 1, and a node within ``goal_radius``
+   of the goal cell's centre is a goal, as the env's success test. A closed set over bins
+   of ``(x, y, θ)`` (``xy_resolution`` metres by ``heading_resolution`` radians, centred
+   on the search's root pose, in a hash table) keeps one expanded node per bin. Goal nodes
+   bypass the bins and the search stops when one is popped.
+
+   **Optimality.** With bins finer than the distance between any two distinct poses the
+   primitives reach (``1e-6``), only poses that two sequences both reach (a left turn and
+   a right turn in place, say) share a bin, and the search is A* with a consistent
+   heuristic over the primitive sequences: the plan is a shortest one. Coarse bins (the
+   default 0.25 m and π/8, as in Dolgov et al.) keep only the first node to reach a bin,
+   which is much faster and can return a longer plan where a pose the bin discarded
+   would have led to a shorter one; the plan is always a sequence of the env's
+   primitives that reaches the goal on the known map.
+3. **Label.** ``"expert_primitive"`` is the first primitive of the plan still ahead of the
+   robot; ``"expert_action"`` is that primitive's ``(v, ω)``.
+
+**Heuristic** (admissible and consistent, in steps). With ``ℓ`` the longest chord of a
+primitive (the most a step moves the robot: 0.5 m by default), the larger of
+
+- the Euclidean bound ``ceil((|p − g| − goal_radius) / ℓ)``, and
+- the known-map BFS bound: a breadth-first distance to the goal over sub-cells of side
+  ``s = 1 / floor(1 / ℓ) ≥ ℓ`` (so 2 x 2 per cell by default), 8-connected, over the
+  sub-cells of the cells not known occupied, from those that touch the goal disc. A step
+  moves the robot at most ``ℓ ≤ s``, so its sub-cell changes by at most one in each
+  axis (a BFS edge); every pose the robot ends a step at is in a free cell; so at least
+  that many steps remain. A node on a sub-cell the BFS did not reach cannot reach the goal
+  and is pruned. (For ``ℓ > 1`` m only the Euclidean bound is used.)
+
+Both bounds drop by at most 1 per step, so the heuristic is consistent as well.
+
+**Tie-break** (one documented order). The open list pops the lowest ``f = g + h``, then the
+lowest ``h`` (the deepest node), then the node generated first; children are generated in
+the primitives' order ``0, 1, ..., P − 1``. A bin keeps the first node that reaches it with
+its lowest ``g`` (a later node replaces it only with a strictly lower ``g``).
+
+**When it replans.** The plan stores the pose the env will be in after each of its
+primitives. At each step the robot is *on the plan* when its pose is within
+``plan_tolerance`` (metres, and radians of heading) of the next stored pose; the stored
+plan then moves one primitive on. It searches again only:
+
+- at a reset (the episode's first plan);
+- when the pose leaves the plan (another driver chose another action, or a collision);
+- when a newly mapped obstacle blocks the rest of the plan (one of its collision points);
+- when a plan longer than the stored capacity runs out before the goal.
+
+Otherwise the plan ahead is still a shortest one: obstacles only appear, so the paths of
+the new map are paths of the old one, and the plan ahead, the tail of a shortest path, is
+among the shortest from the robot's pose if it is still free (the grid planner's argument,
+:mod:`memnav_rl.experts.planner`, with bins). When no plan exists the label is primitive 0
+with ``(0, 0)`` and ``"expert_reachable"`` False, and it searches again only once the pose
+changes (from the same pose, on a map with more obstacles, there is still no plan). At the
+goal (the plan used up) the label is primitive 0 with ``(0, 0)``, reachable.
+
+The batch loop is compiled with numba (``@njit(cache=True)``) on one thread, as the other
+experts' loops; the search's buffers (node pool, open list, bin stamps) are shared by the
+envs, which plan one after the other.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite
+from torchrl.envs.transforms import Transform
+
+from memnav_rl.experts.occupancy import OCCUPIED, UNKNOWN
+from memnav_rl.experts.se2_expert import _MAX_TOUCH, _map_scan
+
+__all__ = ["SE2LatticeExpert", "lattice_plan"]
+
+_IN_KEYS = ["lidar", "pose", "goal"]
+_OUT_KEYS = ["expert_action", "expert_primitive", "expert_reachable"]
+_UNSEEN = -1  # BFS distance of a sub-cell the goal's BFS did not reach
+_NODE_BITS = 31  # open-list key: f (16 bits) | h (15 bits) | node id (31 bits)
+_H_BITS = 15
+_MAX_COST = (1 << _H_BITS) - 1  # f and h saturate here (far beyond any map's plan)
+_POOL_FULL = -2
+_NO_PATH = -1
+_FIRST_POOL = 1 << 16
+
+
+# --------------------------------------------------------------------------- geometry
+class _Lattice:
+    """The primitives' constants as the env computes them, and the search's parameters.
+
+    The env holds ``(v, ω)`` as float32 and steps in float64: the arc point at fraction
+    ``s = k / n`` of a step (``n = collision_substeps``) is ``x + chord_k cos(θ + φ_k / 2)``,
+    ``y + chord_k sin(θ + φ_k / 2)`` with ``φ_k = ω (dt s)``,
+    ``chord_k = v (dt s) sinc(φ_k / 2π)``. The same torch ops give the same constants here.
+    """
+
+    def __init__(self, primitives: torch.Tensor, dt: float, robot_radius: float,
+                 goal_radius: float, collision_substeps: int, xy_resolution: float,
+                 heading_resolution: float) -> None:
+        vw = primitives.detach().cpu().to(torch.float32).to(torch.float64)
+        n = int(collision_substeps)
+        s = torch.arange(1, n + 1, dtype=torch.float64) / n
+        phi = vw[:, 1:] * (dt * s)  # [P, n]
+        chord = vw[:, :1] * (dt * s) * torch.sinc(phi / (2 * math.pi))
+        half = 0.5 * phi
+        self.vw = vw.numpy().copy()
+        self.chord_end = chord[:, -1].numpy().copy()
+        self.half_end = half[:, -1].numpy().copy()
+        self.phi_end = phi[:, -1].numpy().copy()
+        # the inner points in the rotated form (a, b) of the arc's local frame: one cos and
+        # one sin per node instead of one per point (the end point keeps the env's formula)
+        self.along = (chord * torch.cos(half))[:, :-1].numpy().copy()
+        self.across = (chord * torch.sin(half))[:, :-1].numpy().copy()
+        self.moving = (vw[:, 0] != 0).numpy().copy()
+        longest = float(chord[:, -1].abs().max())
+        self.step = max(longest, 1e-12)
+        # sub-cells per cell of the BFS bound: side 1 / m >= the longest step (0: no BFS)
+        sub = math.floor(1.0 / longest) if 0 < longest <= 1 else 0
+        self.sub = sub - 1 if sub > 1 and 1.0 / sub < longest else sub
+        self.params = np.array(
+            [robot_radius * robot_radius, goal_radius, self.step, xy_resolution,
+             heading_resolution], np.float64,
+        )
+
+    def geometry(self) -> tuple[np.ndarray, ...]:
+        return (self.along, self.across, self.chord_end, self.half_end, self.phi_end,
+                self.moving)
+
+
+# --------------------------------------------------------------------------- numba kernels
+@njit(cache=True)
+def _wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _blocked(occ, extent, r, c):
+    """Cell ``(r, c)`` is a known obstacle or outside the env's map."""
+    if r < extent[0] or r >= extent[0] + extent[2] or c < extent[1] or c >= extent[1] + extent[3]:
+        return True
+    return occ[r, c] == OCCUPIED
+
+
+@njit(cache=True)
+def _disc_hit(occ, extent, x, y, r2):
+    """The env's disc–square test (``disc_collides``) against the known obstacles: the disc
+    at ``(x, y)`` overlaps cell ``(r + i, c + j)`` when ``e_y[i] + e_x[j] < radius²`` with
+    ``e = (f², 0, (1 − f)²)``, ``f`` the centre's offset in its cell."""
+    r = math.floor(y)
+    c = math.floor(x)
+    if _blocked(occ, extent, r, c):
+        return True
+    fy = y - r
+    fx = x - c
+    for i in range(-1, 2):
+        ey = fy * fy if i < 0 else (0.0 if i == 0 else (1.0 - fy) * (1.0 - fy))
+        for j in range(-1, 2):
+            if i == 0 and j == 0:
+                continue
+            ex = fx * fx if j < 0 else (0.0 if j == 0 else (1.0 - fx) * (1.0 - fx))
+            if ey + ex < r2 and _blocked(occ, extent, r + i, c + j):
+                return True
+    return False
+
+
+@njit(cache=True)
+def _arc_hits(occ, extent, x, y, theta, p, geo, r2):
+    """Whether primitive ``p`` from ``(x, y, θ)`` touches a known obstacle at one of the env's
+    collision points; also returns the end point."""
+    along, across, chord_end, half_end, moving = geo[0], geo[1], geo[2], geo[3], geo[5]
+    mid = theta + half_end[p]
+    ex = x + chord_end[p] * math.cos(mid)
+    ey = y + chord_end[p] * math.sin(mid)
+    if moving[p]:
+        ct, st = math.cos(theta), math.sin(theta)
+        for k in range(along.shape[1]):
+            a, b = along[p, k], across[p, k]
+            if _disc_hit(occ, extent, x + a * ct - b * st, y + a * st + b * ct, r2):
+                return True, ex, ey
+    # a turn in place stays where the last step ended (a collision point already checked)
+    return _disc_hit(occ, extent, ex, ey, r2), ex, ey
+
+
+@njit(cache=True)
+def _goal_field(occ, extent, gx, gy, goal_radius, m, field, queue):
+    """The BFS bound: 8-connected BFS distances over the ``m x m`` sub-cells of the
+    extent's cells that are not known obstacles, from those whose square touches the goal
+    disc."""
+    r0, c0 = extent[0], extent[1]
+    hh, ww = extent[2] * m, extent[3] * m
+    side = 1.0 / m
+    tail = 0
+    for i in range(hh):
+        for j in range(ww):
+            field[i, j] = _UNSEEN
+            if occ[r0 + i // m, c0 + j // m] == OCCUPIED:
+                continue
+            y0, x0 = r0 + i * side, c0 + j * side
+            dy = max(y0 - gy, 0.0, gy - (y0 + side))
+            dx = max(x0 - gx, 0.0, gx - (x0 + side))
+            if dx * dx + dy * dy <= goal_radius * goal_radius:
+                field[i, j] = 0
+                queue[tail] = i * ww + j
+                tail += 1
+    head = 0
+    while head < tail:
+        v = queue[head]
+        head += 1
+        i, j = v // ww, v % ww
+        nd = field[i, j] + 1
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                ii, jj = i + di, j + dj
+                if ii < 0 or ii >= hh or jj < 0 or jj >= ww or field[ii, jj] != _UNSEEN:
+                    continue
+                if occ[r0 + ii // m, c0 + jj // m] == OCCUPIED:
+                    continue
+                field[ii, jj] = nd
+                queue[tail] = ii * ww + jj
+                tail += 1
+
+
+@njit(cache=True)
+def _heuristic(x, y, gx, gy, params, extent, m, field):
+    """Lower bound on the steps to the goal from ``(x, y)``; -1 where none can reach it."""
+    goal_radius, step = params[1], params[2]
+    d = math.sqrt((x - gx) * (x - gx) + (y - gy) * (y - gy))
+    # the 1e-9 keeps a bound that float rounding lifts past an integer admissible
+    h = max(0.0, math.ceil((d - goal_radius) / step - 1e-9) * 1.0)
+    if m == 0:
+        return int(min(h, _MAX_COST * 1.0))
+    i = min(max(math.floor((y - extent[0]) * m), 0), extent[2] * m - 1)
+    j = min(max(math.floor((x - extent[1]) * m), 0), extent[3] * m - 1)
+    f = field[i, j]
+    if f == _UNSEEN:
+        return -1
+    return int(min(max(h, f * 1.0), _MAX_COST * 1.0))
+
+
+@njit(cache=True)
+def _bin_of(x, y, theta, rx, ry, rt, params):
+    """Closed-set bin ``(i_x, i_y, i_θ)`` of a pose: ``xy_resolution`` squares and
+    ``heading_resolution`` arcs, centred on the root pose ``(rx, ry, rt)``."""
+    res, hres = params[3], params[4]
+    ix = math.floor((x - rx) / res + 0.5)
+    iy = math.floor((y - ry) / res + 0.5)
+    k = math.floor(_wrap(theta - rt) / hres + 0.5)
+    return ix, iy, k
+
+
+@njit(cache=True)
+def _slot(ix, iy, k, keys, used, stamp):
+    """Slot of bin ``(ix, iy, k)`` in the open-addressing table (linear probing) and whether
+    it is new; a slot whose ``used`` stamp is not this search's is empty. The table is
+    never full (it has twice the node pool's size)."""
+    mask = used.shape[0] - 1
+    i = ((ix * 73856093) ^ (iy * 19349663) ^ (k * 83492791)) & mask
+    while used[i] == stamp:
+        if keys[i, 0] == ix and keys[i, 1] == iy and keys[i, 2] == k:
+            return i, False
+        i = (i + 1) & mask
+    used[i] = stamp
+    keys[i, 0], keys[i, 1], keys[i, 2] = ix, iy, k
+    return i, True
+
+
+@njit(cache=True)
+def _push(heap, size, key):
+    i = size
+    while i > 0:
+        parent = (i - 1) >> 1
+        if heap[parent] <= key:
+            break
+        heap[i] = heap[parent]
+        i = parent
+    heap[i] = key
+    return size + 1
+
+
+@njit(cache=True)
+def _pop(heap, size):
+    top = heap[0]
+    size -= 1
+    last = heap[size]
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= size:
+            break
+        if child + 1 < size and heap[child + 1] < heap[child]:
+            child += 1
+        if heap[child] >= last:
+            break
+        heap[i] = heap[child]
+        i = child
+    if size > 0:
+        heap[i] = last
+    return top, size
+
+
+@njit(cache=True)
+def _key(f, h, node):
+    return (min(f, _MAX_COST) << (_H_BITS + _NODE_BITS)) | (min(h, _MAX_COST) << _NODE_BITS) | node
+
+
+@njit(cache=True)
+def _search(occ, extent, rx, ry, rt, gx, gy, geo, params, m, buf, stamp):
+    """Hybrid A* from ``(rx, ry, rt)``; returns the goal node, ``_NO_PATH`` or ``_POOL_FULL``.
+
+    A bin's table slot holds the lowest ``g`` pushed into it by this search
+    (``best_g``) and whether it was expanded (``closed == stamp``)."""
+    (nx_, ny_, nt_, ng_, npar, nprim, ngoal, nslot, heap, keys, used, closed, best_g,
+     field, queue) = buf
+    r2, goal_radius = params[0], params[1]
+    if m > 0:
+        _goal_field(occ, extent, gx, gy, goal_radius, m, field, queue)
+    cap = nx_.shape[0]
+    mask = (1 << _NODE_BITS) - 1
+    phi_end = geo[4]
+    nx_[0], ny_[0], nt_[0], ng_[0], npar[0], nprim[0] = rx, ry, rt, 0, -1, -1
+    ngoal[0] = (rx - gx) * (rx - gx) + (ry - gy) * (ry - gy) <= goal_radius * goal_radius
+    h0 = 0 if ngoal[0] else _heuristic(rx, ry, gx, gy, params, extent, m, field)
+    if h0 < 0:
+        return _NO_PATH
+    slot, _ = _slot(0, 0, 0, keys, used, stamp)
+    nslot[0] = slot
+    best_g[slot] = 0
+    n_nodes = 1
+    size = _push(heap, 0, _key(h0, h0, 0))
+    n_prims = phi_end.shape[0]
+    while size > 0:
+        key, size = _pop(heap, size)
+        node = key & mask
+        if ngoal[node]:
+            return node
+        b = nslot[node]
+        if closed[b] == stamp or ng_[node] > best_g[b]:
+            continue  # the bin was expanded, or a cheaper node reached it later
+        closed[b] = stamp
+        x, y, theta, g = nx_[node], ny_[node], nt_[node], ng_[node] + 1
+        for p in range(n_prims):
+            hit, ex, ey = _arc_hits(occ, extent, x, y, theta, p, geo, r2)
+            if hit:
+                continue
+            et = _wrap(theta + phi_end[p])
+            goal = (ex - gx) * (ex - gx) + (ey - gy) * (ey - gy) <= goal_radius * goal_radius
+            if goal:
+                h = 0
+                b2 = -1
+            else:
+                h = _heuristic(ex, ey, gx, gy, params, extent, m, field)
+                if h < 0:
+                    continue
+                ix, iy, ik = _bin_of(ex, ey, et, rx, ry, rt, params)
+                b2, new = _slot(ix, iy, ik, keys, used, stamp)
+                if new:
+                    closed[b2] = 0
+                elif closed[b2] == stamp or best_g[b2] <= g:
+                    continue
+                best_g[b2] = g
+            if n_nodes >= cap:
+                return _POOL_FULL
+            nx_[n_nodes], ny_[n_nodes], nt_[n_nodes] = ex, ey, et
+            ng_[n_nodes], npar[n_nodes], nprim[n_nodes] = g, node, p
+            ngoal[n_nodes], nslot[n_nodes] = goal, b2
+            size = _push(heap, size, _key(g + h, h, n_nodes))
+            n_nodes += 1
+    return _NO_PATH
+
+
+@njit(cache=True)
+def _store(node, ng_, npar, nprim, nx_, ny_, nt_, prims_out, poses_out):
+    """Write the path to ``node`` (at most the buffers' capacity of its first steps);
+    return its full length."""
+    n = ng_[node]
+    cap = prims_out.shape[0]
+    i = n
+    v = node
+    while v >= 0:
+        if i <= cap:
+            poses_out[i, 0], poses_out[i, 1], poses_out[i, 2] = nx_[v], ny_[v], nt_[v]
+            if i > 0:
+                prims_out[i - 1] = nprim[v]
+        i -= 1
+        v = npar[v]
+    return n
+
+
+@njit(cache=True)
+def _near(x, y, theta, pose, tol):
+    return (abs(x - pose[0]) <= tol and abs(y - pose[1]) <= tol
+            and abs(_wrap(theta - pose[2])) <= tol)
+
+
+@njit(cache=True)
+def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_offsets,
+                 max_range, rows, cols, ts, touch, counts, geo, vw, params, m, tol, buf, stamp,
+                 plan_prim, plan_pose, plan_len, plan_full, plan_idx, has_plan, failed,
+                 failed_pose, pending, searches, replans, action, primitive, reachable):
+    """Map, (re)plan where needed and label envs ``start..B-1``. Returns ``B`` when done, or
+    the env whose search ran out of node pool (the caller grows it and calls again from
+    there: that env's mapping is idempotent and ``pending`` remembers the search)."""
+    cap = plan_prim.shape[1]
+    nx_, ny_, nt_, ng_, npar, nprim = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
+    used, closed = buf[10], buf[11]
+    for b in range(start, occ.shape[0]):
+        if not active[b]:
+            continue
+        x, y, theta = poses[b, 0], poses[b, 1], poses[b, 2]
+        if reset[b]:
+            occ[b, :, :] = UNKNOWN
+            has_plan[b] = False
+            failed[b] = False
+            pending[b] = True
+        # inflation 0 marks exactly the hit cells (the occupancy is its own planning grid)
+        n_new = _map_scan(occ[b], occ[b], x, y, theta, scans[b], beam_offsets, max_range,
+                          extents[b], 0.0, rows, cols, ts, touch, counts)
+        need = pending[b]
+        if not need and has_plan[b]:
+            i = plan_idx[b]
+            if i < plan_len[b] and _near(x, y, theta, plan_pose[b, i + 1], tol):
+                i += 1
+                plan_idx[b] = i
+            elif not (i == plan_len[b] and _near(x, y, theta, plan_pose[b, i], tol)):
+                need = True  # the pose left the plan
+            if not need and i == plan_len[b] and not plan_full[b]:
+                need = True  # a plan longer than the buffer ran out before the goal
+            if not need and n_new > 0:
+                for j in range(i, plan_len[b]):
+                    hit, _, _ = _arc_hits(occ[b], extents[b], plan_pose[b, j, 0],
+                                          plan_pose[b, j, 1], plan_pose[b, j, 2],
+                                          plan_prim[b, j], geo, params[0])
+                    if hit:
+                        need = True  # a new obstacle blocks the plan ahead
+                        break
+        elif not need:
+            need = not (failed[b] and _near(x, y, theta, failed_pose[b], tol))
+        if need:
+            pending[b] = True
+            stamp[0] += 1
+            if stamp[0] >= (1 << 30):  # stamps wrap: forget every bin
+                used[:] = 0
+                closed[:] = 0
+                stamp[0] = 1
+            gx, gy = goals[b, 1] + 0.5, goals[b, 0] + 0.5
+            node = _search(occ[b], extents[b], x, y, theta, gx, gy, geo, params, m, buf,
+                           stamp[0])
+            if node == _POOL_FULL:
+                return b
+            pending[b] = False
+            searches[b] += 1
+            if not reset[b]:
+                replans[b] += 1
+            if node == _NO_PATH:
+                has_plan[b] = False
+                failed[b] = True
+                failed_pose[b, 0], failed_pose[b, 1], failed_pose[b, 2] = x, y, theta
+            else:
+                n = _store(node, ng_, npar, nprim, nx_, ny_, nt_, plan_prim[b], plan_pose[b])
+                plan_len[b] = min(n, cap)
+                plan_full[b] = n <= cap
+                plan_idx[b] = 0
+                has_plan[b] = True
+                failed[b] = False
+        if has_plan[b] and plan_idx[b] < plan_len[b]:
+            p = plan_prim[b, plan_idx[b]]
+            primitive[b] = p
+            action[b, 0], action[b, 1] = vw[p, 0], vw[p, 1]
+        else:
+            primitive[b] = 0
+            action[b, 0], action[b, 1] = 0.0, 0.0
+        reachable[b] = has_plan[b]
+    return occ.shape[0]
+
+
+# --------------------------------------------------------------------------- search buffers
+class _Pool:
+    """The search's shared buffers: node pool, open list and bin table (grown on demand), and
+    the BFS bound's table."""
+
+    def __init__(self, lattice: _Lattice, h: int, w: int, capacity: int = _FIRST_POOL) -> None:
+        shape = (max(1, h * lattice.sub), max(1, w * lattice.sub))
+        self.tables = (np.zeros(shape, np.int32), np.zeros(shape[0] * shape[1], np.int64))
+        self.stamp = np.zeros(1, np.int64)
+        self.allocate(capacity)
+
+    def allocate(self, capacity: int) -> None:
+        if capacity >= 1 << _NODE_BITS:
+            raise RuntimeError(f"lattice search needs more than {capacity} nodes")
+        self.capacity = capacity
+        self.g = np.zeros(capacity, np.int64)
+        self.parent = np.zeros(capacity, np.int64)
+        self.prim = np.zeros(capacity, np.int64)
+        self.xyt = tuple(np.zeros(capacity, np.float64) for _ in range(3))
+        table = 2 * capacity  # a power of two, at least twice the pool: never full
+        self.nodes = (
+            *self.xyt, self.g, self.parent, self.prim, np.zeros(capacity, np.bool_),
+            np.zeros(capacity, np.int64), np.zeros(capacity, np.int64),
+            np.zeros((table, 3), np.int64), np.zeros(table, np.int32),
+            np.zeros(table, np.int32), np.zeros(table, np.int32),
+        )
+        self.stamp[0] = 0
+
+    def buffers(self) -> tuple[np.ndarray, ...]:
+        return (*self.nodes, *self.tables)
+
+    def grow(self) -> None:
+        self.allocate(2 * self.capacity)
+
+
+# --------------------------------------------------------------------------- validation
+def _positive(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+        math.isfinite(value) and value > 0
+    ):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------- one plan
+def lattice_plan(
+    occupied: torch.Tensor | np.ndarray,
+    pose: torch.Tensor | np.ndarray,
+    goal: tuple[int, int],
+    primitives: torch.Tensor,
+    dt: float = 0.5,
+    robot_radius: float = 0.25,
+    goal_radius: float = 0.5,
+    collision_substeps: int = 10,
+    xy_resolution: float = 1e-6,
+    heading_resolution: float = 1e-6,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The hybrid-A* plan :class:`SE2LatticeExpert` makes, on one given map.
+
+    Args:
+        occupied: ``[H, W]`` bool, the obstacles the planner knows (the rest is free; the
+            outside of the array is an obstacle).
+        pose: ``[3]`` float ``(x, y, θ)``, the root.
+        goal: the goal cell ``(row, col)``; success within ``goal_radius`` of its centre.
+        primitives: ``[P, 2]`` the env's ``(v, ω)`` (``SE2NavEnv.primitives``).
+        dt, robot_radius, goal_radius, collision_substeps: the env's (``SE2NavEnv.dt``, ...).
+        xy_resolution, heading_resolution: the closed set's bins (metres, radians).
+
+    Returns:
+        ``(prims [L] int64, poses [L + 1, 3] float64)``: the primitives and the pose after
+        each (``poses[0]`` the root, ``poses[L]`` within the goal radius), or ``None``
+        when no primitive sequence reaches the goal on this map.
+
+    >>> from memnav_rl.envs.se2 import SE2NavEnv
+    >>> env = SE2NavEnv("train", action="primitives")
+    >>> free = torch.zeros(3, 6, dtype=torch.bool)
+    >>> prims, poses = lattice_plan(free, torch.tensor([0.5, 1.5, 0.0]), (1, 4),
+    ...                             env.primitives)
+    >>> prims.tolist(), poses[-1].tolist()      # 3.5 m ahead, within 0.5 m of x = 4.5
+    ([0, 0, 0, 0, 0, 0, 0], [4.0, 1.5, 0.0])
+    """
+    occ_t = torch.as_tensor(occupied)
+    if occ_t.ndim != 2 or occ_t.dtype != torch.bool:
+        raise ValueError(
+            f"occupied must be an [H, W] bool array, got {tuple(occ_t.shape)} {occ_t.dtype}"
+        )
+    h, w = occ_t.shape
+    root = torch.as_tensor(pose, dtype=torch.float64).reshape(-1)
+    if root.shape != (3,) or not bool(torch.isfinite(root).all()):
+        raise ValueError(f"pose must be a finite (x, y, theta), got {pose!r}")
+    if not (0 <= root[0] <= w and 0 <= root[1] <= h):
+        raise ValueError(f"pose (x, y) must lie inside the {h} x {w} map, got {root[:2].tolist()}")
+    if len(goal) != 2 or not (0 <= int(goal[0]) < h and 0 <= int(goal[1]) < w):
+        raise ValueError(f"goal must be a (row, col) cell of the {h} x {w} map, got {goal!r}")
+    lat = _Lattice(torch.as_tensor(primitives), float(dt), float(robot_radius),
+                   float(goal_radius), _positive_int("collision_substeps", collision_substeps),
+                   _positive("xy_resolution", xy_resolution),
+                   _positive("heading_resolution", heading_resolution))
+    occ = np.where(occ_t.numpy(), OCCUPIED, UNKNOWN).astype(np.uint8)
+    extent = np.array([0, 0, h, w], np.int64)
+    pool = _Pool(lat, h, w)
+    gx, gy = int(goal[1]) + 0.5, int(goal[0]) + 0.5
+    while True:
+        pool.stamp[0] += 1
+        node = _search(occ, extent, float(root[0]), float(root[1]), float(root[2]), gx, gy,
+                       lat.geometry(), lat.params, lat.sub, pool.buffers(), pool.stamp[0])
+        if node != _POOL_FULL:
+            break
+        pool.grow()
+    if node == _NO_PATH:
+        return None
+    n = int(pool.g[node])
+    prims = np.zeros(n, np.int64)
+    poses = np.zeros((n + 1, 3), np.float64)
+    _store(node, pool.g, pool.parent, pool.prim, *pool.xyt, prims, poses)
+    return torch.from_numpy(prims), torch.from_numpy(poses)
+
+
+# --------------------------------------------------------------------------- the Transform
+class SE2LatticeExpert(Transform):
+    """Occupancy mapping + hybrid A* over the env's primitives, replanned only when needed.
+
+    Args:
+        xy_resolution: side in metres of the closed set's position bins, ``> 0``.
+        heading_resolution: width in radians of its heading bins, ``> 0`` (π/8: the default
+            primitives' smallest turn, so each of the 16 headings they reach has its bin).
+            Bins far finer than the primitives' moves (``1e-6``) make the search exact A*.
+        plan_tolerance: how far (metres, and radians of heading) the pose may be from the
+            plan's next pose and still count as on the plan, ``> 0`` (the observed pose is
+            float32; a different primitive lands ``>= 0.1`` m or 22.5° away by default).
+        plan_capacity: the most steps of a plan stored per env (``None``: the number of
+            cells of the largest map; a longer plan is searched again when it runs out).
+
+    Reads ``"lidar"`` ``[B, K]``, ``"pose"`` ``[B, 3]`` and ``"goal"`` ``[B, 2]``; writes
+    ``"expert_primitive"`` ``[B]`` int64 (the plan's next primitive), ``"expert_action"``
+    ``[B, 2]`` float32 (its ``(v, ω)``) and ``"expert_reachable"`` ``[B, 1]`` bool, with the
+    specs of :class:`~memnav_rl.experts.se2_expert.SE2Expert`. The parent must be a
+    :class:`~memnav_rl.envs.se2.SE2NavEnv`: from it the expert takes the canvas shape, each
+    map's extent, the lidar geometry, the primitives, ``dt``, the robot's radius, the goal
+    radius and the collision points per step, never the grid. Each env's map and plan are
+    cleared when it resets; only envs that step (``"_step"``) are updated.
+    :attr:`num_searches` and :attr:`num_replans` count the searches per env.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from memnav_rl.envs import MapSpec, SE2NavEnv
+    >>> from memnav_rl.experts import SE2ExpertPolicy
+    >>> env = TransformedEnv(SE2NavEnv([MapSpec("cul_de_sac", 4, 0)], batch_size=[1], seed=0,
+    ...                                action="primitives"), SE2LatticeExpert())
+    >>> td = env.rollout(200, SE2ExpertPolicy("primitives"))
+    >>> td["next", "reward"][0, -1].item(), bool((td["action"] == td["expert_primitive"]).all())
+    (1.0, True)
+    """
+
+    def __init__(
+        self,
+        xy_resolution: float = 0.25,
+        heading_resolution: float = math.pi / 8,
+        plan_tolerance: float = 1e-3,
+        plan_capacity: int | None = None,
+    ) -> None:
+        super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
+        self.xy_resolution = _positive("xy_resolution", xy_resolution)
+        self.heading_resolution = _positive("heading_resolution", heading_resolution)
+        self.plan_tolerance = _positive("plan_tolerance", plan_tolerance)
+        self.plan_capacity = (
+            None if plan_capacity is None else _positive_int("plan_capacity", plan_capacity)
+        )
+        self._state: dict | None = None
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add the three expert keys to the observation spec."""
+        base = self._base_env()
+        shape, device = observation_spec.shape, observation_spec.device
+        low = torch.tensor([0.0, -base.w_max]).expand(*shape, 2)
+        high = torch.tensor([base.v_max, base.w_max]).expand(*shape, 2)
+        observation_spec["expert_action"] = Bounded(low, high, (*shape, 2), device, torch.float32)
+        observation_spec["expert_primitive"] = Categorical(
+            len(base.primitives), shape, device, torch.int64
+        )
+        observation_spec["expert_reachable"] = Binary(1, (*shape, 1), device, torch.bool)
+        return observation_spec
+
+    # ------------------------------------------------------------------ state
+    def _base_env(self):
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError("SE2LatticeExpert must be appended to an env (TransformedEnv)")
+        base = parent.base_env
+        for name in ("canvas_shape", "maps", "map_index", "v_max", "w_max", "dt", "primitives",
+                     "robot_radius", "goal_radius", "collision_substeps", "num_beams",
+                     "max_range"):
+            if not hasattr(base, name):
+                raise TypeError(
+                    f"SE2LatticeExpert needs an SE2NavEnv-like base env with '{name}', got "
+                    f"{type(base).__name__}"
+                )
+        return base
+
+    def _ensure_state(self, n: int):
+        base = self._base_env()
+        if self._state is None or self._state["occ"].shape[0] != n:
+            h, w = base.canvas_shape
+            k = base.num_beams
+            shapes = np.array([m.shape for m in base.maps], dtype=np.int64)
+            lat = _Lattice(base.primitives, float(base.dt), float(base.robot_radius),
+                           float(base.goal_radius), int(base.collision_substeps),
+                           self.xy_resolution, self.heading_resolution)
+            mh, mw = int(shapes[:, 0].max()), int(shapes[:, 1].max())
+            cap = self.plan_capacity or int((shapes[:, 0] * shapes[:, 1]).max())
+            self._state = {
+                "occ": np.zeros((n, h, w), np.uint8),
+                "lattice": lat,
+                "pool": _Pool(lat, mh, mw),
+                "goal": np.zeros((n, 2), np.int64),
+                "extent": np.tile(np.array([0, 0, h, w], np.int64), (n, 1)),
+                "shapes": shapes,
+                "rows": np.zeros((k, _MAX_TOUCH), np.int64),
+                "cols": np.zeros((k, _MAX_TOUCH), np.int64),
+                "ts": np.zeros((k, _MAX_TOUCH), np.float64),
+                "touch": np.zeros((k, _MAX_TOUCH), np.bool_),
+                "counts": np.zeros(k, np.int64),
+                "offsets": np.arange(k, dtype=np.float64) * (2 * math.pi / k),
+                "max_range": float(base.max_range),
+                "plan_prim": np.zeros((n, cap), np.int64),
+                "plan_pose": np.zeros((n, cap + 1, 3), np.float64),
+                "plan_len": np.zeros(n, np.int64),
+                "plan_full": np.zeros(n, np.bool_),
+                "plan_idx": np.zeros(n, np.int64),
+                "has_plan": np.zeros(n, np.bool_),
+                "failed": np.zeros(n, np.bool_),
+                "failed_pose": np.zeros((n, 3), np.float64),
+                "pending": np.zeros(n, np.bool_),
+                "searches": np.zeros(n, np.int64),
+                "replans": np.zeros(n, np.int64),
+                "action": np.zeros((n, 2), np.float64),
+                "primitive": np.zeros(n, np.int64),
+                "reachable": np.zeros(n, np.bool_),
+                "seen": np.zeros(n, np.bool_),
+            }
+        return base
+
+    def _require_state(self) -> dict:
+        if self._state is None:
+            raise RuntimeError("SE2LatticeExpert has no state yet: reset its env first")
+        return self._state
+
+    @property
+    def occupancy(self) -> torch.Tensor:
+        """``[B, H, W]`` uint8 copy of the expert's maps: 0 unknown, 1 free, 2 occupied."""
+        return torch.from_numpy(self._require_state()["occ"].copy())
+
+    @property
+    def num_searches(self) -> torch.Tensor:
+        """``[B]`` int64: searches run per env since construction (each episode's first
+        plan included)."""
+        return torch.from_numpy(self._require_state()["searches"].copy())
+
+    @property
+    def num_replans(self) -> torch.Tensor:
+        """``[B]`` int64: searches run per env at a step, not a reset (the plan was left,
+        blocked, or ran out)."""
+        return torch.from_numpy(self._require_state()["replans"].copy())
+
+    def plan(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rest of env ``index``'s plan: ``(prims [L] int64, poses [L + 1, 3] float64)``,
+        ``poses[0]`` the pose the plan expects now, ``prims[0]`` the current label (``L =
+        0`` at the goal or without a plan)."""
+        st = self._require_state()
+        n = st["occ"].shape[0]
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not (
+            0 <= index < n
+        ):
+            raise ValueError(f"index must be an env index in 0..{n - 1}, got {index!r}")
+        if not st["has_plan"][index]:
+            return torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3, dtype=torch.float64)
+        i, end = int(st["plan_idx"][index]), int(st["plan_len"][index])
+        return (torch.from_numpy(st["plan_prim"][index, i:end].copy()),
+                torch.from_numpy(st["plan_pose"][index, i:end + 1].copy()))
+
+    # ------------------------------------------------------------------ labelling
+    def _inputs(self, data: TensorDictBase, n: int) -> tuple[np.ndarray, np.ndarray]:
+        missing = [k for k in _IN_KEYS if k not in data.keys()]
+        if missing:
+            raise KeyError(
+                f"SE2LatticeExpert needs {_IN_KEYS} in the env's output, missing {missing}"
+            )
+        k = self._state["rows"].shape[0]
+        lidar, pose, goal = (data.get(key) for key in _IN_KEYS)
+        for key, value, shape in (("lidar", lidar, (n, k)), ("pose", pose, (n, 3)),
+                                  ("goal", goal, (n, 2))):
+            if tuple(value.shape) != shape:
+                raise ValueError(f"'{key}' must have shape {list(shape)}, got {list(value.shape)}")
+        pose = pose.detach().cpu().numpy().astype(np.float64)
+        if not np.isfinite(pose).all():
+            raise ValueError(f"'pose' must be finite, got {pose[~np.isfinite(pose).all(1)].tolist()}")
+        return lidar.detach().cpu().numpy().astype(np.float64), pose
+
+    def _label(self, data: TensorDictBase, reset: np.ndarray, active: np.ndarray) -> TensorDictBase:
+        st = self._state
+        n = st["occ"].shape[0]
+        lidar, pose = self._inputs(data, n)
+        pending = active & ~reset
+        if pending.any() and not st["seen"][pending].all():
+            raise ValueError("SE2LatticeExpert: an env's first observation must be a reset")
+        if reset.any():
+            goal = data.get("goal").detach().cpu().numpy()
+            ext = st["extent"]
+            bad = reset & ~((goal >= 0) & (goal < ext[:, 2:])).all(1)
+            if bad.any():
+                raise ValueError(f"'goal' must be a cell of each env's map, got {goal[bad].tolist()}")
+            st["goal"][reset] = goal[reset]
+            st["seen"] |= reset
+        ext = st["extent"]
+        outside = active & ~((pose[:, 0] >= 0) & (pose[:, 0] <= ext[:, 3]) & (pose[:, 1] >= 0)
+                             & (pose[:, 1] <= ext[:, 2]))
+        if outside.any():
+            raise ValueError(
+                f"'pose' (x, y) must lie inside each env's map, got {pose[outside, :2].tolist()}"
+            )
+        lat, pool = st["lattice"], st["pool"]
+        start = 0
+        while True:
+            start = _label_batch(
+                start, st["occ"], lidar, pose, st["goal"], st["extent"], reset, active,
+                st["offsets"], st["max_range"], st["rows"], st["cols"], st["ts"], st["touch"],
+                st["counts"], lat.geometry(), lat.vw, lat.params, lat.sub, self.plan_tolerance,
+                pool.buffers(), pool.stamp, st["plan_prim"], st["plan_pose"],
+                st["plan_len"], st["plan_full"], st["plan_idx"], st["has_plan"], st["failed"],
+                st["failed_pose"], st["pending"], st["searches"], st["replans"], st["action"],
+                st["primitive"], st["reachable"],
+            )
+            if start == n:
+                break
+            pool.grow()  # the node pool ran out: grow it, go on from that env
+        device = data.device if data.device is not None else torch.device("cpu")
+        data.set("expert_action", torch.from_numpy(st["action"].astype(np.float32)).to(device))
+        data.set("expert_primitive", torch.from_numpy(st["primitive"].copy()).to(device))
+        data.set(
+            "expert_reachable", torch.from_numpy(st["reachable"].copy()).to(device).unsqueeze(-1)
+        )
+        return data
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if tensordict_reset.batch_dims != 1:
+            raise ValueError(
+                f"SE2LatticeExpert needs a batched env with batch_size [B], got "
+                f"{list(tensordict_reset.batch_size)}"
+            )
+        n = int(tensordict_reset.batch_size[0])
+        base = self._ensure_state(n)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        reset = np.ones(n, np.bool_) if mask is None else mask.reshape(n).cpu().numpy()
+        st = self._state
+        shapes = st["shapes"][base.map_index.cpu().numpy()]
+        st["extent"][reset, 2:] = shapes[reset]
+        return self._label(tensordict_reset, reset, reset.copy())
+
+    def _step(
+        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    ) -> TensorDictBase:
+        n = self._require_state()["occ"].shape[0]
+        stepping = tensordict.get("_step", None)
+        active = np.ones(n, np.bool_) if stepping is None else stepping.reshape(n).cpu().numpy()
+        return self._label(next_tensordict, np.zeros(n, np.bool_), active)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Not available: the expert is stateful; append it to an env instead."""
+        raise RuntimeError(
+            "SE2LatticeExpert labels from the history of an episode; append it to an "
+            "SE2NavEnv with TransformedEnv(env, SE2LatticeExpert()) instead of calling it on "
+            "a tensordict"
+        )
