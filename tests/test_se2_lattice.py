@@ -104,13 +104,16 @@ def test_exact_search_is_the_shortest_primitive_sequence(case):
 
 
 @pytest.mark.parametrize("case", range(len(_CASES)))
-def test_coarse_bins_give_a_valid_plan_never_shorter_than_the_exact_one(case):
+def test_default_bins_give_a_valid_plan_as_short_as_the_exact_one_here(case):
+    """The default coarse bins (hybrid A*) guarantee a valid plan, not a shortest one; on
+    these cases their plan is as short as the exact search's (pinned: a change that makes
+    them longer here shows)."""
     grid, pose, goal = _CASES[case]
     prims, _ = lattice_plan(grid, torch.tensor(pose, dtype=torch.float64), goal, _PRIMS)
     exact, _ = lattice_plan(grid, torch.tensor(pose, dtype=torch.float64), goal, _PRIMS, **_EXACT)
     collided, reached, early, _ = _replay(grid, pose, goal, prims)
     assert not collided and reached and not early
-    assert len(prims) >= len(exact)
+    assert len(prims) == len(exact)
 
 
 def test_lattice_plan_reports_an_unreachable_goal_and_a_goal_already_reached():

@@ -61,17 +61,17 @@ plan then moves one primitive on. It searches again only:
 - when a newly mapped obstacle blocks the rest of the plan (one of its collision points);
 - when a plan longer than the stored capacity runs out before the goal.
 
-Otherwise the plan ahead is still a shortest one: obstacles only appear, so the paths of
-the new map are paths of the old one, and the plan ahead, the tail of a shortest path, is
-among the shortest from the robot's pose if it is still free (the grid planner's argument,
-:mod:`memnav_rl.experts.planner`, with bins). When no plan exists the label is primitive 0
+Otherwise the plan ahead is still valid, and with exact bins still a shortest one:
+obstacles only appear, so the paths of the new map are paths of the old one, and the plan
+ahead, the tail of a shortest path, is among the shortest from the robot's pose if it is
+still free (the grid planner's argument, :mod:`memnav_rl.experts.planner`). When no plan exists the label is primitive 0
 with ``(0, 0)`` and ``"expert_reachable"`` False, and it searches again only once the pose
 changes (from the same pose, on a map with more obstacles, there is still no plan). At the
 goal (the plan used up) the label is primitive 0 with ``(0, 0)``, reachable.
 
 The batch loop is compiled with numba (``@njit(cache=True)``) on one thread, as the other
-experts' loops; the search's buffers (node pool, open list, bin stamps) are shared by the
-envs, which plan one after the other.
+experts' loops; the search's buffers (node pool, open list, hash table of bins) are shared
+by the envs, which plan one after the other, and grow on demand.
 """
 
 from __future__ import annotations
@@ -85,6 +85,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
+from memnav_rl.envs.se2 import _check_positive as _positive
+from memnav_rl.envs.se2 import _check_positive_int as _positive_int
 from memnav_rl.experts.occupancy import OCCUPIED, UNKNOWN
 from memnav_rl.experts.se2_expert import _MAX_TOUCH, _map_scan
 
@@ -443,7 +445,14 @@ def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_o
             if not need and i == plan_len[b] and not plan_full[b]:
                 need = True  # a plan longer than the buffer ran out before the goal
             if not need and n_new > 0:
+                # this scan's new obstacles lie within max_range of the robot; a step whose
+                # start is farther than that, a cell's diagonal, the radius and two chords
+                # (more than any arc of at most a half turn strays) away cannot touch them
+                reach = max_range + math.sqrt(2.0) + math.sqrt(params[0]) + 2 * params[2]
                 for j in range(i, plan_len[b]):
+                    dx, dy = plan_pose[b, j, 0] - x, plan_pose[b, j, 1] - y
+                    if dx * dx + dy * dy > reach * reach:
+                        continue
                     hit, _, _ = _arc_hits(occ[b], extents[b], plan_pose[b, j, 0],
                                           plan_pose[b, j, 1], plan_pose[b, j, 2],
                                           plan_prim[b, j], geo, params[0])
@@ -523,21 +532,6 @@ class _Pool:
 
     def grow(self) -> None:
         self.allocate(2 * self.capacity)
-
-
-# --------------------------------------------------------------------------- validation
-def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-        math.isfinite(value) and value > 0
-    ):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 # --------------------------------------------------------------------------- one plan
