@@ -272,3 +272,26 @@ def test_plans_longer_than_the_buffer_are_searched_again_when_they_run_out():
     assert outcome.tolist() == [1.0]
     # the straight plan is never blocked: one search per 4 steps, the first at the reset
     assert int(env.transform.num_searches[0]) == math.ceil(int(steps[0]) / 4)
+
+
+def test_continuous_labels_drive_the_same_path_as_the_primitive_labels():
+    """``"expert_action"`` is the planned primitive's ``(v, ω)``: a continuous-action env
+    driven by it follows the primitive-driven path, step for step."""
+    maps = [MapSpec("cul_de_sac", 6, 90), MapSpec("parallel_walls", 6, 0)]
+    poses = {}
+    for action in ("primitives", "continuous"):
+        env = TransformedEnv(
+            SE2NavEnv(maps, batch_size=[2], sampling="cycle", seed=0, action=action),
+            SE2LatticeExpert(),
+        )
+        td = env.rollout(150, SE2ExpertPolicy(action), break_when_any_done=False,
+                         break_when_all_done=True)
+        outcome, steps = _outcome(td)
+        assert outcome.tolist() == [1.0, 1.0]
+        # after its goal an env goes on stepping by the at-goal label: compare up to it
+        poses[action] = [td["next", "pose"][b, : steps[b]] for b in range(2)]
+    # the continuous env clamps |ω| to w_max, which the float32 w_max primitives exceed by
+    # 4e-8 rad/s: the paths agree to float32 rounding, not bit for bit
+    for b in range(2):
+        assert poses["primitives"][b].shape == poses["continuous"][b].shape
+        assert torch.allclose(poses["primitives"][b], poses["continuous"][b], atol=1e-5)
