@@ -295,3 +295,30 @@ def test_continuous_labels_drive_the_same_path_as_the_primitive_labels():
     for b in range(2):
         assert poses["primitives"][b].shape == poses["continuous"][b].shape
         assert torch.allclose(poses["primitives"][b], poses["continuous"][b], atol=1e-5)
+
+
+def test_a_search_that_outgrows_the_node_pool_grows_it_and_gives_the_same_labels():
+    from memnav_rl.experts.se2_lattice import _Pool
+
+    maps = [MapSpec("parallel_walls", 4, 0), MapSpec("cul_de_sac", 8, 0)]
+    runs = []
+    for tiny in (False, True):
+        env = _env(maps)
+        td = env.reset()
+        if tiny:  # start again from a 4-node pool: every search outgrows it
+            st = env.transform._state
+            h, w = (int(v) for v in st["shapes"].max(0))
+            st["pool"] = _Pool(st["lattice"], h, w, capacity=4)
+            td = env.reset()
+        labels = []
+        for _ in range(120):
+            labels.append(td["expert_primitive"].clone())
+            td["action"] = td["expert_primitive"]
+            td = env.step(td)["next"]
+            if td["done"].all():
+                break
+        runs.append((torch.stack(labels), env.transform.num_searches.clone()))
+        if tiny:
+            assert env.transform._state["pool"].capacity > 4
+    assert torch.equal(runs[0][0], runs[1][0])
+    assert runs[1][1].tolist() == [1 + s for s in runs[0][1].tolist()]  # one more reset
