@@ -94,3 +94,38 @@ def test_the_primer_follows_the_parameters_dtype():
     primer = _RunningSum(3).double().make_tensordict_primer()
     spec = primer.primers["sum", "total"]
     assert spec.shape == torch.Size([3]) and spec.dtype == torch.float64
+
+
+def test_every_policy_core_follows_the_protocol_its_policy_and_primer_agree():
+    """Each arch's core lists the policy's state keys, with the primer's shapes and dtype
+    and the flag the window-state packing reads (window start only, or every start)."""
+    from memnav_rl.modules import ARCHS, make_policy
+    from memnav_rl.modules._recurrent_core import _CoreProtocol
+
+    small = {"dnc": {"memory_size": 6, "word_size": 4}, "dnc_reg": {"memory_size": 6, "word_size": 4},
+             "transformer": {"context": 4}, "lru": {"state_size": 5}}
+    for arch in ARCHS:
+        policy = make_policy(arch, hidden=8, **small.get(arch, {})).double()
+        cores = [m for m in policy.modules() if isinstance(m, _CoreProtocol)]
+        if arch == "ff":
+            assert cores == [] and policy.state_keys == []
+            continue
+        (core,) = cores
+        assert core.state_keys == policy.state_keys
+        assert core.reads_window_start == (arch not in ("lstm", "gru"))
+        primers = policy.make_tensordict_primer().primers
+        shapes = core.state_shapes()
+        for name, key in zip(core.state_names, core.state_keys):
+            assert primers[key].shape == torch.Size(shapes[name])
+            assert primers[key].dtype == torch.float64
+        zeros = core.initial_state(2, torch.zeros((), dtype=torch.float64))
+        assert {k: tuple(v.shape) for k, v in zeros.items()} == {k: (2, *s) for k, s in shapes.items()}
+        assert all(not v.any() for v in zeros.values())
+
+
+def test_an_unknown_arch_names_the_registered_ones():
+    from memnav_rl.modules import ARCHS, make_policy
+
+    assert ARCHS == ("ff", "lstm", "dnc", "dnc_reg", "gru", "transformer", "lru")
+    with pytest.raises(ValueError, match=r"arch must be one of \('ff', 'lstm', .*'lru'\), got 'foo'"):
+        make_policy("foo")

@@ -1,7 +1,9 @@
 """memnav_rl.modules: the paper's policies (§IV) and the DNC memory, as TorchRL modules.
 
-Beyond the paper: the GRU, windowed-transformer and LRU cores of the ``"gru"``,
-``"transformer"`` and ``"lru"`` policies.
+Every memory core (``LSTMCore``, ``GRUCore``, ``DNCModule``, ``WindowTransformerModule``,
+``LRUModule``) follows one recurrent-core protocol (:mod:`memnav_rl.modules._recurrent_core`),
+and :func:`make_policy` builds each arch from a registry. Beyond the paper: the GRU,
+windowed-transformer and LRU cores of the ``"gru"``, ``"transformer"`` and ``"lru"`` policies.
 
 >>> from memnav_rl.modules import make_policy
 >>> make_policy("dnc").arch
@@ -11,6 +13,7 @@ Beyond the paper: the GRU, windowed-transformer and LRU cores of the ``"gru"``,
 from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.gru import GRUCore
 from memnav_rl.modules.lru import LinearRecurrentUnit, LRUModule, linear_scan
+from memnav_rl.modules.lstm import LSTMCore
 from memnav_rl.modules.memory import DNCMemory
 from memnav_rl.modules.policies import (
     ACTION_HEADS,
@@ -37,6 +40,7 @@ __all__ = [
     "DNCModule",
     "GRUCore",
     "LRUModule",
+    "LSTMCore",
     "LinearRecurrentUnit",
     "MemoryPolicy",
     "WindowStateCollector",

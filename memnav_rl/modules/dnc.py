@@ -6,25 +6,42 @@ state to ``("next", state_key, name)``, resets the state to zeros where ``"is_in
 set (a state without ``"is_init"`` raises ``KeyError``), gives a
 :meth:`~DNCModule.make_tensordict_primer`, and runs either one step per call (sequential
 mode, for collection) or over the time dim of ``[B, T]`` data under
-``torchrl.modules.set_recurrent_mode(True)`` (for training).
+``torchrl.modules.set_recurrent_mode(True)`` (for training). The key set-up, the reading
+and writing of the state, the primer and the mode are those of every memory core
+(:mod:`memnav_rl.modules._recurrent_core`); this module adds the DNC's step and the
+training path over a whole window.
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase, is_tensor_collection
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
-from torchrl.modules import recurrent_mode as _torchrl_recurrent_mode
 
 from memnav_rl.modules import _memory_kernel
+
+# The key helpers and the missing-flag error lived here before every core shared them;
+# they stay importable from this module.
+from memnav_rl.modules._recurrent_core import (  # noqa: F401
+    IS_INIT_KEY,
+    _check_key,
+    _key_tuple,
+    _RecurrentCore,
+    forward_with_is_init,
+    missing_is_init_error,
+)
 from memnav_rl.modules.memory import STATE_KEYS, DNCMemory, _positive_int
 
-IS_INIT_KEY = "is_init"
-"""Default key of the episode-start flag ``[*B, 1]`` bool that the recurrent modules read."""
+__all__ = [
+    "CONTROLLER_KEYS",
+    "IS_INIT_KEY",
+    "MEMORY_STATE_KEYS",
+    "DNCModule",
+    "forward_with_is_init",
+    "missing_is_init_error",
+]
 
 CONTROLLER_KEYS: tuple[str, ...] = ("controller_h", "controller_c")
 """Names of the controller LSTM's state tensors under ``state_key`` (each ``[B, hidden]``)."""
@@ -35,24 +52,6 @@ MEMORY_STATE_KEYS: tuple[str, ...] = STATE_KEYS
 _BROADCAST_ZERO = frozenset({"link", "memory"})
 _KERNEL_RESET = frozenset(STATE_KEYS) - {"read_vectors"}
 """State entries the compiled memory step reads as zero on its reset rows itself."""
-
-
-def _key_tuple(key: NestedKey) -> tuple[str, ...]:
-    """``"a"`` → ``("a",)``; a tuple stays as it is."""
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def _check_key(name: str, key: object) -> NestedKey:
-    """A valid NestedKey (a non-empty str, or a non-empty tuple of them), else ``TypeError``."""
-    ok = (isinstance(key, str) and key) or (
-        isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key)
-    )
-    if not ok:
-        raise TypeError(
-            f"{name} must be a non-empty str or a tuple of non-empty str (a NestedKey), "
-            f"got {key!r}"
-        )
-    return key[0] if isinstance(key, tuple) and len(key) == 1 else key
 
 
 class _ZeroStatePrimer(TensorDictPrimer):
@@ -236,43 +235,7 @@ class _ControllerWindow(torch.autograd.Function):
                 grad_b_int, dh_next, dc_next, None, None, None, None)  # fmt: skip
 
 
-def missing_is_init_error(module: str, is_init_key: NestedKey, state_key: NestedKey) -> KeyError:
-    """The error a recurrent module raises when it has a state but no episode-start flag."""
-    return KeyError(
-        f"{module} found its recurrent state {state_key!r} but no {is_init_key!r} entry, so it "
-        "cannot tell where episodes start (the state would leak across episodes and the "
-        "logits recomputed in training would differ from the collected ones). Add "
-        "torchrl.envs.InitTracker() to the env (env.append_transform(InitTracker())), or use "
-        f"memnav_rl.envs.GridNavEnv, which writes {is_init_key!r}."
-    )
-
-
-def forward_with_is_init(
-    forward, tensordict: TensorDictBase, is_init_key: NestedKey, has_state: bool, module: str,
-    state_key: NestedKey,
-) -> TensorDictBase:
-    """Run a torchrl recurrent module's ``forward``, which reads ``"is_init"`` only, with the
-    flag taken from ``is_init_key``.
-
-    A missing flag with a state present raises :func:`missing_is_init_error`; with neither,
-    the call starts from the zero state (all flags False). ``"is_init"`` is left as it was.
-    """
-    flags = tensordict.get(is_init_key, None)
-    if flags is None:
-        if has_state:
-            raise missing_is_init_error(module, is_init_key, state_key)
-        flags = torch.zeros((*tensordict.batch_size, 1), dtype=torch.bool, device=tensordict.device)
-    had_alias = IS_INIT_KEY in tensordict.keys()
-    if had_alias and is_init_key == IS_INIT_KEY:
-        return forward(tensordict)
-    saved = tensordict.get(IS_INIT_KEY) if had_alias else None
-    out = forward(tensordict.set(IS_INIT_KEY, flags))
-    if had_alias:
-        return out.set(IS_INIT_KEY, saved)
-    return out.exclude(IS_INIT_KEY, inplace=True)
-
-
-class DNCModule(TensorDictModuleBase):
+class DNCModule(_RecurrentCore):
     """LSTM controller + DNC memory, one or T time steps per call, state in the tensordict.
 
     At step t the controller reads ``[x_t, r_{t−1}]`` (the input and the previous step's R
@@ -319,7 +282,12 @@ class DNCModule(TensorDictModuleBase):
         >>> out = dnc(td)
         >>> out["y"].shape, out["next", "dnc", "link"].shape
         (torch.Size([3, 16]), torch.Size([3, 5, 5]))
+        >>> sorted(dnc.make_tensordict_primer().primers["dnc"].keys())[:3]
+        ['controller_c', 'controller_h', 'link']
     """
+
+    _display_name = "DNCModule"
+    _primer_class = _ZeroStatePrimer
 
     def __init__(
         self,
@@ -336,50 +304,26 @@ class DNCModule(TensorDictModuleBase):
         detach_memory: bool = True,
         default_recurrent_mode: bool | None = None,
     ) -> None:
-        super().__init__()
-        self.input_size = _positive_int("input_size", input_size)
-        self.hidden_size = _positive_int("hidden_size", hidden_size)
-        self.memory = DNCMemory(memory_size, word_size, num_reads)
+        input_size = _positive_int("input_size", input_size)
+        hidden_size = _positive_int("hidden_size", hidden_size)
+        memory = DNCMemory(memory_size, word_size, num_reads)  # checks N, W, R; no parameters
+        super().__init__(
+            input_size,
+            hidden_size + memory.num_reads * memory.word_size,  # [h_t, r_t]
+            MEMORY_STATE_KEYS + CONTROLLER_KEYS,
+            in_key=in_key,
+            out_key=out_key,
+            state_key=state_key,
+            is_init_key=is_init_key,
+            default_recurrent_mode=default_recurrent_mode,
+        )
+        self.hidden_size = hidden_size
+        self.memory = memory
         read_width = self.memory.num_reads * self.memory.word_size
         self.controller = nn.LSTMCell(self.input_size + read_width, self.hidden_size)
         self.interface_layer = nn.Linear(self.hidden_size, self.memory.interface_size)
         self.detach_memory = bool(detach_memory)
-        self._default_recurrent_mode = default_recurrent_mode
-        self.state_names = MEMORY_STATE_KEYS + CONTROLLER_KEYS
-        self.in_key = _check_key("in_key", in_key)
-        self.out_key = _check_key("out_key", out_key)
-        self.state_key = _check_key("state_key", state_key)
-        self.is_init_key = _check_key("is_init_key", is_init_key)
-        prefix = _key_tuple(self.state_key)
-        self._state_entries = {name: (*prefix, name) for name in self.state_names}
-        self._next_entries = {name: ("next", *prefix, name) for name in self.state_names}
-        clash = {_key_tuple(k) for k in (self.in_key, self.out_key, self.is_init_key)}
-        if len(clash) < 3 or any(k[: len(prefix)] == prefix for k in clash):
-            raise ValueError(
-                f"in_key={self.in_key!r}, out_key={self.out_key!r}, is_init_key="
-                f"{self.is_init_key!r} and the state prefix state_key={self.state_key!r} must "
-                "all differ (and none may lie under the state prefix)"
-            )
-        self.in_keys = [self.in_key, self.is_init_key, *self._state_entries.values()]
-        self.out_keys = [self.out_key, *self._next_entries.values()]
-        self._next_prefix = ("next", *prefix)
         self._shapes = self.state_shapes()  # fixed by the sizes above
-
-    @property
-    def state_keys(self) -> list[tuple[str, ...]]:
-        """The keys the state is read from, ``(*state_key, name)``, in :attr:`state_names` order."""
-        return list(self._state_entries.values())
-
-    @property
-    def output_size(self) -> int:
-        """Width of ``out_key``: hidden_size + R·W."""
-        return self.hidden_size + self.memory.num_reads * self.memory.word_size
-
-    @property
-    def recurrent_mode(self) -> bool:
-        """Whether a call runs over the time dim (torchrl's ``set_recurrent_mode`` decides)."""
-        mode = _torchrl_recurrent_mode()
-        return bool(self._default_recurrent_mode) if mode is None else bool(mode)
 
     def state_shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-sample shape of every state tensor under ``"dnc"``."""
@@ -387,61 +331,8 @@ class DNCModule(TensorDictModuleBase):
         shapes.update({k: (self.hidden_size,) for k in CONTROLLER_KEYS})
         return shapes
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """A ``TensorDictPrimer`` that adds the zero state under ``state_key`` at reset.
-
-        >>> sorted(DNCModule(4, 8, 5, 4, 1).make_tensordict_primer().primers["dnc"].keys())[:3]
-        ['controller_c', 'controller_h', 'link']
-        """
-        param = self.interface_layer.weight
-        specs = Composite()
-        for name, shape in self.state_shapes().items():
-            specs[self._state_entries[name]] = Unbounded(
-                shape=shape, dtype=param.dtype, device=param.device
-            )
-        return _ZeroStatePrimer(specs, expand_specs=True)
-
-    def initial_state(self, batch: int, like: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Zero state for ``batch`` samples with the dtype and device of ``like``."""
-        return {
-            k: torch.zeros(batch, *shape, dtype=like.dtype, device=like.device)
-            for k, shape in self.state_shapes().items()
-        }
-
-    def _read_state(
-        self,
-        tensordict: TensorDictBase,
-        batch_shape: torch.Size,
-        x: torch.Tensor,
-        batch: int,
-        recurrent: bool | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """Gather the incoming state as ``[batch, ...]`` (the first step's, in recurrent mode)."""
-        recurrent = self.recurrent_mode if recurrent is None else recurrent
-        state = {}
-        zeros = None
-        node = tensordict.get(self.state_key, None)
-        if node is not None and not is_tensor_collection(node):
-            raise ValueError(
-                f"{self.state_key!r} must hold the DNC state entries {self.state_names}, got a "
-                f"{type(node).__name__}"
-            )
-        for name, shape in self._shapes.items():
-            key = self._state_entries[name]
-            value = None if node is None else node.get(name, None)
-            if value is None:
-                zeros = self.initial_state(batch, x) if zeros is None else zeros
-                state[name] = zeros[name]
-                continue
-            if tuple(value.shape) != (*batch_shape, *shape):
-                raise ValueError(
-                    f"state {key!r} has shape {tuple(value.shape)}, expected "
-                    f"{(*batch_shape, *shape)} (batch dims {tuple(batch_shape)} then {shape})"
-                )
-            if recurrent:
-                value = value.reshape(batch, batch_shape[-1], *shape)[:, 0]
-            state[name] = value.reshape(batch, *shape)
-        return state
+    def _like(self) -> torch.Tensor:
+        return self.interface_layer.weight
 
     def _carry(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The state passed to the next step: memory parts detached if ``detach_memory``."""
@@ -477,12 +368,23 @@ class DNCModule(TensorDictModuleBase):
         gates = torch.addmm(gates, state["controller_h"], weight_h)
         *_, c, _, h = _lstm_gates(gates, state["controller_c"])
         xi = self.interface_layer(h)
+        # The memory step's three paths give the same values; they differ in what they
+        # can differentiate and where they run.
         if reset is not None:
-            # the compiled step (forward checked it applies, and the state's shapes)
+            # Numba kernel: the memory is detached (the paper's truncated gradient), so
+            # the step needs no autograd graph and runs as one compiled pass on the CPU,
+            # reading the reset rows as zero itself. forward checked that it applies
+            # (CPU, float32/float64, detached state), which the kernel does not re-check.
             new = _memory_kernel.memory_step(xi, state, self.memory._epsilon, out, reset)
         elif self.detach_memory:
+            # Fused: detached, but where the kernel cannot run (another device or dtype).
+            # No gradient crosses the step boundary, so truncated_step computes L_t
+            # without autograd and, on a detached state, runs the write, content and link
+            # equations as a few fused autograd functions instead of ~15 recorded ones.
             new = self.memory.truncated_step(xi, state, out=out)
         else:
+            # Plain: backpropagation through the memory across steps was asked for
+            # (detach_memory=False), so every equation is recorded by autograd.
             new = self.memory.step(self.memory.interface(xi), state, out=out)
         new["controller_h"] = h
         new["controller_c"] = c
@@ -532,36 +434,17 @@ class DNCModule(TensorDictModuleBase):
         return reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Run one step (sequential mode) or every step of the last batch dim (recurrent)."""
-        x_full = tensordict.get(self.in_key)
-        if x_full.shape[-1] != self.input_size:
-            raise ValueError(
-                f"{self.in_key!r} has last dim {x_full.shape[-1]}, expected input_size="
-                f"{self.input_size}"
-            )
-        batch_shape = tensordict.batch_size
-        is_init = tensordict.get(self.is_init_key, None)
-        if is_init is None:
-            present = [k for k in self._state_entries.values() if k in tensordict.keys(True)]
-            if present:
-                raise missing_is_init_error("DNCModule", self.is_init_key, present[0])
-        recurrent = self.recurrent_mode
-        if recurrent:
-            if len(batch_shape) == 0:
-                raise ValueError(
-                    "recurrent mode needs a time dim: got a tensordict with batch_size []"
-                )
-            steps = batch_shape[-1]
-            x = x_full.reshape(-1, steps, self.input_size)
-        else:
-            steps = 1
-            x = x_full.reshape(-1, 1, self.input_size)
-        batch = x.shape[0]
-        if is_init is None:
-            init = torch.zeros(batch, steps, dtype=torch.bool, device=x.device)
-        else:
-            init = is_init.reshape(batch, steps)
-        state = self._carry(self._read_state(tensordict, batch_shape, x, batch, recurrent))
+        """Run one step (sequential mode) or every step of the last batch dim (recurrent).
+
+        Training (recurrent mode, gradient on, and the compiled memory step applies) runs
+        the whole window as one autograd node, :class:`_ControllerWindow`: with the memory
+        detached between steps its backward is short enough to write out, where autograd
+        would record ~15 nodes per step and replay them one by one. Every other call loops
+        over the steps with :meth:`_step`, which picks one of the memory step's three paths.
+        """
+        batch_shape, x, init, recurrent = self._inputs(tensordict)
+        steps, batch = x.shape[1], x.shape[0]
+        state = self._carry(self._read_state(tensordict, batch_shape, x, recurrent))
 
         # In recurrent mode with a detached memory, each step writes its memory state straight
         # into the time slice of a [T, B, ...] buffer (contiguous per step, read as the next
@@ -632,26 +515,6 @@ class DNCModule(TensorDictModuleBase):
             values = states[0]
         self._write_next(tensordict, batch_shape, values)
         return tensordict
-
-    def _write_next(
-        self, tensordict: TensorDictBase, batch_shape: torch.Size, values: dict
-    ) -> None:
-        """Set state_t (``values``, each ``[B, ...]`` or ``[B, T, ...]`` flat over the batch
-        dims) at the ``("next", *state_key, name)`` entries.
-
-        As one new nested tensordict where there is none yet (one write instead of one per
-        entry); entry by entry into an existing one, so that its other entries stay.
-        """
-        shapes = self._shapes
-        reshaped = {
-            name: values[name].reshape(*batch_shape, *shapes[name]) for name in self.state_names
-        }
-        if tensordict.get(self._next_prefix, None) is None:
-            node = TensorDict(reshaped, batch_size=batch_shape, device=tensordict.device)
-            tensordict.set(self._next_prefix, node)
-            return
-        for name, value in reshaped.items():
-            tensordict.set(self._next_entries[name], value)
 
     def extra_repr(self) -> str:
         return (

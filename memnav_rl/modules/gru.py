@@ -8,7 +8,9 @@
 - refuses a state without the episode-start flag (``KeyError`` naming ``InitTracker``, as
   :class:`~memnav_rl.modules.DNCModule` does), and starts a bare call (neither) from zero;
 - reads the flag from ``is_init_key`` (``GRUModule`` itself only knows ``"is_init"``);
-- gives a primer in the dtype and device of its parameters (torchrl's is float32).
+- gives a primer in the dtype and device of its parameters (torchrl's is float32);
+- follows the protocol of every memory core (:mod:`memnav_rl.modules._recurrent_core`):
+  ``state_keys``, ``state_shapes()``, ``initial_state``, ``output_size``.
 
 Sequential and recurrent mode are ``GRUModule``'s: in recurrent mode it reads the state
 stored at each episode start inside the window (the zero the primer put there) and at the
@@ -17,20 +19,25 @@ window's first step.
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Unbounded
-from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.modules import GRUModule
 
-from memnav_rl.modules.dnc import IS_INIT_KEY, _check_key, _key_tuple, forward_with_is_init
+from memnav_rl.modules._recurrent_core import (
+    IS_INIT_KEY,
+    _check_key,
+    _CoreProtocol,
+    _key_tuple,
+    forward_with_is_init,
+)
 from memnav_rl.modules.memory import _positive_int
 
 GRU_KEYS: tuple[str, ...] = ("recurrent_state",)
 """State key of the GRU core (``GRUModule``'s default), ``[*B, 1, H]``."""
 
 
-class GRUCore(GRUModule):
+class GRUCore(_CoreProtocol, GRUModule):
     """One GRU layer as a TorchRL recurrent module, with checked state and a renamable flag.
 
     Args:
@@ -77,23 +84,33 @@ class GRUCore(GRUModule):
         self.is_init_key = _check_key("is_init_key", is_init_key)
         if self.is_init_key != IS_INIT_KEY:
             self.in_keys = [*self.in_keys[:2], self.is_init_key]
+        self.output_size = hidden_size
+        self.state_names = (_key_tuple(state_key)[-1],)
+        self._state_entries = {self.state_names[0]: self.in_keys[1]}
+
+    reads_window_start = False  # GRUModule reads the state stored at every episode start
+
+    @property
+    def in_key(self) -> NestedKey:
+        """Where x_t is read from."""
+        return self.in_keys[0]
+
+    @property
+    def out_key(self) -> NestedKey:
+        """Where h_t is written."""
+        return self.out_keys[0]
 
     @property
     def state_key(self) -> NestedKey:
         """Where h_{t−1} is read from."""
         return self.in_keys[1]
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """Zeros ``[1, H]`` under the state key, in the dtype and device of the GRU's weights."""
-        weight = self.gru.weight_hh_l0
-        spec = {
-            self.state_key: Unbounded(
-                shape=(self.gru.num_layers, self.gru.hidden_size),
-                dtype=weight.dtype,
-                device=weight.device,
-            )
-        }
-        return TensorDictPrimer(spec, expand_specs=True)
+    def state_shapes(self) -> dict[str, tuple[int, ...]]:
+        """``{name: (1, H)}``: one layer's h, ``name`` the last part of the state key."""
+        return {self.state_names[0]: (self.gru.num_layers, self.gru.hidden_size)}
+
+    def _like(self) -> torch.Tensor:
+        return self.gru.weight_hh_l0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``GRUModule.forward`` with the checks of the class doc."""

@@ -12,7 +12,8 @@ that would share one.
 Architectures (hidden width H = 128, ReLU after every fully connected layer):
 
 - ``"ff"``: obs → FC H → FC H → FC H = features → linear readout. No recurrent state.
-- ``"lstm"``: obs → FC H → FC H → LSTM H (``torchrl.modules.LSTMModule``) = features → readout.
+- ``"lstm"``: obs → FC H → FC H → LSTM H (:class:`~memnav_rl.modules.lstm.LSTMCore`, torchrl's
+  ``LSTMModule``) = features → readout.
 - ``"dnc"``: obs → FC H → FC H → :class:`~memnav_rl.modules.dnc.DNCModule` (LSTM H controller
   + N × W memory, R read heads, one write head) → FC H over ``[h_t, r_t]`` = features → readout.
 - ``"dnc_reg"``: ``"dnc"`` with an L2 penalty λ = 0.1 on the parameters that use or update the
@@ -27,6 +28,9 @@ Beyond the paper (same FC H → FC H front, same H-wide features, no L2 group):
   K = ``context`` steps) → FC H = features → readout.
 - ``"lru"``: obs → FC H → FC H → :class:`~memnav_rl.modules.lru.LRUModule` (diagonal
   complex linear recurrence, S = ``state_size``) → FC H = features → readout.
+
+Each arch is one entry of a registry (name → builder, extra kwargs, state keys); every core
+follows the recurrent-core protocol of :mod:`memnav_rl.modules._recurrent_core`.
 
 Action heads (``make_policy(..., action=...)``, beyond the paper: issue 14's SE(2) robot):
 
@@ -43,7 +47,8 @@ Action heads (``make_policy(..., action=...)``, beyond the paper: issue 14's SE(
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -51,25 +56,21 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded as BoundedSpec
 from torchrl.data import Categorical as CategoricalSpec
-from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 from torchrl.modules import GRUModule, LSTMModule, ProbabilisticActor
 
-from memnav_rl.modules._recurrent_core import _RecurrentCore
-from memnav_rl.modules.dnc import (
+from memnav_rl.modules._recurrent_core import (
     IS_INIT_KEY,
-    DNCModule,
     _check_key,
+    _CoreProtocol,
     _key_tuple,
-    forward_with_is_init,
 )
+from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.gru import GRU_KEYS, GRUCore
 from memnav_rl.modules.lru import LRUModule
+from memnav_rl.modules.lstm import LSTM_KEYS, LSTMCore
 from memnav_rl.modules.memory import _positive_int
 from memnav_rl.modules.transformer import WindowTransformerModule
-
-ARCHS: tuple[str, ...] = ("ff", "lstm", "dnc", "dnc_reg", "gru", "transformer", "lru")
-"""The accepted ``arch`` names: the paper's four in its order, then those beyond the paper."""
 
 ACTION_HEADS: tuple[str, ...] = ("discrete", "continuous")
 """The accepted ``action`` values of :func:`make_policy` (module doc, "Action heads")."""
@@ -78,17 +79,6 @@ LOG_STD_INIT = -1.0
 """Initial ``log_std`` of the continuous head: ``scale`` starts at ``e^-1 ≈ 0.37`` of each
 dimension's half-range."""
 
-_ARCH_KWARGS: dict[str, frozenset[str]] = {
-    "ff": frozenset(),
-    "lstm": frozenset(),
-    "dnc": frozenset({"memory_size", "word_size", "num_reads", "detach_memory"}),
-    "dnc_reg": frozenset({"memory_size", "word_size", "num_reads", "detach_memory", "l2_lambda"}),
-    "gru": frozenset(),
-    "transformer": frozenset({"context", "num_layers", "num_heads", "gated"}),
-    "lru": frozenset({"state_size", "r_min", "r_max", "max_phase"}),
-}
-"""The extra keyword arguments each arch takes (see :func:`make_policy`)."""
-
 L2_LAMBDA = 0.1
 """λ of the regularized DNC's L2 penalty (paper §VII-B)."""
 
@@ -96,8 +86,6 @@ FEATURES_KEY = "features"
 LOGITS_KEY = "logits"
 LOC_KEY = "loc"
 SCALE_KEY = "scale"
-LSTM_KEYS = ("recurrent_state_h", "recurrent_state_c")
-"""State keys of the ``"lstm"`` policy (``LSTMModule``'s defaults), each ``[*B, 1, H]``."""
 
 _KEY_DEFAULTS: dict[str, Any] = {
     "observation_key": "observation",
@@ -116,8 +104,9 @@ _KEY_DEFAULTS: dict[str, Any] = {
 
 def _module_state_keys(module: nn.Module) -> list[NestedKey]:
     """The state keys a recurrent module reads (empty for any other module)."""
-    if isinstance(module, (DNCModule, _RecurrentCore)):
+    if isinstance(module, _CoreProtocol):
         return list(module.state_keys)
+    # torchrl's own modules, as a user may put them in a model
     if isinstance(module, LSTMModule):
         return list(module.in_keys[1:3])
     if isinstance(module, GRUModule):
@@ -128,8 +117,8 @@ def _module_state_keys(module: nn.Module) -> list[NestedKey]:
 def recurrent_state_keys(module: nn.Module) -> list[NestedKey]:
     """Every recurrent state key of ``module`` and its submodules; refuses shared keys.
 
-    Walks ``module.modules()`` for :class:`~memnav_rl.modules.DNCModule`,
-    ``torchrl.modules.LSTMModule`` and ``GRUModule`` instances and collects the keys each
+    Walks ``module.modules()`` for the memory cores (every core on the recurrent-core
+    protocol, and torchrl's own ``LSTMModule`` and ``GRUModule``) and collects the keys each
     reads its state from (the updates go to ``("next", *key)``). Two distinct recurrent
     modules keeping state under one key would overwrite each other's state silently;
     that raises ``ValueError`` naming both modules and the key. The same module reached
@@ -203,38 +192,8 @@ class _PrimerOwnedByPolicy:
         raise AttributeError("the policy owns this module's primer")
 
 
-class _PolicyLSTMModule(_PrimerOwnedByPolicy, LSTMModule):
-    """``LSTMModule`` whose primer is given by the enclosing :class:`MemoryPolicy`.
-
-    It also checks the shape of an incoming state, ``[*B, 1, hidden]``, and raises
-    ``ValueError`` naming the key instead of failing inside ``nn.LSTM``. As in
-    :class:`DNCModule`, a state without the episode-start flag raises ``KeyError`` naming
-    the fix, and a call with neither starts from the zero state. The flag is read from
-    ``is_init_key`` (``LSTMModule`` itself only knows ``"is_init"``).
-    """
-
-    def __init__(self, *args, is_init_key: NestedKey = IS_INIT_KEY, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.is_init_key = is_init_key
-        if is_init_key != IS_INIT_KEY:
-            self.in_keys = [*self.in_keys[:3], is_init_key]
-
-    def forward(self, tensordict):
-        hidden = self.lstm.hidden_size
-        present = []
-        for key in self.in_keys[1:3]:
-            value = tensordict.get(key, None)
-            expected = (*tensordict.batch_size, 1, hidden)
-            if value is not None:
-                present.append(key)
-                if tuple(value.shape) != expected:
-                    raise ValueError(
-                        f"LSTM state {key!r} has shape {tuple(value.shape)}, expected {expected}"
-                    )
-        return forward_with_is_init(
-            super().forward, tensordict, self.is_init_key, bool(present), "the LSTM policy",
-            present[0] if present else None,
-        )
+class _PolicyLSTMModule(_PrimerOwnedByPolicy, LSTMCore):
+    """:class:`~memnav_rl.modules.lstm.LSTMCore` whose primer the :class:`MemoryPolicy` gives."""
 
 
 class _PolicyDNCModule(_PrimerOwnedByPolicy, DNCModule):
@@ -254,21 +213,8 @@ class _PolicyLRUModule(_PrimerOwnedByPolicy, LRUModule):
 
 
 def _core_primer(module: nn.Module) -> TensorDictPrimer:
-    """The primer of a recurrent core, with the dtype and device of its parameters.
-
-    For the LSTM this is ``LSTMModule.make_tensordict_primer``'s (zeros ``[1, H]`` under
-    each state key), built here because torchrl's always uses float32.
-    """
-    if isinstance(module, LSTMModule):
-        weight = module.lstm.weight_hh_l0
-        spec = {
-            key: Unbounded(
-                shape=(1, module.lstm.hidden_size), dtype=weight.dtype, device=weight.device
-            )
-            for key in module.in_keys[1:3]
-        }
-        return TensorDictPrimer(spec, expand_specs=True)
-    # the core's own method, behind the mixin that hides it from torchrl's module walk
+    """The primer of a recurrent core, with the dtype and device of its parameters: the
+    core's own method, behind the mixin that hides it from torchrl's module walk."""
     return super(_PrimerOwnedByPolicy, module).make_tensordict_primer()
 
 
@@ -484,6 +430,172 @@ class MemoryPolicy(ProbabilisticActor):
         return self.l2_lambda * total
 
 
+class _BuildContext(NamedTuple):
+    """What every arch's builder gets from :func:`make_policy` (checked keys and sizes)."""
+
+    arch: str
+    obs_dim: int
+    hidden: int
+    first: nn.Linear
+    """The first FC layer (built before the readout, so that a seed gives the same weights)."""
+    observation_key: NestedKey
+    features_key: NestedKey
+    hidden_key: tuple[str, ...]
+    state_keys: list[NestedKey]
+    is_init_key: NestedKey
+
+    @property
+    def fc2_key(self) -> tuple[str, ...]:
+        """The second FC layer's output, the memory core's input."""
+        return (*self.hidden_key, "fc2")
+
+    def front(self) -> TensorDictModule:
+        """obs → FC H → FC H, written to :attr:`fc2_key`."""
+        mlp = _mlp(self.obs_dim, self.hidden, 2, self.first)
+        return TensorDictModule(mlp, [self.observation_key], [self.fc2_key])
+
+    def fourth(self, core: nn.Module, core_key: NestedKey) -> TensorDictModule:
+        """The FC H layer over a core's output (``core.output_size`` wide) = features."""
+        layer = nn.Sequential(nn.Linear(core.output_size, self.hidden), nn.ReLU())
+        return TensorDictModule(layer, [core_key], [self.features_key])
+
+
+class _Backbone(NamedTuple):
+    """An arch's layers from the observation to the features, and what the policy keeps."""
+
+    modules: tuple[TensorDictModule, ...]
+    recurrent: tuple[nn.Module, ...] = ()
+    intermediate: tuple[NestedKey, ...] = ()
+    regularized: tuple[nn.Module, ...] = ()
+    l2_lambda: float = 0.0
+
+
+class _Arch(NamedTuple):
+    """One entry of the arch registry: what :func:`make_policy` needs to build ``arch``."""
+
+    build: Callable[[_BuildContext, dict[str, Any]], _Backbone]
+    kwargs: frozenset[str] = frozenset()
+    """The extra keyword arguments the arch takes (see :func:`make_policy`)."""
+    root_state: tuple[str, ...] = ()
+    """State keys at the root by default (the LSTM's, the GRU's: torchrl's own keys)."""
+    state_prefix: str | None = None
+    """Default prefix of a state kept under one node (the DNC's, transformer's, LRU's)."""
+
+    def state_keys(self, prefix: tuple[str, ...] | None) -> list[NestedKey]:
+        """The state keys, under ``prefix`` where one is given."""
+        if self.root_state:
+            return [((*prefix, k) if prefix else k) for k in self.root_state]
+        if self.state_prefix is not None:
+            return [prefix or (self.state_prefix,)]
+        return []
+
+
+def _build_ff(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+    """obs → FC H → FC H → FC H = features."""
+    mlp = _mlp(ctx.obs_dim, ctx.hidden, 3, ctx.first)
+    return _Backbone((TensorDictModule(mlp, [ctx.observation_key], [ctx.features_key]),))
+
+
+def _build_lstm(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+    """obs → FC H → FC H → LSTM H = features."""
+    fc = ctx.front()
+    core = _PolicyLSTMModule(
+        ctx.hidden,
+        ctx.hidden,
+        in_key=ctx.fc2_key,
+        out_key=ctx.features_key,
+        state_keys=tuple(ctx.state_keys),
+        is_init_key=ctx.is_init_key,
+    )
+    return _Backbone((fc, core), (core,), (ctx.fc2_key,))
+
+
+def _build_gru(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+    """obs → FC H → FC H → GRU H = features."""
+    fc = ctx.front()
+    core = _PolicyGRUModule(
+        ctx.hidden,
+        ctx.hidden,
+        in_key=ctx.fc2_key,
+        out_key=ctx.features_key,
+        state_key=ctx.state_keys[0],
+        is_init_key=ctx.is_init_key,
+    )
+    return _Backbone((fc, core), (core,), (ctx.fc2_key,))
+
+
+def _build_dnc(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+    """obs → FC H → FC H → DNC → FC H = features; ``"dnc_reg"`` adds the L2 group."""
+    regularize = ctx.arch == "dnc_reg"
+    l2_lambda = float(kwargs.get("l2_lambda", L2_LAMBDA)) if regularize else 0.0
+    if l2_lambda < 0:
+        raise ValueError(f"l2_lambda must be >= 0, got {l2_lambda!r}")
+    fc = ctx.front()
+    core_key = (*ctx.hidden_key, "dnc")
+    core = _PolicyDNCModule(
+        ctx.hidden,
+        ctx.hidden,
+        in_key=ctx.fc2_key,
+        out_key=core_key,
+        state_key=ctx.state_keys[0],
+        is_init_key=ctx.is_init_key,
+        **{k: v for k, v in kwargs.items() if k != "l2_lambda"},
+    )
+    fourth = ctx.fourth(core, core_key)
+    # The parameters that use or update the memory and the LSTM (paper §VII-B).
+    regularized = (core.controller, core.interface_layer, fourth) if regularize else ()
+    return _Backbone(
+        (fc, core, fourth), (core,), (ctx.fc2_key, core_key), regularized, l2_lambda
+    )
+
+
+def _core_with_fourth_layer(core_class: type) -> Callable[[_BuildContext, dict], _Backbone]:
+    """The builder of obs → FC H → FC H → ``core_class`` → FC H = features."""
+
+    def build(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+        fc = ctx.front()
+        core_key = (*ctx.hidden_key, ctx.arch)
+        core = core_class(
+            ctx.hidden,
+            in_key=ctx.fc2_key,
+            out_key=core_key,
+            state_key=ctx.state_keys[0],
+            is_init_key=ctx.is_init_key,
+            **kwargs,
+        )
+        fourth = ctx.fourth(core, core_key)
+        return _Backbone((fc, core, fourth), (core,), (ctx.fc2_key, core_key))
+
+    return build
+
+
+_DNC_KWARGS = frozenset({"memory_size", "word_size", "num_reads", "detach_memory"})
+
+_ARCHS: dict[str, _Arch] = {
+    "ff": _Arch(_build_ff),
+    "lstm": _Arch(_build_lstm, root_state=LSTM_KEYS),
+    "dnc": _Arch(_build_dnc, _DNC_KWARGS, state_prefix="dnc"),
+    "dnc_reg": _Arch(_build_dnc, _DNC_KWARGS | {"l2_lambda"}, state_prefix="dnc"),
+    "gru": _Arch(_build_gru, root_state=GRU_KEYS),
+    "transformer": _Arch(
+        _core_with_fourth_layer(_PolicyTransformerModule),
+        frozenset({"context", "num_layers", "num_heads", "gated"}),
+        state_prefix="transformer",
+    ),
+    "lru": _Arch(
+        _core_with_fourth_layer(_PolicyLRUModule),
+        frozenset({"state_size", "r_min", "r_max", "max_phase"}),
+        state_prefix="lru",
+    ),
+}
+"""The arch registry: name → builder, extra kwargs and state keys. A new memory is a core
+module (on the protocol of :mod:`~memnav_rl.modules._recurrent_core`), its policy
+subclass behind :class:`_PrimerOwnedByPolicy`, and one entry here."""
+
+ARCHS: tuple[str, ...] = tuple(_ARCHS)
+"""The accepted ``arch`` names: the paper's four in its order, then those beyond the paper."""
+
+
 def make_policy(
     arch: str,
     obs_dim: int = 145,
@@ -600,8 +712,8 @@ def make_policy(
     for name, key in keys.items():
         if key is not None or _KEY_DEFAULTS[name] is not None:
             keys[name] = _check_key(name, key)
-    dnc_keys = _ARCH_KWARGS["dnc"]
-    allowed = _ARCH_KWARGS[arch]
+    spec = _ARCHS[arch]
+    allowed = spec.kwargs
     unknown = set(memory_kwargs) - allowed
     if unknown:
         raise ValueError(
@@ -625,16 +737,8 @@ def make_policy(
 
     obs_k, feat_k, logits_k = keys["observation_key"], keys["features_key"], keys["logits_key"]
     hid = _key_tuple(keys["hidden_key"])
-    fc2_k = (*hid, "fc2")
-    dnc_out_k = (*hid, "dnc")
     prefix = None if keys["state_key"] is None else _key_tuple(keys["state_key"])
-    if arch in ("lstm", "gru"):
-        names = LSTM_KEYS if arch == "lstm" else GRU_KEYS
-        state_entries = [((*prefix, k) if prefix else k) for k in names]
-    elif arch.startswith("dnc") or arch in ("transformer", "lru"):
-        state_entries = [prefix or (arch.removesuffix("_reg"),)]
-    else:
-        state_entries = []
+    state_entries = spec.state_keys(prefix)
     log_prob_k = keys["log_prob_key"]
     if log_prob_k is None and return_log_prob:
         act = _key_tuple(keys["action_key"])
@@ -676,111 +780,18 @@ def make_policy(
     else:
         readout = TensorDictModule(nn.Linear(hidden, num_actions), [feat_k], [logits_k])
 
-    if arch == "ff":
-        body = TensorDictModule(_mlp(obs_dim, hidden, 3, first), [obs_k], [feat_k])
-        return MemoryPolicy(
-            TensorDictSequential(body, readout), arch=arch, config=config, **actor_kwargs
-        )
-
-    fc = TensorDictModule(_mlp(obs_dim, hidden, 2, first), [obs_k], [fc2_k])
-    if arch == "lstm":
-        lstm = _PolicyLSTMModule(
-            input_size=hidden,
-            hidden_size=hidden,
-            in_keys=[fc2_k, *state_entries, IS_INIT_KEY],
-            out_keys=[feat_k, *[("next", *_key_tuple(k)) for k in state_entries]],
-            is_init_key=keys["is_init_key"],
-        )
-        return MemoryPolicy(
-            TensorDictSequential(fc, lstm, readout),
-            arch=arch,
-            config=config,
-            recurrent_modules=(lstm,),
-            intermediate_keys=(fc2_k,),
-            **actor_kwargs,
-        )
-
-    if arch in ("gru", "transformer", "lru"):
-        return _beyond_paper_policy(
-            arch, fc, readout, hidden, fc2_k, (*hid, arch), feat_k, state_entries[0],
-            keys["is_init_key"], memory_kwargs, config, actor_kwargs,
-        )
-
-    l2_lambda = float(memory_kwargs.get("l2_lambda", L2_LAMBDA)) if arch == "dnc_reg" else 0.0
-    if l2_lambda < 0:
-        raise ValueError(f"l2_lambda must be >= 0, got {l2_lambda!r}")
-    dnc_kwargs = {k: v for k, v in memory_kwargs.items() if k in dnc_keys}
-    core = _PolicyDNCModule(
-        hidden,
-        hidden,
-        in_key=fc2_k,
-        out_key=dnc_out_k,
-        state_key=state_entries[0],
-        is_init_key=keys["is_init_key"],
-        **dnc_kwargs,
+    context = _BuildContext(
+        arch, obs_dim, hidden, first, obs_k, feat_k, hid, state_entries, keys["is_init_key"]
     )
-    fourth = TensorDictModule(
-        nn.Sequential(nn.Linear(core.output_size, hidden), nn.ReLU()),
-        [dnc_out_k],
-        [feat_k],
-    )
-    backbone = TensorDictSequential(fc, core, fourth, readout)
-    # The parameters that use or update the memory and the LSTM (paper §VII-B).
-    regularized = (core.controller, core.interface_layer, fourth) if arch == "dnc_reg" else ()
+    body = spec.build(context, memory_kwargs)
     return MemoryPolicy(
-        backbone,
+        TensorDictSequential(*body.modules, readout),
         arch=arch,
         config=config,
-        recurrent_modules=(core,),
-        regularized=regularized,
-        l2_lambda=l2_lambda,
-        intermediate_keys=(fc2_k, dnc_out_k),
-        **actor_kwargs,
-    )
-
-
-def _beyond_paper_policy(
-    arch: str,
-    fc: TensorDictModule,
-    readout: TensorDictModule,
-    hidden: int,
-    fc2_k: NestedKey,
-    core_out_k: NestedKey,
-    feat_k: NestedKey,
-    state_k: NestedKey,
-    is_init_k: NestedKey,
-    memory_kwargs: dict[str, Any],
-    config: dict[str, Any],
-    actor_kwargs: dict[str, Any],
-) -> MemoryPolicy:
-    """The ``"gru"``, ``"transformer"`` and ``"lru"`` policies (module doc)."""
-    if arch == "gru":
-        core = _PolicyGRUModule(
-            hidden, hidden, in_key=fc2_k, out_key=feat_k, state_key=state_k, is_init_key=is_init_k
-        )
-        modules = (fc, core, readout)
-        intermediate = (fc2_k,)
-    else:
-        cls = _PolicyTransformerModule if arch == "transformer" else _PolicyLRUModule
-        core = cls(
-            hidden,
-            in_key=fc2_k,
-            out_key=core_out_k,
-            state_key=state_k,
-            is_init_key=is_init_k,
-            **memory_kwargs,
-        )
-        fourth = TensorDictModule(
-            nn.Sequential(nn.Linear(core.output_size, hidden), nn.ReLU()), [core_out_k], [feat_k]
-        )
-        modules = (fc, core, fourth, readout)
-        intermediate = (fc2_k, core_out_k)
-    return MemoryPolicy(
-        TensorDictSequential(*modules),
-        arch=arch,
-        config=config,
-        recurrent_modules=(core,),
-        intermediate_keys=intermediate,
+        recurrent_modules=body.recurrent,
+        regularized=body.regularized,
+        l2_lambda=body.l2_lambda,
+        intermediate_keys=body.intermediate,
         **actor_kwargs,
     )
 

@@ -35,8 +35,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.collectors import Collector
 
-from memnav_rl.modules._recurrent_core import _RecurrentCore
-from memnav_rl.modules.dnc import IS_INIT_KEY, DNCModule, _key_tuple
+from memnav_rl.modules._recurrent_core import IS_INIT_KEY, _CoreProtocol, _key_tuple
+from memnav_rl.modules.dnc import DNCModule
 from memnav_rl.modules.policies import _module_state_keys, recurrent_state_keys
 
 __all__ = [
@@ -52,9 +52,10 @@ WINDOW_STATE_KEY = "window_state"
 and ``"step"`` ``[*B, T]`` int16 (each step's index in its window, checked on unpacking)."""
 
 
-_WINDOW_START_CORES = (DNCModule, _RecurrentCore)
-"""Cores that read only a window's first state and reset on their flag themselves (the DNC,
-the transformer and the LRU)."""
+def _reads_window_start(module: nn.Module) -> bool:
+    """Whether ``module`` is a core that reads only a window's first state and resets on
+    its flag itself (the DNC, the transformer and the LRU)."""
+    return isinstance(module, _CoreProtocol) and module.reads_window_start
 
 
 class StateEntry(NamedTuple):
@@ -74,9 +75,10 @@ class StateEntry(NamedTuple):
 
 def _module_state_shapes(module: nn.Module) -> list[tuple[int, ...]]:
     """Per-env shape of each of ``module``'s state keys, in :func:`_module_state_keys` order."""
-    if isinstance(module, _WINDOW_START_CORES):
+    if isinstance(module, _CoreProtocol):
         shapes = module.state_shapes()
         return [tuple(shapes[name]) for name in module.state_names]
+    # torchrl's own LSTMModule and GRUModule
     rnn = getattr(module, "lstm", None) or getattr(module, "gru", None)
     return [(rnn.num_layers, rnn.hidden_size)] * len(_module_state_keys(module))
 
@@ -100,7 +102,7 @@ def window_state_layout(policy: nn.Module) -> list[StateEntry]:
             continue
         reset = (
             None
-            if isinstance(module, _WINDOW_START_CORES)
+            if _reads_window_start(module)
             else getattr(module, "is_init_key", IS_INIT_KEY)
         )
         for key, shape in zip(keys, _module_state_shapes(module)):
