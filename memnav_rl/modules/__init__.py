@@ -26,7 +26,6 @@ from memnav_rl.modules.policies import (
 from memnav_rl.modules.transformer import WindowTransformerModule
 from memnav_rl.modules.window_state import (
     WINDOW_STATE_KEY,
-    WindowStateCollector,
     unpack_window_state,
     window_state_layout,
 )
@@ -51,3 +50,13 @@ __all__ = [
     "unpack_window_state",
     "window_state_layout",
 ]
+
+
+def __getattr__(name: str):
+    # WindowStateCollector, a collector, lives in memnav_rl.trainers.window_state; it is
+    # looked up on first use so that this wing imports nothing from the trainers at load.
+    if name == "WindowStateCollector":
+        from memnav_rl.trainers.window_state import WindowStateCollector
+
+        return WindowStateCollector
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,14 +1,8 @@
-"""memnav_rl.trainers: asynchronous DAgger (paper §V, Algorithm 1), its worker backends
-(local processes, Ray, torch.distributed) and checkpoints."""
+"""memnav_rl.trainers: asynchronous DAgger (paper §V, Algorithm 1), its expert mixing, stop
+signals and window-state collector, its worker backends (local processes, Ray,
+torch.distributed) and checkpoints."""
 
-from memnav_rl.trainers.async_dagger import (
-    AsyncDAgger,
-    ExpertMixing,
-    GreedyValidation,
-    LinearBeta,
-    TrainingInterrupted,
-    WorkerError,
-)
+from memnav_rl.trainers.async_dagger import AsyncDAgger, GreedyValidation, WorkerError
 from memnav_rl.trainers.backends import (
     BACKENDS,
     LAUNCHERS,
@@ -27,6 +21,9 @@ from memnav_rl.trainers.checkpoint import (
     restore_checkpoint,
     save_checkpoint,
 )
+from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta
+from memnav_rl.trainers.signals import TrainingInterrupted
+from memnav_rl.trainers.window_state import WindowStateCollector
 
 __all__ = [
     "BACKENDS",
@@ -40,6 +37,7 @@ __all__ = [
     "LocalBackend",
     "RayBackend",
     "TrainingInterrupted",
+    "WindowStateCollector",
     "WorkerError",
     "ensure_writable_dir",
     "load_checkpoint",

@@ -12,23 +12,26 @@ when a completed update is copied into TorchRL's shared weight buffer (a copy of
 microseconds; a worker step that overlaps it may see two consecutive versions). There is
 no replay: every window is used once, then dropped.
 
-Public pieces: :class:`AsyncDAgger` (the loop), :class:`LinearBeta` (a beta schedule),
-:class:`ExpertMixing` (the acting policy of the workers: the network, optionally mixed with
-the expert, stamped with its version) and :class:`GreedyValidation` (success rate and
-accuracy against the expert of the greedy policy on a fixed set of maps).
+Public pieces: :class:`AsyncDAgger` (the loop) and :class:`GreedyValidation` (success rate
+and accuracy against the expert of the greedy policy on a fixed set of maps). The loop's
+parts have their own modules, their names still importable from here:
+:mod:`~memnav_rl.trainers.expert_mixing` (:class:`~memnav_rl.trainers.LinearBeta`, a beta
+schedule, and :class:`~memnav_rl.trainers.ExpertMixing`, the acting policy of the workers:
+the network, optionally mixed with the expert, stamped with its version),
+:mod:`~memnav_rl.trainers.signals` (stop signals between updates,
+:class:`~memnav_rl.trainers.TrainingInterrupted`) and
+:mod:`~memnav_rl.trainers.window_state` (the collector that keeps each window's first
+state only).
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import functools
 import math
 import os
 import shutil
 import signal
 import tempfile
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping
@@ -43,7 +46,6 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
-from memnav_rl.modules.window_state import WindowStateCollector
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.trainers.backends import CollectorBackend, make_backend
 from memnav_rl.trainers.checkpoint import (
@@ -52,6 +54,14 @@ from memnav_rl.trainers.checkpoint import (
     restore_checkpoint,
     save_checkpoint,
 )
+from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta, _check_beta
+from memnav_rl.trainers.signals import (
+    TrainingInterrupted,
+    _children_block_sigint,
+    _StopSignals,
+    _uninterrupted,
+)
+from memnav_rl.trainers.window_state import WindowStateCollector
 
 __all__ = [
     "AsyncDAgger",
@@ -63,81 +73,11 @@ __all__ = [
 ]
 
 _MODES = ("async", "sync", "single")
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _ERROR_DIR_PREFIX = "memnav_dagger_"
-
-
-class TrainingInterrupted(KeyboardInterrupt):
-    """Raised in the learner when ``SIGINT`` or ``SIGTERM`` stops a training run.
-
-    A subclass of ``KeyboardInterrupt``, so ``except Exception`` does not swallow it.
-    ``signum`` is the signal's number (``signal.SIGINT`` or ``signal.SIGTERM``).
-    """
-
-    def __init__(self, signum: int) -> None:
-        self.signum = int(signum)
-        super().__init__(f"training stopped by {signal.Signals(self.signum).name}")
 
 
 class WorkerError(RuntimeError):
     """A collector worker failed (raised, or died): carries its traceback when it left one."""
-
-
-class _Deferred:
-    """While active, a stop signal is only noted; it is raised when the outermost block
-    ends (so an update of ``theta`` and the counters is never cut in half)."""
-
-    def __init__(self, trainer: AsyncDAgger) -> None:
-        self.trainer = trainer
-
-    def __enter__(self) -> None:
-        self.trainer._defer_depth += 1
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        trainer = self.trainer
-        trainer._defer_depth -= 1
-        pending = trainer._pending_signal
-        if trainer._defer_depth == 0 and pending is not None and exc is None:
-            trainer._pending_signal = None
-            if not trainer._stopping:
-                raise TrainingInterrupted(pending)
-
-
-@contextlib.contextmanager
-def _children_block_sigint() -> Iterator[None]:
-    """Processes started inside the block have ``SIGINT`` blocked from their first
-    instruction, so a spawned worker never raises ``KeyboardInterrupt`` (inside a numba
-    kernel that became a cascade of ``SystemError``); this process still handles it.
-
-    A signal mask survives ``fork`` and ``exec``, and the threads a worker starts inherit
-    it. Only the calling thread's mask changes, so a ``SIGINT`` meanwhile reaches this
-    process's handler through another thread. The resource tracker is started first:
-    starting it inside the block would unblock ``SIGINT`` (CPython's ``resource_tracker``
-    unblocks instead of restoring the caller's mask) and the workers would be born with
-    an empty mask. Main thread only; elsewhere the block changes nothing.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    from multiprocessing import resource_tracker
-
-    resource_tracker.ensure_running()
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-
-
-def _uninterrupted(method: Callable) -> Callable:
-    """Run ``method`` with stop signals deferred to its end."""
-
-    @functools.wraps(method)
-    def wrapper(self: AsyncDAgger, *args, **kwargs):
-        with _Deferred(self):
-            return method(self, *args, **kwargs)
-
-    return wrapper
 
 
 def _remove_stale_error_dirs() -> None:
@@ -152,103 +92,6 @@ def _remove_stale_error_dirs() -> None:
             shutil.rmtree(folder, ignore_errors=True)
         except OSError:
             pass  # alive under another user
-
-
-class LinearBeta:
-    """A beta schedule: the expert's share of the acting policy, linear in frames.
-
-    ``beta(frames) = start + (end - start) * min(frames / frames_to_end, 1)``. DAgger's
-    mixture ``pi_i = beta_i * expert + (1 - beta_i) * policy`` is applied per step.
-    ``LinearBeta(0.0, 0.0, 1)`` is the paper (the policy always acts).
-
-    >>> beta = LinearBeta(start=1.0, end=0.0, frames_to_end=1000)
-    >>> beta(0), beta(500), beta(5000)
-    (1.0, 0.5, 0.0)
-    """
-
-    def __init__(self, start: float = 1.0, end: float = 0.0, frames_to_end: int = 1) -> None:
-        for name, value in (("start", start), ("end", end)):
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise TypeError(f"{name} must be a float in [0, 1], got {value!r}")
-            if not 0.0 <= float(value) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
-        if not isinstance(frames_to_end, int) or isinstance(frames_to_end, bool):
-            raise TypeError(f"frames_to_end must be a positive int, got {frames_to_end!r}")
-        if frames_to_end < 1:
-            raise ValueError(f"frames_to_end must be >= 1, got {frames_to_end}")
-        self.start, self.end, self.frames_to_end = float(start), float(end), frames_to_end
-
-    def __call__(self, frames: int) -> float:
-        if frames < 0:
-            raise ValueError(f"frames must be >= 0, got {frames}")
-        frac = min(frames / self.frames_to_end, 1.0)
-        return self.start + (self.end - self.start) * frac
-
-    def __repr__(self) -> str:
-        return f"LinearBeta(start={self.start}, end={self.end}, frames_to_end={self.frames_to_end})"
-
-
-def _check_beta(value: float, frames: int) -> float:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
-        raise TypeError(f"the beta schedule returned {value!r} at frames={frames}; expected a float")
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"the beta schedule returned {value} at frames={frames}; expected [0, 1]")
-    return float(value)
-
-
-class ExpertMixing(TensorDictModuleBase):
-    """The acting policy of a worker: the network, mixed with the expert with prob. ``beta``.
-
-    Runs ``policy`` (so its recurrent state advances every step), then, per environment
-    and step, replaces ``"action"`` by ``"expert_action"`` (``expert_key``: e.g. the SE(2)
-    expert's ``"expert_primitive"``) with probability ``beta``; a continuous action
-    ``[*B, A]`` is replaced whole. Writes
-    ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
-    acted, and ``"expert_acted"`` ``[*B]`` bool. ``beta`` and ``version`` are buffers, so
-    they travel to the workers with the weights.
-
-    >>> import torch
-    >>> from tensordict import TensorDict
-    >>> from tensordict.nn import TensorDictModule
-    >>> net = TensorDictModule(lambda x: torch.zeros(x.shape[0], dtype=torch.long),
-    ...                        ["observation"], ["action"])
-    >>> mix = ExpertMixing(net, beta=1.0)
-    >>> td = mix(TensorDict({"observation": torch.zeros(3, 145),
-    ...                      "expert_action": torch.tensor([1, 2, 3])}, [3]))
-    >>> td["action"].tolist(), td["policy_version"].tolist()
-    ([1, 2, 3], [0, 0, 0])
-    """
-
-    def __init__(
-        self, policy: TensorDictModuleBase, beta: float = 0.0, expert_key: Any = "expert_action"
-    ) -> None:
-        super().__init__()
-        self.policy = policy
-        self.expert_key = expert_key
-        self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
-        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
-        in_keys = list(policy.in_keys)
-        if expert_key not in in_keys:
-            in_keys.append(expert_key)
-        self.in_keys = in_keys
-        self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = self.policy(tensordict)
-        action = tensordict.get("action")
-        batch = tensordict.batch_size  # one draw per env and step, also for [*B, A] actions
-        beta = float(self.beta)
-        if beta > 0.0:
-            expert = tensordict.get(self.expert_key).to(action.dtype)
-            take = torch.rand(batch, device=action.device) < beta
-            wide = take.reshape(*batch, *([1] * (action.ndim - len(batch))))
-            action = torch.where(wide, expert, action)
-            tensordict.set("action", action)
-        else:
-            take = torch.zeros(batch, dtype=torch.bool, device=action.device)
-        tensordict.set("expert_acted", take)
-        tensordict.set("policy_version", self.version.expand(batch).clone())
-        return tensordict
 
 
 def _primer_of(policy: nn.Module):
@@ -576,11 +419,7 @@ class AsyncDAgger:
         self._t_start = None
         self._frames_at_start = 0
         # stop signals and interruption saves (see the class docstring)
-        self._defer_depth = 0
-        self._pending_signal: int | None = None
-        self._signal_received: int | None = None
-        self._stopping = False
-        self._saved_handlers: dict[int, Any] = {}
+        self._signals = _StopSignals()
         self.stop_reason: str | None = None
         self.stop_checkpoint: Path | None = None
         # CSV logs: per scalar, the last step already on disk (resume skips up to it)
@@ -646,7 +485,7 @@ class AsyncDAgger:
         # The workers block SIGINT from birth, so a Ctrl-C of the process group reaches
         # the learner only; a stop signal arriving meanwhile is raised once the collector
         # exists and can be shut down.
-        with _Deferred(self):
+        with self._signals.deferred():
             try:
                 with _children_block_sigint():
                     collector = self.backend.make_collector(
@@ -690,8 +529,8 @@ class AsyncDAgger:
 
     def __enter__(self) -> AsyncDAgger:
         self.stop_reason, self.stop_checkpoint = None, None
-        self._signal_received, self._pending_signal, self._stopping = None, None, False
-        self._install_signal_handlers()
+        self._signals.clear()
+        self._signals.install()
         try:
             return self.start()
         except BaseException as err:
@@ -701,11 +540,11 @@ class AsyncDAgger:
     def __exit__(self, exc_type, exc, tb) -> None:
         """Shut the workers down; after a stop signal or a worker failure, save ``last.pt``
         first (the exception propagates)."""
-        self._stopping = True  # further signals are ignored while cleaning up
+        self._signals.stopping = True  # further signals are ignored while cleaning up
         try:
             reason = None
-            if self._signal_received is not None:
-                reason = signal.Signals(self._signal_received).name
+            if self._signals.received is not None:
+                reason = signal.Signals(self._signals.received).name
             elif isinstance(exc, TrainingInterrupted):
                 reason = signal.Signals(exc.signum).name
             elif isinstance(exc, KeyboardInterrupt):
@@ -721,29 +560,8 @@ class AsyncDAgger:
             else:
                 self.shutdown()
         finally:
-            self._restore_signal_handlers()
-            self._stopping = False
-
-    def _install_signal_handlers(self) -> None:
-        if threading.current_thread() is not threading.main_thread() or self._saved_handlers:
-            return
-        for signum in _STOP_SIGNALS:
-            self._saved_handlers[signum] = signal.signal(signum, self._on_signal)
-
-    def _restore_signal_handlers(self) -> None:
-        for signum, handler in self._saved_handlers.items():
-            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
-        self._saved_handlers = {}
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        if self._stopping:
-            return
-        if self._defer_depth > 0:
-            if self._pending_signal is None:
-                self._pending_signal = signum
-            return
-        self._signal_received = signum
-        raise TrainingInterrupted(signum)
+            self._signals.restore()
+            self._signals.stopping = False
 
     # ----------------------------------------------------------------- Algorithm 1 steps
     def collect(self) -> Iterator[TensorDictBase]:
@@ -903,7 +721,7 @@ class AsyncDAgger:
                 self.counters["best_accuracy"],
             )
             if better:
-                with _Deferred(self):  # the best counters and best.pt change together
+                with self._signals.deferred():  # the best counters and best.pt change together
                     previous = (self.counters["best_success"], self.counters["best_accuracy"])
                     self.counters["best_success"] = result.get("success", 0.0)
                     self.counters["best_accuracy"] = result.get("accuracy", 0.0)

@@ -1,0 +1,116 @@
+"""Expert mixing: DAgger's acting policy pi_i = beta_i * expert + (1 - beta_i) * policy.
+
+:class:`LinearBeta` is a beta schedule (the expert's share, linear in frames);
+:class:`ExpertMixing` is the acting policy of the workers: the network, its action
+replaced by the expert's with probability ``beta`` per environment and step, stamped with
+the version of the weights that acted. ``beta = 0`` is the paper (the policy always acts;
+Algorithm 1 labels every visited state with the expert's action all the same).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["ExpertMixing", "LinearBeta"]
+
+
+class LinearBeta:
+    """A beta schedule: the expert's share of the acting policy, linear in frames.
+
+    ``beta(frames) = start + (end - start) * min(frames / frames_to_end, 1)``. DAgger's
+    mixture ``pi_i = beta_i * expert + (1 - beta_i) * policy`` is applied per step.
+    ``LinearBeta(0.0, 0.0, 1)`` is the paper (the policy always acts).
+
+    >>> beta = LinearBeta(start=1.0, end=0.0, frames_to_end=1000)
+    >>> beta(0), beta(500), beta(5000)
+    (1.0, 0.5, 0.0)
+    """
+
+    def __init__(self, start: float = 1.0, end: float = 0.0, frames_to_end: int = 1) -> None:
+        for name, value in (("start", start), ("end", end)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise TypeError(f"{name} must be a float in [0, 1], got {value!r}")
+            if not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
+        if not isinstance(frames_to_end, int) or isinstance(frames_to_end, bool):
+            raise TypeError(f"frames_to_end must be a positive int, got {frames_to_end!r}")
+        if frames_to_end < 1:
+            raise ValueError(f"frames_to_end must be >= 1, got {frames_to_end}")
+        self.start, self.end, self.frames_to_end = float(start), float(end), frames_to_end
+
+    def __call__(self, frames: int) -> float:
+        if frames < 0:
+            raise ValueError(f"frames must be >= 0, got {frames}")
+        frac = min(frames / self.frames_to_end, 1.0)
+        return self.start + (self.end - self.start) * frac
+
+    def __repr__(self) -> str:
+        return f"LinearBeta(start={self.start}, end={self.end}, frames_to_end={self.frames_to_end})"
+
+
+def _check_beta(value: float, frames: int) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
+        raise TypeError(f"the beta schedule returned {value!r} at frames={frames}; expected a float")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"the beta schedule returned {value} at frames={frames}; expected [0, 1]")
+    return float(value)
+
+
+class ExpertMixing(TensorDictModuleBase):
+    """The acting policy of a worker: the network, mixed with the expert with prob. ``beta``.
+
+    Runs ``policy`` (so its recurrent state advances every step), then, per environment
+    and step, replaces ``"action"`` by ``"expert_action"`` (``expert_key``: e.g. the SE(2)
+    expert's ``"expert_primitive"``) with probability ``beta``; a continuous action
+    ``[*B, A]`` is replaced whole. Writes
+    ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
+    acted, and ``"expert_acted"`` ``[*B]`` bool. ``beta`` and ``version`` are buffers, so
+    they travel to the workers with the weights.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> net = TensorDictModule(lambda x: torch.zeros(x.shape[0], dtype=torch.long),
+    ...                        ["observation"], ["action"])
+    >>> mix = ExpertMixing(net, beta=1.0)
+    >>> td = mix(TensorDict({"observation": torch.zeros(3, 145),
+    ...                      "expert_action": torch.tensor([1, 2, 3])}, [3]))
+    >>> td["action"].tolist(), td["policy_version"].tolist()
+    ([1, 2, 3], [0, 0, 0])
+    """
+
+    def __init__(
+        self, policy: TensorDictModuleBase, beta: float = 0.0, expert_key: Any = "expert_action"
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.expert_key = expert_key
+        self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
+        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
+        in_keys = list(policy.in_keys)
+        if expert_key not in in_keys:
+            in_keys.append(expert_key)
+        self.in_keys = in_keys
+        self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        action = tensordict.get("action")
+        batch = tensordict.batch_size  # one draw per env and step, also for [*B, A] actions
+        beta = float(self.beta)
+        if beta > 0.0:
+            expert = tensordict.get(self.expert_key).to(action.dtype)
+            take = torch.rand(batch, device=action.device) < beta
+            wide = take.reshape(*batch, *([1] * (action.ndim - len(batch))))
+            action = torch.where(wide, expert, action)
+            tensordict.set("action", action)
+        else:
+            take = torch.zeros(batch, dtype=torch.bool, device=action.device)
+        tensordict.set("expert_acted", take)
+        tensordict.set("policy_version", self.version.expand(batch).clone())
+        return tensordict

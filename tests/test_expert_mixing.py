@@ -1,0 +1,57 @@
+"""memnav_rl.trainers.expert_mixing: the beta schedule by hand and the mixed acting policy."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from memnav_rl.trainers import ExpertMixing, LinearBeta
+
+
+def _constant_policy(action: int):
+    return TensorDictModule(
+        lambda x: torch.full((x.shape[0],), action, dtype=torch.long), ["observation"], ["action"]
+    )
+
+
+def test_linear_beta_is_the_straight_line_then_flat_and_round_trips_its_repr():
+    beta = LinearBeta(0.1, 0.9, 8)  # rising, too: the schedule is any line in [0, 1]
+    assert [beta(f) for f in (0, 2, 4, 8, 80)] == pytest.approx([0.1, 0.3, 0.5, 0.9, 0.9])
+    again = eval(repr(beta))  # our own repr: LinearBeta(start=..., ...)
+    assert (again.start, again.end, again.frames_to_end) == (0.1, 0.9, 8)
+    with pytest.raises(TypeError, match="start must be a float in"):
+        LinearBeta(True, 0.0, 1)
+    with pytest.raises(ValueError, match="frames must be >= 0, got -1"):
+        beta(-1)
+
+
+def test_beta_zero_leaves_the_policy_action_and_stamps_the_version():
+    mix = ExpertMixing(_constant_policy(2), beta=0.0)
+    mix.version.fill_(7)
+    td = TensorDict({"observation": torch.zeros(5, 3), "expert_action": torch.zeros(5, dtype=torch.long)}, [5])
+    out = mix(td)
+    assert out["action"].tolist() == [2] * 5
+    assert not out["expert_acted"].any()
+    assert out["policy_version"].tolist() == [7] * 5
+    # beta and version travel with the weights; the expert's key is read
+    assert {"beta", "version"} <= set(mix.state_dict())
+    assert "expert_action" in mix.in_keys
+    assert mix.out_keys[-2:] == ["policy_version", "expert_acted"]
+
+
+def test_the_expert_acts_exactly_where_the_draw_falls_below_beta():
+    mix = ExpertMixing(_constant_policy(0), beta=0.3)
+    td = TensorDict({"observation": torch.zeros(64, 3), "expert_action": torch.full((64,), 1)}, [64])
+    torch.manual_seed(5)
+    out = mix(td)
+    torch.manual_seed(5)
+    take = torch.rand(64) < 0.3  # the same draw, one per env
+    assert torch.equal(out["expert_acted"], take)
+    assert torch.equal(out["action"], take.long())
+
+
+def test_a_beta_outside_zero_one_is_refused_with_the_value():
+    with pytest.raises(ValueError, match=r"returned 1.5 at frames=0; expected \[0, 1\]"):
+        ExpertMixing(_constant_policy(0), beta=1.5)
+    with pytest.raises(TypeError, match="returned nan"):
+        ExpertMixing(_constant_policy(0), beta=float("nan"))
