@@ -257,7 +257,7 @@ def test_l2_normalisations_against_a_hand_sum(norm, scale):
         DAggerLoss(policy, l2_lambda=0.1, l2_params=[net.weight], l2_norm="l1")
 
 
-# --- slim storage: only each window's start state is collected (issue 15, point 5) ---------
+# --- slim storage: only each window's start state is collected (WindowStateCollector) -------
 
 
 # --------------------------------------------------------------------------- continuous

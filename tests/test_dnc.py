@@ -159,7 +159,7 @@ def test_primer_specs_match_the_state_and_follow_dtype():
     assert module(td)["next", "dnc", "link"].dtype == torch.float64
 
 
-# --- configurable keys, two DNCs in one model, a missing "is_init" (issue 15) -----------------
+# --- configurable keys, two DNCs in one model, a missing "is_init" ---------------------------
 
 
 def _pair():

@@ -274,7 +274,7 @@ def test_a_float64_policy_on_float32_observations_names_the_fix(arch):
         policy(td)
 
 
-# --- TorchRL losses that need the behaviour log-prob (issue 15, point 1) --------------------
+# --- TorchRL losses that need the behaviour log-prob (PPO's action_log_prob) ----------------
 
 
 def _tiny(arch, **kw):
@@ -336,7 +336,7 @@ def test_ppo_as_the_tutorials_write_it_runs_with_a_memory_policy(arch):
     collector.shutdown()
 
 
-# --- a missing "is_init" (issue 15, point 3) ------------------------------------------------
+# --- a missing "is_init" is an error, never read as "no reset" ------------------------------
 
 
 @pytest.mark.parametrize("arch", ["lstm", "dnc"])
@@ -385,7 +385,7 @@ def test_missing_is_init_with_a_state_raises_and_a_bare_call_starts_from_zero(ar
     torch.testing.assert_close(bare["logits"], flagged["logits"])
 
 
-# --- renaming keys (issue 15, point 4) --------------------------------------------------------
+# --- renaming keys, and collisions refused ---------------------------------------------------
 
 
 @pytest.mark.parametrize("arch", ARCHS)
@@ -479,7 +479,7 @@ def test_dnc_primer_gives_the_stock_primers_data_at_partial_resets(arch):
     assert (a["dnc", "link"][a["is_init"][..., 0]] == 0).all()  # zero state after a reset
 
 
-# --- the continuous action head (issue 14's SE(2) robot) ---------------------------------
+# --- the continuous action head (the SE(2) robot's (v, omega)) -----------------------------
 
 SE2_LOW, SE2_HIGH = [0.0, -1.5], [1.0, 1.5]
 

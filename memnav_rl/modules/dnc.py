@@ -380,7 +380,7 @@ class DNCModule(_RecurrentCore):
             # Fused: detached, but where the kernel cannot run (another device or dtype).
             # No gradient crosses the step boundary, so truncated_step computes L_t
             # without autograd and, on a detached state, runs the write, content and link
-            # equations as a few fused autograd functions instead of ~15 recorded ones.
+            # equations as a few fused autograd functions instead of one node per tensor op.
             new = self.memory.truncated_step(xi, state, out=out)
         else:
             # Plain: backpropagation through the memory across steps was asked for

@@ -259,6 +259,11 @@ class DNCMemory(nn.Module):
         w = addressing.write_weighting(
             alloc, write_content, interface.allocation_gate, interface.write_gate
         )
+        # Two forms of the same equations. Fused, where no gradient has to reach M_{t−1} or
+        # L_{t−1} (the paper's truncated gradient): the write, the content read and the link
+        # run as a few autograd functions whose backward passes are written out, since
+        # autograd's own graph would build [B, N, W] and [B, N, N] gradients op by op. Plain
+        # otherwise: every equation recorded by autograd, so the gradient crosses steps.
         fused = not link_grad and not (
             prev_memory.requires_grad
             or prev_link.requires_grad
@@ -359,6 +364,9 @@ class DNCMemory(nn.Module):
                 f"reset must be a bool tensor of shape {tuple(xi.shape[:1])} (one flag per "
                 f"row of xi), got dtype {reset.dtype} and shape {tuple(reset.shape)}"
             )
+        # The numba kernel where it runs (CPU, float32/float64, a detached state): with the
+        # memory detached the step needs no autograd graph at all, so one compiled pass
+        # forward and one backward replace the tensor ops. Elsewhere the fused form of step.
         if _memory_kernel.supports(xi, state):
             return _memory_kernel.memory_step(xi, state, self._epsilon, out, reset)
         if reset is not None:

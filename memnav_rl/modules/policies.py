@@ -32,7 +32,8 @@ Beyond the paper (same FC H → FC H front, same H-wide features, no L2 group):
 Each arch is one entry of a registry (name → builder, extra kwargs, state keys); every core
 follows the recurrent-core protocol of :mod:`memnav_rl.modules._recurrent_core`.
 
-Action heads (``make_policy(..., action=...)``, beyond the paper: issue 14's SE(2) robot):
+Action heads (``make_policy(..., action=...)``, beyond the paper: for the velocity-actuated
+SE(2) robot of ``memnav_rl.envs.SE2NavEnv``):
 
 - ``"discrete"`` (default): the linear readout gives ``"logits"`` ``[*B, A]``; the action
   is ``Categorical(logits)`` as above.
