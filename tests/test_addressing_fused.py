@@ -2,6 +2,7 @@
 of memnav_rl.modules.addressing composed by autograd (values and gradients, float64)."""
 
 import torch
+from test_addressing import _gen, _simplex
 
 from memnav_rl.modules import addressing as A
 from memnav_rl.modules._addressing_fused import (
@@ -9,15 +10,6 @@ from memnav_rl.modules._addressing_fused import (
     _ReadFromWritten,
     _WriteAndContent,
 )
-
-
-def _gen(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
-
-
-def _simplex(shape, g, total=1.0):
-    x = torch.rand(*shape, generator=g, dtype=torch.float64)
-    return total * x / x.sum(-1, keepdim=True)
 
 
 def test_link_and_directional_function_gives_the_products_with_l_t_and_their_w_gradient():

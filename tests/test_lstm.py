@@ -75,7 +75,7 @@ def test_state_checks_renamed_flag_and_keys_and_the_protocol():
     torch.testing.assert_close(reset["y"], bare["y"])
     assert (kept["y"] - reset["y"]).abs().max() > 1e-4
     assert "is_init" not in reset.keys()
-    with pytest.raises(ValueError, match="two different names"):
+    with pytest.raises(ValueError, match="must end in different names"):
         LSTMCore(4, 3, state_keys=(("a", "h"), ("b", "h")))
 
 

@@ -144,6 +144,68 @@ class _CoreProtocol:
         return self._primer_class(specs, expand_specs=True)
 
 
+class _TorchRLCore(_CoreProtocol):
+    """The protocol on torchrl's ``LSTMModule`` and ``GRUModule`` (mixed in before them).
+
+    Their keys are torchrl's lists: x_t is ``in_keys[0]``, the state entries follow it,
+    then the episode-start flag; y_t is ``out_keys[0]``. The subclass names its torch
+    module (``_rnn_name``, ``"lstm"`` or ``"gru"``) and calls :meth:`_set_protocol` at the
+    end of its ``__init__``.
+    """
+
+    reads_window_start = False  # torchrl's modules read the state stored at every episode start
+    _rnn_name: str
+
+    @staticmethod
+    def _torchrl_keys(
+        in_key: NestedKey, out_key: NestedKey, state_keys: tuple[NestedKey, ...]
+    ) -> dict[str, list]:
+        """torchrl's ``in_keys``, ``out_keys`` for x_t, y_t and the state keys (checked)."""
+        state = [_check_key(f"state key {i}", k) for i, k in enumerate(state_keys)]
+        return {
+            "in_keys": [_check_key("in_key", in_key), *state, IS_INIT_KEY],
+            "out_keys": [_check_key("out_key", out_key), *(("next", *_key_tuple(k)) for k in state)],
+        }
+
+    def _set_protocol(self, is_init_key: NestedKey, num_states: int) -> None:
+        """Read the flag from ``is_init_key`` and name the state entries after their keys'
+        last parts (``"recurrent_state_h"``, ...)."""
+        self.is_init_key = _check_key("is_init_key", is_init_key)
+        if self.is_init_key != IS_INIT_KEY:
+            self.in_keys = [*self.in_keys[: 1 + num_states], self.is_init_key]
+        self.output_size = self._rnn.hidden_size
+        keys = self.in_keys[1 : 1 + num_states]
+        self.state_names = tuple(_key_tuple(k)[-1] for k in keys)
+        if len(set(self.state_names)) < num_states:
+            raise ValueError(
+                f"the state keys {keys!r} must end in different names (they name the state "
+                "tensors)"
+            )
+        self._state_entries = dict(zip(self.state_names, keys))
+
+    @property
+    def _rnn(self) -> torch.nn.Module:
+        return getattr(self, self._rnn_name)
+
+    @property
+    def in_key(self) -> NestedKey:
+        """Where x_t is read from."""
+        return self.in_keys[0]
+
+    @property
+    def out_key(self) -> NestedKey:
+        """Where h_t is written."""
+        return self.out_keys[0]
+
+    def state_shapes(self) -> dict[str, tuple[int, ...]]:
+        """``{name: (1, H)}`` for each state entry (one layer's h, or h and c)."""
+        shape = (self._rnn.num_layers, self._rnn.hidden_size)
+        return {name: shape for name in self.state_names}
+
+    def _like(self) -> torch.Tensor:
+        return self._rnn.weight_hh_l0
+
+
 class _RecurrentCore(_CoreProtocol, TensorDictModuleBase):
     """Base of a recurrent core that keeps its state under ``state_key`` in the tensordict.
 

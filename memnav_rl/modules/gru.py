@@ -19,7 +19,6 @@ window's first step.
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.modules import GRUModule
@@ -27,8 +26,7 @@ from torchrl.modules import GRUModule
 from memnav_rl.modules._recurrent_core import (
     IS_INIT_KEY,
     _check_key,
-    _CoreProtocol,
-    _key_tuple,
+    _TorchRLCore,
     forward_with_is_init,
 )
 from memnav_rl.modules.memory import _positive_int
@@ -37,7 +35,7 @@ GRU_KEYS: tuple[str, ...] = ("recurrent_state",)
 """State key of the GRU core (``GRUModule``'s default), ``[*B, 1, H]``."""
 
 
-class GRUCore(_CoreProtocol, GRUModule):
+class GRUCore(_TorchRLCore, GRUModule):
     """One GRU layer as a TorchRL recurrent module, with checked state and a renamable flag.
 
     Args:
@@ -60,6 +58,8 @@ class GRUCore(_CoreProtocol, GRUModule):
     (torch.Size([3, 4]), torch.Size([3, 1, 4]))
     """
 
+    _rnn_name = "gru"
+
     def __init__(
         self,
         input_size: int,
@@ -77,40 +77,15 @@ class GRUCore(_CoreProtocol, GRUModule):
         super().__init__(
             input_size=input_size,
             hidden_size=hidden_size,
-            in_keys=[_check_key("in_key", in_key), state_key, IS_INIT_KEY],
-            out_keys=[_check_key("out_key", out_key), ("next", *_key_tuple(state_key))],
+            **self._torchrl_keys(in_key, out_key, (state_key,)),
             default_recurrent_mode=default_recurrent_mode,
         )
-        self.is_init_key = _check_key("is_init_key", is_init_key)
-        if self.is_init_key != IS_INIT_KEY:
-            self.in_keys = [*self.in_keys[:2], self.is_init_key]
-        self.output_size = hidden_size
-        self.state_names = (_key_tuple(state_key)[-1],)
-        self._state_entries = {self.state_names[0]: self.in_keys[1]}
-
-    reads_window_start = False  # GRUModule reads the state stored at every episode start
-
-    @property
-    def in_key(self) -> NestedKey:
-        """Where x_t is read from."""
-        return self.in_keys[0]
-
-    @property
-    def out_key(self) -> NestedKey:
-        """Where h_t is written."""
-        return self.out_keys[0]
+        self._set_protocol(is_init_key, 1)
 
     @property
     def state_key(self) -> NestedKey:
         """Where h_{t−1} is read from."""
         return self.in_keys[1]
-
-    def state_shapes(self) -> dict[str, tuple[int, ...]]:
-        """``{name: (1, H)}``: one layer's h, ``name`` the last part of the state key."""
-        return {self.state_names[0]: (self.gru.num_layers, self.gru.hidden_size)}
-
-    def _like(self) -> torch.Tensor:
-        return self.gru.weight_hh_l0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``GRUModule.forward`` with the checks of the class doc."""

@@ -19,16 +19,13 @@ the window (the zero the primer put there) and at the window's first step.
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.modules import LSTMModule
 
 from memnav_rl.modules._recurrent_core import (
     IS_INIT_KEY,
-    _check_key,
-    _CoreProtocol,
-    _key_tuple,
+    _TorchRLCore,
     forward_with_is_init,
 )
 from memnav_rl.modules.memory import _positive_int
@@ -37,7 +34,7 @@ LSTM_KEYS: tuple[str, ...] = ("recurrent_state_h", "recurrent_state_c")
 """State keys of the ``"lstm"`` policy (``LSTMModule``'s defaults), each ``[*B, 1, H]``."""
 
 
-class LSTMCore(_CoreProtocol, LSTMModule):
+class LSTMCore(_TorchRLCore, LSTMModule):
     """One LSTM layer as a TorchRL recurrent module, with checked state and a renamable flag.
 
     Args:
@@ -52,6 +49,7 @@ class LSTMCore(_CoreProtocol, LSTMModule):
         is_init_key: episode-start flag ``[*B, 1]`` bool (default ``"is_init"``).
         default_recurrent_mode: the mode outside ``set_recurrent_mode`` (default sequential).
 
+    >>> import torch
     >>> from tensordict import TensorDict
     >>> lstm = LSTMCore(6, 4, in_key="x", out_key="y")
     >>> td = lstm(TensorDict({"x": torch.randn(3, 6), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3]))
@@ -59,7 +57,7 @@ class LSTMCore(_CoreProtocol, LSTMModule):
     (torch.Size([3, 4]), torch.Size([3, 1, 4]))
     """
 
-    reads_window_start = False  # LSTMModule reads the state stored at every episode start
+    _rnn_name = "lstm"
 
     def __init__(
         self,
@@ -75,51 +73,14 @@ class LSTMCore(_CoreProtocol, LSTMModule):
         input_size = _positive_int("input_size", input_size)
         hidden_size = _positive_int("hidden_size", hidden_size)
         if not isinstance(state_keys, (tuple, list)) or len(state_keys) != 2:
-            raise ValueError(
-                f"state_keys must be two keys (h, c), got {state_keys!r}"
-            )
-        h_key, c_key = (_check_key(f"state_keys[{i}]", k) for i, k in enumerate(state_keys))
-        names = (_key_tuple(h_key)[-1], _key_tuple(c_key)[-1])
-        if names[0] == names[1]:
-            raise ValueError(
-                f"state_keys must end in two different names (they name the state tensors), "
-                f"got {state_keys!r}"
-            )
+            raise ValueError(f"state_keys must be two keys (h, c), got {state_keys!r}")
         super().__init__(
             input_size=input_size,
             hidden_size=hidden_size,
-            in_keys=[_check_key("in_key", in_key), h_key, c_key, IS_INIT_KEY],
-            out_keys=[
-                _check_key("out_key", out_key),
-                ("next", *_key_tuple(h_key)),
-                ("next", *_key_tuple(c_key)),
-            ],
+            **self._torchrl_keys(in_key, out_key, tuple(state_keys)),
             default_recurrent_mode=default_recurrent_mode,
         )
-        self.is_init_key = _check_key("is_init_key", is_init_key)
-        if self.is_init_key != IS_INIT_KEY:
-            self.in_keys = [*self.in_keys[:3], self.is_init_key]
-        self.output_size = hidden_size
-        self.state_names = names
-        self._state_entries = dict(zip(names, self.in_keys[1:3]))
-
-    @property
-    def in_key(self) -> NestedKey:
-        """Where x_t is read from."""
-        return self.in_keys[0]
-
-    @property
-    def out_key(self) -> NestedKey:
-        """Where h_t is written."""
-        return self.out_keys[0]
-
-    def state_shapes(self) -> dict[str, tuple[int, ...]]:
-        """``{name: (1, H)}`` for h and c, each ``name`` the last part of its state key."""
-        shape = (self.lstm.num_layers, self.lstm.hidden_size)
-        return {name: shape for name in self.state_names}
-
-    def _like(self) -> torch.Tensor:
-        return self.lstm.weight_hh_l0
+        self._set_protocol(is_init_key, 2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``LSTMModule.forward`` with the checks of the module doc."""

@@ -497,32 +497,47 @@ def _build_ff(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
     return _Backbone((TensorDictModule(mlp, [ctx.observation_key], [ctx.features_key]),))
 
 
-def _build_lstm(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
-    """obs → FC H → FC H → LSTM H = features."""
+def _build_rnn(ctx: _BuildContext, core_class: type, **state_keys: Any) -> _Backbone:
+    """obs → FC H → FC H → ``core_class`` H (torchrl's LSTM or GRU) = features."""
     fc = ctx.front()
-    core = _PolicyLSTMModule(
+    core = core_class(
         ctx.hidden,
         ctx.hidden,
         in_key=ctx.fc2_key,
         out_key=ctx.features_key,
-        state_keys=tuple(ctx.state_keys),
         is_init_key=ctx.is_init_key,
+        **state_keys,
     )
     return _Backbone((fc, core), (core,), (ctx.fc2_key,))
+
+
+def _build_lstm(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
+    """obs → FC H → FC H → LSTM H = features."""
+    return _build_rnn(ctx, _PolicyLSTMModule, state_keys=tuple(ctx.state_keys))
 
 
 def _build_gru(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
     """obs → FC H → FC H → GRU H = features."""
+    return _build_rnn(ctx, _PolicyGRUModule, state_key=ctx.state_keys[0])
+
+
+def _with_fourth_layer(
+    ctx: _BuildContext, core_class: type, core_name: str, kwargs: dict[str, Any]
+) -> _Backbone:
+    """obs → FC H → FC H → ``core_class`` (output under ``(*hidden_key, core_name)``) →
+    FC H = features."""
     fc = ctx.front()
-    core = _PolicyGRUModule(
-        ctx.hidden,
+    core_key = (*ctx.hidden_key, core_name)
+    core = core_class(
         ctx.hidden,
         in_key=ctx.fc2_key,
-        out_key=ctx.features_key,
+        out_key=core_key,
         state_key=ctx.state_keys[0],
         is_init_key=ctx.is_init_key,
+        **kwargs,
     )
-    return _Backbone((fc, core), (core,), (ctx.fc2_key,))
+    fourth = ctx.fourth(core, core_key)
+    return _Backbone((fc, core, fourth), (core,), (ctx.fc2_key, core_key))
 
 
 def _build_dnc(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
@@ -531,41 +546,21 @@ def _build_dnc(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
     l2_lambda = float(kwargs.get("l2_lambda", L2_LAMBDA)) if regularize else 0.0
     if l2_lambda < 0:
         raise ValueError(f"l2_lambda must be >= 0, got {l2_lambda!r}")
-    fc = ctx.front()
-    core_key = (*ctx.hidden_key, "dnc")
-    core = _PolicyDNCModule(
-        ctx.hidden,
-        ctx.hidden,
-        in_key=ctx.fc2_key,
-        out_key=core_key,
-        state_key=ctx.state_keys[0],
-        is_init_key=ctx.is_init_key,
-        **{k: v for k, v in kwargs.items() if k != "l2_lambda"},
-    )
-    fourth = ctx.fourth(core, core_key)
+    dnc_kwargs = {k: v for k, v in kwargs.items() if k != "l2_lambda"}
+    body = _with_fourth_layer(ctx, _PolicyDNCModule, "dnc", {"hidden_size": ctx.hidden, **dnc_kwargs})
+    if not regularize:
+        return body
+    _, core, fourth = body.modules
     # The parameters that use or update the memory and the LSTM (paper §VII-B).
-    regularized = (core.controller, core.interface_layer, fourth) if regularize else ()
-    return _Backbone(
-        (fc, core, fourth), (core,), (ctx.fc2_key, core_key), regularized, l2_lambda
-    )
+    regularized = (core.controller, core.interface_layer, fourth)
+    return body._replace(regularized=regularized, l2_lambda=l2_lambda)
 
 
 def _core_with_fourth_layer(core_class: type) -> Callable[[_BuildContext, dict], _Backbone]:
     """The builder of obs → FC H → FC H → ``core_class`` → FC H = features."""
 
     def build(ctx: _BuildContext, kwargs: dict[str, Any]) -> _Backbone:
-        fc = ctx.front()
-        core_key = (*ctx.hidden_key, ctx.arch)
-        core = core_class(
-            ctx.hidden,
-            in_key=ctx.fc2_key,
-            out_key=core_key,
-            state_key=ctx.state_keys[0],
-            is_init_key=ctx.is_init_key,
-            **kwargs,
-        )
-        fourth = ctx.fourth(core, core_key)
-        return _Backbone((fc, core, fourth), (core,), (ctx.fc2_key, core_key))
+        return _with_fourth_layer(ctx, core_class, ctx.arch, kwargs)
 
     return build
 
