@@ -82,13 +82,12 @@ import numpy as np
 import torch
 from numba import njit
 from tensordict import TensorDictBase
-from torchrl.data import Binary, Bounded, Categorical, Composite
-from torchrl.envs.transforms import Transform
 
 from memnav_rl._checks import _int_at_least as _positive_int
 from memnav_rl._checks import _positive_float as _positive
+from memnav_rl.experts._expert_frame import _ExpertTransform
 from memnav_rl.experts.occupancy import OCCUPIED, UNKNOWN
-from memnav_rl.experts.se2_expert import _MAX_TOUCH, _map_scan
+from memnav_rl.experts.se2_expert import _MAX_TOUCH, SE2Expert, _map_scan
 
 __all__ = ["SE2LatticeExpert", "lattice_plan"]
 
@@ -609,7 +608,7 @@ def lattice_plan(
 
 
 # --------------------------------------------------------------------------- the Transform
-class SE2LatticeExpert(Transform):
+class SE2LatticeExpert(_ExpertTransform):
     """Occupancy mapping + hybrid A* over the env's primitives, replanned only when needed.
 
     Args:
@@ -643,6 +642,12 @@ class SE2LatticeExpert(Transform):
     (1.0, True)
     """
 
+    _IN_KEYS = _IN_KEYS
+    _OUT_KEYS = _OUT_KEYS
+    _ENV_ATTRS = ("canvas_shape", "maps", "map_index", "v_max", "w_max", "dt", "primitives",
+                  "robot_radius", "goal_radius", "collision_substeps", "num_beams", "max_range")
+    _ENV_NAME = "an SE2NavEnv"
+
     def __init__(
         self,
         xy_resolution: float = 0.25,
@@ -650,7 +655,7 @@ class SE2LatticeExpert(Transform):
         plan_tolerance: float = 1e-3,
         plan_capacity: int | None = None,
     ) -> None:
-        super().__init__(in_keys=list(_IN_KEYS), out_keys=list(_OUT_KEYS))
+        super().__init__()
         self.xy_resolution = _positive("xy_resolution", xy_resolution)
         self.heading_resolution = _positive("heading_resolution", heading_resolution)
         self.plan_tolerance = _positive("plan_tolerance", plan_tolerance)
@@ -659,36 +664,10 @@ class SE2LatticeExpert(Transform):
         )
         self._state: dict | None = None
 
-    # ------------------------------------------------------------------ specs
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Add the three expert keys to the observation spec."""
-        base = self._base_env()
-        shape, device = observation_spec.shape, observation_spec.device
-        low = torch.tensor([0.0, -base.w_max]).expand(*shape, 2)
-        high = torch.tensor([base.v_max, base.w_max]).expand(*shape, 2)
-        observation_spec["expert_action"] = Bounded(low, high, (*shape, 2), device, torch.float32)
-        observation_spec["expert_primitive"] = Categorical(
-            len(base.primitives), shape, device, torch.int64
-        )
-        observation_spec["expert_reachable"] = Binary(1, (*shape, 1), device, torch.bool)
-        return observation_spec
+    # the same three keys and specs as the pure-pursuit expert's
+    transform_observation_spec = SE2Expert.transform_observation_spec
 
     # ------------------------------------------------------------------ state
-    def _base_env(self):
-        parent = self.parent
-        if parent is None:
-            raise RuntimeError("SE2LatticeExpert must be appended to an env (TransformedEnv)")
-        base = parent.base_env
-        for name in ("canvas_shape", "maps", "map_index", "v_max", "w_max", "dt", "primitives",
-                     "robot_radius", "goal_radius", "collision_substeps", "num_beams",
-                     "max_range"):
-            if not hasattr(base, name):
-                raise TypeError(
-                    f"SE2LatticeExpert needs an SE2NavEnv-like base env with '{name}', got "
-                    f"{type(base).__name__}"
-                )
-        return base
-
     def _ensure_state(self, n: int):
         base = self._base_env()
         if self._state is None or self._state["occ"].shape[0] != n:
@@ -772,11 +751,7 @@ class SE2LatticeExpert(Transform):
 
     # ------------------------------------------------------------------ labelling
     def _inputs(self, data: TensorDictBase, n: int) -> tuple[np.ndarray, np.ndarray]:
-        missing = [k for k in _IN_KEYS if k not in data.keys()]
-        if missing:
-            raise KeyError(
-                f"SE2LatticeExpert needs {_IN_KEYS} in the env's output, missing {missing}"
-            )
+        self._check_inputs(data)
         k = self._state["rows"].shape[0]
         lidar, pose, goal = (data.get(key) for key in _IN_KEYS)
         for key, value, shape in (("lidar", lidar, (n, k)), ("pose", pose, (n, 3)),
@@ -833,35 +808,15 @@ class SE2LatticeExpert(Transform):
         )
         return data
 
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        if tensordict_reset.batch_dims != 1:
-            raise ValueError(
-                f"SE2LatticeExpert needs a batched env with batch_size [B], got "
-                f"{list(tensordict_reset.batch_size)}"
-            )
-        n = int(tensordict_reset.batch_size[0])
+    def _label_reset(self, data: TensorDictBase, n: int, mask: torch.Tensor | None) -> TensorDictBase:
         base = self._ensure_state(n)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
         reset = np.ones(n, np.bool_) if mask is None else mask.reshape(n).cpu().numpy()
         st = self._state
         shapes = st["shapes"][base.map_index.cpu().numpy()]
         st["extent"][reset, 2:] = shapes[reset]
-        return self._label(tensordict_reset, reset, reset.copy())
+        return self._label(data, reset, reset.copy())
 
-    def _step(
-        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-    ) -> TensorDictBase:
+    def _label_step(self, data: TensorDictBase, stepping: torch.Tensor | None) -> TensorDictBase:
         n = self._require_state()["occ"].shape[0]
-        stepping = tensordict.get("_step", None)
         active = np.ones(n, np.bool_) if stepping is None else stepping.reshape(n).cpu().numpy()
-        return self._label(next_tensordict, np.zeros(n, np.bool_), active)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Not available: the expert is stateful; append it to an env instead."""
-        raise RuntimeError(
-            "SE2LatticeExpert labels from the history of an episode; append it to an "
-            "SE2NavEnv with TransformedEnv(env, SE2LatticeExpert()) instead of calling it on "
-            "a tensordict"
-        )
+        return self._label(data, np.zeros(n, np.bool_), active)
