@@ -8,11 +8,11 @@
     python recipes/reproduce_paper.py zoo                               # weights-only checkpoints, one per arch
 
 The study that keeps every run's policy runs under ``results/next`` until it is complete
-(``recipes/study.py``): ``run --out results/next --protocols fast reg_sweep lstm_reg beyond
+(``recipes/study/protocols.py``): ``run --out results/next --protocols fast reg_sweep lstm_reg beyond
 reg_norm confirm paper``, then ``measure --out results/next`` and ``report --out results/next
 --doc docs/reproduction_next.md``.
 
-Protocols (``recipes/study.py``): ``fast`` (the front door's small default, 5 seeds),
+Protocols (``recipes/study/protocols.py``): ``fast`` (the front door's small default, 5 seeds),
 ``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
 ``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
 ``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds), ``beyond`` (the
@@ -449,20 +449,20 @@ def cmd_one(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    import study_report
+    from study.report import write_report
 
     readme = args.readme
     if readme is None and args.out.resolve() == (ROOT / "results").resolve():
         readme = ROOT / "README.md"  # the committed study updates the README's headline
-    path = study_report.write_report(args.out, args.doc, readme)
+    path = write_report(args.out, args.doc, readme)
     print(f"wrote {path} and the figures under {args.out / 'figures'}")
     return 0
 
 
 def cmd_zoo(args: argparse.Namespace) -> int:
-    import study_report
+    from study.zoo import write_zoo
 
-    for path in study_report.write_zoo(args.out):
+    for path in write_zoo(args.out):
         print(f"wrote {path}")
     return 0
 

@@ -59,8 +59,6 @@ def test_the_validator_wraps_the_expert_env_without_torchrls_nested_env_warning(
     import warnings
 
     import torchrl.envs.transforms._base as transforms_base
-
-    sys.path.insert(0, str(RECIPE.parent))
     import utils
 
     from memnav_rl.modules import make_policy

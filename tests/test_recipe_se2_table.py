@@ -1,12 +1,8 @@
 """recipes/se2_table.py: the SE(2) table from the runs' evaluation files, and the page rewrite."""
 
 import math
-import sys
-from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import se2_table
 
 from memnav_rl.evaluation import SE2EvalResult

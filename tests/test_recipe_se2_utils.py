@@ -1,11 +1,6 @@
 """recipes/se2_utils.py: the env=se2 builders of the DAgger recipe."""
 
-import sys
-from pathlib import Path
-
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import se2_utils
 
 from memnav_rl.envs import map_set

@@ -1,13 +1,10 @@
 """recipes/utils.py: the grid env's builders, the L2 group and decoupled weight decay, and the
 config checks of the DAgger recipe."""
 
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import utils
 
 from memnav_rl.modules import make_policy

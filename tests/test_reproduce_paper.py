@@ -1,4 +1,5 @@
-"""recipes/reproduce_paper.py and recipes/study_report.py: the study's grid, resume, report."""
+"""recipes/reproduce_paper.py and the study's report (recipes/study/: runs, tables, claims, report):
+the study's grid, resume, report."""
 
 import csv
 import json
@@ -7,10 +8,11 @@ import sys
 from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import study
-import study_report
+from study.claims import _reason, claims, rank_correlation
+from study.regularization import _sweep_verdict, sweep_choice
+from study.report import HEADLINE_END, HEADLINE_START, write_report
+from study.runs import load_runs, run_metrics
 
 from memnav_rl.trainers import load_policy
 
@@ -77,7 +79,7 @@ def test_a_tiny_grid_writes_every_artifact_skips_what_is_done_and_resumes(tmp_pa
     # The report and the zoo from those runs.
     doc = tmp_path / "reproduction.md"
     readme = tmp_path / "README.md"
-    readme.write_text(f"# x\n{study_report.HEADLINE_START}\nold\n{study_report.HEADLINE_END}\nrest\n")
+    readme.write_text(f"# x\n{HEADLINE_START}\nold\n{HEADLINE_END}\nrest\n")
     report = _recipe("report", "--out", str(out), "--doc", str(doc), "--readme", str(readme))
     assert report.returncode == 0, report.stderr[-3000:]
     new_readme = readme.read_text()
@@ -152,7 +154,7 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
         for seed in (0, 1):
             extrap = [True, True] if arch != "dnc" else [True, False]
             _write_run(out, arch, seed, [True, True], extrap, eta + seed, 5.0)
-    doc = study_report.write_report(out, tmp_path / "docs" / "reproduction.md")
+    doc = write_report(out, tmp_path / "docs" / "reproduction.md")
     text = doc.read_text()
     half = T1 * 35.35533905932738 / 2**0.5  # s of (50, 100) is 35.355; / sqrt(2)
     assert half > 75  # the t interval leaves 0–100 % and is clipped to it
@@ -163,14 +165,14 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
     assert "| regularized DNC LSTM | 0 | 300,000 | 100.0 / 100.0 | 100.0 / 100.0 | 100.0 | 1.000 | 10.0 | 5.00 |" in text
     # Table II: the radius over seeds and the paper's beside it
     assert "| FF (32.00 [6.59, 57.41]; paper 37.2) | η_est | 1000.0 [0.0, 2270.6] (paper 8558.6) |" in text
-    verdicts = {c["claim"]: c["verdict"] for c in study_report.claims(study_report.load_runs(out), "fast")}
+    verdicts = {c["claim"]: c["verdict"] for c in claims(load_runs(out), "fast")}
     assert verdicts["FF fails on cul-de-sacs (interpolation cul-de-sac success far below the memory nets)"] == "reproduced"
     assert verdicts["The memory nets reach 100 % success on interpolation"] == "reproduced"
     assert verdicts["The VC ranking is regularized DNC < LSTM < DNC < FF"] == "reproduced"
     # dnc_reg and lstm tie at 100 %: best, but not alone above the others' intervals
     assert verdicts["The regularized DNC generalizes best on extrapolation, with an A* ratio ≈ 1"] == "partly"
     assert verdicts["The DNC overfits: about 55 % extrapolation success, below the LSTM and the regularized DNC"] == "reproduced"
-    rc = study_report.rank_correlation(study_report.load_runs(out), "fast")
+    rc = rank_correlation(load_runs(out), "fast")
     assert rc["n"] == 8 and rc["vc_order"] == ["dnc_reg", "lstm", "dnc", "ff"]
     assert rc["spearman"] < 0
 
@@ -192,7 +194,7 @@ def test_the_sweep_choice_skips_a_lambda_that_loses_interpolation_and_tests_like
             interp = _hits(2) if (lam == 1.0 and seed == 1) else _hits(4)  # λ = 1 loses interp once
             _write_run(out, "dnc_reg", seed, interp, _hits(k), 1.0, 1.0, protocol="reg_sweep",
                        name=f"dnc_reg-l2={lam:.0e}", variant={"l2_lambda": lam, "l2_norm": "mean"})
-    c = study_report.sweep_choice(study_report.load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg")
+    c = sweep_choice(load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg")
     assert c["complete"] and c["eligible"] == [0.1, 10.0, 100.0, 1000.0]
     assert c["best"] == 10.0 and c["seeds"] == 3  # λ = 1 has the top mean but is not eligible
     # Welch by hand: (75, 100, 100) against the plain DNC's (25, 50, 50); equal variances
@@ -204,7 +206,7 @@ def test_the_sweep_choice_skips_a_lambda_that_loses_interpolation_and_tests_like
     assert vs["diff"] == pytest.approx(50.0) and vs["p"] == pytest.approx(p, rel=1e-9)
     assert vs["p_adjusted"] == pytest.approx(4 * p, rel=1e-9)  # best of 4 eligible λ
     assert c["vs"]["fast dnc_reg"]["mean"] == pytest.approx(100 * 7 / 12)
-    lines = "\n".join(study_report._sweep_verdict(study_report.load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg"))
+    lines = "\n".join(_sweep_verdict(load_runs(out), "reg_sweep", "dnc_reg", "dnc_reg"))
     assert "λ = 10 has the highest mean extrapolation cul-de-sac success" in lines
     assert ("significant at the 5 % level after the correction" in lines) == (4 * p < 0.05)
 
@@ -212,8 +214,8 @@ def test_the_sweep_choice_skips_a_lambda_that_loses_interpolation_and_tests_like
 def test_the_front_doors_dnc_reg_default_is_the_committed_sweeps_choice():
     # recipes/config/dagger_dnc.yaml against results/reg_sweep: a default changed without the
     # evidence (or evidence that moved) fails here
-    runs = study_report.load_runs(RECIPES.parent / "results", ("fast", "reg_sweep"))
-    c = study_report.sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg")
+    runs = load_runs(RECIPES.parent / "results", ("fast", "reg_sweep"))
+    c = sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg")
     assert c["complete"]
     assert study.default_l2() == (c["best"], study.PAPER_L2_NORM)
     # the study that keeps every policy runs fast's dnc_reg at the front door's default
@@ -233,12 +235,12 @@ def test_the_confirm_protocol_runs_the_default_on_seeds_the_sweep_never_used():
 def test_run_metrics_average_the_draws_like_a_hand_count(tmp_path):
     out = tmp_path / "results"
     _write_run(out, "ff", 0, [True, False, False, False], [False], 1.0, 1.0)
-    (run,) = study_report.load_runs(out)
-    m = study_report.run_metrics(run, "interp", "cul_de_sac")
+    (run,) = load_runs(out)
+    m = run_metrics(run, "interp", "cul_de_sac")
     assert m["success"] == pytest.approx(25.0)
     assert m["class_acc"] == pytest.approx(100 * (1.0 + 3 * 0.5) / 4)
     assert m["astar"] == pytest.approx(1.0)  # the mean over successful episodes only
-    both = study_report.run_metrics(run, "interp", None)
+    both = run_metrics(run, "interp", None)
     assert both["success"] == pytest.approx(40.0)  # 2 of 5 per draw
 
 
@@ -290,7 +292,7 @@ def test_every_planned_command_line_reads_back_through_hydras_grammar(tmp_path):
 
 def test_the_reason_given_for_a_claim_depends_on_the_protocol():
     claim = {"claim": "The DNC overfits: about 55 % extrapolation success", "verdict": "not reproduced"}
-    assert "Adam" in study_report._reason(claim, "fast")  # fast departs from the paper there
-    paper = study_report._reason(claim, "paper")
+    assert "Adam" in _reason(claim, "fast")  # fast departs from the paper there
+    paper = _reason(claim, "paper")
     assert "Adam" not in paper and "paper's optimiser" in paper
-    assert study_report._reason({**claim, "verdict": "reproduced"}, "paper") == "–"
+    assert _reason({**claim, "verdict": "reproduced"}, "paper") == "–"

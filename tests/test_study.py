@@ -1,15 +1,12 @@
-"""recipes/study.py and the run bookkeeping of reproduce_paper.py: aliases, the policy each
+"""recipes/study/protocols.py and the run bookkeeping of reproduce_paper.py: aliases, the policy each
 run keeps, runs from before policies were kept, and measures.csv recomputed from policy.pt."""
 
 import csv
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import reproduce_paper
 import study
 

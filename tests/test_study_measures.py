@@ -1,17 +1,14 @@
-"""recipes/study_measures.py: the pooled analysis of the generalization measures, on
+"""recipes/study/measures.py: the pooled analysis of the generalization measures, on
 synthetic runs whose answers are known (a measure built to predict, one built not to)."""
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-import study_measures
-import study_report
 from scipy.stats import kendalltau, spearmanr
+from study import measures as study_measures
+from study.runs import RunResult, run_metrics
 
 from memnav_rl.evaluation.confidence import rank_correlation_interval
 
@@ -26,7 +23,7 @@ def _run(tmp: Path, protocol: str, arch: str, seed: int, extrap: float, interp: 
         for i in range(20):  # 20 cul-de-sac episodes per draw, `rate` % of them successful
             episodes.append({"test_set": test_set, "draw": 0, "kind": "cul_de_sac", "length": 20,
                              "success": i < round(rate / 5), "class_accuracy": 1.0, "astar_ratio": 1.0})
-    return study_report.RunResult(protocol, arch, arch, seed, {"code": "abc1234"}, episodes, [], path=run_dir)
+    return RunResult(protocol, arch, arch, seed, {"code": "abc1234"}, episodes, [], path=run_dir)
 
 
 @pytest.fixture
@@ -47,7 +44,7 @@ def test_correlations_match_scipy_and_name_their_groups(runs):
     rows = study_measures.correlation_rows(runs, n_resamples=300)
     pooled = {r["measure"]: r for r in rows if r["group"] == "all runs"}
     eta = [study_measures.read_measures(r.path)["eta_est"] for r in runs]
-    target = [study_report.run_metrics(r, "extrap", "cul_de_sac")["success"] for r in runs]
+    target = [run_metrics(r, "extrap", "cul_de_sac")["success"] for r in runs]
     assert pooled["eta_est"]["n"] == 24
     assert pooled["eta_est"]["spearman"] == pytest.approx(spearmanr(eta, target)[0], abs=1e-12)
     assert pooled["eta_est"]["kendall"] == pytest.approx(kendalltau(eta, target)[0], abs=1e-12)
@@ -64,14 +61,14 @@ def test_an_alias_is_pooled_once(runs, tmp_path):
     link = tmp_path / "confirm" / "lstm"
     link.mkdir(parents=True)
     (link / "seed0").symlink_to(runs[0].path, target_is_directory=True)
-    twin = study_report.RunResult("confirm", "lstm", "lstm", 0, {}, runs[0].episodes, [], path=link / "seed0")
+    twin = RunResult("confirm", "lstm", "lstm", 0, {}, runs[0].episodes, [], path=link / "seed0")
     assert len(study_measures.pooled([*runs, twin])) == len(runs)
 
 
 def test_solved_fractions_with_wilson_intervals(runs):
     rows = {(r["protocol"], r["name"]): r for r in study_measures.solved_fractions(runs)}
     lstm = rows[("fast", "lstm")]
-    k = sum(study_report.run_metrics(r, "extrap", "cul_de_sac")["success"] >= 95 for r in runs if r.arch == "lstm")
+    k = sum(run_metrics(r, "extrap", "cul_de_sac")["success"] >= 95 for r in runs if r.arch == "lstm")
     assert (lstm["solved"], lstm["seeds"]) == (k, 12)
     assert lstm["low"] <= 100 * k / 12 <= lstm["high"]
 

@@ -176,7 +176,8 @@ def default_l2() -> tuple[float, str]:
     ``recipes/config/dagger_dnc.yaml`` has it."""
     import yaml
 
-    loss = yaml.safe_load((Path(__file__).parent / "config" / "dagger_dnc.yaml").read_text())["loss"]
+    # this module lives in recipes/study/; the front door's config in recipes/config/
+    loss = yaml.safe_load((Path(__file__).parents[1] / "config" / "dagger_dnc.yaml").read_text())["loss"]
     return float(loss["l2_lambda"]), str(loss["l2_norm"])
 
 

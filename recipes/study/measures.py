@@ -19,6 +19,9 @@ import numpy as np
 
 from memnav_rl.evaluation.confidence import rank_correlation_interval, wilson_interval
 
+from .figures import COLOURS, _pyplot
+from .runs import run_metrics
+
 # (key in measures.csv, label, log scale on the plots, the direction the measure's own
 # reading predicts: -1 "lower is better", +1 "higher is better")
 MEASURES = (
@@ -65,8 +68,6 @@ def pooled(runs: Sequence) -> list:
 
 
 def _success(run, test_set: str) -> float:
-    from study_report import run_metrics
-
     return run_metrics(run, test_set, "cul_de_sac")["success"]
 
 
@@ -228,8 +229,6 @@ def solved_table(rows: Sequence[dict]) -> str:
 
 def scatter(runs: Sequence, key: str, label: str, log_x: bool, path: Path) -> Path | None:
     """One measure against extrapolation cul-de-sac success, a dot per run, by arch."""
-    from study_report import COLOURS, _pyplot
-
     members = pooled(runs)
     pts = [(read_measures(r.path).get(key, math.nan), _success(r, "extrap"), r.arch) for r in members]
     pts = [p for p in pts if math.isfinite(p[0]) and (not log_x or p[0] > 0)]
