@@ -178,6 +178,6 @@ def _sweep_verdict(runs: Sequence[RunResult], protocol: str, arch: str, referenc
             + (" — the sweep's best λ under the normalisation the study keeps: the best estimate the seeds give, "
                "an interpolation kept on every seed, and one normalisation for the front door and the paper "
                "protocol. The `fast` protocol's dnc_reg runs keep the earlier default (λ = 1e-3 under Σθ², "
-               "pinned in `recipes/study.py`), so their committed results stay what they were."
+               "pinned in `recipes/study/protocols.py`), so their committed results stay what they were."
                if follows else f" — not the sweep's best (λ = {c['best']:g} under `{PAPER_L2_NORM}`)."), ""]
     return lines
