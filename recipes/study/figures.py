@@ -47,6 +47,15 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    """Lay ``fig`` out, write it to ``path`` (PNG, 110 dpi, folders made) and close it."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
 def fig5(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
     """Class. accuracy and A* ratio against obstacle length on the extrapolation set: one
     panel per map type and metric, length bins of 10 m, one line per arch, band = the seeds'
@@ -89,11 +98,7 @@ def fig5(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
             ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5, {protocol} protocol: extrapolation set (mean over seeds, band: 95 % t interval)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig4(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
@@ -118,11 +123,7 @@ def fig4(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
         ax.set_ylabel("PC 2")
     axes[0][0].legend(markerscale=3, fontsize=8)
     fig.suptitle(f"Fig. 4, {protocol} protocol: last upstream layer on 100 expert episodes (train maps)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def learning_curves(runs: Sequence[RunResult], protocol: str, path: Path) -> Path | None:
@@ -144,11 +145,7 @@ def learning_curves(runs: Sequence[RunResult], protocol: str, path: Path) -> Pat
     ax.set_title(f"Learning curves, {protocol} protocol (one line per seed)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def sweep_figure(runs: Sequence[RunResult], path: Path) -> Path | None:
@@ -181,8 +178,4 @@ def sweep_figure(runs: Sequence[RunResult], path: Path) -> Path | None:
             ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle("L2 penalty on the memory/LSTM group against extrapolation (fast protocol; band: 95 % t over seeds)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

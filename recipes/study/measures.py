@@ -19,7 +19,7 @@ import numpy as np
 
 from memnav_rl.evaluation.confidence import rank_correlation_interval, wilson_interval
 
-from .figures import COLOURS, _pyplot
+from .figures import COLOURS, _pyplot, _save
 from .runs import run_metrics
 
 # (key in measures.csv, label, log scale on the plots, the direction the measure's own
@@ -246,11 +246,7 @@ def scatter(runs: Sequence, key: str, label: str, log_x: bool, path: Path) -> Pa
     ax.set_ylabel(TARGET)
     ax.set_ylim(-3, 103)
     ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def write_csvs(out: Path, rows: Sequence[dict], reparam: Sequence[dict]) -> list[Path]:
