@@ -113,8 +113,9 @@ def test_generalization_measures_of_an_untrained_dnc_are_consistent_and_determin
     a = generalization_measures(policy, **kw)
     b = generalization_measures(policy, **kw)
     assert a.keys() == b.keys()
-    # exactly, except the hard-margin reading: its solver's last digits vary between calls
-    assert all(a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])) for k in a if k != "eta_hard")
+    # to the 10 significant digits measures.csv keeps (the solvers' last bits can depend on
+    # the solves before them), except the hard-margin reading, iterated to a tolerance
+    assert all(f"{a[k]:.10g}" == f"{b[k]:.10g}" for k in a if k != "eta_hard")
     assert a["eta_hard"] == pytest.approx(b["eta_hard"], rel=1e-6, nan_ok=True)
     # the rescaled policies act the same; their radius scales, the invariant forms do not move
     assert a["reparam_10_max_logit_change"] < 1e-4 and a["reparam_per_unit_max_logit_change"] < 1e-4

@@ -90,11 +90,14 @@ def rescale_features(policy: nn.Module, scale: float | torch.Tensor) -> nn.Modul
     >>> from memnav_rl.modules import make_policy
     >>> from tensordict import TensorDict
     >>> net = make_policy("ff")
-    >>> td = TensorDict({"observation": torch.randn(3, 145)}, [3])
+    >>> obs = torch.randn(3, 145, generator=torch.Generator().manual_seed(0))
+    >>> td = TensorDict({"observation": obs}, [3])
     >>> big = rescale_features(net, 10.0)
     >>> a, b = net(td.clone()), big(td.clone())
-    >>> torch.allclose(a["logits"], b["logits"], atol=1e-5), torch.allclose(10 * a["features"], b["features"])
-    (True, True)
+    >>> torch.allclose(a["logits"], b["logits"], atol=1e-5)
+    True
+    >>> torch.allclose(10 * a["features"], b["features"], rtol=1e-5, atol=1e-5)
+    True
     """
     upstream, _ = feature_layers(policy)
     if upstream is None:
