@@ -223,6 +223,19 @@ def test_recurrent_state_survives_batches_whose_episodes_end_at_different_times(
     ]
     assert [(e["steps"], e["success"]) for e in result.episodes] == want
     assert len({n for n, _ in want}) >= 4  # episodes end at different steps
+    # The A* ratio of a detour: on parallel walls the expert drives the straight n-step
+    # path (n = start_offset + length + goal_offset - 1), the policy n + 4 steps, so the
+    # ratio is (n + 4) / n > 1 ((8 + 4) / 8 for L = 3); NaN on the failed U's.
+    for spec, e in zip(maps, result.episodes):
+        if spec.kind == "parallel_walls":
+            n = spec.start_offset + spec.length + spec.goal_offset - 1
+            assert e["expert_steps"] == n
+            assert e["astar_ratio"] == pytest.approx((n + 4) / n)
+        else:
+            assert math.isnan(e["astar_ratio"])
+    pw = result.table()[0]
+    assert pw["map_type"] == "Parallel Walls"
+    assert pw["astar_ratio"] == pytest.approx(np.mean([12 / 8, 14 / 10, 24 / 20]))
     # One env at a time (no batch, nothing to compact) gives the same rows.
     alone = evaluate(DetourPolicy(), maps, 200, batch_size=1)
     assert alone.episodes == result.episodes

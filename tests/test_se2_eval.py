@@ -40,11 +40,13 @@ def _manual(maps, action, policy_fn, max_steps):
                                        action=action), SE2Expert())
         td = env.reset()
         xy = td["pose"][0, :2].double()
-        path, agree, steps, reward = 0.0, 0, 0, 0.0
+        path, agree, steps, reward, abs_error = 0.0, 0, 0, 0.0, 0.0
         label_key = "expert_primitive" if action == "primitives" else "expert_action"
         while True:
             a = policy_fn(td)
             agree += int(bool(torch.equal(a, td[label_key])))
+            if action == "continuous":  # |a - a_expert| averaged over (v, w)
+                abs_error += float((a.double() - td[label_key].double()).abs().mean())
             td["action"] = a
             nxt = env.step(td)["next"]
             steps += 1
@@ -54,7 +56,8 @@ def _manual(maps, action, policy_fn, max_steps):
                 reward = float(nxt["reward"])
                 break
             td = nxt
-        out.append({"path": path, "agree": agree, "steps": steps, "reward": reward})
+        out.append({"path": path, "agree": agree, "steps": steps, "reward": reward,
+                    "abs_error": abs_error})
     return out
 
 
@@ -103,7 +106,31 @@ def test_turning_in_place_times_out_without_moving():
     hand = _manual(MAPS[:1], "continuous", lambda td: torch.tensor([[0.0, 1.0]]), 40)[0]
     assert ep["agreement"] == pytest.approx(hand["agree"] / 40)
     # |a - a_expert| averaged over steps and both components, from the manual loop's labels
-    assert ep["action_error"] > 0
+    assert ep["action_error"] == pytest.approx(hand["abs_error"] / 40, rel=1e-6)
+    assert ep["action_error"] > 0.1  # the expert drives forward: v differs on every step
+
+
+def _detour(label, count):
+    """The expert's primitive, except the first three steps take the gentle left arc (1)."""
+    return torch.where((count < 3).reshape(label.shape), torch.ones_like(label), label)
+
+
+def test_a_detour_s_path_ratio_is_its_path_over_the_expert_s():
+    # the expert recovers from three arcs to the left and reaches the goal by a longer path
+    policy = TensorDictModule(_detour, ["expert_primitive", "step_count"], ["action"])
+    result = evaluate_se2(policy, MAPS, 300)
+    hand = _manual(MAPS, "primitives", lambda td: _detour(td["expert_primitive"], td["step_count"]), 300)
+    expert = _manual(MAPS, "primitives", lambda td: td["expert_primitive"].clone(), 300)
+    ratios = []
+    for ep, ref, best in zip(result.episodes, hand, expert):
+        assert ep["success"] and ref["reward"] == 1.0
+        assert ep["path_length"] == pytest.approx(ref["path"], rel=1e-9)
+        assert ep["expert_path_length"] == pytest.approx(best["path"], rel=1e-9)
+        assert ep["path_ratio"] == pytest.approx(ref["path"] / best["path"], rel=1e-9)
+        assert ep["path_ratio"] > 1.01
+        assert ep["agreement"] == pytest.approx(ref["agree"] / ref["steps"])
+        ratios.append(ref["path"] / best["path"])
+    assert result.summary()["path_ratio"] == pytest.approx(sum(ratios) / len(ratios))
 
 
 def test_aggregates_per_kind_and_length_match_a_hand_count():
@@ -144,6 +171,11 @@ def test_validation_scores_expert_and_straight_driver():
     # straight ahead: into the closed end of both U's, through the parallel walls' gap
     straight = val(_constant(0))
     assert straight["success"] == pytest.approx(1 / 3) and straight["collision"] == pytest.approx(2 / 3)
+    # accuracy pools the steps of all maps: agreeing steps / steps, from the manual loop
+    hand = _manual(MAPS, "primitives", lambda td: torch.tensor([0]), 300)
+    pooled = sum(h["agree"] for h in hand) / sum(h["steps"] for h in hand)
+    assert 0 < pooled < 1
+    assert straight["accuracy"] == pytest.approx(pooled)
 
 
 def test_bad_arguments_name_the_argument():
