@@ -48,3 +48,32 @@ def fail_after(steps: int, message: str):
             return tensordict_reset
 
     return _FailAfter()
+
+
+def exact_bootstrap_interval(values, weights, confidence: float) -> tuple[float, float]:
+    """The percentile-bootstrap interval of ``sum(w·v) / sum(w)`` taken from the *exact*
+    bootstrap distribution: all ``n**n`` equally likely resamples of ``n`` items, enumerated.
+
+    A Monte-Carlo bootstrap with many resamples must land on the same atoms, provided the
+    exact CDF is not close to ``(1 ± confidence) / 2`` where the quantile is taken: this
+    asserts a margin of 0.02 there, so a test built on it is not at the mercy of its seed.
+    For small ``n`` only (``n <= 6``).
+    """
+    from itertools import product
+
+    v = np.asarray(values, dtype=np.float64)
+    w = np.ones_like(v) if weights is None else np.asarray(weights, dtype=np.float64)
+    n = len(v)
+    assert n <= 6, "n**n resamples: keep n small"
+    stats = []
+    for idx in product(range(n), repeat=n):
+        ws = w[list(idx)]
+        stats.append(float((ws * v[list(idx)]).sum() / ws.sum()))
+    atoms, counts = np.unique(np.round(stats, 12), return_counts=True)
+    cdf = np.cumsum(counts) / len(stats)
+    alpha = (1.0 - confidence) / 2.0
+    out = []
+    for p in (alpha, 1.0 - alpha):
+        assert np.min(np.abs(cdf - p)) > 0.02, "quantile too close to a jump of the CDF"
+        out.append(float(atoms[np.searchsorted(cdf, p)]))
+    return out[0], out[1]

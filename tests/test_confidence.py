@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from reference import exact_bootstrap_interval
 
 from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
 
@@ -77,6 +78,21 @@ def test_bootstrap_weighted_is_pooled_ratio_and_reproducible():
     assert lo <= 20 / 60 <= hi
     assert (lo, hi) == bootstrap_interval(acc, steps, seed=0)
     assert 0.0 <= lo and hi <= 1.0
+
+
+@pytest.mark.parametrize("confidence", [0.6, 0.8])
+@pytest.mark.parametrize("weights", [None, [1.0, 1.0, 8.0]])
+def test_bootstrap_lands_on_the_quantiles_of_the_exact_bootstrap_distribution(confidence, weights):
+    # Three items, 27 equally likely resamples, enumerated (tests/reference.py): with the
+    # weights the heavy item pulls every resample's mean towards 1, so the upper end is
+    # 16/17 (0.6) or 33/34 (0.8), where the unweighted mean gives 2/3 or 5/6.
+    values = [0.0, 0.5, 1.0]
+    want = exact_bootstrap_interval(values, weights, confidence)
+    got = bootstrap_interval(values, weights, confidence, n_resamples=20000, seed=0)
+    assert got == pytest.approx(want, abs=1e-12)
+    if weights is not None:
+        assert want != exact_bootstrap_interval(values, None, confidence)
+        assert want[1] == pytest.approx({0.6: 16 / 17, 0.8: 33 / 34}[confidence])
 
 
 def test_bootstrap_drops_nan_and_degenerate_cases():

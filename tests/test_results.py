@@ -3,6 +3,7 @@
 import math
 
 import pytest
+from reference import exact_bootstrap_interval
 
 from memnav_rl.evaluation.confidence import wilson_interval
 from memnav_rl.evaluation.results import (
@@ -57,6 +58,21 @@ def test_table_aggregates_per_map_type():
     # Step-pooled accuracy: (10 + 1 + 12) / (10 + 4 + 15).
     pooled = EvalResult(SYNTHETIC, max_steps=500).table(accuracy="step")[1]
     assert pooled["class_acc_pct"] == pytest.approx(100 * 23 / 29)
+
+
+@pytest.mark.parametrize("accuracy", ["episode", "step"])
+def test_accuracy_interval_is_the_exact_bootstrap_of_episodes_or_of_pooled_steps(accuracy):
+    # Cul-de-sac: accuracies (1.0, 0.25, 0.8) over (10, 4, 15) steps; all 27 resamples of
+    # the three episodes enumerated (tests/reference.py). Pooling the steps weighs the
+    # 4-step episode less: the lower end rises from 0.5 to 2/3.
+    row = EvalResult(SYNTHETIC, max_steps=500).table(0.6, accuracy, n_resamples=20000)[1]
+    weights = None if accuracy == "episode" else [10, 4, 15]
+    lo, hi = exact_bootstrap_interval([1.0, 0.25, 0.8], weights, 0.6)
+    assert row["class_acc_pct_ci"] == pytest.approx((100 * lo, 100 * hi), abs=1e-9)
+    assert (lo, hi) == pytest.approx((0.5, 13 / 15) if weights is None else (2 / 3, 0.875))
+    # The A* ratio over the successful episodes (1.0, 1.5): both ends are atoms of the
+    # resample means 1.0, 1.25, 1.5 (probabilities 1/4, 1/2, 1/4).
+    assert row["astar_ratio_ci"] == pytest.approx((1.0, 1.5))
 
 
 def test_by_length_for_fig5():
