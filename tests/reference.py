@@ -28,6 +28,22 @@ def bfs_length(grid: np.ndarray, start, goal) -> int | None:
     return None
 
 
+def toward_goal_action(position, goal):
+    """Grid action along the axis of the larger offset to the goal (never around obstacles).
+
+    ``position``, ``goal``: ``[B, 2]`` int64 ``(row, col)``; returns ``[B]`` int64 actions
+    (0 down, 1 right, 2 up, 3 left). On a parallel-walls map it drives the straight line
+    to the goal; on a cul-de-sac, into the closing wall.
+    """
+    import torch
+
+    d = goal - position
+    use_row = d[:, 0].abs() >= d[:, 1].abs()
+    row_action = torch.where(d[:, 0] > 0, 0, 2)
+    col_action = torch.where(d[:, 1] > 0, 1, 3)
+    return torch.where(use_row, row_action, col_action).long()
+
+
 def fail_after(steps: int, message: str):
     """A test-only TorchRL ``Transform`` whose env raises ``RuntimeError(message)`` after
     ``steps`` steps: a worker that breaks mid-run, for the fault tests."""

@@ -1,6 +1,7 @@
 """Tests for memnav_rl.trainers.async_dagger (AsyncDAgger, LinearBeta, ExpertMixing,
 GreedyValidation)."""
 
+import copy
 import functools
 import multiprocessing as mp
 import statistics
@@ -9,12 +10,13 @@ import sys
 
 import pytest
 import torch
-from reference import fail_after
+from reference import fail_after, toward_goal_action
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from memnav_rl.envs import GridNavEnv, map_set
+from memnav_rl.envs import GridNavEnv, MapSpec, map_set
 from memnav_rl.experts import AStarExpert, ExpertPolicy
 from memnav_rl.modules import make_policy
 from memnav_rl.trainers import (
@@ -271,6 +273,62 @@ def test_greedy_validation_scores_the_expert_perfect_and_a_wall_walker_zero():
 
     up = val(AlwaysUp())
     assert up["success"] == 0.0 and up["accuracy"] < 0.5
+
+
+def test_greedy_validation_counts_each_episode_until_it_ends_only():
+    # The toward-goal policy, worked out by hand (tests/test_metrics.py): parallel walls
+    # L=3 and L=5 reached in 8 and 10 steps, every step the expert's; the U's of L=7 and
+    # L=9 walked into in 10 and 12 moves, 5 and 7 of them the expert's. The episodes end at
+    # 8, 10, 10 and 12 steps; an env that finished early and was reset must not count.
+    maps = [MapSpec("parallel_walls", 3, 0), MapSpec("cul_de_sac", 7, 180),
+            MapSpec("parallel_walls", 5, 90), MapSpec("cul_de_sac", 9, 270)]
+    val = GreedyValidation(functools.partial(_env, 4, maps, "cycle", 0), max_steps=100)
+    policy = TensorDictModule(toward_goal_action, ["position", "goal"], ["action"])
+    assert val(policy) == {"success": 0.5, "accuracy": (8 + 5 + 10 + 7) / (8 + 10 + 10 + 12),
+                           "episodes": 4.0}
+
+
+def test_push_weights_sends_the_scheduled_beta_to_the_workers():
+    # beta falls from 1 to 0 over the first 60 frames; each window is acted with the beta
+    # pushed after the previous update: 1.0 (the start), 0.5 (30 frames), 0.0, 0.0
+    trainer = AsyncDAgger(
+        _ff(), functools.partial(_env, 6), mode="single", frames_per_batch=30,
+        total_frames=120, beta=LinearBeta(1.0, 0.0, 60), progress_bar=False,
+    )
+    trainer.train()
+    hist = trainer.history
+    assert [h["beta"] for h in hist] == [1.0, 0.5, 0.0, 0.0]
+    acted = [h["expert_acted"] for h in hist]
+    assert acted[0] == 1.0 and acted[2] == acted[3] == 0.0
+    assert 0.2 < acted[1] < 0.8  # 30 draws at 0.5
+
+
+def test_max_grad_norm_clips_the_update_to_that_norm():
+    # With SGD at lr = 1 the update is minus the clipped gradient: -c g / |g| when |g| > c.
+    # g is recomputed on a copy of the network from the same window.
+    c = 1e-3
+    policy = _ff()
+    trainer = AsyncDAgger(
+        policy, functools.partial(_env, 4), mode="single", frames_per_batch=20,
+        total_frames=20, optimizer=torch.optim.SGD(policy.parameters(), lr=1.0),
+        max_grad_norm=c, progress_bar=False,
+    )
+    with trainer:
+        batch = next(iter(trainer.collect()))
+        reference = copy.deepcopy(policy)
+        losses = type(trainer.loss_module)(reference)(batch.clone())
+        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+        grads = [p.grad.detach().clone() for p in reference.parameters()]
+        norm = float(torch.linalg.vector_norm(torch.cat([g.reshape(-1) for g in grads])))
+        before = [p.detach().clone() for p in policy.parameters()]
+        out = trainer.update(batch)
+    assert norm > 100 * c  # the clip is active
+    assert out["grad_norm"] == pytest.approx(norm, rel=1e-5)
+    step = torch.cat([(p.detach() - p0).reshape(-1) for p, p0 in zip(policy.parameters(), before)])
+    want = torch.cat([(-c * g / norm).reshape(-1) for g in grads])
+    # float32 weights of size ~0.1 carry steps to ~1e-8: compare the step as a whole
+    assert float(torch.linalg.vector_norm(step)) == pytest.approx(c, rel=1e-3)
+    torch.testing.assert_close(step, want, rtol=0, atol=1e-7)
 
 
 def test_argument_errors_name_the_argument():

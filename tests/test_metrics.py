@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from reference import bfs_length
+from reference import bfs_length, toward_goal_action
 from tensordict.nn import TensorDictModule
 
 from memnav_rl.envs import MAX_RANGE, MapSpec
@@ -18,17 +18,10 @@ from memnav_rl.experts import ExpertPolicy
 DELTAS = ((1, 0), (0, 1), (-1, 0), (0, -1))
 
 
-def _toward_goal(position: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Step along the axis of the larger offset to the goal (never around obstacles)."""
-    d = goal - position
-    use_row = d[:, 0].abs() >= d[:, 1].abs()
-    row_action = torch.where(d[:, 0] > 0, 0, 2)
-    col_action = torch.where(d[:, 1] > 0, 1, 3)
-    return torch.where(use_row, row_action, col_action).long()
 
 
 def toward_goal_policy() -> TensorDictModule:
-    return TensorDictModule(_toward_goal, in_keys=["position", "goal"], out_keys=["action"])
+    return TensorDictModule(toward_goal_action, in_keys=["position", "goal"], out_keys=["action"])
 
 
 def random_policy(seed: int = 0) -> TensorDictModule:
@@ -191,7 +184,7 @@ class DetourPolicy(TensorDictModule):
     def __init__(self) -> None:
         def act(position, goal, counter, is_init):
             count = torch.where(is_init, torch.zeros_like(counter), counter)
-            toward = _toward_goal(position, goal)
+            toward = toward_goal_action(position, goal)
             back = (toward + 2) % 4  # the opposite action
             detour = ((count == 4) | (count == 5)).squeeze(-1)
             return torch.where(detour, back, toward), count + 1
@@ -300,7 +293,7 @@ def test_policy_reading_unknown_keys_is_rejected():
 def test_int32_column_actions_are_accepted():
     # A [B, 1] int32 action is read as the [B] int64 the env's spec asks for.
     def act(position, goal):
-        return _toward_goal(position, goal).to(torch.int32).unsqueeze(-1)
+        return toward_goal_action(position, goal).to(torch.int32).unsqueeze(-1)
 
     policy = TensorDictModule(act, in_keys=["position", "goal"], out_keys=["action"])
     assert (
