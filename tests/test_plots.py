@@ -63,6 +63,53 @@ def test_metric_vs_length_png(tmp_path, metric):
     assert colourful.sum() > 200
 
 
+def _drawn_figure(monkeypatch, *args):
+    """Call plot_metric_vs_length and return the Figure it saved (before it is closed)."""
+    from matplotlib.figure import Figure
+
+    saved = []
+    original = Figure.savefig
+
+    def record(fig, *a, **k):
+        saved.append(fig)
+        return original(fig, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", record)
+    plot_metric_vs_length(*args)
+    assert len(saved) == 1
+    return saved[0]
+
+
+def test_astar_ratio_plot_draws_the_ratios_and_their_per_kind_means(tmp_path, monkeypatch):
+    # _result(): the ratio is 1 + L/100 on parallel walls and 1 - L/200 on cul-de-sacs,
+    # L = 20..120; the failed cul-de-sac episode at L = 50 has no ratio and is not drawn.
+    ax = _drawn_figure(monkeypatch, {"lstm": _result()}, "astar_ratio", tmp_path / "r.png").axes[0]
+    lengths = np.arange(20, 121, 10, dtype=float)
+    want = {"parallel_walls": 1 + lengths / 100, "cul_de_sac": 1 - lengths / 200}
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert set(lines) == {"LSTM (Parallel Walls)", "LSTM (Cul-de-sac)"}
+    for kind, name in (("parallel_walls", "Parallel Walls"), ("cul_de_sac", "Cul-de-sac")):
+        np.testing.assert_allclose(lines[f"LSTM ({name})"].get_xdata(), lengths)
+        np.testing.assert_allclose(lines[f"LSTM ({name})"].get_ydata(), want[kind])
+    points = np.concatenate([c.get_offsets() for c in ax.collections])
+    expected = np.concatenate([np.stack([lengths, want[k]], 1) for k in want])
+    np.testing.assert_allclose(points[np.lexsort(points.T)], expected[np.lexsort(expected.T)])
+    assert ax.get_ylabel() == "Ratio to A* path length"
+
+
+def test_class_accuracy_plot_draws_percentages_and_the_mean_over_both_kinds(tmp_path, monkeypatch):
+    # _result(): accuracy 0.5 + L/300 for both kinds, plus 0.3 for the failed U at L = 50
+    ax = _drawn_figure(monkeypatch, {"lstm": _result()}, "class_accuracy", tmp_path / "a.png").axes[0]
+    lengths = np.arange(20, 121, 10, dtype=float)
+    mean = 100 * (0.5 + lengths / 300)
+    mean[lengths == 50] = 100 * (2 * (0.5 + 50 / 300) + 0.3) / 3
+    (line,) = ax.get_lines()
+    assert line.get_label() == "LSTM"
+    np.testing.assert_allclose(line.get_ydata(), mean)
+    points = np.concatenate([c.get_offsets() for c in ax.collections])
+    assert len(points) == 2 * len(lengths) + 1 and points[:, 1].min() == pytest.approx(30.0)
+
+
 def test_metric_vs_length_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="metric"):
         plot_metric_vs_length({"a": _result()}, "success", tmp_path / "x.png")
