@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import dagger_throughput
@@ -46,7 +47,7 @@ def test_paired_ratios_divide_within_each_repeat_and_take_the_median():
     assert got["dnc"][1] == pytest.approx(0.6)
     assert got["lstm"][1] == pytest.approx(0.5)  # median of 0.5, 0.25, 1.0
     # the ratio of the best runs (80 / 200 = 0.4) is not what this reports
-    assert max(frames["dnc"]) / max(frames["ff"]) == pytest.approx(0.4)
+    assert got["dnc"][1] != pytest.approx(max(frames["dnc"]) / max(frames["ff"]))
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
@@ -61,3 +62,39 @@ def test_measure_in_turns_gives_every_arch_its_turns_of_whole_windows():
         assert figures["frames_per_s"] > 0
         assert figures["learner_ms"] > 0
         assert figures["workers_ms"] == 0  # no worker process in mode "single"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_turns_from_the_command_line_run_that_many_turns_in_alternating_order(monkeypatch, capsys):
+    # --turns 3 for ff and lstm, windows of 2 x 3 = 6 frames, 36 frames: per turn
+    # round(36 / (3 * 6)) = 2 updates. By hand, the order of the updates: the warm-up
+    # (1 each), then turn 0 ff ff lstm lstm, turn 1 reversed, turn 2 as turn 0.
+    calls = []
+    make = dagger_throughput._trainer
+
+    def recording(arch, *args, **kwargs):
+        trainer = make(arch, *args, **kwargs)
+        update = trainer.update
+
+        def counted(batch):
+            calls.append(arch)
+            return update(batch)
+
+        trainer.update = counted
+        return trainer
+
+    monkeypatch.setattr(dagger_throughput, "_trainer", recording)
+    monkeypatch.setattr(sys, "argv", [
+        "dagger_throughput.py", "--arch", "ff", "lstm", "--turns", "3", "--workers", "1",
+        "--envs", "2", "--window", "3", "--frames", "36", "--warmup", "1", "--mode", "single",
+    ])
+    threads = torch.get_num_threads()
+    try:
+        dagger_throughput.main()
+    finally:
+        torch.set_num_threads(threads)
+    ff, lstm = ["ff"] * 2, ["lstm"] * 2
+    assert calls == ["ff", "lstm", *ff, *lstm, *lstm, *ff, *ff, *lstm]
+    out = capsys.readouterr().out
+    assert "3 turns of about 12 frames per arch" in out
+    assert len([line for line in out.splitlines() if line.startswith(("| ff |", "| lstm |"))]) == 4
