@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from memnav_rl.envs.lidar import MAX_RANGE, lidar_scan
+from memnav_rl.envs.lidar import MAX_RANGE, BeamTable, beam_table, lidar_scan
 from memnav_rl.experts.occupancy import FREE, OCCUPIED, UNKNOWN, table_arrays, update_occupancy
 
 DIAGONALS = {18, 54, 90, 126}  # 45°, 135°, ...: rays through exact lattice corners
@@ -92,6 +92,26 @@ def test_corner_tie_resolved_by_the_edge_neighbours():
     update_occupancy(occ, scan, pos)
     assert occ[0, 3, 3] == OCCUPIED
     assert occ[0, 2, 3] == FREE and occ[0, 3, 2] == FREE
+
+
+@pytest.mark.parametrize("wall", [(2, 3), (3, 3)])
+def test_an_ambiguous_corner_hit_marks_nothing(wall):
+    # One beam only, at 45° (beam 1 of 8) from (2, 2): it enters (2, 3), (3, 2) and (3, 3)
+    # at the same distance √0.5, and one of them is the wall. No other beam tells which:
+    # all three stay unknown, only the robot's own cell is known (free).
+    full = beam_table(num_beams=8)
+    table = BeamTable(full.offsets[1:2], full.entry[1:2], full.valid[1:2], full.max_range)
+    assert table.offsets[0, :3].tolist() == [[0, 1], [1, 0], [1, 1]]
+    grid = torch.zeros(1, 6, 6, dtype=torch.bool)
+    grid[0, wall[0], wall[1]] = True
+    pos = torch.tensor([[2, 2]])
+    scan = lidar_scan(grid, pos, table)
+    assert math.isclose(scan[0, 0].item(), math.sqrt(0.5), rel_tol=1e-6)
+    occ = np.zeros((1, 6, 6), dtype=np.uint8)
+    assert update_occupancy(occ, scan, pos, table=table).tolist() == [0]
+    want = np.zeros((6, 6), dtype=np.uint8)
+    want[2, 2] = FREE
+    np.testing.assert_array_equal(occ[0], want)
 
 
 def test_extent_bounds_the_map():
