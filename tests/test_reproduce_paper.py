@@ -154,9 +154,11 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
             _write_run(out, arch, seed, [True, True], extrap, eta + seed, 5.0)
     doc = study_report.write_report(out, tmp_path / "docs" / "reproduction.md")
     text = doc.read_text()
-    half = T1 * 35.35533905932738 / 2**0.5  # s of (50, 100) is 35.355; / sqrt(2)
-    assert half > 75  # the t interval leaves 0–100 % and is clipped to it
-    assert "| FF | Cul-de-sac | 2 | 75.0 [0.0, 100.0] |" in text
+    # By hand: seeds at 50 and 100 %, mean 75, s = 35.355, half-width t·s/√2 = 317.7: the
+    # t interval [-242.7, 392.7] leaves 0–100 % on both sides and is clipped to it.
+    half = T1 * 35.35533905932738 / 2**0.5
+    low, high = min(max(75 - half, 0.0), 100.0), max(min(75 + half, 100.0), 0.0)
+    assert f"| FF | Cul-de-sac | 2 | 75.0 [{low:.1f}, {high:.1f}] |" in text
     # equal seeds: a zero-width interval; the paper's numbers beside ours
     assert "| LSTM | Parallel Walls | 2 | 100.0 [100.0, 100.0] | 100.0 [100.0, 100.0] | 1.000 [1.000, 1.000] " \
            "| 100.0 / 100.0 / 1.000 |" in text
