@@ -1,6 +1,7 @@
 """Tests of memnav_rl.evaluation.confidence: Wilson and bootstrap intervals."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -36,17 +37,27 @@ def test_wilson_against_score_test_inversion():
 def test_wilson_edges_and_confidence_monotone():
     assert wilson_interval(0, 10)[0] == 0.0
     assert wilson_interval(10, 10)[1] == 1.0
+    # One trial is enough: with k = 0, p = 0 the upper end is (z²/2 + z/2·z) / (1 + z²)
+    z2 = 1.959963984540054**2
+    assert wilson_interval(0, 1) == pytest.approx((0.0, z2 / (1 + z2)))
+    assert wilson_interval(1, 1) == pytest.approx((1 / (1 + z2), 1.0))
     narrow = wilson_interval(30, 60, confidence=0.5)
     wide = wilson_interval(30, 60, confidence=0.99)
     assert wide[0] < narrow[0] < 0.5 < narrow[1] < wide[1]
 
 
 @pytest.mark.parametrize(
-    ("args", "err"),
-    [((1, 0), ValueError), ((5, 4), ValueError), ((-1, 4), ValueError), ((1.0, 4), TypeError)],
+    ("args", "err", "match"),
+    [
+        ((1, 0), ValueError, "trials must be >= 1, got 0"),
+        ((5, 4), ValueError, r"successes must lie in \[0, trials=4\], got 5"),
+        ((-1, 4), ValueError, r"successes must lie in \[0, trials=4\], got -1"),
+        ((1.0, 4), TypeError, "successes must be an int, got 1.0"),
+        ((1, 4.0), TypeError, "trials must be an int, got 4.0"),
+    ],
 )
-def test_wilson_rejects_bad_counts(args, err):
-    with pytest.raises(err, match=r"successes|trials"):
+def test_wilson_rejects_bad_counts(args, err, match):
+    with pytest.raises(err, match=match):
         wilson_interval(*args)
 
 
@@ -95,14 +106,55 @@ def test_bootstrap_lands_on_the_quantiles_of_the_exact_bootstrap_distribution(co
         assert want[1] == pytest.approx({0.6: 16 / 17, 0.8: 33 / 34}[confidence])
 
 
+def test_bootstrap_defaults_shapes_and_zero_weights():
+    rng = np.random.default_rng(5)
+    values, weights = rng.random(12), rng.integers(1, 9, 12).astype(float)
+    # the reported intervals use the defaults: 2000 resamples from seed 0
+    assert bootstrap_interval(values) == bootstrap_interval(values, n_resamples=2000, seed=0)
+    assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2000, seed=1)
+    assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2001, seed=0)
+    # any shape is read as its flattened items (values and weights alike)
+    flat = bootstrap_interval(values, weights, seed=2)
+    assert bootstrap_interval(values.reshape(3, 4), weights.reshape(3, 4), seed=2) == flat
+    # one resample is a valid bootstrap: its single mean is both ends
+    low, high = bootstrap_interval(values, n_resamples=1)
+    assert low == high and values.min() <= low <= values.max()
+    # a zero weight is allowed and counts for nothing: every resample that holds another
+    # item has mean 1, one of the first item alone has no weight and is dropped (quietly)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert bootstrap_interval([0.0, 1.0, 1.0], [0.0, 1.0, 2.0]) == (1.0, 1.0)
+    assert all(math.isnan(x) for x in bootstrap_interval([1.0, 2.0], [0.0, 0.0]))
+    # a constant is its own interval, exactly (no rounding of a mean of 0.1s)
+    assert bootstrap_interval([0.1] * 7, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0, 1.0]) == (0.1, 0.1)
+    # two items: resample means 0, 1/2, 1 with probabilities 1/4, 1/2, 1/4
+    assert bootstrap_interval([0.0, 1.0]) == (0.0, 1.0)
+    assert bootstrap_interval([0.0, 1.0], confidence=0.4) == (0.5, 0.5)
+    assert bootstrap_interval([0.0, 1.0], [0.5, 0.5], seed=3) == bootstrap_interval([0.0, 1.0], seed=3)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(weights=[1.0, -1.0, 1.0]), "weights must be finite and non-negative"),
+        (dict(weights=[1.0, math.nan, 1.0]), "weights must be finite and non-negative"),
+        (dict(weights=[1.0, math.inf, 1.0]), "weights must be finite and non-negative"),
+        (dict(n_resamples=2.5), "n_resamples must be an int >= 1, got 2.5"),
+        (dict(n_resamples=True), "n_resamples must be an int >= 1, got True"),
+        (dict(n_resamples=0), "n_resamples must be an int >= 1, got 0"),
+    ],
+)
+def test_bootstrap_rejects_bad_weights_and_resample_counts(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        bootstrap_interval([0.0, 0.5, 1.0], **kwargs)
+
+
 def test_bootstrap_drops_nan_and_degenerate_cases():
     assert bootstrap_interval([math.nan, 2.0, math.nan]) == (2.0, 2.0)
     lo, hi = bootstrap_interval([math.nan, math.nan])
     assert math.isnan(lo) and math.isnan(hi)
     with pytest.raises(ValueError, match="weights"):
         bootstrap_interval([1.0, 2.0], [1.0])
-    with pytest.raises(ValueError, match="n_resamples"):
-        bootstrap_interval([1.0, 2.0], n_resamples=0)
 
 
 def test_seed_interval_against_a_hand_computed_t_interval():
