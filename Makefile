@@ -2,6 +2,8 @@
 #   make train   set up .venv and run recipes/dagger_dnc.py on its small default
 #   make test    set up .venv and run the whole test suite (the Ray backend's tests included:
 #                setup installs the optional ray extra)
+# Also: make mutate  mutation testing of the modules behind the reported numbers (not part
+#                    of make test; minutes per module)
 # TORCH_SPEC picks the torch build; the default takes the CPU wheel where one lies on disk
 # and an ordinary PyPI build elsewhere. An existing torch in the venv is kept.
 PYTHON ?= python3
@@ -10,7 +12,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.memnav_installed
 
-.PHONY: setup train test lint bench
+.PHONY: setup train test lint bench mutate
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,3 +34,8 @@ lint: setup
 
 bench: setup
 	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done
+
+# Mutation testing of the modules that compute reported numbers, each against its own
+# tests (tools/mutate.py; not part of `make test`). MUTATE=confidence picks modules.
+mutate: setup
+	$(PY) tools/mutate.py $(MUTATE)

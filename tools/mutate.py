@@ -1,0 +1,213 @@
+"""Mutation testing of the modules that compute reported numbers (``make mutate``).
+
+Each module of :data:`MODULES` is mutated with mutmut, one module at a time, and every
+mutant is run against that module's own test files only, so one module takes minutes,
+not the hours of the whole suite. The score per module and the surviving mutants are
+printed at the end; a surviving mutant is either a missing test or an equivalent mutant
+(one that cannot change any result), and either way it is worth a look.
+
+    python tools/mutate.py                        # every module of MODULES
+    python tools/mutate.py confidence se2_eval    # only these (names of MODULES)
+    python tools/mutate.py confidence --show      # also print each survivor's diff
+    python tools/mutate.py --list                 # the modules and their tests
+
+mutmut reads its settings from the ``[tool.mutmut]`` table of the ``pyproject.toml`` in
+the folder it runs in, and mutates a copy of the sources there (its ``mutants/`` folder).
+So for each module this script builds a scratch project ``mutants/<name>/`` (a copy of
+the package, the tests, recipes and benchmarks, and a ``pyproject.toml`` whose
+``[tool.mutmut]`` table is the repository's plus ``only_mutate`` = the module and the test
+selection = its tests) and runs ``mutmut run`` there. Each run starts from a fresh copy,
+so the working tree's current code and tests are what is measured. ``mutants/`` is
+ignored by git.
+
+A module is added by one entry in :data:`MODULES`: its path, its test files, and
+optionally the classes or functions to mutate (the others in the file are left alone)
+and a pytest ``-k`` expression that leaves out slow tests of other concerns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRATCH = ROOT / "mutants"
+# What a scratch project holds besides pyproject.toml (the tests import recipes/ and
+# benchmarks/ by path).
+COPIED = ("memnav_rl", "tests", "recipes", "benchmarks")
+
+
+@dataclass(frozen=True)
+class Module:
+    """One module under mutation: its tests, and optionally which of its names to mutate."""
+
+    path: str
+    tests: tuple[str, ...]
+    names: tuple[str, ...] = ()  # classes / functions to mutate; () = the whole file
+    deselect: str | None = None  # pytest -k expression applied to the tests
+
+
+#: The modules whose numbers the paper's tables and our report print.
+MODULES: dict[str, Module] = {
+    # The expert on all 202 extrapolation maps and the untrained DNC (a numba compile) are
+    # left out: minutes per surviving mutant, and the interpolation set and the LSTM run
+    # the same code.
+    "metrics": Module(
+        "memnav_rl/evaluation/metrics.py",
+        ("tests/test_metrics.py",),
+        deselect="not extrapolation_set and not (untrained_recurrent and dnc)",
+    ),
+    "results": Module("memnav_rl/evaluation/results.py", ("tests/test_results.py",)),
+    "confidence": Module("memnav_rl/evaluation/confidence.py", ("tests/test_confidence.py",)),
+    "se2_eval": Module("memnav_rl/evaluation/se2_eval.py", ("tests/test_se2_eval.py",)),
+    "vc": Module("memnav_rl/evaluation/vc.py", ("tests/test_vc.py",)),
+    # The trainer's validation and expert mixing only; the loop, signals and checkpoints
+    # are tested elsewhere, and the multi-worker training tests (minutes each) are left
+    # out: the tests of these classes run in one process.
+    "async_dagger": Module(
+        "memnav_rl/trainers/async_dagger.py",
+        ("tests/test_async_dagger.py",),
+        names=("GreedyValidation", "ExpertMixing", "LinearBeta", "_check_beta"),
+        deselect="not two_workers and not raising_worker and not sigint",
+    ),
+}
+
+_RESULT_LINE = re.compile(r"^\s+(\S+__mutmut_\d+): (.+)$")
+# mutmut's statuses that count as a kill: a failing test, or one that hangs.
+_KILLED = ("killed", "timeout", "caught by type check")
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def _pyproject(module: Module) -> str:
+    """The repository's pyproject.toml with [tool.mutmut] narrowed to ``module``."""
+    text = (ROOT / "pyproject.toml").read_text()
+    settings = dict(tomllib.loads(text).get("tool", {}).get("mutmut", {}))
+    settings["only_mutate"] = [module.path]
+    selection = list(module.tests)
+    if module.deselect:
+        selection += ["-k", module.deselect]
+    settings["pytest_add_cli_args_test_selection"] = selection
+    # drop the repository's own table (up to the next table header) and write ours
+    text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
+    table = "\n".join(f"{k} = {_toml_value(v)}" for k, v in settings.items())
+    return f"{text.rstrip()}\n\n[tool.mutmut]\n{table}\n"
+
+
+def _scratch(name: str, module: Module) -> Path:
+    """A fresh scratch project for ``module`` under ``mutants/<name>``."""
+    where = SCRATCH / name
+    if where.exists():
+        shutil.rmtree(where)
+    where.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".pytest_cache", ".hypothesis")
+    for part in COPIED:
+        shutil.copytree(ROOT / part, where / part, ignore=ignore)
+    (where / "pyproject.toml").write_text(_pyproject(module))
+    return where
+
+
+def _mutant_globs(module: Module) -> list[str]:
+    """mutmut's names of the mutants of ``module.names`` (functions ``x_f``, methods ``xǁCǁm``)."""
+    dotted = module.path[: -len(".py")].replace("/", ".")
+    globs = []
+    for name in module.names:
+        globs += [f"{dotted}.x_{name}__mutmut_*", f"{dotted}.xǁ{name}ǁ*"]
+    return globs
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    # the scratch copy must be the memnav_rl the tests import, not the working tree's
+    env.pop("PYTHONPATH", None)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("HYPOTHESIS_PROFILE", "ci")
+    return env
+
+
+def run_module(name: str, module: Module, jobs: int, show: bool) -> tuple[int, int, list[str]]:
+    """Mutate one module; returns (mutants, killed, survivors)."""
+    where = _scratch(name, module)
+    mutmut = [sys.executable, "-m", "mutmut"]
+    cmd = [*mutmut, "run", "--max-children", str(jobs), *_mutant_globs(module)]
+    print(f"\n=== {name}: {module.path} against {', '.join(module.tests)}", flush=True)
+    done = subprocess.run(cmd, cwd=where, env=_env(), check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"mutmut run failed for {name} (exit {done.returncode}); see above")
+    listed = subprocess.run(
+        [*mutmut, "results", "--all", "true"], cwd=where, env=_env(), check=True,
+        capture_output=True, text=True,
+    ).stdout
+    statuses = {}
+    for line in listed.splitlines():
+        match = _RESULT_LINE.match(line)
+        if match:
+            statuses[match.group(1)] = match.group(2)
+    keep = _mutant_globs(module)
+    if keep:
+        from fnmatch import fnmatchcase
+
+        statuses = {k: v for k, v in statuses.items() if any(fnmatchcase(k, g) for g in keep)}
+    survivors = sorted(k for k, v in statuses.items() if v not in _KILLED)
+    if show:
+        for key in survivors:
+            subprocess.run([*mutmut, "show", key], cwd=where, env=_env(), check=False)
+    killed = len(statuses) - len(survivors)
+    return len(statuses), killed, [f"{k} ({statuses[k]})" for k in survivors]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("modules", nargs="*", help=f"names of MODULES (default all: {', '.join(MODULES)})")
+    parser.add_argument("--jobs", type=int, default=1, help="mutants tested at once (default 1)")
+    parser.add_argument("--show", action="store_true", help="print each survivor's diff")
+    parser.add_argument("--list", action="store_true", help="list the modules and their tests")
+    args = parser.parse_args()
+    unknown = [m for m in args.modules if m not in MODULES]
+    if unknown:
+        parser.error(f"unknown module(s) {unknown}; choose from {list(MODULES)}")
+    chosen = args.modules or list(MODULES)
+    if args.list:
+        for name in chosen:
+            m = MODULES[name]
+            only = f" ({', '.join(m.names)})" if m.names else ""
+            print(f"{name}: {m.path}{only} <- {', '.join(m.tests)}")
+        return
+    rows = []
+    for name in chosen:
+        total, killed, survivors = run_module(name, MODULES[name], args.jobs, args.show)
+        rows.append((name, total, killed, survivors))
+    print("\n| module | mutants | killed | score |\n|---|---|---|---|")
+    for name, total, killed, _ in rows:
+        score = f"{100 * killed / total:.1f} %" if total else "–"
+        print(f"| {name} | {total} | {killed} | {score} |")
+    for name, _, _, survivors in rows:
+        if survivors:
+            print(f"\nSurvivors in {name} (see: cd mutants/{name} && mutmut show NAME):")
+            for s in survivors:
+                print(f"  {s}")
+
+
+if __name__ == "__main__":
+    main()
