@@ -38,8 +38,8 @@ from pathlib import Path
 
 try:
     import tomllib
-except ImportError:  # Python 3.10
-    import tomli as tomllib
+except ImportError:  # Python 3.10: the toml package, which mutmut itself requires there
+    import toml as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRATCH = ROOT / "mutants"
