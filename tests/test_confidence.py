@@ -113,6 +113,10 @@ def test_bootstrap_defaults_shapes_and_zero_weights():
     assert bootstrap_interval(values) == bootstrap_interval(values, n_resamples=2000, seed=0)
     assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2000, seed=1)
     assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2001, seed=0)
+    # float32 inputs (a torch tensor's, say) are computed in float64 all the same
+    v32, w32 = values.astype(np.float32), (rng.random(12) + 0.5).astype(np.float32)
+    assert bootstrap_interval(v32) == bootstrap_interval(v32.astype(np.float64))
+    assert bootstrap_interval(values, w32) == bootstrap_interval(values, w32.astype(np.float64))
     # any shape is read as its flattened items (values and weights alike)
     flat = bootstrap_interval(values, weights, seed=2)
     assert bootstrap_interval(values.reshape(3, 4), weights.reshape(3, 4), seed=2) == flat
