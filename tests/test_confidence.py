@@ -172,6 +172,9 @@ def test_seed_interval_against_a_hand_computed_t_interval():
     assert seed_interval([0.7, float("nan")])[0] == 0.7
     assert all(x != x for x in seed_interval([0.7])[1:])  # one seed: no interval
     assert seed_interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)
+    # float32 figures are averaged in float64
+    f32 = np.array([0.9, 1.0, 0.8, 0.7], dtype=np.float32)
+    assert seed_interval(f32) == seed_interval(f32.astype(np.float64))
 
 
 def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
