@@ -37,6 +37,8 @@ def test_wilson_against_score_test_inversion():
 def test_wilson_edges_and_confidence_monotone():
     assert wilson_interval(0, 10)[0] == 0.0
     assert wilson_interval(10, 10)[1] == 1.0
+    # all successes: exactly 1, where the formula rounds to 0.9999999999999999 (n = 13)
+    assert wilson_interval(13, 13)[1] == 1.0
     # One trial is enough: with k = 0, p = 0 the upper end is (z²/2 + z/2·z) / (1 + z²)
     z2 = 1.959963984540054**2
     assert wilson_interval(0, 1) == pytest.approx((0.0, z2 / (1 + z2)))
@@ -61,9 +63,13 @@ def test_wilson_rejects_bad_counts(args, err, match):
         wilson_interval(*args)
 
 
-def test_wilson_rejects_bad_confidence():
-    with pytest.raises(ValueError, match="confidence"):
-        wilson_interval(1, 2, confidence=1.0)
+@pytest.mark.parametrize(
+    ("confidence", "err"),
+    [(1.0, ValueError), (0.0, ValueError), (-0.5, ValueError), (True, TypeError), ("0.9", TypeError)],
+)
+def test_wilson_rejects_bad_confidence(confidence, err):
+    with pytest.raises(err, match="confidence must"):
+        wilson_interval(1, 2, confidence=confidence)
 
 
 def test_bootstrap_contains_mean_and_shrinks_with_n():
@@ -189,3 +195,5 @@ def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
     assert seed_interval([0.0, 0.0, 30.0], bounds=(0.0, 100.0))[1] == 0.0
     with pytest.raises(ValueError, match="bounds must be"):
         seed_interval([1.0, 2.0], bounds=(1.0, 0.0))
+    # a single admissible value is a valid range: the interval is that value
+    assert seed_interval([1.0, 2.0], bounds=(1.5, 1.5)) == (1.5, 1.5, 1.5)

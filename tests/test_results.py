@@ -102,6 +102,61 @@ def test_csv_round_trip_and_markdown(tmp_path):
     assert "| Cul-de-sac | 3 | 66.7 [" in md and "| 1.250 [" in md
 
 
+def test_by_length_names_the_kind_and_averages_success_over_the_group():
+    res = EvalResult(SYNTHETIC, max_steps=500)
+    # length 20: cul-de-sac success, failure, parallel walls success -> 2 of 3
+    pooled = res.by_length()[0]
+    assert (pooled["kind"], pooled["episodes"]) == ("all", 3)
+    assert pooled["success_pct"] == pytest.approx(200 / 3)
+    cds = res.by_length("cul_de_sac")[0]
+    assert (cds["kind"], cds["episodes"], cds["success_pct"]) == ("cul_de_sac", 2, 50.0)
+
+
+def test_markdown_follows_the_confidence_and_the_accuracy_asked_for():
+    res = EvalResult(SYNTHETIC, max_steps=500)
+    lines = res.to_markdown(confidence=0.9, accuracy="step").split("\n")
+    assert lines[0].count("[90% CI]") == 3
+    assert lines[1] == "|---|---|---|---|---|"
+    assert len(lines) == 4
+    row = res.table(0.9, "step")[1]
+    lo, hi = row["success_pct_ci"]
+    # step-pooled accuracy of the cul-de-sacs: 23 / 29 = 79.3 %
+    assert lines[3].startswith(f"| Cul-de-sac | 3 | 66.7 [{lo:.1f}, {hi:.1f}] | 79.3 [")
+
+
+def test_csv_keeps_label_max_steps_empty_cells_and_the_header_of_no_rows(tmp_path):
+    res = EvalResult(SYNTHETIC[:1], max_steps=500, label="dnc")
+    back = EvalResult.from_csv(res.to_csv(tmp_path / "one.csv"), max_steps=200, label="again")
+    assert (back.max_steps, back.label) == (200, "again")
+    assert back.episodes[0]["label"] == "dnc" and back.episodes[0]["steps"] == 10
+    # rows without some fields (as by_length's docstring builds them): empty cells, read
+    # back as empty strings, not as numbers or False
+    minimal = [dict(kind="cul_de_sac", length=20, success=False, steps=9,
+                    class_accuracy=0.5, astar_ratio=math.nan)]
+    path = EvalResult(minimal, max_steps=500).to_csv(tmp_path / "minimal.csv")
+    header, row = path.read_text().splitlines()
+    cells = dict(zip(header.split(","), row.split(",")))
+    assert cells["width"] == cells["expert_success"] == cells["index"] == ""
+    e = EvalResult.from_csv(path, max_steps=500).episodes[0]
+    assert (e["width"], e["expert_success"], e["agree_steps"]) == ("", "", "")
+    assert (e["length"], e["success"], e["steps"]) == (20, False, 9)
+    assert math.isnan(e["astar_ratio"])
+    # a CSV of other columns (only the four required ones) reads back too
+    write_rows_csv([dict(kind="parallel_walls", length=3, success=True, steps=8)],
+                   tmp_path / "few.csv")
+    few = EvalResult.from_csv(tmp_path / "few.csv", max_steps=200).episodes[0]
+    assert few == dict(kind="parallel_walls", length=3, success=True, steps=8)
+    # no episodes: the header alone
+    empty = EvalResult([], max_steps=500).to_csv(tmp_path / "empty.csv", extra={"arch": "ff"})
+    assert empty.read_text().splitlines() == [",".join(["arch", *EPISODE_FIELDS])]
+
+
+def test_a_csv_without_the_episode_columns_is_refused_by_name(tmp_path):
+    write_rows_csv([dict(kind="cul_de_sac", length=3, success=True)], tmp_path / "bad.csv")
+    with pytest.raises(ValueError, match=r"lacks the episode columns \['steps'\]"):
+        EvalResult.from_csv(tmp_path / "bad.csv", max_steps=200)
+
+
 def test_comparison_puts_paper_numbers_beside_ours():
     res = EvalResult(SYNTHETIC, max_steps=500)
     md = comparison_markdown({"dnc": res, "expert": res, "lstm:run2": res}, "extrap")
@@ -114,6 +169,13 @@ def test_comparison_puts_paper_numbers_beside_ours():
     expert = next(line for line in lines if line.startswith("| expert | Cul-de-sac"))
     assert "—" in expert
     assert "(paper)" not in comparison_markdown({"dnc": res}).splitlines()[0]
+
+
+def test_write_rows_csv_splits_named_intervals_into_nested_folders(tmp_path):
+    path = tmp_path / "a" / "b" / "t.csv"
+    rows = [{"a": 1, "ci": (0.5, 2.0), "b": "x"}]
+    write_rows_csv(rows, path, fieldnames=["a", "ci", "absent"])
+    assert path.read_text().splitlines() == ["a,ci_low,ci_high,absent", "1,0.5,2.0,"]
 
 
 def test_write_rows_csv_splits_intervals(tmp_path):
