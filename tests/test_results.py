@@ -171,6 +171,32 @@ def test_comparison_puts_paper_numbers_beside_ours():
     assert "(paper)" not in comparison_markdown({"dnc": res}).splitlines()[0]
 
 
+def test_comparison_markdown_line_by_line():
+    # one parallel-walls success of 8 steps, the expert's 8: 100 % [Wilson 1/1: 20.7, 100],
+    # accuracy 100 % [100, 100], ratio 1.000 [1.000, 1.000]; the paper's figures beside
+    from memnav_rl.evaluation.paper_tables import PAPER_RESULTS
+
+    tiny = EvalResult([_row("parallel_walls", 3, True, 8, 8, expert_steps=8)], max_steps=200)
+    ours = "100.0 [20.7, 100.0]", "100.0 [100.0, 100.0]", "1.000 [1.000, 1.000]"
+    p = PAPER_RESULTS["interp"]["dnc"]["parallel_walls"]
+    paper = f"{p['success_pct']:.1f}", f"{p['class_acc_pct']:.1f}", f"{p['astar_ratio']:.3f}"
+    assert comparison_markdown({"dnc": tiny, "expert": tiny}, "interp").split("\n") == [
+        "| Model | Map Type | Success % (ours) | Success % (paper) | Class. Acc % (ours) "
+        "| Class. Acc % (paper) | A* Ratio (ours) | A* Ratio (paper) |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| DNC LSTM | Parallel Walls | {ours[0]} | {paper[0]} | {ours[1]} | {paper[1]} "
+        f"| {ours[2]} | {paper[2]} |",
+        f"| expert | Parallel Walls | {ours[0]} | — | {ours[1]} | — | {ours[2]} | — |",
+    ]
+    assert comparison_markdown({"ff": tiny}).split("\n") == [
+        "| Model | Map Type | Success % | Class. Acc % | A* Ratio |",
+        "|---|---|---|---|---|",
+        f"| FF | Parallel Walls | {ours[0]} | {ours[1]} | {ours[2]} |",
+    ]
+    with pytest.raises(ValueError, match="test_set must be None or one of"):
+        comparison_markdown({"ff": tiny}, "train")
+
+
 def test_write_rows_csv_splits_named_intervals_into_nested_folders(tmp_path):
     path = tmp_path / "a" / "b" / "t.csv"
     rows = [{"a": 1, "ci": (0.5, 2.0), "b": "x"}]
