@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 from reference import exact_bootstrap_interval
 
@@ -70,6 +71,7 @@ def test_accuracy_interval_is_the_exact_bootstrap_of_episodes_or_of_pooled_steps
     lo, hi = exact_bootstrap_interval([1.0, 0.25, 0.8], weights, 0.6)
     assert row["class_acc_pct_ci"] == pytest.approx((100 * lo, 100 * hi), abs=1e-9)
     assert (lo, hi) == pytest.approx((0.5, 13 / 15) if weights is None else (2 / 3, 0.875))
+    assert row["success_pct_ci"] == pytest.approx(tuple(100 * x for x in wilson_interval(2, 3, 0.6)))
     # The A* ratio over the successful episodes (1.0, 1.5): both ends are atoms of the
     # resample means 1.0, 1.25, 1.5 (probabilities 1/4, 1/2, 1/4).
     assert row["astar_ratio_ci"] == pytest.approx((1.0, 1.5))
@@ -102,6 +104,21 @@ def test_csv_round_trip_and_markdown(tmp_path):
     assert "| Cul-de-sac | 3 | 66.7 [" in md and "| 1.250 [" in md
 
 
+def test_table_defaults_and_float32_accuracies():
+    # twelve episodes of distinct accuracies: the reported intervals use 2000 resamples
+    # from seed 0, and float32 accuracies are averaged in float64
+    rng = np.random.default_rng(4)
+    rows = [dict(_row("cul_de_sac", 20, True, 10, 5), class_accuracy=float(a))
+            for a in rng.random(12)]
+    res = EvalResult(rows, max_steps=500)
+    assert res.table() == res.table(0.95, "episode", 2000, 0)
+    assert res.table()[0]["class_acc_pct_ci"] != res.table(seed=1)[0]["class_acc_pct_ci"]
+    assert res.table()[0]["class_acc_pct_ci"] != res.table(n_resamples=2001)[0]["class_acc_pct_ci"]
+    f32 = [dict(r, class_accuracy=np.float32(r["class_accuracy"])) for r in rows]
+    f64 = [dict(r, class_accuracy=float(np.float32(r["class_accuracy"]))) for r in rows]
+    assert EvalResult(f32, 500).table()[0]["class_acc_pct"] == EvalResult(f64, 500).table()[0]["class_acc_pct"]
+
+
 def test_by_length_names_the_kind_and_averages_success_over_the_group():
     res = EvalResult(SYNTHETIC, max_steps=500)
     # length 20: cul-de-sac success, failure, parallel walls success -> 2 of 3
@@ -122,6 +139,15 @@ def test_markdown_follows_the_confidence_and_the_accuracy_asked_for():
     lo, hi = row["success_pct_ci"]
     # step-pooled accuracy of the cul-de-sacs: 23 / 29 = 79.3 %
     assert lines[3].startswith(f"| Cul-de-sac | 3 | 66.7 [{lo:.1f}, {hi:.1f}] | 79.3 [")
+    # the A* ratios 1.0 and 1.5 resample to means 1.0, 1.25, 1.5 (1/4, 1/2, 1/4): both ends
+    assert lines[3].endswith("| 1.250 [1.000, 1.500] |")
+    # no success and no step: the ratio and the accuracy are not available
+    failed = dict(_row("cul_de_sac", 3, False, 1, 0), class_accuracy=math.nan)
+    z2 = 1.959963984540054**2  # Wilson's upper end for 0 of 1: z² / (1 + z²) = 79.3 %
+    assert f"{100 * z2 / (1 + z2):.1f}" == "79.3"
+    assert EvalResult([failed], max_steps=200).to_markdown().split("\n")[2] == (
+        "| Cul-de-sac | 1 | 0.0 [0.0, 79.3] | n/a | n/a |"
+    )
 
 
 def test_csv_keeps_label_max_steps_empty_cells_and_the_header_of_no_rows(tmp_path):
