@@ -1,12 +1,13 @@
 """Tests of memnav_rl.evaluation.results: per-map-type tables, per-length aggregates, writers."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
 from reference import exact_bootstrap_interval
 
-from memnav_rl.evaluation.confidence import wilson_interval
+from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
 from memnav_rl.evaluation.results import (
     EPISODE_FIELDS,
     EvalResult,
@@ -86,7 +87,9 @@ def test_by_length_for_fig5():
     assert allk[0]["astar_ratio"] == pytest.approx(1.0)
     cds = res.by_length("cul_de_sac")
     assert cds[1]["astar_ratio"] == pytest.approx(1.5) and cds[1]["success_pct"] == 100.0
-    assert math.isnan(res.by_length("parallel_walls")[1]["astar_ratio"])
+    with warnings.catch_warnings():  # no ratio at all: NaN, without a mean of nothing
+        warnings.simplefilter("error")
+        assert math.isnan(res.by_length("parallel_walls")[1]["astar_ratio"])
     with pytest.raises(ValueError, match="kind"):
         res.by_length("corridor")
 
@@ -108,15 +111,20 @@ def test_table_defaults_and_float32_accuracies():
     # twelve episodes of distinct accuracies: the reported intervals use 2000 resamples
     # from seed 0, and float32 accuracies are averaged in float64
     rng = np.random.default_rng(4)
-    rows = [dict(_row("cul_de_sac", 20, True, 10, 5), class_accuracy=float(a))
-            for a in rng.random(12)]
+    rows = [dict(_row("cul_de_sac", 20, True, 10, 5), class_accuracy=float(a), astar_ratio=1 + float(r))
+            for a, r in zip(rng.random(12), rng.random(12))]
     res = EvalResult(rows, max_steps=500)
     assert res.table() == res.table(0.95, "episode", 2000, 0)
+    # the seed is that of both bootstraps, accuracy's and the A* ratio's
+    ratios = [r["astar_ratio"] for r in rows]
+    assert res.table(seed=1)[0]["astar_ratio_ci"] == bootstrap_interval(ratios, seed=1)
+    assert res.table(seed=1)[0]["astar_ratio_ci"] != res.table(seed=0)[0]["astar_ratio_ci"]
     assert res.table()[0]["class_acc_pct_ci"] != res.table(seed=1)[0]["class_acc_pct_ci"]
     assert res.table()[0]["class_acc_pct_ci"] != res.table(n_resamples=2001)[0]["class_acc_pct_ci"]
     f32 = [dict(r, class_accuracy=np.float32(r["class_accuracy"])) for r in rows]
     f64 = [dict(r, class_accuracy=float(np.float32(r["class_accuracy"]))) for r in rows]
     assert EvalResult(f32, 500).table()[0]["class_acc_pct"] == EvalResult(f64, 500).table()[0]["class_acc_pct"]
+    assert EvalResult(f32, 500).by_length() == EvalResult(f64, 500).by_length()
 
 
 def test_by_length_names_the_kind_and_averages_success_over_the_group():
