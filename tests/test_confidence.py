@@ -1,9 +1,11 @@
 """Tests of memnav_rl.evaluation.confidence: Wilson and bootstrap intervals."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
+from reference import exact_bootstrap_interval
 
 from memnav_rl.evaluation.confidence import bootstrap_interval, wilson_interval
 
@@ -35,23 +37,39 @@ def test_wilson_against_score_test_inversion():
 def test_wilson_edges_and_confidence_monotone():
     assert wilson_interval(0, 10)[0] == 0.0
     assert wilson_interval(10, 10)[1] == 1.0
+    # all successes: exactly 1, where the formula rounds to 0.9999999999999999 (n = 13)
+    assert wilson_interval(13, 13)[1] == 1.0
+    # One trial is enough: with k = 0, p = 0 the upper end is (z²/2 + z/2·z) / (1 + z²)
+    z2 = 1.959963984540054**2
+    assert wilson_interval(0, 1) == pytest.approx((0.0, z2 / (1 + z2)))
+    assert wilson_interval(1, 1) == pytest.approx((1 / (1 + z2), 1.0))
     narrow = wilson_interval(30, 60, confidence=0.5)
     wide = wilson_interval(30, 60, confidence=0.99)
     assert wide[0] < narrow[0] < 0.5 < narrow[1] < wide[1]
 
 
 @pytest.mark.parametrize(
-    ("args", "err"),
-    [((1, 0), ValueError), ((5, 4), ValueError), ((-1, 4), ValueError), ((1.0, 4), TypeError)],
+    ("args", "err", "match"),
+    [
+        ((1, 0), ValueError, "trials must be >= 1, got 0"),
+        ((5, 4), ValueError, r"successes must lie in \[0, trials=4\], got 5"),
+        ((-1, 4), ValueError, r"successes must lie in \[0, trials=4\], got -1"),
+        ((1.0, 4), TypeError, "successes must be an int, got 1.0"),
+        ((1, 4.0), TypeError, "trials must be an int, got 4.0"),
+    ],
 )
-def test_wilson_rejects_bad_counts(args, err):
-    with pytest.raises(err, match=r"successes|trials"):
+def test_wilson_rejects_bad_counts(args, err, match):
+    with pytest.raises(err, match=match):
         wilson_interval(*args)
 
 
-def test_wilson_rejects_bad_confidence():
-    with pytest.raises(ValueError, match="confidence"):
-        wilson_interval(1, 2, confidence=1.0)
+@pytest.mark.parametrize(
+    ("confidence", "err"),
+    [(1.0, ValueError), (0.0, ValueError), (-0.5, ValueError), (True, TypeError), ("0.9", TypeError)],
+)
+def test_wilson_rejects_bad_confidence(confidence, err):
+    with pytest.raises(err, match="confidence must"):
+        wilson_interval(1, 2, confidence=confidence)
 
 
 def test_bootstrap_contains_mean_and_shrinks_with_n():
@@ -79,14 +97,74 @@ def test_bootstrap_weighted_is_pooled_ratio_and_reproducible():
     assert 0.0 <= lo and hi <= 1.0
 
 
+@pytest.mark.parametrize("confidence", [0.6, 0.8])
+@pytest.mark.parametrize("weights", [None, [1.0, 1.0, 8.0]])
+def test_bootstrap_lands_on_the_quantiles_of_the_exact_bootstrap_distribution(confidence, weights):
+    # Three items, 27 equally likely resamples, enumerated (tests/reference.py): with the
+    # weights the heavy item pulls every resample's mean towards 1, so the upper end is
+    # 16/17 (0.6) or 33/34 (0.8), where the unweighted mean gives 2/3 or 5/6.
+    values = [0.0, 0.5, 1.0]
+    want = exact_bootstrap_interval(values, weights, confidence)
+    got = bootstrap_interval(values, weights, confidence, n_resamples=20000, seed=0)
+    assert got == pytest.approx(want, abs=1e-12)
+    if weights is not None:
+        assert want != exact_bootstrap_interval(values, None, confidence)
+        assert want[1] == pytest.approx({0.6: 16 / 17, 0.8: 33 / 34}[confidence])
+
+
+def test_bootstrap_defaults_shapes_and_zero_weights():
+    rng = np.random.default_rng(5)
+    values, weights = rng.random(12), rng.integers(1, 9, 12).astype(float)
+    # the reported intervals use the defaults: 2000 resamples from seed 0
+    assert bootstrap_interval(values) == bootstrap_interval(values, n_resamples=2000, seed=0)
+    assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2000, seed=1)
+    assert bootstrap_interval(values) != bootstrap_interval(values, n_resamples=2001, seed=0)
+    # float32 inputs (a torch tensor's, say) are computed in float64 all the same
+    v32, w32 = values.astype(np.float32), (rng.random(12) + 0.5).astype(np.float32)
+    assert bootstrap_interval(v32) == bootstrap_interval(v32.astype(np.float64))
+    assert bootstrap_interval(values, w32) == bootstrap_interval(values, w32.astype(np.float64))
+    # any shape is read as its flattened items (values and weights alike)
+    flat = bootstrap_interval(values, weights, seed=2)
+    assert bootstrap_interval(values.reshape(3, 4), weights.reshape(3, 4), seed=2) == flat
+    # one resample is a valid bootstrap: its single mean is both ends
+    low, high = bootstrap_interval(values, n_resamples=1)
+    assert low == high and values.min() <= low <= values.max()
+    # a zero weight is allowed and counts for nothing: every resample that holds another
+    # item has mean 1, one of the first item alone has no weight and is dropped (quietly)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert bootstrap_interval([0.0, 1.0, 1.0], [0.0, 1.0, 2.0]) == (1.0, 1.0)
+    assert all(math.isnan(x) for x in bootstrap_interval([1.0, 2.0], [0.0, 0.0]))
+    # a constant is its own interval, exactly (no rounding of a mean of 0.1s)
+    assert bootstrap_interval([0.1] * 7, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0, 1.0]) == (0.1, 0.1)
+    # two items: resample means 0, 1/2, 1 with probabilities 1/4, 1/2, 1/4
+    assert bootstrap_interval([0.0, 1.0]) == (0.0, 1.0)
+    assert bootstrap_interval([0.0, 1.0], confidence=0.4) == (0.5, 0.5)
+    assert bootstrap_interval([0.0, 1.0], [0.5, 0.5], seed=3) == bootstrap_interval([0.0, 1.0], seed=3)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(weights=[1.0, -1.0, 1.0]), "weights must be finite and non-negative"),
+        (dict(weights=[1.0, math.nan, 1.0]), "weights must be finite and non-negative"),
+        (dict(weights=[1.0, math.inf, 1.0]), "weights must be finite and non-negative"),
+        (dict(n_resamples=2.5), "n_resamples must be an int >= 1, got 2.5"),
+        (dict(n_resamples=True), "n_resamples must be an int >= 1, got True"),
+        (dict(n_resamples=0), "n_resamples must be an int >= 1, got 0"),
+    ],
+)
+def test_bootstrap_rejects_bad_weights_and_resample_counts(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        bootstrap_interval([0.0, 0.5, 1.0], **kwargs)
+
+
 def test_bootstrap_drops_nan_and_degenerate_cases():
     assert bootstrap_interval([math.nan, 2.0, math.nan]) == (2.0, 2.0)
     lo, hi = bootstrap_interval([math.nan, math.nan])
     assert math.isnan(lo) and math.isnan(hi)
     with pytest.raises(ValueError, match="weights"):
         bootstrap_interval([1.0, 2.0], [1.0])
-    with pytest.raises(ValueError, match="n_resamples"):
-        bootstrap_interval([1.0, 2.0], n_resamples=0)
 
 
 def test_seed_interval_against_a_hand_computed_t_interval():
@@ -100,6 +178,9 @@ def test_seed_interval_against_a_hand_computed_t_interval():
     assert seed_interval([0.7, float("nan")])[0] == 0.7
     assert all(x != x for x in seed_interval([0.7])[1:])  # one seed: no interval
     assert seed_interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)
+    # float32 figures are averaged in float64
+    f32 = np.array([0.9, 1.0, 0.8, 0.7], dtype=np.float32)
+    assert seed_interval(f32) == seed_interval(f32.astype(np.float64))
 
 
 def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
@@ -114,3 +195,5 @@ def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
     assert seed_interval([0.0, 0.0, 30.0], bounds=(0.0, 100.0))[1] == 0.0
     with pytest.raises(ValueError, match="bounds must be"):
         seed_interval([1.0, 2.0], bounds=(1.0, 0.0))
+    # a single admissible value is a valid range: the interval is that value
+    assert seed_interval([1.0, 2.0], bounds=(1.5, 1.5)) == (1.5, 1.5, 1.5)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from reference import bfs_length
+from reference import bfs_length, toward_goal_action
 from tensordict.nn import TensorDictModule
 
 from memnav_rl.envs import MAX_RANGE, MapSpec
@@ -18,17 +18,10 @@ from memnav_rl.experts import ExpertPolicy
 DELTAS = ((1, 0), (0, 1), (-1, 0), (0, -1))
 
 
-def _toward_goal(position: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Step along the axis of the larger offset to the goal (never around obstacles)."""
-    d = goal - position
-    use_row = d[:, 0].abs() >= d[:, 1].abs()
-    row_action = torch.where(d[:, 0] > 0, 0, 2)
-    col_action = torch.where(d[:, 1] > 0, 1, 3)
-    return torch.where(use_row, row_action, col_action).long()
 
 
 def toward_goal_policy() -> TensorDictModule:
-    return TensorDictModule(_toward_goal, in_keys=["position", "goal"], out_keys=["action"])
+    return TensorDictModule(toward_goal_action, in_keys=["position", "goal"], out_keys=["action"])
 
 
 def random_policy(seed: int = 0) -> TensorDictModule:
@@ -191,7 +184,7 @@ class DetourPolicy(TensorDictModule):
     def __init__(self) -> None:
         def act(position, goal, counter, is_init):
             count = torch.where(is_init, torch.zeros_like(counter), counter)
-            toward = _toward_goal(position, goal)
+            toward = toward_goal_action(position, goal)
             back = (toward + 2) % 4  # the opposite action
             detour = ((count == 4) | (count == 5)).squeeze(-1)
             return torch.where(detour, back, toward), count + 1
@@ -223,6 +216,19 @@ def test_recurrent_state_survives_batches_whose_episodes_end_at_different_times(
     ]
     assert [(e["steps"], e["success"]) for e in result.episodes] == want
     assert len({n for n, _ in want}) >= 4  # episodes end at different steps
+    # The A* ratio of a detour: on parallel walls the expert drives the straight n-step
+    # path (n = start_offset + length + goal_offset - 1), the policy n + 4 steps, so the
+    # ratio is (n + 4) / n > 1 ((8 + 4) / 8 for L = 3); NaN on the failed U's.
+    for spec, e in zip(maps, result.episodes):
+        if spec.kind == "parallel_walls":
+            n = spec.start_offset + spec.length + spec.goal_offset - 1
+            assert e["expert_steps"] == n
+            assert e["astar_ratio"] == pytest.approx((n + 4) / n)
+        else:
+            assert math.isnan(e["astar_ratio"])
+    pw = result.table()[0]
+    assert pw["map_type"] == "Parallel Walls"
+    assert pw["astar_ratio"] == pytest.approx(np.mean([12 / 8, 14 / 10, 24 / 20]))
     # One env at a time (no batch, nothing to compact) gives the same rows.
     alone = evaluate(DetourPolicy(), maps, 200, batch_size=1)
     assert alone.episodes == result.episodes
@@ -287,7 +293,7 @@ def test_policy_reading_unknown_keys_is_rejected():
 def test_int32_column_actions_are_accepted():
     # A [B, 1] int32 action is read as the [B] int64 the env's spec asks for.
     def act(position, goal):
-        return _toward_goal(position, goal).to(torch.int32).unsqueeze(-1)
+        return toward_goal_action(position, goal).to(torch.int32).unsqueeze(-1)
 
     policy = TensorDictModule(act, in_keys=["position", "goal"], out_keys=["action"])
     assert (
