@@ -285,7 +285,9 @@ def test_greedy_validation_counts_each_episode_until_it_ends_only():
             MapSpec("parallel_walls", 5, 90), MapSpec("cul_de_sac", 9, 270)]
     val = GreedyValidation(functools.partial(_env, 4, maps, "cycle", 0), max_steps=100)
     policy = TensorDictModule(toward_goal_action, ["position", "goal"], ["action"])
-    assert val(policy) == {"success": 0.5, "accuracy": (8 + 5 + 10 + 7) / (8 + 10 + 10 + 12),
+    pooled = (8 + 5 + 10 + 7) / (8 + 10 + 10 + 12)  # the agreeing steps over the counted ones
+    assert val(policy) == {"success": 0.5, "accuracy": pooled, "accuracy_steps": pooled,
+                           "accuracy_episodes": (8 / 8 + 5 / 10 + 10 / 10 + 7 / 12) / 4,
                            "episodes": 4.0}
 
 

@@ -215,7 +215,7 @@ def test_comparison_markdown_line_by_line():
     p = PAPER_RESULTS["interp"]["dnc"]["parallel_walls"]
     paper = f"{p['success_pct']:.1f}", f"{p['class_acc_pct']:.1f}", f"{p['astar_ratio']:.3f}"
     assert comparison_markdown({"dnc": tiny, "expert": tiny}, "interp").split("\n") == [
-        "| Model | Map Type | Success % (ours) | Success % (paper) | Class. Acc % (ours) "
+        "| Model | Map Type | Success % (ours) | Success % (paper) | Class. Acc % (ours, mean of episodes) "
         "| Class. Acc % (paper) | A* Ratio (ours) | A* Ratio (paper) |",
         "|---|---|---|---|---|---|---|---|",
         f"| DNC LSTM | Parallel Walls | {ours[0]} | {paper[0]} | {ours[1]} | {paper[1]} "
@@ -223,7 +223,7 @@ def test_comparison_markdown_line_by_line():
         f"| expert | Parallel Walls | {ours[0]} | — | {ours[1]} | — | {ours[2]} | — |",
     ]
     assert comparison_markdown({"ff": tiny}).split("\n") == [
-        "| Model | Map Type | Success % | Class. Acc % | A* Ratio |",
+        "| Model | Map Type | Success % | Class. Acc % (mean of episodes) | A* Ratio |",
         "|---|---|---|---|---|",
         f"| FF | Parallel Walls | {ours[0]} | {ours[1]} | {ours[2]} |",
     ]
