@@ -56,3 +56,33 @@ def test_bad_scales_are_named():
         rescale_features(policy, torch.ones(3))
     with pytest.raises(ValueError, match="linear readout"):
         feature_layers(torch.nn.Linear(2, 2))
+
+
+def test_a_renamed_features_key_is_followed():
+    from tensordict import TensorDict
+
+    policy = make_policy("ff", features_key="psi")
+    upstream, readout = feature_layers(policy)
+    assert upstream.out_features == 128 and readout.out_features == 4
+    td = TensorDict({"observation": torch.randn(5, 145, generator=torch.Generator().manual_seed(1))}, [5])
+    a, b = policy(td.clone()), rescale_features(policy, 3.0)(td.clone())
+    torch.testing.assert_close(b["psi"], 3.0 * a["psi"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b["logits"], a["logits"], rtol=1e-5, atol=1e-5)
+
+
+def test_the_readout_is_the_linear_that_reads_the_features_and_a_writer_is_required():
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torch import nn
+
+    body = TensorDictModule(nn.Sequential(nn.Linear(3, 5), nn.ReLU()), ["observation"], ["features"])
+    readout = TensorDictModule(nn.Linear(5, 2), ["features"], ["logits"])
+    after = TensorDictModule(nn.Linear(2, 2), ["logits"], ["other"])  # a Linear, not the readout
+    up, out = feature_layers(TensorDictSequential(body, readout, after))
+    assert up is body.module[0] and out is readout.module
+    with pytest.raises(ValueError, match="must write"):
+        feature_layers(TensorDictSequential(readout))  # a readout, but nothing writes the features
+
+
+def test_a_zero_scale_is_refused():
+    with pytest.raises(ValueError, match="> 0"):
+        rescale_features(make_policy("ff"), 0.0)
