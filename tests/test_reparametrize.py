@@ -86,3 +86,15 @@ def test_the_readout_is_the_linear_that_reads_the_features_and_a_writer_is_requi
 def test_a_zero_scale_is_refused():
     with pytest.raises(ValueError, match="> 0"):
         rescale_features(make_policy("ff"), 0.0)
+
+
+def test_a_nested_features_key_read_back_from_a_checkpoint_as_a_list_is_followed(tmp_path):
+    from memnav_rl.trainers import load_policy
+    from memnav_rl.trainers.checkpoint import save_checkpoint
+
+    net = make_policy("ff", features_key=("out", "psi"))
+    path = save_checkpoint(tmp_path / "p.pt", net, None, {"model": dict(net.config)}, {"frames": 0})
+    policy, config = load_policy(path)
+    assert config["model"]["features_key"] == ["out", "psi"]  # what a checkpoint keeps
+    upstream, readout = feature_layers(policy)
+    assert upstream.out_features == 128 and readout.in_features == 128

@@ -426,6 +426,10 @@ def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
             f"checkpoint {str(path)!r} has no config['model']['arch']; found config "
             f"keys {sorted(ckpt['config']) if isinstance(ckpt['config'], dict) else ckpt['config']!r}"
         )
+    # A checkpoint keeps tuples as lists: a nested tensordict key (``features_key=("a",
+    # "b")``) comes back as a list, which make_policy would refuse as a key.
+    model_cfg = {k: tuple(v) if k.endswith("_key") and isinstance(v, list) else v
+                 for k, v in model_cfg.items()}
     policy = make_policy(**model_cfg)
     _check_state_dict(ckpt["model"], policy, repr(str(path)))
     policy.load_state_dict(ckpt["model"])

@@ -25,9 +25,8 @@ __all__ = ["feature_layers", "rescale_features"]
 
 
 def _features_key(policy: nn.Module) -> Any:
-    config = getattr(policy, "config", {}) or {}
-    key = config.get("features_key", "features")
-    return unravel_key(tuple(key) if isinstance(key, list) else key)
+    config = getattr(policy, "config", None) or {}
+    return unravel_key(config.get("features_key", "features"))
 
 
 def feature_layers(policy: nn.Module) -> tuple[nn.Linear | None, nn.Linear]:
