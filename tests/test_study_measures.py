@@ -84,6 +84,10 @@ def test_rank_correlation_interval_against_scipy_and_by_hand():
     # NaN pairs dropped; inf ranks last
     est, _, _, n = rank_correlation_interval([1.0, 2.0, math.nan, math.inf], [1.0, 2.0, 3.0, 4.0])
     assert n == 3 and est == pytest.approx(1.0)
+    # two infinities are a tie, as scipy reads them
+    x_inf, y_inf = [1.0, math.inf, math.inf, 2.0, 0.5], [1.0, 3.0, 4.0, 2.0, 0.0]
+    tau = rank_correlation_interval(x_inf, y_inf, "kendall")[0]
+    assert tau == pytest.approx(kendalltau(x_inf, y_inf)[0], abs=1e-12)
     assert math.isnan(rank_correlation_interval([1.0, 1.0, 1.0], [1.0, 2.0, 3.0])[0])
     with pytest.raises(ValueError, match="method"):
         rank_correlation_interval(x, y, "pearson")

@@ -166,8 +166,9 @@ def seed_interval(
 
 def _tau_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Kendall's τ_b of each row pair of x, y [M, n] (ties as in scipy's ``kendalltau``)."""
-    sx = np.sign(x[:, :, None] - x[:, None, :])
-    sy = np.sign(y[:, :, None] - y[:, None, :])
+    # by comparison, not by the sign of a difference: inf − inf is a tie, not NaN
+    sx = (x[:, :, None] > x[:, None, :]).astype(np.float64) - (x[:, :, None] < x[:, None, :])
+    sy = (y[:, :, None] > y[:, None, :]).astype(np.float64) - (y[:, :, None] < y[:, None, :])
     num = (sx * sy).sum(axis=(1, 2))
     den = np.sqrt((sx * sx).sum(axis=(1, 2)) * (sy * sy).sum(axis=(1, 2)))
     with np.errstate(invalid="ignore", divide="ignore"):
