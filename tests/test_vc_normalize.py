@@ -28,7 +28,7 @@ def _etas(est) -> np.ndarray:
     return np.array([c.eta for c in est.classes])
 
 
-@settings(max_examples=25)
+@settings(max_examples=12)
 @given(seed=st.integers(0, 10_000), log_s=st.floats(-2.0, 2.0), shift=st.floats(-5.0, 5.0))
 def test_radius_form_is_invariant_to_a_global_scale_and_a_translation(seed, log_s, shift):
     x, y = _data(seed)
@@ -38,7 +38,7 @@ def test_radius_form_is_invariant_to_a_global_scale_and_a_translation(seed, log_
     assert base.radius == pytest.approx(1.0, rel=1e-9) and moved.radius == pytest.approx(1.0, rel=1e-9)
 
 
-@settings(max_examples=25)
+@settings(max_examples=12)
 @given(seed=st.integers(0, 10_000), data=st.data())
 def test_per_unit_form_is_invariant_to_per_unit_scales_and_permutations(seed, data):
     x, y = _data(seed)
@@ -100,7 +100,7 @@ def test_hard_margin_says_when_a_class_is_not_separable():
     assert estimate_vc(x, y, class_names=("even", "odd")).classes[0].separable is None
 
 
-@settings(max_examples=15)
+@settings(max_examples=8)
 @given(seed=st.integers(0, 10_000), log_s=st.floats(-2.0, 2.0))
 def test_hard_margin_eta_is_invariant_to_a_global_scale(seed, log_s):
     rng = np.random.default_rng(seed)

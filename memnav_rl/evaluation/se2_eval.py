@@ -1,4 +1,4 @@
-"""Evaluation of a policy on the SE(2) robot (issue 14): success, collisions, path and time.
+"""Evaluation of a policy on the SE(2) robot (beyond the paper): success, collisions, path and time.
 
 The SE(2) counterpart of :func:`~memnav_rl.evaluation.evaluate`. :func:`evaluate_se2`
 drives a policy greedily (TorchRL's ``DETERMINISTIC`` exploration: the argmax primitive, or

@@ -21,7 +21,7 @@ numbers are the same either way. The L2 term is
 used for the regularized DNC only (``Theta_reg`` = the parameters that use or update the
 memory and the LSTM, ``lambda = 0.1`` in the paper).
 
-Continuous actions (beyond the paper: the SE(2) robot's ``(v, ω)``, issue 14). With
+Continuous actions (beyond the paper: the SE(2) robot's ``(v, ω)``). With
 ``objective="gaussian_nll"`` the per-step term is the negative log-likelihood of the
 expert's action ``a`` ``[A]`` under the policy's diagonal Gaussian ``N(loc, scale²)``
 (``make_policy(..., action="continuous")`` writes ``"loc"`` and a state-independent,
