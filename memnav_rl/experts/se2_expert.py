@@ -316,6 +316,18 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
                                        n_samples, heading_weight)
 
 
+
+def _write_labels(data: TensorDictBase, action: np.ndarray, primitive: np.ndarray,
+                  reachable: np.ndarray) -> TensorDictBase:
+    """Write an SE(2) expert's labels into ``data`` on its device: ``"expert_action"``
+    [B, 2] float32 from ``action`` [B, 2], ``"expert_primitive"`` [B] int64 and
+    ``"expert_reachable"`` [B, 1] bool (copies: the expert reuses its arrays)."""
+    device = data.device if data.device is not None else torch.device("cpu")
+    data.set("expert_action", torch.from_numpy(action.astype(np.float32)).to(device))
+    data.set("expert_primitive", torch.from_numpy(primitive.copy()).to(device))
+    data.set("expert_reachable", torch.from_numpy(reachable.copy()).to(device).unsqueeze(-1))
+    return data
+
 class SE2Expert(_ExpertTransform):
     """Continuous-lidar occupancy mapping + grid planning + pure pursuit, on every reset and step.
 
@@ -449,13 +461,7 @@ class SE2Expert(_ExpertTransform):
             st["inflation"], st["rows"], st["cols"], st["ts"], st["touch"], st["counts"],
             st["prims"], st["params"], st["action"], st["primitive"], st["reachable"],
         )
-        device = data.device if data.device is not None else torch.device("cpu")
-        data.set("expert_action", torch.from_numpy(st["action"].astype(np.float32)).to(device))
-        data.set("expert_primitive", torch.from_numpy(st["primitive"].copy()).to(device))
-        data.set(
-            "expert_reachable", torch.from_numpy(st["reachable"].copy()).to(device).unsqueeze(-1)
-        )
-        return data
+        return _write_labels(data, st["action"], st["primitive"], st["reachable"])
 
     def _label_reset(
         self, tensordict_reset: TensorDictBase, n: int, mask: torch.Tensor | None

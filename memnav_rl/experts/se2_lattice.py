@@ -87,7 +87,7 @@ from memnav_rl._checks import _int_at_least as _positive_int
 from memnav_rl._checks import _positive_float as _positive
 from memnav_rl.experts._expert_frame import _ExpertTransform
 from memnav_rl.experts.occupancy import OCCUPIED, UNKNOWN
-from memnav_rl.experts.se2_expert import _MAX_TOUCH, SE2Expert, _map_scan
+from memnav_rl.experts.se2_expert import _MAX_TOUCH, SE2Expert, _map_scan, _write_labels
 
 __all__ = ["SE2LatticeExpert", "lattice_plan"]
 
@@ -800,13 +800,7 @@ class SE2LatticeExpert(_ExpertTransform):
             if start == n:
                 break
             pool.grow()  # the node pool ran out: grow it, go on from that env
-        device = data.device if data.device is not None else torch.device("cpu")
-        data.set("expert_action", torch.from_numpy(st["action"].astype(np.float32)).to(device))
-        data.set("expert_primitive", torch.from_numpy(st["primitive"].copy()).to(device))
-        data.set(
-            "expert_reachable", torch.from_numpy(st["reachable"].copy()).to(device).unsqueeze(-1)
-        )
-        return data
+        return _write_labels(data, st["action"], st["primitive"], st["reachable"])
 
     def _label_reset(self, data: TensorDictBase, n: int, mask: torch.Tensor | None) -> TensorDictBase:
         base = self._ensure_state(n)
