@@ -317,6 +317,19 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
 
 
 
+def _scan_buffers(k: int) -> dict[str, np.ndarray]:
+    """The work arrays of `_map_scan` for K beams: the cells each beam touches (rows, cols,
+    entry distances ts, hit flags touch, counts [K]) and the beams' angle offsets [K]."""
+    return {
+        "rows": np.zeros((k, _MAX_TOUCH), np.int64),
+        "cols": np.zeros((k, _MAX_TOUCH), np.int64),
+        "ts": np.zeros((k, _MAX_TOUCH), np.float64),
+        "touch": np.zeros((k, _MAX_TOUCH), np.bool_),
+        "counts": np.zeros(k, np.int64),
+        "offsets": np.arange(k, dtype=np.float64) * (2 * math.pi / k),
+    }
+
+
 def _write_labels(data: TensorDictBase, action: np.ndarray, primitive: np.ndarray,
                   reachable: np.ndarray) -> TensorDictBase:
     """Write an SE(2) expert's labels into ``data`` on its device: ``"expert_action"``
@@ -415,12 +428,7 @@ class SE2Expert(_ExpertTransform):
                 "path": np.zeros(h * w, np.int64),
                 "goal": np.zeros((n, 2), np.int64),
                 "extent": np.tile(np.array([0, 0, h, w], np.int64), (n, 1)),
-                "rows": np.zeros((k, _MAX_TOUCH), np.int64),
-                "cols": np.zeros((k, _MAX_TOUCH), np.int64),
-                "ts": np.zeros((k, _MAX_TOUCH), np.float64),
-                "touch": np.zeros((k, _MAX_TOUCH), np.bool_),
-                "counts": np.zeros(k, np.int64),
-                "offsets": np.arange(k, dtype=np.float64) * (2 * math.pi / k),
+                **_scan_buffers(k),
                 "prims": base.primitives.numpy().astype(np.float64),
                 "params": np.array([
                     self.lookahead, self.turn_angle, base.v_max, base.w_max, base.dt,

@@ -87,7 +87,12 @@ from memnav_rl._checks import _int_at_least as _positive_int
 from memnav_rl._checks import _positive_float as _positive
 from memnav_rl.experts._expert_frame import _ExpertTransform
 from memnav_rl.experts.occupancy import OCCUPIED, UNKNOWN
-from memnav_rl.experts.se2_expert import _MAX_TOUCH, SE2Expert, _map_scan, _write_labels
+from memnav_rl.experts.se2_expert import (
+    SE2Expert,
+    _map_scan,
+    _scan_buffers,
+    _write_labels,
+)
 
 __all__ = ["SE2LatticeExpert", "lattice_plan"]
 
@@ -686,12 +691,7 @@ class SE2LatticeExpert(_ExpertTransform):
                 "goal": np.zeros((n, 2), np.int64),
                 "extent": np.tile(np.array([0, 0, h, w], np.int64), (n, 1)),
                 "shapes": shapes,
-                "rows": np.zeros((k, _MAX_TOUCH), np.int64),
-                "cols": np.zeros((k, _MAX_TOUCH), np.int64),
-                "ts": np.zeros((k, _MAX_TOUCH), np.float64),
-                "touch": np.zeros((k, _MAX_TOUCH), np.bool_),
-                "counts": np.zeros(k, np.int64),
-                "offsets": np.arange(k, dtype=np.float64) * (2 * math.pi / k),
+                **_scan_buffers(k),
                 "max_range": float(base.max_range),
                 "plan_prim": np.zeros((n, cap), np.int64),
                 "plan_pose": np.zeros((n, cap + 1, 3), np.float64),
