@@ -51,8 +51,8 @@ from tqdm import tqdm
 
 from memnav_rl.envs import GridNavEnv, map_set
 from memnav_rl.experts import AStarExpert
-from memnav_rl.modules import ARCHS, WindowStateCollector, make_policy
-from memnav_rl.trainers import AsyncDAgger
+from memnav_rl.modules import ARCHS, make_policy
+from memnav_rl.trainers import AsyncDAgger, WindowStateCollector
 
 
 def _env(batch_size: int, max_steps: int = 200) -> TransformedEnv:

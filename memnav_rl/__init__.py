@@ -25,20 +25,29 @@ from memnav_rl.trainers import AsyncDAgger, LinearBeta, load_policy, save_checkp
 
 # --- evaluation (paper §VI, §VII) ---
 from memnav_rl.evaluation import (
+    Ball,
     EvalResult,
     EvalSet,
+    SVMResult,
+    collect_vc_dataset,
+    estimate_vc,
     eval_set,
     evaluate,
     extrapolation_set,
     interpolation_set,
-)
-from memnav_rl.evaluation import (
-    Ball,
-    SVMResult,
-    collect_vc_dataset,
-    estimate_vc,
     linear_svm,
     min_enclosing_ball,
 )
+
+# WindowStateCollector moved from the modules wing to the trainers; its old import paths
+# (memnav_rl.modules, memnav_rl.modules.window_state) still work. The alias is set here,
+# on the top floor, so no module of a lower wing imports from a higher one.
+import memnav_rl.modules as _modules
+import memnav_rl.modules.window_state as _window_state
+import memnav_rl.trainers.window_state as _trainers_window_state
+
+_modules.WindowStateCollector = _trainers_window_state.WindowStateCollector
+_window_state.WindowStateCollector = _trainers_window_state.WindowStateCollector
+del _modules, _window_state, _trainers_window_state
 
 __all__ = ["AStarExpert", "AsyncDAgger", "Ball", "DAggerLoss", "DNCMemory", "DNCModule", "EvalResult", "EvalSet", "ExpertPolicy", "GridNavEnv", "LinearBeta", "MapSpec", "SE2Expert", "SE2ExpertPolicy", "SE2LatticeExpert", "SE2NavEnv", "SVMResult", "__version__", "astar", "collect_vc_dataset", "estimate_vc", "eval_set", "evaluate", "extrapolation_set", "interpolation_set", "linear_svm", "load_policy", "make_policy", "map_set", "min_enclosing_ball", "save_checkpoint"]

@@ -88,8 +88,9 @@ def check_slim_windows(arch, kwargs):
 
     from memnav_rl.envs import GridNavEnv, map_set
     from memnav_rl.experts import AStarExpert
-    from memnav_rl.modules import WindowStateCollector, make_policy, unpack_window_state
+    from memnav_rl.modules import make_policy, unpack_window_state
     from memnav_rl.objectives import DAggerLoss
+    from memnav_rl.trainers import WindowStateCollector
 
     runs = []
     for cls in (Collector, WindowStateCollector):

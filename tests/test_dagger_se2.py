@@ -1,4 +1,4 @@
-"""DAgger on the SE(2) robot learns on a tiny budget (issue 14), for both action interfaces.
+"""DAgger on the SE(2) robot learns on a tiny budget, for both action interfaces.
 
 The trainer runs in this process (``mode="single"``) with the expert driving (``beta = 1``,
 so the data are stationary) on four cul-de-sacs. Before and after training, the policy is

@@ -367,7 +367,7 @@ def test_corridor_readings_same_entering_and_leaving_every_kind_and_length(orien
         assert tuple(deepest) in seen[i]
 
 
-# ---------------------------------------------------------------- dtype (issue 15, point 6)
+# ---------------------------------------------------------------- dtype: the env's dtype casts every float key, and only those
 FLOATS = ("lidar", "goal_heading", "observation")
 
 

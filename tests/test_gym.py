@@ -74,7 +74,7 @@ def test_torchrl_gymenv_wraps_it():
     check_env_specs(wrapped)
 
 
-# ---------------------------------------------------------------- seeding (issue 15, point 2)
+# ---------------------------------------------------------------- seeding: one seed fixes every sub-env's map sequence
 def _map_sequences(resets: int, seed: int | None = None) -> list[tuple]:
     """The map each sub-env of a new 4-env vector env runs after each of ``resets`` resets."""
     envs = gymnasium.make_vec("memnav_rl/GridNavTrain-v0", num_envs=4)

@@ -51,7 +51,8 @@ def _bytes_per_frame(td) -> float:
 def test_slim_windows_give_the_loss_and_gradients_of_the_full_ones(arch):
     from torchrl.collectors import Collector
 
-    from memnav_rl.modules import WINDOW_STATE_KEY, WindowStateCollector
+    from memnav_rl.modules import WINDOW_STATE_KEY
+    from memnav_rl.trainers import WindowStateCollector
 
     policy, full = _collect_windows(arch, Collector)
     _, slim = _collect_windows(arch, WindowStateCollector)
@@ -83,7 +84,8 @@ def test_a_collector_holding_the_state_collects_the_batches_of_an_env_carrying_i
     """Without the primer on the env the collector holds the state itself: every entry of
     every batch (actions, logits, the packed window-start state) is the same, bit for bit,
     and the env's steps never see a state entry."""
-    from memnav_rl.modules import WINDOW_STATE_KEY, WindowStateCollector
+    from memnav_rl.modules import WINDOW_STATE_KEY
+    from memnav_rl.trainers import WindowStateCollector
 
     policy, carried = _collect_windows(arch, WindowStateCollector, windows=8)
     _, held = _collect_windows(arch, WindowStateCollector, windows=8, primer=False)
@@ -106,7 +108,8 @@ def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
 
     from memnav_rl.envs import GridNavEnv, map_set
     from memnav_rl.experts import AStarExpert
-    from memnav_rl.modules import WindowStateCollector, make_policy
+    from memnav_rl.modules import make_policy
+    from memnav_rl.trainers import WindowStateCollector
 
     policy = make_policy("dnc", hidden=16, memory_size=6, word_size=4)
     env = TransformedEnv(
@@ -144,7 +147,8 @@ def test_a_partly_carried_state_is_refused():
     from torchrl.envs.utils import ExplorationType
 
     from memnav_rl.envs import GridNavEnv, map_set
-    from memnav_rl.modules import WindowStateCollector, make_policy
+    from memnav_rl.modules import make_policy
+    from memnav_rl.trainers import WindowStateCollector
 
     policy = make_policy("lstm", hidden=8)
     primer = policy.make_tensordict_primer()
@@ -164,7 +168,7 @@ def test_slim_dnc_frame_holds_the_window_start_state_once():
     (fc2, H wide, and the DNC's, H + R·W); the rest of the frame is unchanged."""
     from torchrl.collectors import Collector
 
-    from memnav_rl.modules import WindowStateCollector
+    from memnav_rl.trainers import WindowStateCollector
 
     policy, full = _collect_windows("dnc", Collector, windows=1)
     _, slim = _collect_windows("dnc", WindowStateCollector, windows=1)
@@ -179,7 +183,8 @@ def test_slim_dnc_frame_holds_the_window_start_state_once():
 
 
 def test_unpacking_refuses_a_batch_that_is_not_whole_windows():
-    from memnav_rl.modules import WindowStateCollector, unpack_window_state
+    from memnav_rl.modules import unpack_window_state
+    from memnav_rl.trainers import WindowStateCollector
 
     policy, slim = _collect_windows("dnc", WindowStateCollector, windows=1)
     with pytest.raises(ValueError, match="whole windows"):
@@ -231,3 +236,13 @@ def test_the_trainer_stores_window_starts_unless_asked_for_every_state(keep):
     assert (("dnc", "link") in keys) is keep
     assert (("next", "dnc", "link") in keys) is keep
     assert ((WINDOW_STATE_KEY, "packed") in keys) is not keep
+
+
+def test_old_import_paths_of_the_collector_are_the_trainers_class():
+    # WindowStateCollector moved from the modules wing to the trainers: its old paths stay.
+    import memnav_rl.modules
+    import memnav_rl.modules.window_state
+    from memnav_rl.trainers.window_state import WindowStateCollector
+
+    assert memnav_rl.modules.WindowStateCollector is WindowStateCollector
+    assert memnav_rl.modules.window_state.WindowStateCollector is WindowStateCollector

@@ -42,7 +42,6 @@ __all__ = [
     "LSTMCore",
     "LinearRecurrentUnit",
     "MemoryPolicy",
-    "WindowStateCollector",
     "WindowTransformerModule",
     "linear_scan",
     "make_policy",
@@ -51,12 +50,3 @@ __all__ = [
     "window_state_layout",
 ]
 
-
-def __getattr__(name: str):
-    # WindowStateCollector, a collector, lives in memnav_rl.trainers.window_state; it is
-    # looked up on first use so that this wing imports nothing from the trainers at load.
-    if name == "WindowStateCollector":
-        from memnav_rl.trainers.window_state import WindowStateCollector
-
-        return WindowStateCollector
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -14,8 +14,9 @@ numbers per env, so a frame costs ``S / T`` numbers (17 KiB for the DNC at ``T =
 (:class:`~memnav_rl.objectives.DAggerLoss` calls it itself).
 
 ``WindowStateCollector`` is still importable from here (and from
-:mod:`memnav_rl.modules`); it is looked up on first use, so that this module, below the
-trainers, imports nothing from them when it loads.
+:mod:`memnav_rl.modules`), its home before it moved beside the trainers: the package's
+face (``memnav_rl/__init__.py``) puts the name back here after both wings have loaded, so
+this module, below the trainers, never imports from them.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ from memnav_rl.modules.policies import _module_state_keys, recurrent_state_keys
 __all__ = [
     "WINDOW_STATE_KEY",
     "StateEntry",
-    "WindowStateCollector",  # noqa: F822 (looked up by __getattr__ below)
     "unpack_window_state",
     "window_state_layout",
 ]
@@ -181,12 +181,3 @@ def unpack_window_state(
         )
     return out
 
-
-def __getattr__(name: str):
-    # WindowStateCollector is a collector: it lives beside the trainers that use it. Looked
-    # up here on first use (not at import), so the modules wing loads without the trainers.
-    if name == "WindowStateCollector":
-        from memnav_rl.trainers.window_state import WindowStateCollector
-
-        return WindowStateCollector
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
