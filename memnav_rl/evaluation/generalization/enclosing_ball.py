@@ -27,7 +27,7 @@ import numpy as np
 import qpsolvers
 import threadpoolctl
 
-from memnav_rl.evaluation.generalization.proxqp import solve_dense
+from memnav_rl.evaluation.generalization.proxqp import centre_exactly, solve_dense
 
 __all__ = ["Ball", "min_enclosing_ball"]
 
@@ -271,15 +271,11 @@ def min_enclosing_ball(
         if not (isinstance(value, (int, np.integer)) and value >= 1):
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     pts = _as_points(points)
-    # Scale by a power of two (exact) to |ψ| < 1 first, so that no sum or squared norm
-    # overflows whatever the magnitude (finite features up to float64's largest work).
-    peak = float(np.abs(pts).max())
-    exponent = math.frexp(peak)[1] if peak > 0.0 else 0
-    unit = np.ldexp(pts, -exponent)
-    # Centre on the mean and scale to unit spread: the QP is translation invariant (on the
-    # simplex) and this keeps ProxQP's absolute tolerance meaningful whatever the units.
-    mean = unit.mean(axis=0)
-    y = unit - mean
+    # Scale by a power of two (exact, overflow-safe) and centre on the mean (the QP is
+    # translation invariant on the simplex); then scale to exactly unit spread, not to a
+    # power of two as the SVM does, since the tolerances below are absolute against a unit
+    # radius and this keeps ProxQP's absolute tolerance meaningful whatever the units.
+    y, mean, exponent = centre_exactly(pts)
     scale = float(np.linalg.norm(y, axis=1).max())
     if scale == 0.0:  # all points coincide (this includes N == 1)
         return Ball(
@@ -313,7 +309,7 @@ def min_enclosing_ball(
         raise ValueError(
             f"points are too large: their enclosing ball's radius ~{radius * scale:.3f}·2^"
             f"{exponent} exceeds float64's largest number (~1.8e308), though every "
-            f"coordinate is finite (max |points| = {peak:.3e}); rescale the points"
+            f"coordinate is finite (max |points| = {float(np.abs(pts).max()):.3e}); rescale the points"
         )
     return Ball(
         center=np.ldexp(center * scale + mean, exponent),

@@ -1,4 +1,5 @@
-"""One dense ProxQP solve through qpsolvers, shared by the enclosing ball and the SVM (§VI).
+"""One dense ProxQP solve through qpsolvers, shared by the enclosing ball and the SVM (§VI),
+and the exact rescaling that both apply to their points first.
 
 Both quadratic programs of the VC estimate are small and dense once restricted to a working
 set, so they go through the same call with the same settings: ProxSuite's dense backend, an
@@ -8,8 +9,25 @@ problem.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import qpsolvers
+
+
+def centre_exactly(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(x̃ [N, D], mean [D], k) with x = 2ᵏ·(mean + x̃), the mean of x̃ 0 and max_i |xᵢ|·2⁻ᵏ < 1.
+
+    x [N, D] is first scaled by a power of two to |x| < 1, so that no sum or squared norm
+    overflows whatever the magnitude (finite features up to float64's largest work); powers
+    of two scale exactly, so the scaled points hold the same problem. Then they are centred
+    on their mean: both QPs are translation invariant. k = 0 when x is all zeros.
+    """
+    peak = float(np.abs(x).max())
+    k = math.frexp(peak)[1] if peak > 0.0 else 0
+    xs = np.ldexp(x, -k)
+    mean = xs.mean(axis=0)
+    return xs - mean, mean, k
 
 
 def solve_dense(

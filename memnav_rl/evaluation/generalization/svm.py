@@ -43,7 +43,7 @@ import scipy.optimize
 import threadpoolctl
 
 from memnav_rl._checks import _as_signs
-from memnav_rl.evaluation.generalization.proxqp import solve_dense
+from memnav_rl.evaluation.generalization.proxqp import centre_exactly, solve_dense
 
 __all__ = ["SVMResult", "linear_svm"]
 
@@ -509,15 +509,10 @@ def _ldexp_or_inf(value: float, exponent: int) -> float:
 def _normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """(x̃ [N, D], mean [D], k) with x = mean + 2ᵏ·x̃ and max_i |x̃ᵢ| in (1/2, 1].
 
-    Overflow-safe: x is first scaled by a power of two to |x| < 1, so that no sum or squared
-    norm overflows; powers of two scale exactly, so x̃ holds the same problem as x.
-    k = 0 and x̃ = 0 when all points coincide.
+    Overflow-safe and exact (:func:`centre_exactly`, then a second power of two for the
+    spread), so x̃ holds the same problem as x. k = 0 and x̃ = 0 when all points coincide.
     """
-    peak = float(np.abs(x).max())
-    k0 = math.frexp(peak)[1] if peak > 0.0 else 0
-    xs = np.ldexp(x, -k0)
-    mean_s = xs.mean(axis=0)
-    xc = xs - mean_s
+    xc, mean_s, k0 = centre_exactly(x)
     spread = float(np.linalg.norm(xc, axis=1).max())
     if spread == 0.0:
         return xc, np.ldexp(mean_s, k0), 0
