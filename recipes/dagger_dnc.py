@@ -52,6 +52,7 @@ from memnav_rl.trainers import (
     make_backend,
 )
 
+_PROCESS_START = utils.process_start()  # wall times count from here (interpreter start-up included)
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143, "worker": 1}
 #: The builder module of each ``env`` config group (``config/env/<name>.yaml``'s ``name``).
 ENVS: dict[str, ModuleType] = {"grid": utils, "se2": se2_utils}
@@ -131,6 +132,8 @@ def _make_trainer(cfg: DictConfig, env: ModuleType, run_dir: Path) -> AsyncDAgge
         max_grad_norm=cfg.optim.max_grad_norm,
         validator=env.make_validator(cfg.env),
         validate_every=cfg.logger.validate_every,
+        stop_at=_target(cfg),
+        clock_start=_PROCESS_START,
         checkpoint_dir=run_dir / "checkpoints",
         config=config,
         logger=utils.make_logger(cfg.logger, "logs", str(run_dir)),
@@ -138,6 +141,14 @@ def _make_trainer(cfg: DictConfig, env: ModuleType, run_dir: Path) -> AsyncDAgge
         progress_bar=cfg.logger.progress_bar,
         seed=cfg.env.seed,
     )
+
+
+def _target(cfg: DictConfig) -> dict[str, float] | None:
+    """``{target.key: target.success}``, or ``None`` to train to ``total_frames``."""
+    target = cfg.get("target") or {}
+    if target.get("success") is None:
+        return None
+    return {str(target.get("key", "success")): float(target.success)}
 
 
 def _resume(trainer: AsyncDAgger, cfg: DictConfig) -> None:
@@ -209,6 +220,8 @@ def main(cfg: DictConfig) -> None:
                 metrics = trainer.update(batch)  # d theta = grad H(mu_J, e_mu); update theta; J += 1
                 trainer.push_weights()  # every learner now acts with the new global theta
                 trainer.log(metrics)  # scalars, progress bar; validation + checkpoints when due
+                if trainer.target_reached is not None:  # target.success reached: a policy that works
+                    break
             trainer.shutdown()  # the workers are done
             trainer.validate()  # final validation; writes last.pt (and best.pt if it is the best)
     except (KeyboardInterrupt, WorkerError, SystemError) as err:
@@ -222,11 +235,18 @@ def main(cfg: DictConfig) -> None:
           f"{int(trainer.counters['updates']):,} updates) in {train_s:.0f} s "
           f"({frames_now / train_s:.0f} frames/s overall)")
     print(f"validation: {trainer.last_validation}")
+    if trainer.target_reached is not None:
+        reached = trainer.target_reached
+        print(f"target:      {cfg.target.key} >= {cfg.target.success:g} reached at "
+              f"{int(reached['frames']):,} frames, {reached['wall_s']:.1f} s from process start")
+    elif cfg.target.get("success") is not None:
+        print(f"target:      {cfg.target.key} >= {cfg.target.success:g} not reached in "
+              f"{int(trainer.counters['frames']):,} frames")
     if cfg.eval.enabled:
         _evaluate(cfg, env, run_dir)
     print(f"\ncheckpoints: {run_dir / 'checkpoints'} (best.pt, last.pt)")
     print(f"logs:        {run_dir / 'logs'}")
-    print(f"total time:  {time.perf_counter() - t0:.0f} s")
+    print(f"total time:  {time.perf_counter() - _PROCESS_START:.0f} s from process start")
 
 
 if __name__ == "__main__":

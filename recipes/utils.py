@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -97,9 +99,29 @@ def check_flag(key: str, value: Any) -> bool:
     return check_choice(key, value, (True, False))
 
 
+def process_start() -> float:
+    """The ``time.perf_counter()`` reading at which this process started.
+
+    From the kernel's start time of the process (Linux ``/proc/self/stat``, 10 ms ticks),
+    so that the interpreter's start-up and the imports count; elsewhere, now.
+    """
+    now = time.perf_counter()
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # seconds after boot
+        age = time.clock_gettime(time.CLOCK_BOOTTIME) - started
+    except (OSError, ValueError, IndexError, AttributeError):
+        return now
+    return now - age if 0.0 <= age < 86400.0 else now
+
+
+#: The validation keys ``target.key`` may name (env=se2 validates one kind: ``success``).
+TARGET_KEYS = ("success", *(f"success_{kind}" for kind in KINDS))
+
+
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Check the sections every env shares (``collector``, ``model``, ``optim``, ``loss``,
-    ``logger``, ``eval``); the env's builder module checks ``env`` (``check_env``), and
+    ``logger``, ``eval``, ``target``); the env's builder module checks ``env`` (``check_env``), and
     ``make_backend`` ``collector.backend`` and its options.
 
     >>> try:
@@ -142,6 +164,11 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     check_flag("logger.progress_bar", logger.get("progress_bar", True))
     check_choice("eval.set", evaluation.get("set", "interp"), EVAL_SET_NAMES)
     check_flag("eval.enabled", evaluation.get("enabled", True))
+    target = section("target")
+    success = check_number("target.success", target.get("success"), optional=True)
+    if success is not None and not 0 < success <= 1:
+        raise ConfigError("target.success", target["success"], "a number in (0, 1] or null")
+    check_choice("target.key", target.get("key", "success"), TARGET_KEYS)
 
 
 def _section(cfg: Mapping[str, Any], name: str) -> Mapping[str, Any]:
@@ -248,11 +275,15 @@ def label_key(env_cfg: Mapping[str, Any]) -> str:
 
 def make_validator(env_cfg: Mapping[str, Any]) -> GreedyValidation:
     """Greedy success rate and accuracy on ``env.val_maps``, every ``env.val_stride``-th
-    map, each env running one map once (``env.val_max_steps``)."""
+    map, each env running one map once (``env.val_max_steps``); also the success on the
+    maps of each kind (``success_cul_de_sac``, ``success_parallel_walls``)."""
     maps = maps_from(str(env_cfg.get("val_maps", "train")), int(env_cfg.get("val_stride", 1)))
     max_steps = int(env_cfg.get("val_max_steps", 200))
+    groups = {kind: [i for i, m in enumerate(maps) if m.kind == kind] for kind in KINDS}
     return GreedyValidation(
-        functools.partial(_build_env, maps, len(maps), max_steps, "cycle", 0), max_steps
+        functools.partial(_build_env, maps, len(maps), max_steps, "cycle", 0),
+        max_steps,
+        groups={kind: index for kind, index in groups.items() if index},
     )
 
 

@@ -291,6 +291,69 @@ def test_greedy_validation_counts_each_episode_until_it_ends_only():
                            "episodes": 4.0}
 
 
+def test_greedy_validation_groups_give_the_success_of_their_envs():
+    # The same hand-worked four maps: the toward-goal policy solves both parallel walls
+    # (envs 0 and 2) and walks into both U's (envs 1 and 3).
+    maps = [MapSpec("parallel_walls", 3, 0), MapSpec("cul_de_sac", 7, 180),
+            MapSpec("parallel_walls", 5, 90), MapSpec("cul_de_sac", 9, 270)]
+    env_fn = functools.partial(_env, 4, maps, "cycle", 0)
+    policy = TensorDictModule(toward_goal_action, ["position", "goal"], ["action"])
+    res = GreedyValidation(env_fn, 100, groups={"walls": [0, 2], "u": [1, 3], "mixed": [0, 1, 3]})(policy)
+    assert (res["success_walls"], res["success_u"], res["success_mixed"]) == (1.0, 0.0, 1 / 3)
+    assert res["success"] == 0.5  # the ungrouped keys are unchanged
+    with pytest.raises(ValueError, match=r"groups\['far'\] names env 4, but the validation env has 4"):
+        GreedyValidation(env_fn, 100, groups={"far": [4]})(policy)
+    for bad in ([], [-1]):
+        with pytest.raises(ValueError, match="non-empty list of env indices"):
+            GreedyValidation(env_fn, 100, groups={"g": bad})
+
+
+class _Scripted:
+    """A validator whose success climbs 0.0, 0.5, 1.0, 1.0, ... one call after another."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, policy):
+        self.calls += 1
+        return {"success": min(1.0, 0.5 * (self.calls - 1)), "accuracy": 0.5}
+
+
+def test_stop_at_ends_training_at_the_first_validation_that_reaches_the_target():
+    clock = __import__("time").perf_counter() - 100.0  # a process that started 100 s ago
+    trainer = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+        total_frames=400, validator=_Scripted(), validate_every=40,
+        stop_at={"success": 0.5}, clock_start=clock, progress_bar=False,
+    )
+    trainer.train()
+    # validations at 40 frames (0.0) and 80 frames (0.5 >= 0.5): 4 updates, not 20
+    assert trainer.counters["frames"] == 80 and trainer.counters["updates"] == 4
+    assert trainer.stop_reason == "target" and trainer.validator.calls == 2
+    reached = trainer.target_reached
+    assert (reached["frames"], reached["updates"], reached["success"]) == (80.0, 4, 0.5)
+    assert 100.0 < reached["wall_s"] < 400.0
+    # without stop_at the same run goes to total_frames
+    plain = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+        total_frames=120, validator=_Scripted(), validate_every=40, progress_bar=False,
+    )
+    plain.train()
+    assert plain.counters["frames"] == 120 and plain.target_reached is None
+
+
+def test_stop_at_refuses_what_it_cannot_check():
+    kwargs = dict(mode="single", frames_per_batch=20, total_frames=40, progress_bar=False)
+    with pytest.raises(ValueError, match="stop_at needs a validator"):
+        AsyncDAgger(_ff(), functools.partial(_env, 4), stop_at={"success": 0.9}, **kwargs)
+    with pytest.raises(ValueError, match="non-empty mapping"):
+        AsyncDAgger(_ff(), functools.partial(_env, 4), validator=_Scripted(), stop_at={}, **kwargs)
+    trainer = AsyncDAgger(_ff(), functools.partial(_env, 4), validator=_Scripted(),
+                          validate_every=20, stop_at={"success_u": 0.9}, **kwargs)
+    with pytest.raises(KeyError, match=r"stop_at names \['success_u'\], which the validator does not report"):
+        trainer.train()
+
+
 def test_push_weights_sends_the_scheduled_beta_to_the_workers():
     # beta falls from 1 to 0 over the first 60 frames; each window is acted with the beta
     # pushed after the previous update: 1.0 (the start), 0.5 (30 frames), 0.0, 0.0

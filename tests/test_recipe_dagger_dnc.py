@@ -83,6 +83,8 @@ def test_tiny_run_writes_checkpoints_and_prints_the_paper_table(tmp_path):
         "env.val_stride=20",
         "logger.validate_every=200",
         "logger.progress_bar=false",
+        "target.success=1.0",
+        "target.key=success_cul_de_sac",
         f"logger.log_dir={tmp_path}",
         "logger.exp_name=tiny",
         f"hydra.run.dir={tmp_path / 'hydra'}",
@@ -106,6 +108,13 @@ def test_tiny_run_writes_checkpoints_and_prints_the_paper_table(tmp_path):
     policy, config = load_policy(ckpt / "last.pt")
     assert config["model"]["arch"] == policy.config["arch"] == "lstm"
     assert "400 frames" in out.stdout.replace(",", "")
+    # the target was checked at each validation, each logged with its time since start-up
+    val = tmp_path / "tiny" / "logs" / "scalars" / "val"
+    success = [float(line.split(",")[1]) for line in (val / "success_cul_de_sac.csv").read_text().split()]
+    assert len(success) == 2 and max(success) < 1.0  # validations at 200 and 400 frames
+    assert "target:      success_cul_de_sac >= 1 not reached in 400 frames" in out.stdout.replace(",", "")
+    wall = [float(line.split(",")[1]) for line in (val / "wall_s.csv").read_text().split()]
+    assert 0.0 < wall[0] < wall[1]
 
 
 @pytest.mark.slow

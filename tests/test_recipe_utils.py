@@ -139,6 +139,7 @@ def _check(cfg):
      "logger.exp_name=y", "logger.progress_bar=false", "eval.enabled=false", "+resume=last.pt",
      "collector.total_frames=1000", "logger.validate_every=500", "loss.l2_lambda=null"),
     ("loss.l2_norm=decoupled", "optim.name=adam", "optim.max_grad_norm=null", "logger.backend="),
+    ("target.success=0.95", "target.key=success_cul_de_sac"),
 ])
 def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides):
     _check(_compose(*overrides))
@@ -164,9 +165,23 @@ def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides)
     ("logger.backend=mlflow", "logger.backend must be one of ('csv', 'tensorboard', 'wandb', ''), got 'mlflow'"),
     ("logger.progress_bar=maybe", "logger.progress_bar must be one of (True, False), got 'maybe'"),
     ("eval.set=test", "eval.set must be one of ('interp', 'extrap'), got 'test'"),
+    ("target.success=1.5", "target.success must be a number in (0, 1] or null, got 1.5"),
+    ("target.success=0", "target.success must be a finite number > 0 or null, got 0"),
+    ("target.key=reward", "target.key must be one of ('success', 'success_cul_de_sac', "
+                          "'success_parallel_walls'), got 'reward'"),
 ])
 def test_a_bad_value_names_its_key_the_value_and_the_accepted_ones(override, message):
     with pytest.raises(utils.ConfigError) as err:
         _check(_compose(override))
     assert str(err.value) == message
     assert err.value.key == override.split("=")[0]
+
+
+def test_process_start_is_before_this_test_and_after_the_machine_booted():
+    # the interpreter running this test started before the call, and not a day ago
+    now = __import__("time").perf_counter()
+    start = utils.process_start()
+    assert start <= now
+    assert now - start < 86400.0
+    if Path("/proc/self/stat").is_file():  # Linux: the kernel's start time, imports included
+        assert now - start > 0.1

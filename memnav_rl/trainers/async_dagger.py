@@ -34,7 +34,7 @@ import signal
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +185,8 @@ class GreedyValidation:
     equals the expert's, pooled over episodes, "accuracy_episodes": the mean of the
     per-episode fractions (``evaluate``'s table weighting), "accuracy": what checkpoints
     are ranked by, ``accuracy_steps`` (0.0 where no step counted), "episodes": number of
-    environments}``.
+    environments}``. With ``groups`` (a name -> the env indices of that group, e.g. the maps
+    of each kind), also ``"success_<name>"``: the success fraction over those envs.
 
     >>> from torchrl.envs import TransformedEnv
     >>> from memnav_rl.envs import GridNavEnv, MapSpec
@@ -195,15 +196,31 @@ class GreedyValidation:
     ...     GridNavEnv(maps, batch_size=[2], sampling="cycle"), AStarExpert()), max_steps=100)
     >>> val(ExpertPolicy())
     {'success': 1.0, 'accuracy': 1.0, 'accuracy_steps': 1.0, 'accuracy_episodes': 1.0, 'episodes': 2.0}
+    >>> GreedyValidation(val.env_fn, 100, groups={"cul_de_sac": [0]})(ExpertPolicy())["success_cul_de_sac"]
+    1.0
     """
 
-    def __init__(self, env_fn: Callable[[], EnvBase], max_steps: int = 200) -> None:
+    def __init__(
+        self,
+        env_fn: Callable[[], EnvBase],
+        max_steps: int = 200,
+        *,
+        groups: Mapping[str, Sequence[int]] | None = None,
+    ) -> None:
         if not callable(env_fn):
             raise TypeError(f"env_fn must be callable, got {type(env_fn).__name__}")
         if not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         self.env_fn = env_fn
         self.max_steps = max_steps
+        self.groups: dict[str, list[int]] = {}
+        for name, members in dict(groups or {}).items():
+            index = [int(i) for i in members]
+            if not index or any(i < 0 for i in index):
+                raise ValueError(
+                    f"groups[{name!r}] must be a non-empty list of env indices >= 0, got {members!r}"
+                )
+            self.groups[str(name)] = index
         self._env: EnvBase | None = None
 
     def __call__(self, policy: TensorDictModuleBase) -> dict[str, float]:
@@ -217,7 +234,15 @@ class GreedyValidation:
                 run = rollout_episodes(env, policy, self.max_steps)
         finally:
             policy.train(was_training)
-        return {**run.scores(), "episodes": float(len(run.steps))}
+        out = {**run.scores(), "episodes": float(len(run.steps))}
+        for name, index in self.groups.items():
+            if max(index) >= len(run.success):
+                raise ValueError(
+                    f"groups[{name!r}] names env {max(index)}, but the validation env has "
+                    f"{len(run.success)} envs"
+                )
+            out[f"success_{name}"] = float(run.success[index].mean())
+        return out
 
     def close(self) -> None:
         if self._env is not None and not self._env.is_closed:
@@ -251,6 +276,13 @@ class AsyncDAgger:
         validator: callable ``policy -> {"success": .., "accuracy": ..}`` (e.g.
             :class:`GreedyValidation`), run every ``validate_every`` frames and at the end.
         validate_every: frames between validations (``None``: only at the end).
+        stop_at: end training at the first validation whose result reaches every one of
+            these values (e.g. ``{"success_cul_de_sac": 0.95}``); ``None``: train to
+            ``total_frames``. :attr:`target_reached` then holds that validation's frames
+            and wall time, and ``stop_reason`` is ``"target"``.
+        clock_start: the ``time.perf_counter()`` value that wall times count from (the
+            ``val/wall_s`` scalar, :attr:`target_reached`); ``None``: this trainer's
+            construction. A recipe passes its process start.
         checkpoint_dir: where ``last.pt`` and ``best.pt`` go (``None``: no checkpoints).
         config: plain mapping stored in checkpoints; ``config["model"]`` holds the
             ``make_policy`` kwargs so :func:`~memnav_rl.trainers.load_policy` works.
@@ -275,6 +307,8 @@ class AsyncDAgger:
     Counters (``trainer.counters``, saved in checkpoints): ``frames``, ``updates`` (the
     global update counter ``J``), ``episodes``, ``successes``, ``validations``,
     ``best_success``, ``best_accuracy``.
+
+    Every validation is logged with ``val/wall_s``, the seconds since ``clock_start``.
 
     Interruptions: inside ``with trainer:`` (and in :meth:`train`), ``SIGINT`` and
     ``SIGTERM`` raise :class:`TrainingInterrupted` in the learner (never in the middle of
@@ -310,6 +344,8 @@ class AsyncDAgger:
         max_grad_norm: float | None = None,
         validator: Callable[[TensorDictModuleBase], Mapping[str, float]] | None = None,
         validate_every: int | None = None,
+        stop_at: Mapping[str, float] | None = None,
+        clock_start: float | None = None,
         checkpoint_dir: str | os.PathLike | None = None,
         config: Mapping[str, Any] | None = None,
         logger: Any = None,
@@ -349,6 +385,14 @@ class AsyncDAgger:
             raise ValueError(f"validate_every must be a positive int or None, got {validate_every!r}")
         if log_every < 1:
             raise ValueError(f"log_every must be a positive int, got {log_every!r}")
+        if stop_at is not None:
+            if not isinstance(stop_at, Mapping) or not stop_at:
+                raise ValueError(
+                    f"stop_at must be a non-empty mapping validation key -> value, got {stop_at!r}"
+                )
+            if validator is None:
+                raise ValueError("stop_at needs a validator: it is checked at each validation")
+            stop_at = {str(k): float(v) for k, v in stop_at.items()}
 
         self.policy = policy
         self.env_fn = env_fn
@@ -366,6 +410,11 @@ class AsyncDAgger:
         self.max_grad_norm = max_grad_norm
         self.validator = validator
         self.validate_every = validate_every
+        self.stop_at: dict[str, float] | None = stop_at
+        self.clock_start = time.perf_counter() if clock_start is None else float(clock_start)
+        #: ``{"frames", "updates", "wall_s", **validation}`` of the validation that reached
+        #: ``stop_at`` (``None`` until one does).
+        self.target_reached: dict[str, float] | None = None
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         self.config = dict(config) if config is not None else {}
         self.logger = logger
@@ -695,9 +744,18 @@ class AsyncDAgger:
             self.last_validation = result
             self._validated_at = int(self.counters["updates"])
             frames = int(self.counters["frames"])
+            wall_s = time.perf_counter() - self.clock_start
             if self.logger is not None:
                 for key, value in result.items():
                     self._log_scalar(f"val/{key}", value, frames)
+                self._log_scalar("val/wall_s", wall_s, frames)
+            if self.target_reached is None and self._reaches_target(result):
+                self.target_reached = {
+                    "frames": float(frames),
+                    "updates": self.counters["updates"],
+                    "wall_s": wall_s,
+                    **result,
+                }
             better = (result.get("success", 0.0), result.get("accuracy", 0.0)) > (
                 self.counters["best_success"],
                 self.counters["best_accuracy"],
@@ -715,6 +773,17 @@ class AsyncDAgger:
         self.save("last.pt")
         return result
 
+    def _reaches_target(self, result: Mapping[str, float]) -> bool:
+        if self.stop_at is None:
+            return False
+        missing = sorted(set(self.stop_at) - set(result))
+        if missing:
+            raise KeyError(
+                f"stop_at names {missing}, which the validator does not report "
+                f"(it reports {sorted(result)})"
+            )
+        return all(result[k] >= v for k, v in self.stop_at.items())
+
     def _log_scalar(self, name: str, value: float, step: int) -> None:
         """``logger.log_scalar``, except for steps a resumed CSV log already holds."""
         if step <= self._logged_until.get(name, -1):
@@ -729,6 +798,9 @@ class AsyncDAgger:
                 metrics = self.update(batch)  # accumulate d theta, asynchronous update, J += 1
                 self.push_weights()  # the global theta reaches every learner
                 self.log(metrics)
+                if self.target_reached is not None:  # stop_at reached: a policy that works
+                    self.stop_reason = "target"
+                    break
             self.shutdown()
             if self.validator is not None or self.checkpoint_dir is not None:
                 self.validate()

@@ -54,6 +54,11 @@ logger:
   validate_every: 50000    # frames between validations (and checkpoints)
   progress_bar: true
 
+target:                  # a policy that works: end training at the first validation that
+  success: null            # reaches this success (e.g. 0.95; null: train to total_frames) ...
+  key: success             # ... on this validation key: success (all validation maps) |
+                           # success_cul_de_sac | success_parallel_walls (env=grid)
+
 eval:
   set: interp              # evaluate the best checkpoint on this test set at the end
   enabled: true

@@ -1,0 +1,154 @@
+"""Time to a trained policy: wall seconds from process start to a policy that works.
+
+    python benchmarks/time_to_policy.py                          # ff, lstm, dnc_reg; seeds 0-2
+    python benchmarks/time_to_policy.py --arch dnc_reg --seeds 0 1 2 3 4
+    python benchmarks/time_to_policy.py --arch dnc_reg -- logger.validate_every=25000
+
+Each run is ``recipes/dagger_dnc.py`` as a user runs it (a fresh process, the recipe's
+defaults, then the overrides after ``--``), with ``target.success`` set: training ends at
+the first validation whose greedy success on the validation maps' cul-de-sacs
+(``target.key=success_cul_de_sac``, the training maps, every 2nd) reaches ``--target``.
+The time of a run is the recipe's own ``val/wall_s`` at that validation: seconds since the
+recipe's process started (its imports included). The benchmark then scores the checkpoint
+the trainer selected at that point (``best.pt``) on the cul-de-sacs of the paper's
+interpolation and extrapolation sets; that evaluation is not timed. A run that never
+reaches the target within ``collector.total_frames`` is reported as such, with its
+checkpoint scored all the same.
+
+The table gives per arch the median and range over seeds of the time, of the frames, and
+of both successes; ``--csv`` also writes one row per run.
+
+It pauses nothing: run it on an otherwise idle machine (no study, no test suite), since
+every figure it prints is a wall time on shared cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm import tqdm
+
+from memnav_rl.evaluation import eval_set, evaluate
+from memnav_rl.trainers import load_policy
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPE = ROOT / "recipes" / "dagger_dnc.py"
+KEY = "success_cul_de_sac"
+
+
+def _scalars(path: Path) -> list[tuple[int, float]]:
+    """The (frames, value) rows of one CSV scalar log (none if the file is missing)."""
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [(int(float(row[0])), float(row[1])) for row in csv.reader(f) if row]
+
+
+def _cul_de_sac_success(policy, set_name: str) -> float:
+    test = eval_set(set_name)
+    maps = [m for m in test.maps if m.kind == "cul_de_sac"]
+    episodes = evaluate(policy, maps, max_steps=test.max_steps).episodes
+    return sum(bool(e["success"]) for e in episodes) / len(episodes)
+
+
+def run_once(arch: str, seed: int, target: float, overrides: Sequence[str], workdir: Path) -> dict:
+    """One recipe run to ``target``; its time, frames and the selected checkpoint's scores."""
+    name = f"{arch}_seed{seed}"
+    cmd = [
+        sys.executable, str(RECIPE), f"model.arch={arch}", f"env.seed={seed}",
+        f"target.success={target}", f"target.key={KEY}", "eval.enabled=false",
+        "logger.backend=csv", "logger.progress_bar=false", f"logger.log_dir={workdir}",
+        f"logger.exp_name={name}", *overrides,
+    ]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    process_s = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    logs = workdir / name / "logs" / "scalars" / "val"
+    success, wall = _scalars(logs / f"{KEY}.csv"), dict(_scalars(logs / "wall_s.csv"))
+    reached = next(((f, wall[f]) for f, v in success if v >= target and f in wall), None)
+    policy, _ = load_policy(workdir / name / "checkpoints" / "best.pt")
+    return {
+        "arch": arch,
+        "seed": seed,
+        "reached": reached is not None,
+        "time_s": reached[1] if reached else float("nan"),
+        "frames": reached[0] if reached else (success[-1][0] if success else 0),
+        "process_s": process_s,
+        "interp_cul_de_sac": _cul_de_sac_success(policy, "interp"),
+        "extrap_cul_de_sac": _cul_de_sac_success(policy, "extrap"),
+    }
+
+
+def _spread(values: Sequence[float], fmt: str) -> str:
+    values = [v for v in values if v == v]  # NaN: the target was not reached
+    if not values:
+        return "–"
+    return f"{format(statistics.median(values), fmt)} [{format(min(values), fmt)}, {format(max(values), fmt)}]"
+
+
+def table(rows: Sequence[dict], target: float) -> str:
+    """The markdown table: per arch, median [min, max] over seeds."""
+    lines = [
+        f"| arch | seeds | reached ≥ {target:.0%} | time to target (s) | frames | "
+        "interp CdS success (%) | extrap CdS success (%) | process wall (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for arch in dict.fromkeys(r["arch"] for r in rows):
+        group = [r for r in rows if r["arch"] == arch]
+        lines.append(
+            f"| {arch} | {' '.join(str(r['seed']) for r in group)} "
+            f"| {sum(r['reached'] for r in group)}/{len(group)} "
+            f"| {_spread([r['time_s'] for r in group], '.1f')} "
+            f"| {_spread([r['frames'] for r in group], ',.0f')} "
+            f"| {_spread([100 * r['interp_cul_de_sac'] for r in group], '.1f')} "
+            f"| {_spread([100 * r['extrap_cul_de_sac'] for r in group], '.1f')} "
+            f"| {_spread([r['process_s'] for r in group], '.1f')} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides: list[str] = []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, overrides = argv[:cut], argv[cut + 1 :]
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--arch", nargs="+", default=["ff", "lstm", "dnc_reg"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--target", type=float, default=0.95)
+    parser.add_argument("--csv", type=Path, default=None, help="also write one row per run")
+    args = parser.parse_args(argv)
+    if not 0 < args.target <= 1:
+        parser.error(f"--target must be in (0, 1], got {args.target}")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="time_to_policy_") as tmp:
+        runs = [(a, s) for a in args.arch for s in args.seeds]
+        for arch, seed in tqdm(runs, desc="time to policy", unit="run"):
+            rows.append(run_once(arch, seed, args.target, overrides, Path(tmp)))
+    print(f"\nrecipes/dagger_dnc.py {' '.join(overrides) or '(defaults)'}; {os.cpu_count()} CPUs; "
+          f"{time.strftime('%Y-%m-%d')}\n")
+    print(table(rows, args.target))
+    if args.csv is not None:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        with args.csv.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        print(f"\nper run: {args.csv}")
+
+
+if __name__ == "__main__":
+    main()
