@@ -30,7 +30,7 @@ test: setup
 	HYPOTHESIS_PROFILE=ci $(PY) -m pytest
 
 lint: setup
-	$(VENV)/bin/ruff check memnav_rl recipes tests benchmarks
+	$(VENV)/bin/ruff check memnav_rl recipes tests benchmarks tools
 
 bench: setup
 	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done

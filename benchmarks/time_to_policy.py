@@ -129,15 +129,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--csv", type=Path, default=None, help="also write one row per run")
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="keep the runs' folders (logs, checkpoints) here (default: a temp folder)")
     args = parser.parse_args(argv)
     if not 0 < args.target <= 1:
         parser.error(f"--target must be in (0, 1], got {args.target}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = []
     with tempfile.TemporaryDirectory(prefix="time_to_policy_") as tmp:
+        workdir = Path(tmp) if args.keep is None else args.keep.absolute()
         runs = [(a, s) for a in args.arch for s in args.seeds]
         for arch, seed in tqdm(runs, desc="time to policy", unit="run"):
-            rows.append(run_once(arch, seed, args.target, overrides, Path(tmp)))
+            rows.append(run_once(arch, seed, args.target, overrides, workdir))
     print(f"\nrecipes/dagger_dnc.py {' '.join(overrides) or '(defaults)'}; {os.cpu_count()} CPUs; "
           f"{time.strftime('%Y-%m-%d')}\n")
     print(table(rows, args.target))
