@@ -109,6 +109,10 @@ def test_turning_in_place_times_out_without_moving():
     # |a - a_expert| averaged over steps and both components, from the manual loop's labels
     assert ep["action_error"] == pytest.approx(hand["abs_error"] / 40, rel=1e-6)
     assert ep["action_error"] > 0.1  # the expert drives forward: v differs on every step
+    # the table's time-out column: the one episode timed out, none collided
+    head, _, row, *_ = result.to_markdown().splitlines()
+    cells = dict(zip(head.split(" | "), row.split(" | ")))
+    assert cells["Collision %"] == "0.0" and cells["Time-out %"] == "100.0"
 
 
 def _detour(label, count):

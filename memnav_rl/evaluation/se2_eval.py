@@ -456,17 +456,19 @@ class SE2EvalResult:
         return [{"length": n, **_summary([e for e in rows if e["length"] == n])} for n in lengths]
 
     def to_markdown(self) -> str:
-        """The per-kind table as Markdown."""
-        head = "| Map type | Episodes | Success % | Collision % | Path ratio | Time to goal (s) | Agreement, mean of episodes % |"
-        lines = [head, "|---|---|---|---|---|---|---|"]
+        """The per-kind table as Markdown: success (with its Wilson interval), collision
+        and time-out rates, path ratio, time to goal and agreement (:meth:`table`)."""
+        head = ("| Map type | Episodes | Success % | Collision % | Time-out % | Path ratio | "
+                "Time to goal (s) | Agreement, mean of episodes % |")
+        lines = [head, "|---|---|---|---|---|---|---|---|"]
         for row in self.table():
             name = _KIND_NAMES.get(row["kind"], "All")
             lo, hi = row["success_ci"]
             lines.append(
                 f"| {name} | {row['episodes']} | {100 * row['success']:.1f} "
                 f"[{100 * lo:.0f}, {100 * hi:.0f}] | {100 * row['collision']:.1f} | "
-                f"{_fmt(row['path_ratio'], 3)} | {_fmt(row['time_to_goal'], 1)} | "
-                f"{_fmt(100 * row['agreement'], 1)} |"
+                f"{100 * row['truncated']:.1f} | {_fmt(row['path_ratio'], 3)} | "
+                f"{_fmt(row['time_to_goal'], 1)} | {_fmt(100 * row['agreement'], 1)} |"
             )
         return "\n".join(lines)
 
