@@ -9,6 +9,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
+TEST_WORKERS ?= 2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.memnav_installed
 
@@ -26,8 +27,10 @@ setup: $(STAMP)
 train: setup
 	$(PY) recipes/dagger_dnc.py
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist; the long end-to-end tests are
+# spread by work stealing). TEST_WORKERS=0 runs it in this process.
 test: setup
-	HYPOTHESIS_PROFILE=ci $(PY) -m pytest
+	HYPOTHESIS_PROFILE=ci $(PY) -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 lint: setup
 	$(VENV)/bin/ruff check memnav_rl recipes tests benchmarks tools
