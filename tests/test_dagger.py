@@ -352,7 +352,7 @@ def test_continuous_objective_errors_name_the_argument():
         DAggerLoss(policy, objective="mse")(ints)
     floats = TensorDict({"observation": torch.zeros(1, 2, OBS),
                          "expert_action": torch.zeros(1, 2, 2)}, [1, 2])
-    with pytest.raises(TypeError, match="objective='gaussian_nll' or 'mse'"):
+    with pytest.raises(TypeError, match="objective='gaussian_nll', 'mse' or 'mixture_nll'"):
         DAggerLoss(_ff_policy())(floats)
     with pytest.raises(KeyError, match="'scale'"):
         DAggerLoss(policy, objective="gaussian_nll")(floats)

@@ -4,8 +4,10 @@ The trainer runs in this process (``mode="single"``) with the expert driving (``
 so the data are stationary) on four cul-de-sacs. Before and after training, the policy is
 scored on a held-out set of expert steps (the same maps, another seed: one window of
 ``[8, 120]`` steps) with the loss itself: the loss must fall and the accuracy (same
-primitive, or ``(v, ω)`` within 0.1 in both components) rise. One window of 40 steps is too
-correlated to be a measure, so the trainer's own per-update figures are not used.
+primitive, or ``(v, ω)`` within 0.1 in both components) rise. ``(v, ω)`` is fitted by
+the Gaussian head and by the mixture head (``"mixture"``: the same env, K = 3; its accuracy
+and error are the greedy action's). One window of 40 steps is too correlated to be a
+measure, so the trainer's own per-update figures are not used.
 """
 
 import functools
@@ -52,9 +54,12 @@ def _train(action: str, updates: int = 60):
         loss = DAggerLoss(policy)
         loss.set_keys(expert_action="expert_primitive")
     else:
+        head = {"continuous_head": "mixture", "components": 3} if action == "mixture" else {}
         policy = make_policy("ff", obs_dim=146, num_actions=2, hidden=64, action="continuous",
-                             action_low=[0.0, -math.pi / 2], action_high=[1.0, math.pi / 2])
-        loss = DAggerLoss(policy, objective="gaussian_nll")
+                             action_low=[0.0, -math.pi / 2], action_high=[1.0, math.pi / 2],
+                             **head)
+        loss = DAggerLoss(policy, objective=f"{'mixture' if head else 'gaussian'}_nll")
+        action = "continuous"  # the env's interface, whichever head
     data = _held_out(action)
     before = _score(loss, data)
     trainer = AsyncDAgger(
@@ -66,7 +71,7 @@ def _train(action: str, updates: int = 60):
     return before, _score(loss, data), trainer.history
 
 
-@pytest.mark.parametrize("action", ["primitives", "continuous"])
+@pytest.mark.parametrize("action", ["primitives", "continuous", "mixture"])
 def test_dagger_on_se2_lowers_the_loss_and_raises_the_accuracy(action):
     (loss_before, acc_before, err_before), (loss_after, acc_after, err_after), history = (
         _train(action)
@@ -76,3 +81,9 @@ def test_dagger_on_se2_lowers_the_loss_and_raises_the_accuracy(action):
     assert acc_after > acc_before + 0.1, (acc_before, acc_after)
     if action == "continuous":  # the mean action's |a - a_expert|, m/s and rad/s
         assert err_after < 0.7 * err_before, (err_before, err_after)
+    if action == "mixture":
+        # the greedy action is one component's mean, on a mode: where it picks the wrong
+        # mode it errs by a whole mode's distance (|Δv| = v_max), so its mean error falls
+        # less than a Gaussian's and its agreement (within 0.1) is the figure to watch
+        assert acc_after > acc_before + 0.3, (acc_before, acc_after)
+        assert err_after < 0.8 * err_before, (err_before, err_after)

@@ -3,7 +3,8 @@
 Every memory core (``LSTMCore``, ``GRUCore``, ``DNCModule``, ``WindowTransformerModule``,
 ``LRUModule``) follows one recurrent-core protocol (:mod:`memnav_rl.modules._recurrent_core`),
 and :func:`make_policy` builds each arch from a registry. Beyond the paper: the GRU,
-windowed-transformer and LRU cores of the ``"gru"``, ``"transformer"`` and ``"lru"`` policies.
+windowed-transformer and LRU cores of the ``"gru"``, ``"transformer"`` and ``"lru"`` policies,
+and the continuous heads: one Gaussian, or a mixture of them (:mod:`memnav_rl.modules.mixture`).
 
 >>> from memnav_rl.modules import make_policy
 >>> make_policy("dnc").arch
@@ -15,9 +16,16 @@ from memnav_rl.modules.gru import GRUCore
 from memnav_rl.modules.lru import LinearRecurrentUnit, LRUModule, linear_scan
 from memnav_rl.modules.lstm import LSTMCore
 from memnav_rl.modules.memory import DNCMemory
+from memnav_rl.modules.mixture import (
+    MIXTURE_COMPONENTS,
+    ClampedMixture,
+    MixtureHead,
+    mixture_log_prob,
+)
 from memnav_rl.modules.policies import (
     ACTION_HEADS,
     ARCHS,
+    CONTINUOUS_HEADS,
     ClampedNormal,
     MemoryPolicy,
     make_policy,
@@ -33,7 +41,10 @@ from memnav_rl.modules.window_state import (
 __all__ = [
     "ACTION_HEADS",
     "ARCHS",
+    "CONTINUOUS_HEADS",
+    "MIXTURE_COMPONENTS",
     "WINDOW_STATE_KEY",
+    "ClampedMixture",
     "ClampedNormal",
     "DNCMemory",
     "DNCModule",
@@ -42,9 +53,11 @@ __all__ = [
     "LSTMCore",
     "LinearRecurrentUnit",
     "MemoryPolicy",
+    "MixtureHead",
     "WindowTransformerModule",
     "linear_scan",
     "make_policy",
+    "mixture_log_prob",
     "recurrent_state_keys",
     "unpack_window_state",
     "window_state_layout",

@@ -43,7 +43,16 @@ SE(2) robot of ``memnav_rl.envs.SE2NavEnv``):
   ``half · exp(log_std)`` with one learned, state-independent ``log_std`` per dimension.
   The action is ``loc`` under ``DETERMINISTIC`` and a draw of ``N(loc, scale²)`` clipped
   to the box under ``RANDOM`` (:class:`ClampedNormal`), so it always lies inside the
-  env's ``Bounded`` spec.
+  env's ``Bounded`` spec. This is ``continuous_head="gaussian"``, the default.
+- ``"continuous"`` with ``continuous_head="mixture"``: a mixture density network
+  (:mod:`memnav_rl.modules.mixture`), for experts whose actions have several modes (the
+  SE(2) expert drives at ``v_max`` or turns in place at ``v = 0``; one Gaussian's mean
+  would average them). The readout gives ``"logits"`` ``[*B, K]`` over ``K = components``
+  components, and each component's ``"loc"`` ``[*B, K, A]`` (squashed onto the box as
+  above) and ``"scale"`` ``[*B, K, A]`` (state-dependent). The action is the most probable
+  component's ``loc`` under ``DETERMINISTIC`` and, under ``RANDOM``, a component drawn
+  from ``softmax(logits)`` and then a draw of its Gaussian, clipped to the box
+  (:class:`~memnav_rl.modules.mixture.ClampedMixture`).
 """
 
 from __future__ import annotations
@@ -71,10 +80,15 @@ from memnav_rl.modules.gru import GRU_KEYS, GRUCore
 from memnav_rl.modules.lru import LRUModule
 from memnav_rl.modules.lstm import LSTM_KEYS, LSTMCore
 from memnav_rl.modules.memory import _positive_int
+from memnav_rl.modules.mixture import MIXTURE_COMPONENTS, ClampedMixture, MixtureHead
 from memnav_rl.modules.transformer import WindowTransformerModule
 
 ACTION_HEADS: tuple[str, ...] = ("discrete", "continuous")
 """The accepted ``action`` values of :func:`make_policy` (module doc, "Action heads")."""
+
+CONTINUOUS_HEADS: tuple[str, ...] = ("gaussian", "mixture")
+"""The accepted ``continuous_head`` values of :func:`make_policy` for ``action="continuous"``:
+one diagonal Gaussian, or a mixture of ``components`` of them (module doc, "Action heads")."""
 
 LOG_STD_INIT = -1.0
 """Initial ``log_std`` of the continuous head: ``scale`` starts at ``e^-1 ≈ 0.37`` of each
@@ -333,7 +347,10 @@ class MemoryPolicy(ProbabilisticActor):
     """A categorical actor over a backbone that writes ``"features"`` and ``"logits"``.
 
     With ``action="continuous"`` it is a :class:`ClampedNormal` actor over ``"loc"`` and
-    ``"scale"`` instead, with a ``Bounded`` spec on ``[action_low, action_high]``.
+    ``"scale"`` instead, with a ``Bounded`` spec on ``[action_low, action_high]``; with
+    ``continuous_head="mixture"`` too, a :class:`~memnav_rl.modules.mixture.ClampedMixture`
+    actor over ``"logits"``, ``"loc"`` and ``"scale"`` (:attr:`continuous_head` says which;
+    ``None`` for a discrete policy).
     Built by :func:`make_policy`; ``config`` holds the keyword arguments that rebuild it
     (``make_policy(**policy.config)``), ``arch`` its architecture name, ``recurrent``
     whether it carries state, :attr:`state_keys` the keys of that state,
@@ -364,9 +381,18 @@ class MemoryPolicy(ProbabilisticActor):
         action_box: tuple[torch.Tensor, torch.Tensor] | None = None,
         loc_key: NestedKey = LOC_KEY,
         scale_key: NestedKey = SCALE_KEY,
+        continuous_head: str | None = None,
     ) -> None:
         extra = {} if log_prob_key is None else {"log_prob_key": log_prob_key}
-        if action == "continuous":
+        if action == "continuous" and continuous_head == "mixture":
+            low, high = action_box
+            head = {
+                "in_keys": {"logits": logits_key, "loc": loc_key, "scale": scale_key},
+                "spec": BoundedSpec(low, high, (num_actions,), dtype=torch.float32),
+                "distribution_class": ClampedMixture,
+                "distribution_kwargs": {"low": low, "high": high},
+            }
+        elif action == "continuous":
             low, high = action_box
             head = {
                 "in_keys": {"loc": loc_key, "scale": scale_key},
@@ -388,6 +414,7 @@ class MemoryPolicy(ProbabilisticActor):
             **extra,
         )
         self.action = action
+        self.continuous_head = (continuous_head or "gaussian") if action == "continuous" else None
         self.arch = arch
         self.config = dict(config)
         self.l2_lambda = float(l2_lambda)
@@ -612,6 +639,8 @@ def make_policy(
     action_high: Any = None,
     loc_key: NestedKey = LOC_KEY,
     scale_key: NestedKey = SCALE_KEY,
+    continuous_head: str = "gaussian",
+    components: int | None = None,
     **memory_kwargs: Any,
 ) -> MemoryPolicy:
     """Build one of the paper's policies as a TorchRL actor.
@@ -630,7 +659,8 @@ def make_policy(
             weight by the behaviour policy (``ClipPPOLoss``'s ``"action_log_prob"``) need it.
         observation_key: the input, ``[*B, obs_dim]`` (default ``"observation"``).
         features_key: the last upstream layer Ψ, ``[*B, H]`` (default ``"features"``).
-        logits_key: the readout, ``[*B, num_actions]`` (default ``"logits"``).
+        logits_key: the readout, ``[*B, num_actions]`` (default ``"logits"``); with
+            ``continuous_head="mixture"``, the component logits ``[*B, K]``.
         action_key: the action, ``[*B]`` int64 (default ``"action"``).
         log_prob_key: where ``return_log_prob`` writes (default ``"<action_key>_log_prob"``,
             ``"action_log_prob"``: the key TorchRL's PPO losses read by default).
@@ -652,6 +682,12 @@ def make_policy(
             each (default ``-1``, ``1``); e.g. ``(0, -w_max)``, ``(v_max, w_max)`` for
             ``SE2NavEnv``'s spec. Refused with ``action="discrete"``.
         loc_key, scale_key: where the continuous head writes (``"loc"``, ``"scale"``).
+        continuous_head: with ``action="continuous"``, one of :data:`CONTINUOUS_HEADS`:
+            ``"gaussian"`` (default: ``"loc"``, ``"scale"`` ``[*B, A]``) or ``"mixture"``
+            (``logits_key`` ``[*B, K]``, ``"loc"``, ``"scale"`` ``[*B, K, A]``; module doc).
+        components: the mixture's ``K`` (default
+            :data:`~memnav_rl.modules.mixture.MIXTURE_COMPONENTS`, 5); only with
+            ``continuous_head="mixture"``.
         **memory_kwargs: for the DNC archs: ``memory_size`` (N, 128), ``word_size``
             (W, 32), ``num_reads`` (R, 2), ``detach_memory`` (True) and, for ``"dnc_reg"``,
             ``l2_lambda`` (0.1). For ``"transformer"``: ``context`` (K, 32), ``num_layers``
@@ -678,6 +714,11 @@ def make_policy(
         >>> ppo_actor = make_policy("lstm", return_log_prob=True, observation_key="obs")
         >>> ppo_actor.in_keys[0], ppo_actor.log_prob_keys
         ('obs', ['action_log_prob'])
+        >>> mdn = make_policy("ff", num_actions=2, action="continuous", continuous_head="mixture",
+        ...                   components=3, action_low=[0.0, -1.0], action_high=[1.0, 1.0])
+        >>> out = mdn(TensorDict({"observation": torch.randn(5, 145)}, [5]))
+        >>> out["logits"].shape, out["loc"].shape, out["action"].shape
+        (torch.Size([5, 3]), torch.Size([5, 3, 2]), torch.Size([5, 2]))
     """
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
@@ -687,6 +728,24 @@ def make_policy(
         raise ValueError(
             f"action_low/action_high are for action='continuous'; got action_low={action_low!r}, "
             f"action_high={action_high!r} with action='discrete'"
+        )
+    if continuous_head not in CONTINUOUS_HEADS:
+        raise ValueError(
+            f"continuous_head must be one of {CONTINUOUS_HEADS}, got {continuous_head!r}"
+        )
+    mixture = action == "continuous" and continuous_head == "mixture"
+    if continuous_head != "gaussian" and not mixture:
+        raise ValueError(
+            f"continuous_head={continuous_head!r} is for action='continuous', got action={action!r}"
+        )
+    if components is not None and not mixture:
+        raise ValueError(
+            f"components is the mixture's K, for continuous_head='mixture'; got "
+            f"components={components!r} with action={action!r}, continuous_head={continuous_head!r}"
+        )
+    if mixture:
+        components = _positive_int(
+            "components", MIXTURE_COMPONENTS if components is None else components
         )
     obs_dim = _positive_int("obs_dim", obs_dim)
     num_actions = _positive_int("num_actions", num_actions)
@@ -728,6 +787,8 @@ def make_policy(
     if action == "continuous":
         box = _action_box(num_actions, action_low, action_high)
         config.update(action=action, action_low=box[0].tolist(), action_high=box[1].tolist())
+        if mixture:
+            config.update(continuous_head=continuous_head, components=components)
     config.update({k: v for k, v in keys.items() if v != _KEY_DEFAULTS[k]})
     config.update(memory_kwargs)
 
@@ -742,8 +803,10 @@ def make_policy(
     head_keys = (
         {"loc_key": keys["loc_key"], "scale_key": keys["scale_key"]}
         if action == "continuous"
-        else {"logits_key": logits_k}
+        else {}
     )
+    if action == "discrete" or mixture:  # the mixture's logits are over its components
+        head_keys["logits_key"] = logits_k
     _check_distinct_keys(
         {
             "observation_key": obs_k,
@@ -766,10 +829,17 @@ def make_policy(
         "action_box": box,
         "loc_key": keys["loc_key"],
         "scale_key": keys["scale_key"],
+        "continuous_head": continuous_head if action == "continuous" else None,
     }
 
     first = _ObservationLayer(obs_dim, hidden, obs_k)
-    if action == "continuous":
+    if mixture:
+        readout = TensorDictModule(
+            MixtureHead(hidden, components, *box),
+            [feat_k],
+            [logits_k, keys["loc_key"], keys["scale_key"]],
+        )
+    elif action == "continuous":
         readout = TensorDictModule(
             _ContinuousHead(hidden, *box), [feat_k], [keys["loc_key"], keys["scale_key"]]
         )

@@ -39,6 +39,26 @@ dimension). And it weighs the action dimensions by ``1 / scale_i^2``, an estimat
 one's residual error, so ``v`` in m/s and ``ω`` in rad/s need no hand-set unit weights,
 which MSE's sum of squares in raw units would impose. MSE is kept for comparison (it has
 no scale; the policy's ``"scale"`` then gets no gradient).
+
+With ``objective="mixture_nll"`` the policy is a mixture of ``K`` diagonal Gaussians
+(``make_policy(..., action="continuous", continuous_head="mixture")``, which writes the
+component ``"logits"`` ``[K]``, ``"loc"`` and ``"scale"`` ``[K, A]``,
+:mod:`memnav_rl.modules.mixture`), and the per-step term is its negative log-likelihood,
+
+    nll_t = -log sum_{k<K} softmax(logits)_k N(a; loc_k, diag(scale_k^2))
+
+computed by a log-sum-exp over the components
+(:func:`~memnav_rl.modules.mixture.mixture_log_prob`). It is again
+``-log mu_theta(a_expert | history)``, now of a distribution that can put its mass on
+each of the expert's modes (drive at ``v_max``, turn in place at ``v = 0``) instead of
+between them; with ``K = 1`` it is exactly the Gaussian NLL above. Its ``"accuracy"`` and
+``"action_error"`` are those of the greedy action, the most probable component's mean.
+
+The objective is named, not inferred from the policy, as for the other objectives: the
+loss reads tensordict keys and works with any module that writes them (a bare
+``TensorDictModule`` as in the example below), and a mixture's ``"loc"`` ``[*B, T, K, A]``
+given to ``"gaussian_nll"`` (or a Gaussian's ``[*B, T, A]`` to ``"mixture_nll"``) is
+refused with a message naming the objective that fits.
 """
 
 from __future__ import annotations
@@ -54,15 +74,20 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
+from memnav_rl.modules.mixture import (
+    diagonal_gaussian_nll,
+    greedy_component_mean,
+    mixture_log_prob,
+)
 from memnav_rl.modules.window_state import unpack_window_state, window_state_layout
 
 __all__ = ["DAGGER_OBJECTIVES", "L2_NORMS", "DAggerLoss"]
 
 _REDUCTIONS = ("window", "step")
-DAGGER_OBJECTIVES = ("cross_entropy", "gaussian_nll", "mse")
+DAGGER_OBJECTIVES = ("cross_entropy", "gaussian_nll", "mse", "mixture_nll")
 """The per-step terms of :class:`DAggerLoss`: the paper's cross-entropy over discrete
-actions, and the Gaussian NLL or mean squared error over continuous ones (module doc)."""
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+actions, and the Gaussian NLL, mean squared error or Gaussian-mixture NLL over continuous
+ones (module doc)."""
 L2_NORMS = ("sum", "half_sum", "mean")
 """How the L2 penalty over the group Θ is normalised (the paper does not say):
 ``"sum"`` λ·Σθ², ``"half_sum"`` ½λ·Σθ², ``"mean"`` λ·Σθ²/|Θ| (the mean over the group's
@@ -85,13 +110,17 @@ class DAggerLoss(LossModule):
     """Cross-entropy of the policy's logits against ``"expert_action"``, plus optional L2.
 
     With ``objective="gaussian_nll"`` or ``"mse"`` the target is a continuous action and
-    the policy's ``"loc"`` (and ``"scale"``) replace the logits (module doc).
+    the policy's ``"loc"`` (and ``"scale"``) replace the logits; with ``"mixture_nll"``
+    the logits are a mixture's component logits, beside its ``"loc"`` and ``"scale"``
+    (module doc).
 
     Args:
         policy: a TensorDictModule writing ``"logits"`` ``[*B, T, A]`` from the window
             (recurrent policies must honour :func:`torchrl.modules.set_recurrent_mode`,
             which this loss switches on); for the continuous objectives ``"loc"``
-            ``[*B, T, A]`` and, for ``"gaussian_nll"``, ``"scale"`` ``[*B, T, A]`` (> 0).
+            ``[*B, T, A]`` and, for ``"gaussian_nll"``, ``"scale"`` ``[*B, T, A]`` (> 0);
+            for ``"mixture_nll"`` ``"logits"`` ``[*B, T, K]``, ``"loc"`` and ``"scale"``
+            ``[*B, T, K, A]``.
 
     Keyword Args:
         l2_lambda: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
@@ -111,10 +140,11 @@ class DAggerLoss(LossModule):
             the learners — the leading batch dimensions) or ``"step"`` (mean over valid
             steps).
         objective: one of :data:`DAGGER_OBJECTIVES`: ``"cross_entropy"`` (default, integer
-            labels ``[*B, T]``), ``"gaussian_nll"`` or ``"mse"`` (float labels
-            ``[*B, T, A]``, e.g. the SE(2) expert's ``(v, ω)``).
+            labels ``[*B, T]``), ``"gaussian_nll"``, ``"mse"`` or ``"mixture_nll"`` (float
+            labels ``[*B, T, A]``, e.g. the SE(2) expert's ``(v, ω)``).
         accuracy_tolerance: continuous objectives only: a step counts as correct for
-            ``"accuracy"`` when ``|loc_i - a_i| <= tol_i`` in every dimension ``i``; a
+            ``"accuracy"`` when ``|loc_i - a_i| <= tol_i`` in every dimension ``i`` (for
+            ``"mixture_nll"``, ``loc`` of the most probable component); a
             float or one per dimension, in the action's units (default 0.1: 0.1 m/s and
             0.1 rad/s for the SE(2) robot).
 
@@ -130,7 +160,8 @@ class DAggerLoss(LossModule):
     ``"accuracy"`` (fraction of valid steps whose argmax equals the expert's action; a
     metric, detached) and ``"num_valid"`` (number of valid steps). Optimise the sum of
     the ``"loss_*"`` entries. The continuous objectives also write ``"action_error"``:
-    the mean ``|loc_i - a_i|`` over valid steps and action dimensions (detached).
+    the mean ``|loc_i - a_i|`` over valid steps and action dimensions (detached; the
+    greedy component's ``loc`` for ``"mixture_nll"``).
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -151,12 +182,15 @@ class DAggerLoss(LossModule):
         """Configurable input keys (``loss.set_keys(expert_action=...)``).
 
         Attributes:
-            logits: the policy's logits. Defaults to ``"logits"``.
+            logits: the policy's logits (a mixture's component logits for
+                ``"mixture_nll"``). Defaults to ``"logits"``.
             expert_action: the expert's label. Defaults to ``"expert_action"``.
             expert_reachable: whether that label is meaningful. Defaults to
                 ``"expert_reachable"``.
-            loc: the continuous policy's mean action. Defaults to ``"loc"``.
-            scale: the continuous policy's standard deviation. Defaults to ``"scale"``.
+            loc: the continuous policy's mean action (each component's, for a mixture).
+                Defaults to ``"loc"``.
+            scale: the continuous policy's standard deviation (each component's).
+                Defaults to ``"scale"``.
         """
 
         logits: NestedKey = "logits"
@@ -221,7 +255,8 @@ class DAggerLoss(LossModule):
 
     @property
     def continuous(self) -> bool:
-        """Whether the objective is over continuous actions (``"gaussian_nll"``, ``"mse"``)."""
+        """Whether the objective is over continuous actions (``"gaussian_nll"``, ``"mse"``,
+        ``"mixture_nll"``)."""
         return self.objective != "cross_entropy"
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -270,37 +305,65 @@ class DAggerLoss(LossModule):
             return total / learners
         return total / valid.sum().clamp_min(1)
 
+    def _required(self, work: TensorDictBase, name: str) -> torch.Tensor:
+        """The policy's output under ``tensor_keys.<name>``, or a ``KeyError`` saying which
+        head writes it."""
+        key = getattr(self.tensor_keys, name)
+        value = work.get(key, default=None)
+        if value is None:
+            head = (
+                "action='continuous', continuous_head='mixture'"
+                if self.objective == "mixture_nll"
+                else "action='continuous'"
+            )
+            raise KeyError(
+                f"objective={self.objective!r} needs the policy to write {key!r} "
+                f"(make_policy(..., {head}) does)"
+            )
+        return value
+
     def _continuous_terms(
         self, work: TensorDictBase, target: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per-step loss ``[*B, T]``, per-step correctness and the summed absolute error."""
-        loc = work.get(self.tensor_keys.loc, default=None)
-        if loc is None:
-            raise KeyError(
-                f"objective={self.objective!r} needs the policy to write {self.tensor_keys.loc!r} "
-                "(make_policy(..., action='continuous') does)"
-            )
-        if loc.shape != target.shape:
-            raise ValueError(
-                f"{self.tensor_keys.loc!r} of shape {tuple(loc.shape)} does not match "
-                f"{self.tensor_keys.expert_action!r} of shape {tuple(target.shape)}"
-            )
-        safe = torch.where(valid.unsqueeze(-1), target.to(loc.dtype), loc.detach())
-        diff = loc - safe
-        if self.objective == "mse":
-            per_step = diff.pow(2).mean(-1)
-        else:
-            scale = work.get(self.tensor_keys.scale, default=None)
-            if scale is None:
-                raise KeyError(
-                    f"objective='gaussian_nll' needs the policy to write "
-                    f"{self.tensor_keys.scale!r} (make_policy(..., action='continuous') does)"
+        """Per-step loss ``[*B, T]``, per-step correctness and the summed absolute error of
+        the policy's point action (``loc``; the greedy component's ``loc`` for a mixture)."""
+        loc = self._required(work, "loc")
+        if self.objective == "mixture_nll":
+            logits = self._required(work, "logits")
+            components = logits.shape[-1] if logits.ndim else 0
+            expected = (*target.shape[:-1], components, target.shape[-1])
+            if logits.shape[:-1] != target.shape[:-1] or loc.shape != expected:
+                raise ValueError(
+                    f"objective='mixture_nll' needs {self.tensor_keys.logits!r} [*B, T, K] and "
+                    f"{self.tensor_keys.loc!r} [*B, T, K, A] for {self.tensor_keys.expert_action!r} "
+                    f"of shape {tuple(target.shape)}, got {tuple(logits.shape)} and "
+                    f"{tuple(loc.shape)} (a single Gaussian's loc goes with 'gaussian_nll')"
                 )
-            scale = scale.expand_as(loc)
-            per_step = (
-                0.5 * (diff / scale).pow(2) + scale.log() + _HALF_LOG_2PI
-            ).sum(-1)
+            point = greedy_component_mean(logits, loc)
+        else:
+            if loc.shape != target.shape:
+                hint = (
+                    " (a mixture head's per-component loc goes with objective='mixture_nll')"
+                    if loc.ndim == target.ndim + 1
+                    else ""
+                )
+                raise ValueError(
+                    f"{self.tensor_keys.loc!r} of shape {tuple(loc.shape)} does not match "
+                    f"{self.tensor_keys.expert_action!r} of shape {tuple(target.shape)}{hint}"
+                )
+            point = loc
+        # invalid steps score the policy's own point action: finite, and masked out anyway
+        safe = torch.where(valid.unsqueeze(-1), target.to(loc.dtype), point.detach())
+        if self.objective == "mse":
+            per_step = (loc - safe).pow(2).mean(-1)
+        elif self.objective == "gaussian_nll":
+            scale = self._required(work, "scale").expand_as(loc)
+            per_step = diagonal_gaussian_nll(safe, loc, scale)
+        else:
+            scale = self._required(work, "scale").expand_as(loc)
+            per_step = -mixture_log_prob(logits, loc, scale, safe)
         with torch.no_grad():
+            diff = point - safe
             tol = torch.as_tensor(self.accuracy_tolerance, dtype=loc.dtype, device=loc.device)
             close = (diff.abs() <= tol).all(-1) & valid
             abs_error = torch.where(valid.unsqueeze(-1), diff.abs(), torch.zeros_like(diff)).sum()
@@ -319,7 +382,7 @@ class DAggerLoss(LossModule):
         elif target.dtype not in (torch.int64, torch.int32):
             raise TypeError(
                 f"{self.tensor_keys.expert_action!r} must hold integer actions, got {target.dtype}"
-                " (continuous labels need objective='gaussian_nll' or 'mse')"
+                " (continuous labels need objective='gaussian_nll', 'mse' or 'mixture_nll')"
             )
         valid = self.valid_mask(tensordict)
         drop = [self.tensor_keys.logits, self.tensor_keys.loc, self.tensor_keys.scale, "action"]
