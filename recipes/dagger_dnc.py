@@ -73,6 +73,7 @@ def _checked(cfg: DictConfig) -> ModuleType:
         env = ENVS[utils.check_choice("env.name", cfg.env.get("name", "grid"), tuple(ENVS))]
         utils.check_config(cfg)
         env.check_env(cfg.env)
+        env.loss_kwargs(cfg.env, cfg.loss)  # loss.continuous fits the head env.* picks
     except utils.ConfigError as err:
         _fail(str(err), err)
     return env

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase, TransformedEnv
 from utils import (  # recipes/utils.py: the checks and the map filter every env shares
+    ConfigError,
     check_choice,
     check_int,
     check_kind,
@@ -32,18 +33,23 @@ from memnav_rl.envs import KINDS, MapSpec, SE2NavEnv
 from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
 from memnav_rl.evaluation import SE2Validation, evaluate_se2, se2_eval_set
 from memnav_rl.experts import SE2Expert
+from memnav_rl.modules import CONTINUOUS_HEADS, MIXTURE_COMPONENTS
 
 ACTIONS = ("primitives", "continuous")
 #: ``SE2NavEnv``'s start headings: towards the goal, or drawn uniformly.
 START_HEADINGS = ("goal", "random")
 #: ``loss.continuous``: the objectives of the ``(v, ω)`` head.
 CONTINUOUS_OBJECTIVES = ("gaussian_nll", "mse")
+#: ``loss.continuous`` per ``env.continuous_head``; ``null`` takes the first, the head's
+#: own negative log-likelihood.
+HEAD_OBJECTIVES = {"gaussian": CONTINUOUS_OBJECTIVES, "mixture": ("mixture_nll",)}
 #: The ``env`` keys passed to ``SE2NavEnv`` as they are.
 ENV_KEYS = ("dt", "v_max", "w_max", "robot_radius", "goal_radius", "start_heading")
 
-__all__ = ["ACTIONS", "ENV_KEYS", "KINDS", "action_of", "check_env", "env_kwargs", "label_key",
-           "loss_kwargs", "make_env", "make_evaluator", "make_validator", "maps_of",
-           "policy_kwargs", "save_result"]
+__all__ = ["ACTIONS", "CONTINUOUS_HEADS", "ENV_KEYS", "HEAD_OBJECTIVES", "KINDS", "action_of",
+           "check_env", "continuous_head_of", "env_kwargs", "label_key", "loss_kwargs",
+           "make_env", "make_evaluator", "make_validator", "maps_of", "policy_kwargs",
+           "save_result"]
 
 
 def action_of(env_cfg: Mapping[str, Any]) -> str:
@@ -54,9 +60,19 @@ def action_of(env_cfg: Mapping[str, Any]) -> str:
     return action
 
 
+def continuous_head_of(env_cfg: Mapping[str, Any]) -> str:
+    """``env.continuous_head``, checked: ``"gaussian"`` (default) or ``"mixture"`` (the
+    ``(v, ω)`` head of ``env.action=continuous``)."""
+    return check_choice("env.continuous_head", env_cfg.get("continuous_head", "gaussian"),
+                        CONTINUOUS_HEADS)
+
+
 def check_env(env_cfg: Mapping[str, Any]) -> None:
     """Check the ``env=se2`` section (``recipes/config/env/se2.yaml``)."""
     check_choice("env.action", env_cfg.get("action", "primitives"), ACTIONS)
+    continuous_head_of(env_cfg)
+    if env_cfg.get("components") is not None:
+        check_int("env.components", env_cfg["components"])
     check_seed("env.seed", env_cfg.get("seed", 0))
     for key in ("train_maps", "val_maps"):
         check_map_set(f"env.{key}", env_cfg.get(key, "train"))
@@ -107,28 +123,50 @@ def policy_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
     """``make_policy`` arguments the env fixes: the observation width and the action head.
 
     Primitives: ``num_actions`` = the number of primitives (a categorical head).
-    Continuous: a 2-d ``(v, ω)`` head on the env's box ``[0, v_max] x [−w_max, w_max]``.
+    Continuous: a 2-d ``(v, ω)`` head on the env's box ``[0, v_max] x [−w_max, w_max]``:
+    one Gaussian, or with ``env.continuous_head=mixture`` a mixture of ``env.components``
+    Gaussians (default 5).
+
+    >>> policy_kwargs({"action": "continuous", "continuous_head": "mixture", "components": 3})[
+    ...     "components"]
+    3
     """
     probe = SE2NavEnv([MapSpec("cul_de_sac", 2, 0)], batch_size=[1], **env_kwargs(env_cfg))
     obs_dim = int(probe.observation_spec["observation"].shape[-1])
     if action_of(env_cfg) == "primitives":
         return {"obs_dim": obs_dim, "num_actions": len(DEFAULT_PRIMITIVES)}
-    return {
+    kwargs = {
         "obs_dim": obs_dim,
         "num_actions": 2,
         "action": "continuous",
         "action_low": [0.0, -probe.w_max],
         "action_high": [probe.v_max, probe.w_max],
     }
+    if continuous_head_of(env_cfg) == "mixture":
+        kwargs["continuous_head"] = "mixture"
+        kwargs["components"] = int(env_cfg.get("components") or MIXTURE_COMPONENTS)
+    return kwargs
 
 
 def loss_kwargs(env_cfg: Mapping[str, Any], loss_cfg: Mapping[str, Any]) -> dict[str, Any]:
     """``DAggerLoss`` arguments for the env's action: the objective (cross-entropy on the
-    primitives, ``loss.continuous`` on ``(v, ω)``)."""
+    primitives, ``loss.continuous`` on ``(v, ω)``: one of :data:`HEAD_OBJECTIVES` of
+    ``env.continuous_head``, null for the head's own negative log-likelihood).
+
+    >>> loss_kwargs({"action": "continuous", "continuous_head": "mixture"}, {})
+    {'objective': 'mixture_nll'}
+    """
     if action_of(env_cfg) == "primitives":
         return {"objective": "cross_entropy"}
-    objective = str(loss_cfg.get("continuous") or "gaussian_nll")
-    return {"objective": check_choice("loss.continuous", objective, CONTINUOUS_OBJECTIVES)}
+    head = continuous_head_of(env_cfg)
+    allowed = HEAD_OBJECTIVES[head]
+    objective = loss_cfg.get("continuous") or allowed[0]
+    if head == "gaussian":
+        return {"objective": check_choice("loss.continuous", objective, allowed)}
+    if objective not in allowed:  # say why: the accepted objectives depend on the head
+        raise ConfigError("loss.continuous", objective,
+                          f"one of {allowed} or null with env.continuous_head={head!r}")
+    return {"objective": objective}
 
 
 def label_key(env_cfg: Mapping[str, Any]) -> str:

@@ -35,6 +35,20 @@ def test_a_bad_config_value_is_one_line_naming_the_key_and_exit_code_2(tmp_path,
     assert not (tmp_path / "runs").exists()  # refused before any work: no run folder
 
 
+@pytest.mark.parametrize("overrides, message", [
+    (["env.continuous_head=gmm"], "env.continuous_head must be one of ('gaussian', 'mixture'), got 'gmm'"),
+    (["env.components=0"], "env.components must be an int >= 1, got 0"),
+    (["env.continuous_head=mixture", "loss.continuous=mse"],
+     "loss.continuous must be one of ('mixture_nll',) or null with env.continuous_head='mixture', "
+     "got 'mse'"),
+])
+def test_a_bad_se2_head_value_is_one_line_and_exit_code_2(tmp_path, overrides, message):
+    out = _refused(tmp_path, "env=se2", "env.action=continuous", *overrides)
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert out.stderr.splitlines() == [f"dagger_dnc.py: error: {message}"]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_settings_that_clash_are_one_line_too(tmp_path):
     # dnc_reg has an L2 group; decoupled weight decay on it needs Adam
     out = _refused(tmp_path, "optim.name=rmsprop", "loss.l2_norm=decoupled")

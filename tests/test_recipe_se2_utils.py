@@ -20,6 +20,34 @@ def test_policy_and_loss_follow_the_action_interface():
     assert se2_utils.label_key(cont) == "expert_action"
 
 
+def test_the_mixture_head_is_a_config_key_with_its_own_objective():
+    from memnav_rl.modules import make_policy
+    from memnav_rl.objectives import DAggerLoss
+
+    mixture = {"action": "continuous", "continuous_head": "mixture", "components": 3}
+    kw = se2_utils.policy_kwargs(mixture)
+    assert kw["continuous_head"] == "mixture" and kw["components"] == 3
+    assert kw["action_high"] == [1.0, 1.5707963267948966]
+    policy = make_policy("ff", hidden=8, **kw)
+    assert policy.config["components"] == 3 and policy.continuous_head == "mixture"
+    assert se2_utils.policy_kwargs({**mixture, "components": None})["components"] == 5
+    assert se2_utils.loss_kwargs(mixture, {}) == {"objective": "mixture_nll"}
+    assert se2_utils.loss_kwargs(mixture, {"continuous": None}) == {"objective": "mixture_nll"}
+    DAggerLoss(policy, **se2_utils.loss_kwargs(mixture, {}))
+    # the Gaussian head stays the default, with the objectives it had
+    assert "continuous_head" not in se2_utils.policy_kwargs({"action": "continuous"})
+    assert se2_utils.loss_kwargs({"action": "continuous", "continuous_head": "gaussian"},
+                                 {"continuous": None}) == {"objective": "gaussian_nll"}
+    with pytest.raises(ValueError, match=r"env.continuous_head must be one of \('gaussian', 'mixture'\), got 'gmm'"):
+        se2_utils.check_env({"continuous_head": "gmm"})
+    with pytest.raises(ValueError, match=r"env.components must be an int >= 1, got 0"):
+        se2_utils.check_env({"components": 0})
+    with pytest.raises(ValueError, match=r"loss.continuous must be one of \('mixture_nll',\) or null "
+                                         r"with env.continuous_head='mixture', got 'mse'"):
+        se2_utils.loss_kwargs(mixture, {"continuous": "mse"})
+    se2_utils.check_env({"action": "continuous", **mixture})
+
+
 def test_maps_filter_by_kind_and_stride_and_the_env_uses_them():
     culs = se2_utils.maps_of("train", "cul_de_sac")
     assert culs == [m for m in map_set("train") if m.kind == "cul_de_sac"] and len(culs) == 40

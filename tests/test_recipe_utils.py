@@ -134,6 +134,7 @@ def _check(cfg):
     ("preset=paper",),
     ("env=se2",),
     ("env=se2", "env.action=continuous", "loss.continuous=mse", "env.train_kind=cul_de_sac"),
+    ("env=se2", "env.action=continuous", "env.continuous_head=mixture", "env.components=3"),
     # the overrides the study's runs pass
     ("model.arch=lstm", "env.seed=3", "loss.l2_lambda=0.1", "loss.l2_norm=sum", "logger.log_dir=x",
      "logger.exp_name=y", "logger.progress_bar=false", "eval.enabled=false", "+resume=last.pt",

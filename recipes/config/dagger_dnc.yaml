@@ -40,7 +40,8 @@ loss:
   l2_group: auto           # auto: the policy's own group (dnc_reg) | lstm: the LSTM layer (lstm arch)
   mask_unreachable: true
   reduction: window        # window: sum over each learner's j_max steps (Alg. 1) | step: mean
-  continuous: gaussian_nll  # env=se2 env.action=continuous: gaussian_nll | mse
+  continuous: null         # env=se2 env.action=continuous: null (the head's own NLL: gaussian_nll,
+                           # or mixture_nll for env.continuous_head=mixture) | gaussian_nll | mse
   beta:                    # expert share of the acting policy, linear in frames
     start: 1.0             # the expert drives first, so episodes reach the U's far end
     end: 0.0               # ... then only the policy acts (the paper's beta = 0)

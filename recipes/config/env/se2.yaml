@@ -4,6 +4,10 @@
 name: se2
 action: primitives       # primitives: Categorical(7) motion primitives, cross-entropy DAgger
                          # continuous: (v, omega) in a Bounded box, loss.continuous objective
+continuous_head: gaussian  # env.action=continuous: gaussian (one N(loc, scale^2), the mean can
+                         # fall between the expert's modes) | mixture (components Gaussians,
+                         # greedy = the most probable one's mean; loss mixture_nll)
+components: 5            # the mixture's K (continuous_head=mixture only)
 train_maps: train        # the same MapSpecs as the grid env
 train_kind: null         # null: both kinds | cul_de_sac | parallel_walls (training and validation)
 eval_kind: null          # the final evaluation on one kind only (null: both)
