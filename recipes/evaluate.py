@@ -263,12 +263,13 @@ def _markdown(results: dict[str, dict[str, EvalResult]], timings: dict[str, floa
             f"{PAPER_SOURCE[set_name]}, not our results.",
             "",
         ]
-    parts += [
-        "Wall-clock seconds per evaluation: "
-        + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
-        "",
-    ]
-    return "\n".join(parts)
+    return "\n".join([*parts, _timings_line(timings), ""])
+
+
+def _timings_line(timings: dict[str, float]) -> str:
+    return "Wall-clock seconds per evaluation: " + ", ".join(
+        f"{k} {v:.1f}" for k, v in timings.items()
+    )
 
 
 def _pictures(
@@ -319,12 +320,7 @@ def _se2_markdown(
             "the policy's own trajectory, the mean of the episodes' shares.",
             "",
         ]
-    parts += [
-        "Wall-clock seconds per evaluation: "
-        + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
-        "",
-    ]
-    return "\n".join(parts)
+    return "\n".join([*parts, _timings_line(timings), ""])
 
 
 def _main_se2(
