@@ -32,12 +32,14 @@ from utils import (  # recipes/utils.py: the checks and the map filter every env
 from memnav_rl.envs import KINDS, MapSpec, SE2NavEnv
 from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
 from memnav_rl.evaluation import SE2Validation, evaluate_se2, se2_eval_set
-from memnav_rl.experts import SE2Expert
+from memnav_rl.experts import SE2Expert, SE2LatticeExpert
 from memnav_rl.modules import CONTINUOUS_HEADS, MIXTURE_COMPONENTS
 
 ACTIONS = ("primitives", "continuous")
 #: ``SE2NavEnv``'s start headings: towards the goal, or drawn uniformly.
 START_HEADINGS = ("goal", "random")
+#: ``env.expert``: the teacher whose labels the policy imitates while training.
+EXPERTS = {"pursuit": SE2Expert, "lattice": SE2LatticeExpert}
 #: ``loss.continuous``: the objectives of the ``(v, ω)`` head.
 CONTINUOUS_OBJECTIVES = ("gaussian_nll", "mse")
 #: ``loss.continuous`` per ``env.continuous_head``; ``null`` takes the first, the head's
@@ -85,6 +87,7 @@ def check_env(env_cfg: Mapping[str, Any]) -> None:
         check_number(f"env.{key}", env_cfg.get(key), optional=True)
     if env_cfg.get("start_heading") is not None:
         check_choice("env.start_heading", env_cfg["start_heading"], START_HEADINGS)
+    check_choice("env.expert", env_cfg.get("expert", "pursuit"), tuple(EXPERTS))
 
 
 def env_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
@@ -99,14 +102,16 @@ def maps_of(name: str, kind: str | None = None, stride: int = 1) -> list[MapSpec
 
 
 def _build_env(maps: list[MapSpec], batch_size: int, max_steps: int, action: str,
-               seed: int | None, kwargs: dict[str, Any]) -> EnvBase:
+               seed: int | None, kwargs: dict[str, Any], expert: str = "pursuit") -> EnvBase:
     env = SE2NavEnv(maps, batch_size=[batch_size], max_steps=max_steps, action=action,
                     seed=seed, **kwargs)
-    return TransformedEnv(env, SE2Expert())
+    return TransformedEnv(env, EXPERTS[expert]())
 
 
 def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
-    """A picklable factory of one worker's env: ``SE2NavEnv`` on the training maps + expert.
+    """A picklable factory of one worker's env: ``SE2NavEnv`` on the training maps + the
+    expert of ``env.expert`` (``pursuit``: :class:`SE2Expert`; ``lattice``:
+    :class:`SE2LatticeExpert`, which plans in the primitives).
 
     >>> env = make_env({"train_maps": "train", "envs_per_worker": 2, "max_steps": 50})()
     >>> sorted(k for k in env.reset().keys() if k.startswith("expert"))
@@ -116,6 +121,7 @@ def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
     return functools.partial(
         _build_env, maps, int(env_cfg.get("envs_per_worker", 16)),
         int(env_cfg.get("max_steps", 400)), action_of(env_cfg), None, env_kwargs(env_cfg),
+        str(env_cfg.get("expert", "pursuit")),
     )
 
 

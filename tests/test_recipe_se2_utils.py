@@ -71,3 +71,30 @@ def test_bad_settings_name_the_key():
         se2_utils.check_env({"start_heading": "north"})
     with pytest.raises(ValueError, match=r"env.v_max must be a finite number > 0 or null, got 0"):
         se2_utils.check_env({"v_max": 0})
+    with pytest.raises(ValueError, match=r"env.expert must be one of \('pursuit', 'lattice'\), got 'astar'"):
+        se2_utils.check_env({"expert": "astar"})
+
+
+@pytest.mark.parametrize("expert", ["pursuit", "lattice"])
+def test_env_expert_picks_the_teacher_whose_labels_the_workers_write(expert):
+    import torch
+    from torchrl.envs import TransformedEnv
+
+    from memnav_rl.envs import SE2NavEnv
+    from memnav_rl.experts import SE2Expert, SE2LatticeExpert
+
+    cfg = {"train_kind": "cul_de_sac", "envs_per_worker": 3, "max_steps": 40}
+    env = se2_utils.make_env({**cfg, "expert": expert} if expert == "lattice" else cfg)()
+    teacher = {"pursuit": SE2Expert, "lattice": SE2LatticeExpert}[expert]
+    assert type(env.transform) is teacher
+    # the same labels as that expert on its own env, step for step under a fixed driver
+    ref = TransformedEnv(SE2NavEnv(se2_utils.maps_of("train", "cul_de_sac"), batch_size=[3],
+                                   max_steps=40, action="primitives"), teacher())
+    for e in (env, ref):
+        e.set_seed(5)
+    a, b = env.reset(), ref.reset()
+    actions = torch.randint(7, (12, 3), generator=torch.Generator().manual_seed(2))
+    for t in range(12):
+        assert torch.equal(a["expert_primitive"], b["expert_primitive"]), t
+        a = env.step(a.set("action", actions[t]))["next"]
+        b = ref.step(b.set("action", actions[t]))["next"]

@@ -8,6 +8,8 @@ continuous_head: gaussian  # env.action=continuous: gaussian (one N(loc, scale^2
                          # fall between the expert's modes) | mixture (components Gaussians,
                          # greedy = the most probable one's mean; loss mixture_nll)
 components: 5            # the mixture's K (continuous_head=mixture only)
+expert: pursuit          # the teacher of training: pursuit (SE2Expert, pure pursuit along the
+                         # A* path) | lattice (SE2LatticeExpert, plans in the primitives)
 train_maps: train        # the same MapSpecs as the grid env
 train_kind: null         # null: both kinds | cul_de_sac | parallel_walls (training and validation)
 eval_kind: null          # the final evaluation on one kind only (null: both)
