@@ -55,3 +55,56 @@ def test_a_beta_outside_zero_one_is_refused_with_the_value():
         ExpertMixing(_constant_policy(0), beta=1.5)
     with pytest.raises(TypeError, match="returned nan"):
         ExpertMixing(_constant_policy(0), beta=float("nan"))
+
+
+def test_the_defaults_are_the_documented_ones():
+    """``LinearBeta()`` runs from the expert alone (1.0) to the policy alone (0.0) within
+    one frame; ``ExpertMixing(policy)`` is the paper's beta = 0 (the expert never acts)."""
+    beta = LinearBeta()
+    assert (beta.start, beta.end, beta.frames_to_end) == (1.0, 0.0, 1)
+    assert [beta(0), beta(1), beta(9)] == [1.0, 0.0, 0.0]
+    mix = ExpertMixing(_constant_policy(2))
+    assert float(mix.beta) == 0.0
+    td = TensorDict({"observation": torch.zeros(4, 3), "expert_action": torch.ones(4, dtype=torch.long)}, [4])
+    assert mix(td)["action"].tolist() == [2] * 4
+
+
+def test_one_frame_is_the_shortest_schedule_and_each_bound_is_named():
+    assert LinearBeta(0.0, 0.0, 1)(0) == 0.0  # the paper's schedule is accepted
+    with pytest.raises(ValueError, match="frames_to_end must be >= 1, got 0"):
+        LinearBeta(1.0, 0.0, 0)
+    with pytest.raises(ValueError, match=r"end must lie in \[0, 1\], got 1.5"):
+        LinearBeta(0.0, 1.5, 1)
+    with pytest.raises(TypeError, match="end must be a float in"):
+        LinearBeta(0.0, "0.5", 1)
+
+
+def test_a_bool_or_a_string_beta_is_refused_as_a_type():
+    with pytest.raises(TypeError, match="the beta schedule returned True at frames=0"):
+        ExpertMixing(_constant_policy(0), beta=True)
+    with pytest.raises(TypeError, match=r"the beta schedule returned '0\.5' at frames=0"):
+        ExpertMixing(_constant_policy(0), beta="0.5")
+
+
+def test_beta_zero_draws_no_random_number():
+    """beta = 0 (the paper) leaves the random stream as a plain policy would: the mixture
+    draws nothing, so a run with mixing off is the run without it."""
+    mix = ExpertMixing(_constant_policy(1), beta=0.0)
+    td = TensorDict({"observation": torch.zeros(6, 3), "expert_action": torch.zeros(6, dtype=torch.long)}, [6])
+    torch.manual_seed(3)
+    mix(td)
+    after = torch.rand(1)
+    torch.manual_seed(3)
+    assert torch.equal(after, torch.rand(1))
+
+
+def test_the_version_stamp_is_int64_and_a_continuous_expert_keeps_the_policy_dtype():
+    """A continuous action ``[B, A]`` is replaced whole by the expert's, in the policy's
+    dtype (a float64 label does not turn the action into float64)."""
+    net = TensorDictModule(lambda x: torch.full((x.shape[0], 2), -1.0), ["observation"], ["action"])
+    mix = ExpertMixing(net, beta=1.0)
+    expert = torch.tensor([[0.25, 0.5], [1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+    out = mix(TensorDict({"observation": torch.zeros(3, 3), "expert_action": expert}, [3]))
+    assert out["action"].dtype == torch.float32
+    assert out["action"].tolist() == expert.tolist()
+    assert out["policy_version"].dtype == torch.int64 and out["expert_acted"].all()
