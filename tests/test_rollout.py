@@ -4,22 +4,27 @@ rollout loop under validation, ``evaluate`` and ``evaluate_se2``, and its accura
 import ast
 import functools
 import math
+import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import memnav_rl
+from memnav_rl._rollout import _missing_in_keys
 from memnav_rl.envs import GridNavEnv, MapSpec
 from memnav_rl.evaluation import SE2Validation, eval_set, evaluate, evaluate_se2
 from memnav_rl.evaluation.rollout import (
     Rollout,
     accuracy_episodes,
     accuracy_steps,
+    episode_accuracy,
     rollout_episodes,
 )
 from memnav_rl.experts import AStarExpert, ExpertPolicy
@@ -252,3 +257,130 @@ def test_the_primitive_sits_below_every_wing_and_the_trainers_do_not_import_eval
     assert not [n for n in imports(root / "_rollout.py") if n.startswith("memnav_rl")]
     for path in (root / "trainers").glob("*.py"):
         assert not [n for n in imports(path) if n.startswith("memnav_rl.evaluation")], path
+
+
+def _outcome(last_reward):
+    return "success" if last_reward > 0 else "collision" if last_reward < 0 else "truncated"
+
+
+def test_success_collision_and_truncation_match_independent_runs():
+    """Each episode's outcome and length equal those of TorchRL's own ``env.rollout`` of
+    its map alone: the goal (+1) is a success, a wall (-1) a collision, neither within the
+    limit a truncation; the three are exclusive. The walker reaches the goal in 12 steps
+    on the first map, so a limit of 10 truncates it; each outcome occurs."""
+    policy, outcomes = _script(), set()
+    for max_steps in (MAX_STEPS, 10):
+        with torch.no_grad():
+            run = rollout_episodes(_env(MAPS, max_steps), policy, max_steps)
+        expected, lengths = [], []
+        for spec in MAPS:
+            actions, _, _, last_reward = _alone(spec, policy, max_steps)
+            expected.append(_outcome(last_reward))
+            lengths.append(len(actions))
+        flags = np.stack([run.success, run.collision, run.truncated], 1)
+        assert flags.sum(1).tolist() == [1] * len(MAPS)
+        assert [("success", "collision", "truncated")[int(np.argmax(row))] for row in flags] == expected
+        assert run.steps.tolist() == lengths
+        outcomes |= set(expected)
+    assert outcomes == {"success", "collision", "truncated"}
+
+
+class _NestedOutputs(TensorDictModuleBase):
+    """The scripted walker, also writing a sub-tensordict two levels deep under a tuple key
+    (``("aux", "memo")``: ``"t"`` and ``("inner", "u")``), one under a plain key
+    (``"flat"``) and declaring an output it never writes."""
+
+    def __init__(self):
+        super().__init__()
+        self.script = _Script([1, 1, 2, 0, 1, 3, 1])
+        self.in_keys = ["step_count"]
+        self.out_keys = ["action", ("aux", "memo"), "flat", "never_written"]
+
+    def forward(self, td):
+        t = td.get("step_count").reshape(-1)
+        td.set("action", self.script(t))
+        memo = TensorDict({"t": t.clone(), ("inner", "u"): 2 * t + 1}, batch_size=td.batch_size)
+        td.set(("aux", "memo"), memo)
+        td.set("flat", TensorDict({"v": t + 5}, batch_size=td.batch_size))
+        return td
+
+
+def _plain_walker(td):
+    """A plain callable (no ``in_keys`` / ``out_keys``) writing a nested output."""
+    t = td.get("step_count").reshape(-1)
+    td.set("action", _Script([1, 1, 2, 0, 1, 3, 1])(t))
+    td.set(("aux", "t"), 3 * t)
+    return td
+
+
+@pytest.mark.parametrize("policy, keys", [
+    (_NestedOutputs(),
+     ["action", ("aux", "memo", "t"), ("aux", "memo", "inner", "u"), ("flat", "v")]),
+    (_plain_walker, ["action", ("aux", "t")]),
+])
+def test_calling_the_policy_on_the_running_envs_only_changes_nothing(policy, keys):
+    """``active_only`` (the policy sees the running envs only, its outputs are scattered
+    back) gives the rollout of the plain loop, and every output of every running env at
+    every step is the same, nested outputs included."""
+    runs, seen = [], []
+    for active_only in (False, True):
+        trace = []
+
+        def record(td, active, trace=trace):
+            trace.append([td.get(k)[active].clone() for k in keys])
+
+        with torch.no_grad():
+            runs.append(rollout_episodes(_env(MAPS, MAX_STEPS), policy, MAX_STEPS,
+                                         on_step=record, active_only=active_only))
+        seen.append(trace)
+    for field in Rollout.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(runs[0], field), getattr(runs[1], field))
+    assert len(set(runs[0].steps.tolist())) > 2  # episodes end at different steps
+    assert len(seen[0]) == len(seen[1]) == runs[0].steps.max()
+    for step_plain, step_active in zip(*seen):
+        for a, b in zip(step_plain, step_active):
+            assert torch.equal(a, b)
+
+
+def test_a_policy_reading_a_key_the_env_lacks_is_refused_with_its_name():
+    reads = TensorDictModule(lambda o, x: torch.zeros(o.shape[0], dtype=torch.int64),
+                             ["observation", "not_a_key"], ["action"])
+    with pytest.raises(ValueError, match=r"policy reads keys the env does not provide: \['not_a_key'\]"):
+        rollout_episodes(_env(PAPER_MAPS[:1], 10), reads, 10)
+
+
+def test_the_key_check_reads_nested_keys_and_one_element_tuples():
+    td = TensorDict({"observation": torch.zeros(2, 3), "aux": {"memo": torch.zeros(2)}}, [2])
+
+    def reading(*keys):
+        return SimpleNamespace(in_keys=list(keys))
+
+    assert _missing_in_keys(reading(("observation",), ("aux", "memo"), "aux"), td) == []
+    assert _missing_in_keys(reading("observation", ("aux", "gone"), "lidar"), td) == [
+        ("aux", "gone"), "lidar"]
+    assert _missing_in_keys(lambda td: td, td) == []  # a plain callable declares nothing
+
+
+def test_an_env_without_the_reachability_key_counts_every_running_step():
+    env = GridNavEnv(MAPS, batch_size=[len(MAPS)], max_steps=MAX_STEPS, seed=0, sampling="cycle")
+    with torch.no_grad():
+        run = rollout_episodes(env, _script(), MAX_STEPS,
+                               agree=lambda td: td.get("action").reshape(-1) == 1)
+    assert run.scored_steps.tolist() == run.steps.tolist()
+    # agreement = the steps whose action was 1: the script's 1s up to each episode's end
+    script = np.array([1, 1, 2, 0, 1, 3, 1])
+    ones = [int((script[np.minimum(np.arange(n), len(script) - 1)] == 1).sum()) for n in run.steps]
+    assert run.agree_steps.tolist() == ones
+
+
+def test_one_counted_step_is_an_accuracy_and_no_count_warns():
+    """A single counted step is enough for an accuracy (1/1, 0/1); an episode with none is
+    NaN without numpy's division or empty-mean warnings."""
+    assert accuracy_steps([1], [1]) == 1.0 and accuracy_steps([0, 0], [0, 1]) == 0.0
+    np.testing.assert_array_equal(episode_accuracy([1, 0, 0], [1, 1, 0]), [1.0, 0.0, np.nan])
+    assert accuracy_episodes([1, 0], [1, 0]) == 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert math.isnan(accuracy_episodes([0, 0], [0, 0]))
+        assert np.isnan(episode_accuracy([0], [0])).all()
+        assert math.isnan(accuracy_steps([0], [0]))
