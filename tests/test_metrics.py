@@ -7,11 +7,12 @@ import pytest
 import torch
 from reference import bfs_length, toward_goal_action
 from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.envs import MAX_RANGE, MapSpec
 from memnav_rl.evaluation.eval_sets import extrapolation_set, interpolation_set
 from memnav_rl.evaluation.metrics import evaluate
-from memnav_rl.evaluation.results import EvalResult
+from memnav_rl.evaluation.results import EPISODE_FIELDS, EvalResult
 from memnav_rl.experts import ExpertPolicy
 
 # (d_row, d_col) of the actions: down, right, up, left.
@@ -321,13 +322,112 @@ def test_policy_writing_bad_actions_is_rejected():
         (dict(maps=[]), ValueError, "maps"),
         (dict(maps="interp"), TypeError, "maps"),
         (dict(maps=[1, 2]), TypeError, "MapSpec"),
-        (dict(max_steps=0), ValueError, "max_steps"),
-        (dict(max_steps=2.5), ValueError, "max_steps"),
-        (dict(max_steps=True), ValueError, "max_steps"),
-        (dict(batch_size=0), ValueError, "batch_size"),
+        (dict(maps={HAND_MAPS[0]}), TypeError, "maps must be a non-empty sequence"),
+        (dict(max_steps=0), ValueError, "^max_steps must be an int >= 1, got 0"),
+        (dict(max_steps=2.5), ValueError, "^max_steps must be"),
+        (dict(max_steps=True), ValueError, "^max_steps must be"),
+        (dict(batch_size=0), ValueError, "^batch_size must be None or an int >= 1, got 0"),
+        (dict(seed=True), ValueError, "seed must be an int, got True"),
     ],
 )
 def test_invalid_arguments(kwargs, err, match):
     args = dict(policy=toward_goal_policy(), maps=HAND_MAPS, max_steps=10) | kwargs
     with pytest.raises(err, match=match):
         evaluate(**args)
+
+
+def test_the_policy_check_and_the_action_check_say_what_is_wrong():
+    """The policy's declared outputs are checked before any step, and a written action of
+    the wrong shape or range is refused by evaluate itself (not later by the env)."""
+    logits_only = TensorDictModule(
+        lambda obs: torch.zeros(obs.shape[0], 4), in_keys=["observation"], out_keys=["logits"]
+    )
+    with pytest.raises(ValueError, match=r"its out_keys are \['logits'\]"):
+        evaluate(logits_only, HAND_MAPS, 10)
+    for value in (-1, 4):
+        bad = TensorDictModule(lambda obs, v=value: torch.full((obs.shape[0],), v),
+                               in_keys=["observation"], out_keys=["action"])
+        with pytest.raises(ValueError, match=rf"policy's 'action' must lie in 0\.\.3, got \[{value}"):
+            evaluate(bad, HAND_MAPS, 10)
+    wide = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], 2, dtype=torch.long),
+                            in_keys=["observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match=r"integer tensor of shape \[4\].*shape \(4, 2\)"):
+        evaluate(wide, HAND_MAPS, 10)
+
+
+def test_a_plain_callable_is_a_policy():
+    """A function ``td -> td`` (no in_keys / out_keys to check) is evaluated as the module."""
+
+    def act(td):
+        td.set("action", toward_goal_action(td.get("position"), td.get("goal")))
+        return td
+
+    assert evaluate(act, HAND_MAPS, 200).episodes == evaluate(toward_goal_policy(), HAND_MAPS, 200).episodes
+
+
+def test_rows_results_and_trajectories_carry_every_field():
+    """Every row holds the fields of EPISODE_FIELDS with the map's own values, the result
+    its step limit and label, and each trajectory (also across chunks) its reachability."""
+    result = evaluate(toward_goal_policy(), HAND_MAPS, 200, label="toward")
+    assert (result.max_steps, result.label, len(result.trajectories)) == (200, "toward", 4)
+    for i, (spec, e, tr) in enumerate(zip(HAND_MAPS, result.episodes, result.trajectories)):
+        assert set(e) == {*EPISODE_FIELDS, "scored_steps"}  # not a CSV column (results.py)
+        assert (e["index"], e["width"], e["expert_success"]) == (i, spec.width, True)
+        assert e["scored_steps"] == e["steps"]  # a paper map: the expert always has a path
+        assert tr.expert_reachable.dtype == bool and tr.expert_reachable.tolist() == [True] * e["steps"]
+    chunked = evaluate(toward_goal_policy(), HAND_MAPS, 200, batch_size=3)
+    for a, b in zip(result.trajectories, chunked.trajectories, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.expert_reachable, b.expert_reachable)
+
+
+class _WalledGoal(MapSpec):
+    """A paper map with a wall across it one cell before the goal: once the expert's scans
+    show the whole wall it has no path, and those steps do not count."""
+
+    def build_canonical(self):
+        grid, start, goal = super().build_canonical()
+        grid[:, goal[1] - 1] = True
+        return grid, start, goal
+
+
+def test_steps_without_an_expert_path_are_recorded_and_not_counted():
+    maps = [_WalledGoal("parallel_walls", 4, 0), MapSpec("parallel_walls", 3, 0)]
+    result = evaluate(ExpertPolicy(), maps, 60)
+    walled, open_ = result.trajectories
+    assert 0 < walled.expert_reachable.sum() < len(walled.actions)
+    assert open_.expert_reachable.all()
+    for e, tr in zip(result.episodes, result.trajectories):
+        assert e["scored_steps"] == int(tr.expert_reachable.sum())
+        assert e["agree_steps"] == int(((tr.actions == tr.expert_actions) & tr.expert_reachable).sum())
+
+
+def _oscillating_policy() -> TensorDictModule:
+    """One step toward the goal, one back, forever: never a success, never a wall."""
+
+    def act(position, goal, step_count):
+        toward = toward_goal_action(position, goal)
+        odd = (step_count.reshape(-1) % 2) == 1
+        return torch.where(odd, (toward + 2) % 4, toward)
+
+    return TensorDictModule(act, in_keys=["position", "goal", "step_count"], out_keys=["action"])
+
+
+def test_a_limit_above_the_envs_default_is_the_one_applied():
+    """max_steps reaches the env: 250 steps (the env's own default is 200) of a policy
+    that neither reaches the goal nor hits a wall end truncated at 250."""
+    result = evaluate(_oscillating_policy(), HAND_MAPS[:1], 250)
+    e = result.episodes[0]
+    assert (e["steps"], e["truncated"], e["success"], e["collision"]) == (250, True, False, False)
+
+
+def test_the_evaluation_is_greedy_whatever_the_callers_exploration_type():
+    from memnav_rl.modules import make_policy
+
+    torch.manual_seed(0)
+    policy = make_policy("lstm", hidden=16)
+    greedy = evaluate(policy, HAND_MAPS, 30)
+    with set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(1)
+        inside = evaluate(policy, HAND_MAPS, 30)
+    assert inside.episodes == greedy.episodes
