@@ -431,3 +431,16 @@ def test_the_evaluation_is_greedy_whatever_the_callers_exploration_type():
         torch.manual_seed(1)
         inside = evaluate(policy, HAND_MAPS, 30)
     assert inside.episodes == greedy.episodes
+
+
+def test_the_progress_bar_counts_steps_under_the_label(capsys):
+    """``progress=True`` draws one bar over chunks x max_steps steps, named by the label
+    (``"evaluate"`` without one); without it nothing is written."""
+    evaluate(toward_goal_policy(), HAND_MAPS, 10, batch_size=2, progress=True, label="toward")
+    err = capsys.readouterr().err
+    assert "toward" in err and "20/20" in err and "step/s" in err
+    evaluate(toward_goal_policy(), HAND_MAPS[:1], 10, progress=True)
+    err = capsys.readouterr().err
+    assert "evaluate" in err and "10/10" in err
+    evaluate(toward_goal_policy(), HAND_MAPS, 10)
+    assert capsys.readouterr().err == ""
