@@ -406,3 +406,25 @@ def test_argument_errors_name_the_argument():
         AsyncDAgger(_ff(), "train", frames_per_batch=10, total_frames=10)
     with pytest.raises(ValueError, match="max_grad_norm must be > 0"):
         AsyncDAgger(_ff(), _env, frames_per_batch=10, total_frames=10, max_grad_norm=0.0)
+
+
+def test_greedy_validation_takes_any_positive_step_limit_and_closes_its_env_once():
+    """The default limit is 200 and one step is the least; after ``close()`` the env is
+    closed, a second ``close()`` does nothing, and the next call builds a fresh env."""
+    maps = TRAIN[:2]
+    env_fn = functools.partial(_env, len(maps), maps, "cycle", 0)
+    assert GreedyValidation(env_fn).max_steps == 200
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match=f"max_steps must be a positive int, got {bad}"):
+            GreedyValidation(env_fn, bad)
+    val = GreedyValidation(env_fn, 1)
+    first = val(ExpertPolicy())
+    # one step each: the expert's first step agrees with itself and reaches no goal
+    assert first == {"success": 0.0, "accuracy": 1.0, "accuracy_steps": 1.0,
+                     "accuracy_episodes": 1.0, "episodes": 2.0}
+    env = val._env
+    val.close()
+    assert env.is_closed and val._env is None
+    val.close()
+    assert val(ExpertPolicy()) == first and val._env is not env
+    val.close()
