@@ -240,6 +240,18 @@ def test_se2_checkpoints_are_scored_as_evaluate_se2_scores_them(tmp_path, capsys
     assert not (out / "trajectories").exists()
 
 
+def _recipe_that_never_evaluates(monkeypatch):
+    """evaluate.py with both evaluation functions replaced by ones that fail the test."""
+    recipe = _recipe()
+
+    def never(*args, **kwargs):
+        raise AssertionError("evaluated before refusing")
+
+    monkeypatch.setattr(recipe, "evaluate_se2", never)
+    monkeypatch.setattr(recipe, "evaluate", never)
+    return recipe
+
+
 @pytest.mark.parametrize("args, message", [
     (["--expert"], r"--expert is for grid checkpoints only, got it with the SE\(2\) checkpoint"),
     (["--gif"], r"--gif is for grid checkpoints only"),
@@ -248,13 +260,7 @@ def test_se2_checkpoints_are_scored_as_evaluate_se2_scores_them(tmp_path, capsys
 ])
 def test_grid_only_options_are_refused_for_se2_before_any_evaluation(tmp_path, monkeypatch,
                                                                        args, message):
-    recipe = _recipe()
-
-    def never(*args, **kwargs):
-        raise AssertionError("evaluated before refusing")
-
-    monkeypatch.setattr(recipe, "evaluate_se2", never)
-    monkeypatch.setattr(recipe, "evaluate", never)
+    recipe = _recipe_that_never_evaluates(monkeypatch)
     se2 = _se2_checkpoint(tmp_path / "se2.pt", "ff")
     with pytest.raises(ValueError, match=message):
         recipe.main([str(se2), *args, "--sets", "interp", "--maps", "1", "--out",
@@ -263,13 +269,7 @@ def test_grid_only_options_are_refused_for_se2_before_any_evaluation(tmp_path, m
 
 def test_grid_and_se2_checkpoints_together_and_a_bad_se2_config_are_refused(tmp_path,
                                                                             monkeypatch):
-    recipe = _recipe()
-
-    def never(*args, **kwargs):
-        raise AssertionError("evaluated before refusing")
-
-    monkeypatch.setattr(recipe, "evaluate_se2", never)
-    monkeypatch.setattr(recipe, "evaluate", never)
+    recipe = _recipe_that_never_evaluates(monkeypatch)
     se2 = _se2_checkpoint(tmp_path / "se2.pt", "ff")
     grid = _ff_checkpoint(tmp_path / "grid.pt", 0)
     with pytest.raises(ValueError, match=r"'.*grid\.pt' \(env.name 'grid'\) and '.*se2\.pt' "
