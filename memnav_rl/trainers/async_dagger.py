@@ -227,6 +227,13 @@ class GreedyValidation:
         if self._env is None:
             self._env = _EnvMaker(self.env_fn, policy)()
         env = self._env
+        envs = int(env.batch_size.numel())
+        for name, index in self.groups.items():  # refused before any episode runs
+            if max(index) >= envs:
+                raise ValueError(
+                    f"groups[{name!r}] names env {max(index)}, but the validation env has "
+                    f"{envs} envs"
+                )
         was_training = policy.training
         policy.eval()
         try:
@@ -236,11 +243,6 @@ class GreedyValidation:
             policy.train(was_training)
         out = {**run.scores(), "episodes": float(len(run.steps))}
         for name, index in self.groups.items():
-            if max(index) >= len(run.success):
-                raise ValueError(
-                    f"groups[{name!r}] names env {max(index)}, but the validation env has "
-                    f"{len(run.success)} envs"
-                )
             out[f"success_{name}"] = float(run.success[index].mean())
         return out
 
