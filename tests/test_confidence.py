@@ -197,3 +197,49 @@ def test_seed_interval_is_clipped_to_the_bounds_of_the_figure():
         seed_interval([1.0, 2.0], bounds=(1.0, 0.0))
     # a single admissible value is a valid range: the interval is that value
     assert seed_interval([1.0, 2.0], bounds=(1.5, 1.5)) == (1.5, 1.5, 1.5)
+
+
+# --- rank correlation within strata -------------------------------------------------------
+
+def test_stratified_rank_correlation_is_the_pair_weighted_mean_of_scipy_within_each_stratum():
+    from scipy.stats import kendalltau, spearmanr
+
+    from memnav_rl.evaluation.confidence import rank_correlation_interval
+
+    rng = np.random.default_rng(3)
+    sizes = {"ff": 4, "lstm": 6, "dnc": 9}
+    x, y, labels = [], [], []
+    for label, k in sizes.items():
+        xs = rng.normal(size=k) + 10 * len(labels)  # strata far apart in x ...
+        ys = 0.5 * xs + rng.normal(size=k) - 20 * len(labels)  # ... and trending the other way
+        x += list(xs)
+        y += list(ys)
+        labels += [label] * k
+    x += [math.nan, 1.0, 2.0]  # a NaN pair is dropped; a stratum of 2 pairs has no coefficient
+    y += [0.0, 1.0, 2.0]
+    labels += ["ff", "gru", "gru"]
+    for method, ref in (("spearman", spearmanr), ("kendall", kendalltau)):
+        est, lo, hi, n = rank_correlation_interval(x, y, method, n_resamples=500, strata=labels)
+        start, expected = 0, 0.0
+        for k in sizes.values():
+            expected += k * ref(x[start:start + k], y[start:start + k])[0]
+            start += k
+        assert n == sum(sizes.values())
+        assert est == pytest.approx(expected / n, abs=1e-12)
+        assert lo <= est <= hi
+        pooled = rank_correlation_interval(x, y, method)[0]
+        assert pooled < 0 < est  # between strata the trend is down, within each it is up
+
+
+def test_one_stratum_is_the_unstratified_interval_and_labels_must_pair_up():
+    from memnav_rl.evaluation.confidence import rank_correlation_interval
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=12), rng.normal(size=12)
+    plain = rank_correlation_interval(x, y, n_resamples=300, seed=5)
+    one = rank_correlation_interval(x, y, n_resamples=300, seed=5, strata=["a"] * 12)
+    assert one == pytest.approx(plain, abs=1e-12)  # same pairs, same draws
+    lonely = rank_correlation_interval(x[:4], y[:4], strata=["a", "a", "b", "b"])
+    assert math.isnan(lonely[0]) and lonely[3] == 0
+    with pytest.raises(ValueError, match="strata must label every pair, got 3 labels for 12"):
+        rank_correlation_interval(x, y, strata=["a", "b", "c"])

@@ -51,10 +51,36 @@ def test_correlations_match_scipy_and_name_their_groups(runs):
     assert pooled["eta_est"]["spearman_high"] < -0.9  # built to predict: the interval says so
     assert pooled["weight_norm"]["spearman_low"] < 0 < pooled["weight_norm"]["spearman_high"]
     groups = {r["group"] for r in rows}
-    assert groups == {"all runs", "arch = dnc_reg", "arch = lstm", "interp CdS ≥ 95 %"}
+    assert groups == {"all runs", "arch = dnc_reg", "arch = lstm", "interp CdS ≥ 95 %", study_measures.WITHIN}
     interp = next(r for r in rows if r["group"] == "interp CdS ≥ 95 %" and r["measure"] == "eta_est")
     assert interp["n"] == 16  # seeds 1, 2, 4, 5, ... of both archs
-    assert "**holds**" in study_measures.vc_verdict(rows)
+    within = next(r for r in rows if r["group"] == study_measures.WITHIN and r["measure"] == "eta_est")
+    by_arch = [spearmanr([e for e, r in zip(eta, runs) if r.arch == a],
+                         [t for t, r in zip(target, runs) if r.arch == a])[0] for a in ("lstm", "dnc_reg")]
+    assert within["n"] == 24
+    assert within["spearman"] == pytest.approx(sum(by_arch) / 2, abs=1e-12)  # 12 runs each
+    verdict = study_measures.vc_verdict(rows)
+    assert "**holds**" in verdict and "the same reading (holds) within architectures" in verdict
+
+
+def test_verdict_names_a_pooled_correlation_that_is_only_between_architectures(tmp_path):
+    """FF runs: high η_est and low extrapolation; LSTM runs: low η_est, high extrapolation;
+    inside each architecture η_est is drawn independently of the outcome."""
+    rng = np.random.default_rng(1)
+    runs = []
+    for seed in range(10):
+        for arch, eta, level in (("ff", 5000.0, 20.0), ("lstm", 500.0, 80.0)):
+            m = {key: float(rng.normal()) for key, *_ in study_measures.MEASURES}
+            m["eta_est"] = eta * float(np.exp(rng.normal()))
+            extrap = float(np.clip(level + 10 * rng.normal(), 0, 100)) // 5 * 5
+            runs.append(_run(tmp_path, "fast", arch, seed, extrap, 100.0, m))
+    rows = study_measures.correlation_rows(runs, n_resamples=300)
+    row = {r["group"]: r for r in rows if r["measure"] == "eta_est"}
+    assert row["all runs"]["spearman_high"] < 0
+    assert row[study_measures.WITHIN]["spearman_low"] < 0 < row[study_measures.WITHIN]["spearman_high"]
+    verdict = study_measures.vc_verdict(rows)
+    assert "**holds**" in verdict
+    assert "the pooled association is a difference *between* architectures" in verdict
 
 
 def test_an_alias_is_pooled_once(runs, tmp_path):

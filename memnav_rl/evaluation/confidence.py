@@ -194,6 +194,7 @@ def rank_correlation_interval(
     confidence: float = 0.95,
     n_resamples: int = 2000,
     seed: int = 0,
+    strata: Sequence | np.ndarray | None = None,
 ) -> tuple[float, float, float, int]:
     """A rank correlation of paired items and its percentile-bootstrap interval.
 
@@ -205,6 +206,13 @@ def rank_correlation_interval(
         n_resamples: bootstrap resamples of the pairs (with replacement); resamples whose
             x or y is constant (no correlation defined) are left out of the percentiles.
         seed: seeds the resampling (``numpy.random.default_rng(seed)``).
+        strata: ``[n]`` labels (e.g. each run's architecture), or ``None``. Given, the
+            coefficient is computed *within* each stratum and the estimate is their mean
+            weighted by each stratum's number of pairs; a stratum with fewer than 3 pairs or
+            a constant x or y has no coefficient and is left out (its pairs not counted in
+            ``n``). The bootstrap resamples pairs within each stratum, so the interval is of
+            that weighted mean. This removes what differs *between* strata: two strata
+            whose pooled pairs trend down can each trend up (Simpson's paradox).
 
     Returns:
         ``(estimate, low, high, n)``: the coefficient on all pairs, the interval, and the number
@@ -215,6 +223,11 @@ def rank_correlation_interval(
     (0.8, 5)
     >>> rank_correlation_interval([1, 2, 3, 4], [4, 3, 2, 1], method="kendall")[0]
     -1.0
+    >>> x, y = [1, 2, 3, 11, 12, 13], [10, 11, 12, 0, 1, 2]
+    >>> round(rank_correlation_interval(x, y)[0], 3)  # pooled: down
+    -0.543
+    >>> rank_correlation_interval(x, y, strata=["a"] * 3 + ["b"] * 3)[:3]  # within each: up
+    (1.0, 1.0, 1.0)
     """
     if method not in ("spearman", "kendall"):
         raise ValueError(f"method must be 'spearman' or 'kendall', got {method!r}")
@@ -227,9 +240,14 @@ def rank_correlation_interval(
     if xa.shape != ya.shape:
         raise ValueError(f"x and y must pair up, got {xa.size} and {ya.size} values")
     keep = ~(np.isnan(xa) | np.isnan(ya))
+    stat = _spearman if method == "spearman" else _tau_b
+    if strata is not None:
+        labels = np.asarray(strata, dtype=object).ravel()
+        if labels.shape != xa.shape:
+            raise ValueError(f"strata must label every pair, got {labels.size} labels for {xa.size} pairs")
+        return _stratified(stat, xa[keep], ya[keep], labels[keep], confidence, n_resamples, seed)
     xa, ya = xa[keep], ya[keep]
     n = int(xa.size)
-    stat = _spearman if method == "spearman" else _tau_b
     if n < 3:
         return math.nan, math.nan, math.nan, n
     est = float(stat(xa[None], ya[None])[0])
@@ -245,3 +263,38 @@ def rank_correlation_interval(
         return est, math.nan, math.nan, n
     alpha = (1.0 - confidence) / 2.0
     return est, float(np.quantile(boot, alpha)), float(np.quantile(boot, 1.0 - alpha)), n
+
+
+def _stratified(stat, xa: np.ndarray, ya: np.ndarray, labels: np.ndarray, confidence: float,
+                n_resamples: int, seed: int) -> tuple[float, float, float, int]:
+    """The pair-weighted mean of ``stat`` within each stratum, and its bootstrap interval
+    (pairs resampled within each stratum; see :func:`rank_correlation_interval`)."""
+    rng = np.random.default_rng(seed)
+    estimates, weights, boots = [], [], []
+    for label in sorted(set(labels.tolist()), key=str):  # a fixed order: the draws are seeded
+        xs, ys = xa[labels == label], ya[labels == label]
+        k = int(xs.size)
+        if k < 3:
+            continue
+        est = float(stat(xs[None], ys[None])[0])
+        if math.isnan(est):
+            continue
+        idx = rng.integers(0, k, size=(n_resamples, k))
+        estimates.append(est)
+        weights.append(k)
+        boots.append(stat(xs[idx], ys[idx]))
+    n = int(sum(weights))
+    if not estimates:
+        return math.nan, math.nan, math.nan, n
+    w = np.asarray(weights, dtype=np.float64)
+    est = float(np.dot(w, estimates) / w.sum())
+    boot = np.stack(boots, axis=1)  # [n_resamples, strata]; NaN where a resample is constant
+    finite = np.isfinite(boot)
+    wf = np.where(finite, w[None], 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (np.where(finite, boot, 0.0) * wf).sum(axis=1) / wf.sum(axis=1)  # a resample's strata with a coefficient
+    mean = mean[np.isfinite(mean)]
+    if mean.size == 0:
+        return est, math.nan, math.nan, n
+    alpha = (1.0 - confidence) / 2.0
+    return est, float(np.quantile(mean, alpha)), float(np.quantile(mean, 1.0 - alpha)), n

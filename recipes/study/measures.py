@@ -83,19 +83,29 @@ def groups(runs: Sequence) -> list[tuple[str, list]]:
     return out
 
 
+WITHIN = "within each arch"  # the group whose coefficient is computed inside each architecture
+
+
 def correlation_rows(runs: Sequence, n_resamples: int = 2000) -> list[dict]:
     """One row per (measure, group): n, Spearman ρ and Kendall τ_b against extrapolation
-    cul-de-sac success with their bootstrap 95 % intervals (resampling runs, seeded)."""
+    cul-de-sac success with their bootstrap 95 % intervals (resampling runs, seeded).
+
+    The last group, :data:`WITHIN`, pools every run but ranks only against runs of the same
+    architecture: the run-weighted mean of the within-architecture coefficients, resampled
+    within each architecture. Where the pooled coefficient excludes 0 and this one does not,
+    the pooled association is a difference between architectures, not a ranking of policies."""
+    members = pooled(runs)
     rows = []
-    for group, members in groups(pooled(runs)):
-        target = [_success(r, "extrap") for r in members]
-        table = [read_measures(r.path) for r in members]
+    for group, subset, strata in [*((g, m, None) for g, m in groups(members)),
+                                  (WITHIN, members, [r.arch for r in members])]:
+        target = [_success(r, "extrap") for r in subset]
+        table = [read_measures(r.path) for r in subset]
         for key, label, _, sign in MEASURES:
             x = [m.get(key, math.nan) for m in table]
             row = {"measure": key, "label": label, "group": group, "expected_sign": sign}
             for method in ("spearman", "kendall"):
                 est, lo, hi, n = rank_correlation_interval(x, target, method, n_resamples=n_resamples,
-                                                           seed=BOOT_SEED)
+                                                           seed=BOOT_SEED, strata=strata)
                 row.update({method: est, f"{method}_low": lo, f"{method}_high": hi, "n": n})
             rows.append(row)
     return rows
@@ -118,28 +128,57 @@ def correlation_table(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+def _reading(row: dict) -> tuple[str, str]:
+    """(verdict, why) of one η_est row: the sign its interval of Spearman's ρ excludes."""
+    lo, hi = row["spearman_low"], row["spearman_high"]
+    if hi < 0:
+        return "**holds**", "lower η_est goes with higher extrapolation success, and the interval excludes 0"
+    if lo > 0:
+        return "**contradicted**", "higher η_est goes with higher extrapolation success, and the interval excludes 0"
+    return "**not supported**", "the interval of the rank correlation includes 0"
+
+
+def _where_it_comes_from(rows: Sequence[dict], pooled_verdict: str) -> str:
+    """Whether the pooled reading survives ranking within architectures and among the runs
+    that interpolate (a sentence; empty without those rows)."""
+    def find(group: str) -> dict | None:
+        return next((r for r in rows if r["measure"] == "eta_est" and r["group"] == group
+                     and not math.isnan(r["spearman"])), None)
+
+    within, interp = find(WITHIN), find("interp CdS ≥ 95 %")
+    if within is None:
+        return ""
+    within_verdict = _reading(within)[0]
+    text = (f" Ranked only against runs of the same architecture (the run-weighted mean of the "
+            f"within-architecture ρ), ρ = {_ci(within, 'spearman')}, n = {within['n']}")
+    if interp is not None:
+        text += f"; over the runs that interpolate (interp CdS ≥ 95 %), ρ = {_ci(interp, 'spearman')}, n = {interp['n']}"
+    if pooled_verdict != "**not supported**" and within_verdict == "**not supported**":
+        text += (". So the pooled association is a difference *between* architectures (which "
+                 "architecture a run is sets both its feature scale and how far it extrapolates); "
+                 "between policies of one architecture, η_est does not rank extrapolation")
+    elif within_verdict == pooled_verdict:
+        text += f": the same reading ({within_verdict.strip('*')}) within architectures"
+    else:
+        text += f": within architectures it reads {within_verdict.strip('*')}"
+    return text + "."
+
+
 def vc_verdict(rows: Sequence[dict]) -> str:
-    """The paper's claim "the VC ranking predicts the extrapolation ranking", pooled."""
+    """The paper's claim "the VC ranking predicts the extrapolation ranking", pooled, and
+    whether the pooled reading survives ranking within each architecture."""
     row = next((r for r in rows if r["measure"] == "eta_est" and r["group"] == "all runs"), None)
     if row is None or math.isnan(row["spearman"]):
         return "**Not yet decided**: too few runs with measures."
-    lo, hi = row["spearman_low"], row["spearman_high"]
-    if hi < 0:
-        verdict = "**holds**"
-        why = "lower η_est goes with higher extrapolation success, and the interval excludes 0"
-    elif lo > 0:
-        verdict = "**contradicted**"
-        why = "higher η_est goes with higher extrapolation success, and the interval excludes 0"
-    else:
-        verdict = "**not supported**"
-        why = "the interval of the rank correlation includes 0"
+    verdict, why = _reading(row)
     best = [r for r in rows if r["group"] == "all runs" and not math.isnan(r["spearman"])]
     best.sort(key=lambda r: -r["expected_sign"] * r["spearman"])
     top = best[0] if best else None
     lead = (f" The measure whose own reading predicts best, pooled: {top['label']} "
             f"(ρ = {_ci(top, 'spearman')}, n = {top['n']}).") if top else ""
     return (f"The paper's claim *the VC ranking predicts the extrapolation ranking*, over the {row['n']} pooled "
-            f"runs: {verdict} (Spearman ρ = {_ci(row, 'spearman')}; {why}).{lead}")
+            f"runs: {verdict} (Spearman ρ = {_ci(row, 'spearman')}; {why}).{_where_it_comes_from(rows, verdict)}"
+            f"{lead}")
 
 
 def reparam_rows(runs: Sequence) -> list[dict]:
