@@ -131,6 +131,7 @@ def _make_trainer(cfg: DictConfig, env: ModuleType, run_dir: Path) -> AsyncDAgge
         optimizer=optimizer,
         beta=utils.make_beta(cfg.loss.beta),
         max_grad_norm=cfg.optim.max_grad_norm,
+        lr_schedule=utils.make_lr_schedule(cfg.optim, cfg.collector.total_frames),
         validator=env.make_validator(cfg.env),
         validate_every=cfg.logger.validate_every,
         stop_at=_target(cfg),

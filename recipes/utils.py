@@ -38,9 +38,10 @@ from memnav_rl.modules import ARCHS
 from memnav_rl.modules import make_policy as _make_policy
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.objectives.dagger import L2_NORMS
-from memnav_rl.trainers import GreedyValidation, LinearBeta
+from memnav_rl.trainers import GreedyValidation, LinearBeta, LRDecay
 
 OPTIMIZERS = ("rmsprop", "adam")
+LR_DECAYS = (None, "cosine", "linear")
 #: ``collector.mode``: ``AsyncDAgger``'s modes.
 MODES = ("async", "sync", "single")
 #: ``loss.l2_norm``: the loss's normalisations, or the penalty moved into AdamW.
@@ -143,6 +144,10 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     check_choice("optim.name", str(optim.get("name", "rmsprop")).lower(), OPTIMIZERS)
     check_number("optim.lr", optim.get("lr", 1e-4))
     check_number("optim.max_grad_norm", optim.get("max_grad_norm"), optional=True)
+    check_choice("optim.decay", optim.get("decay"), LR_DECAYS)
+    end = check_number("optim.decay_end", optim.get("decay_end", 0.0), positive=False)
+    if end > 1:
+        raise ConfigError("optim.decay_end", optim["decay_end"], "a fraction of optim.lr in [0, 1]")
     check_number("loss.l2_lambda", loss.get("l2_lambda"), positive=False, optional=True)
     check_choice("loss.l2_norm", loss.get("l2_norm", "mean"), L2_SETTINGS)
     check_choice("loss.l2_group", loss.get("l2_group", "auto"), L2_GROUPS)
@@ -421,6 +426,16 @@ def make_beta(beta_cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:
     if start == end:
         return start
     return LinearBeta(start, end, int(beta_cfg.get("frames", 1)))
+
+
+def make_lr_schedule(optim_cfg: Mapping[str, Any], total_frames: int) -> LRDecay | None:
+    """``lr_schedule`` of the trainer: ``optim.decay`` (``cosine`` | ``linear``) from
+    ``optim.lr`` down to ``optim.decay_end`` × ``optim.lr`` at ``total_frames``; ``None``
+    (no ``optim.decay``) keeps the rate constant."""
+    shape = optim_cfg.get("decay")
+    if shape is None:
+        return None
+    return LRDecay(int(total_frames), shape=str(shape), end=float(optim_cfg.get("decay_end", 0.0)))
 
 
 def make_logger(logger_cfg: Mapping[str, Any], exp_name: str, log_dir: str):

@@ -141,6 +141,7 @@ def _check(cfg):
      "collector.total_frames=1000", "logger.validate_every=500", "loss.l2_lambda=null"),
     ("loss.l2_norm=decoupled", "optim.name=adam", "optim.max_grad_norm=null", "logger.backend="),
     ("target.success=0.95", "target.key=success_cul_de_sac"),
+    ("optim.decay=cosine", "optim.decay_end=0.1"),
 ])
 def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides):
     _check(_compose(*overrides))
@@ -159,6 +160,8 @@ def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides)
     ("env.eval_kind=u_turn", "env.eval_kind must be one of ('cul_de_sac', 'parallel_walls', None), got 'u_turn'"),
     ("optim.name=sgd", "optim.name must be one of ('rmsprop', 'adam'), got 'sgd'"),
     ("optim.lr=0", "optim.lr must be a finite number > 0, got 0"),
+    ("optim.decay=step", "optim.decay must be one of (None, 'cosine', 'linear'), got 'step'"),
+    ("optim.decay_end=2", "optim.decay_end must be a fraction of optim.lr in [0, 1], got 2"),
     ("loss.l2_lambda=-0.1", "loss.l2_lambda must be a finite number >= 0 or null, got -0.1"),
     ("loss.l2_group=all", "loss.l2_group must be one of ('auto', 'lstm'), got 'all'"),
     ("loss.reduction=mean", "loss.reduction must be one of ('window', 'step'), got 'mean'"),
@@ -186,3 +189,9 @@ def test_process_start_is_before_this_test_and_after_the_machine_booted():
     assert now - start < 86400.0
     if Path("/proc/self/stat").is_file():  # Linux: the kernel's start time, imports included
         assert now - start > 0.1
+
+
+def test_the_lr_schedule_of_the_config():
+    assert utils.make_lr_schedule(_compose().optim, 300_000) is None  # the default: constant
+    decay = utils.make_lr_schedule(_compose("optim.decay=linear", "optim.decay_end=0.25").optim, 1000)
+    assert (decay.frames_to_end, decay.shape, decay(500), decay(1000)) == (1000, "linear", 0.625, 0.25)

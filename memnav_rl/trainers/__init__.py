@@ -22,6 +22,7 @@ from memnav_rl.trainers.checkpoint import (
     save_checkpoint,
 )
 from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta
+from memnav_rl.trainers.lr_decay import LRDecay
 from memnav_rl.trainers.signals import TrainingInterrupted
 from memnav_rl.trainers.window_state import WindowStateCollector
 
@@ -33,6 +34,7 @@ __all__ = [
     "DistributedBackend",
     "ExpertMixing",
     "GreedyValidation",
+    "LRDecay",
     "LinearBeta",
     "LocalBackend",
     "RayBackend",

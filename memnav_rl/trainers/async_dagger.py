@@ -275,6 +275,10 @@ class AsyncDAgger:
         beta: expert share of the acting policy: a float or a callable ``frames -> beta``
             (e.g. :class:`LinearBeta`); ``0.0`` is the paper.
         max_grad_norm: clip the gradient norm to this value (``None``: no clipping).
+        lr_schedule: a callable ``frames -> factor`` (e.g. :class:`LRDecay`): before each
+            optimizer step every parameter group's learning rate is set to the rate it was
+            built with times the factor at the frames trained on so far (a resumed run
+            continues the schedule from its counters); ``None``: a constant rate (the paper).
         validator: callable ``policy -> {"success": .., "accuracy": ..}`` (e.g.
             :class:`GreedyValidation`), run every ``validate_every`` frames and at the end.
         validate_every: frames between validations (``None``: only at the end).
@@ -344,6 +348,7 @@ class AsyncDAgger:
         optimizer: torch.optim.Optimizer | None = None,
         beta: float | Callable[[int], float] = 0.0,
         max_grad_norm: float | None = None,
+        lr_schedule: Callable[[int], float] | None = None,
         validator: Callable[[TensorDictModuleBase], Mapping[str, float]] | None = None,
         validate_every: int | None = None,
         stop_at: Mapping[str, float] | None = None,
@@ -383,6 +388,8 @@ class AsyncDAgger:
             _check_beta(float(beta), 0)
         if max_grad_norm is not None and not max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be > 0 or None, got {max_grad_norm!r}")
+        if lr_schedule is not None and not callable(lr_schedule):
+            raise TypeError(f"lr_schedule must be a callable frames -> factor or None, got {lr_schedule!r}")
         if validate_every is not None and validate_every < 1:
             raise ValueError(f"validate_every must be a positive int or None, got {validate_every!r}")
         if log_every < 1:
@@ -410,6 +417,9 @@ class AsyncDAgger:
         )
         self.beta = beta
         self.max_grad_norm = max_grad_norm
+        self.lr_schedule = lr_schedule
+        # the rates the optimizer was built with: the schedule's factor multiplies these
+        self._base_lrs = [float(g["lr"]) for g in self.optimizer.param_groups]
         self.validator = validator
         self.validate_every = validate_every
         self.stop_at: dict[str, float] | None = stop_at
@@ -645,6 +655,7 @@ class AsyncDAgger:
             grad_norm = float(
                 nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
             )
+        lr = self._set_lr()
         self.optimizer.step()
         frames = int(batch.numel())
         done = batch.get(("next", "done")).reshape(batch.shape)
@@ -663,6 +674,7 @@ class AsyncDAgger:
             "successes": float(successes),
             "grad_norm": grad_norm,
             "beta": float(self._learner_actor.beta),
+            "lr": lr,
         }
         version = batch.get("policy_version", default=None)
         if version is not None:
@@ -672,6 +684,17 @@ class AsyncDAgger:
         if expert_acted is not None:
             out["expert_acted"] = float(expert_acted.float().mean())
         return out
+
+    def _set_lr(self) -> float:
+        """Apply ``lr_schedule`` at the frames trained on so far; the first group's rate."""
+        if self.lr_schedule is not None:
+            frames = int(self.counters["frames"])
+            factor = self.lr_schedule(frames)
+            if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not factor >= 0:
+                raise ValueError(f"lr_schedule returned {factor!r} at frames={frames}; expected a factor >= 0")
+            for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+                group["lr"] = base * float(factor)
+        return float(self.optimizer.param_groups[0]["lr"])
 
     def push_weights(self) -> None:
         """Send the learner's ``theta`` (and the current beta, version) to every worker."""
@@ -695,7 +718,7 @@ class AsyncDAgger:
             self._pbar.update(frames - self._pbar.n)
         if self.logger is not None and updates % self.log_every == 0:
             window = self.history[-self.log_every :]
-            for key in ("loss_objective", "loss_l2", "accuracy", "policy_lag", "beta"):
+            for key in ("loss_objective", "loss_l2", "accuracy", "policy_lag", "beta", "lr"):
                 vals = [h[key] for h in window if key in h]
                 if vals:
                     self._log_scalar(f"train/{key}", sum(vals) / len(vals), frames)

@@ -30,6 +30,8 @@ optim:
   name: adam               # rmsprop (paper) | adam
   lr: 1.0e-3
   max_grad_norm: 1.0       # null: no clipping
+  decay: null              # null: a constant lr (the paper) | cosine | linear: from lr down to
+  decay_end: 0.0           # decay_end x lr at collector.total_frames (docs/training.md)
 
 loss:
   l2_lambda: 10.0          # dnc_reg only (other archs have no L2 group); null: the policy's
