@@ -454,7 +454,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     readme = args.readme
     if readme is None and args.out.resolve() == (ROOT / "results").resolve():
         readme = ROOT / "README.md"  # the committed study updates the README's headline
-    path = write_report(args.out, args.doc, readme)
+    earlier = args.earlier
+    if earlier is None and args.out.resolve() == (ROOT / "results" / "next").resolve():
+        earlier = ROOT / "results"  # the study under way, against the committed one
+    path = write_report(args.out, args.doc, readme, earlier=earlier)
     print(f"wrote {path} and the figures under {args.out / 'figures'}")
     return 0
 
@@ -512,6 +515,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--readme", type=Path, default=None,
                    help="README whose headline table is regenerated between its markers "
                         "(default: the project's README when --out is the project's results/)")
+    p.add_argument("--earlier", type=Path, default=None,
+                   help="results folder of an earlier study: each claims table gives its verdicts "
+                        "and names those that changed (default: results/ when --out is results/next)")
     p = sub.add_parser("zoo")
     common(p)
     args = parser.parse_args(argv)

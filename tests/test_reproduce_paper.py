@@ -179,6 +179,25 @@ def test_the_report_turns_fixture_csvs_into_the_expected_tables_and_verdicts(tmp
     assert rc["spearman"] < 0
 
 
+def test_the_report_names_the_verdicts_that_changed_from_an_earlier_study(tmp_path):
+    # earlier study: one seed each, the FF solves its cul-de-sacs (the claim does not hold);
+    # now: two seeds, the FF fails them (it holds). The other claims read the same.
+    earlier, out = tmp_path / "earlier", tmp_path / "results"
+    for root, ff_hits, seeds in ((earlier, [True, True], (0,)), (out, [False, False], (0, 1))):
+        for seed in seeds:
+            _write_run(root, "ff", seed, ff_hits, [False, False], 900.0, 30.0)
+            for arch, eta in (("lstm", 100.0), ("dnc", 300.0), ("dnc_reg", 10.0)):
+                _write_run(root, arch, seed, [True, True], [True, True], eta + seed, 5.0)
+    text = write_report(out, tmp_path / "doc.md", earlier=earlier).read_text()
+    claim = "FF fails on cul-de-sacs (interpolation cul-de-sac success far below the memory nets)"
+    assert f"| {claim} | **reproduced** |" in text
+    assert "| not reproduced (4 runs) → changed |" in text  # 4 archs x 1 seed
+    assert f"Verdicts that changed with more seeds: *{claim}*: not reproduced on 4 runs, reproduced on 8" in text
+    assert "| reproduced (4 runs) |" in text  # a verdict that stayed: no "changed"
+    plain = write_report(out, tmp_path / "plain.md").read_text()
+    assert "earlier study" not in plain and "changed with more seeds" not in plain
+
+
 def _hits(k: int, n: int = 4) -> list[bool]:
     return [True] * k + [False] * (n - k)
 

@@ -40,11 +40,52 @@ def _rel(path: Path | None, doc: Path) -> str | None:
     return None if path is None else os.path.relpath(path, doc.parent)
 
 
-def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
+def earlier_verdicts(earlier: Sequence[RunResult], protocol: str) -> dict[str, tuple[str, int]]:
+    """``{claim: (verdict, runs)}`` of an earlier study's runs of ``protocol`` (``{}`` if it
+    has too few to judge)."""
+    return {c["claim"]: (c["verdict"], _claim_runs(earlier, protocol)) for c in claims(earlier, protocol)}
+
+
+def _claim_runs(runs: Sequence[RunResult], protocol: str) -> int:
+    """The runs the claims are judged on: the paper's architectures' (name, seed) pairs."""
+    return len({(r.name, r.seed) for r in runs if r.protocol == protocol and r.name in ARCHS})
+
+
+def _claims_lines(verdicts: Sequence[dict], protocol: str, before: dict[str, tuple[str, int]],
+                  runs_now: int) -> list[str]:
+    """The claims table; with ``before`` (an earlier study's verdicts), a column of them and
+    a sentence naming each verdict that changed with more seeds."""
+    head = "| claim | verdict | evidence | rule | most likely reason where it does not hold |"
+    rule = "|---|---|---|---|---|"
+    if before:
+        head, rule = head + " earlier study |", rule + "---|"
+    lines = [head, rule]
+    changed = []
+    for c in verdicts:
+        row = f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} | {c['rule']} | {_reason(c, protocol)} |"
+        if before:
+            old = before.get(c["claim"])
+            if old is None:
+                row += " – |"
+            else:
+                row += f" {old[0]} ({old[1]} runs){' → changed' if old[0] != c['verdict'] else ''} |"
+                if old[0] != c["verdict"]:
+                    changed.append(f"*{c['claim']}*: {old[0]} on {old[1]} runs, {c['verdict']} on {runs_now}")
+        lines.append(row)
+    if before:
+        lines += ["", ("Verdicts that changed with more seeds: " + "; ".join(changed) + ".") if changed
+                  else "No verdict changed from the earlier study's."]
+    return lines
+
+
+def write_report(out: Path, doc: Path, readme: Path | None = None, earlier: Path | None = None) -> Path:
     """Aggregate CSVs, figures and ``doc`` (markdown) from the runs under ``out``; with
-    ``readme``, also its headline table (between the markers)."""
+    ``readme``, also its headline table (between the markers); with ``earlier`` (the
+    results folder of an earlier study), each claims table also gives that study's verdict
+    and names those that changed."""
     out, doc = Path(out), Path(doc)
     runs = load_runs(out)
+    before_runs = load_runs(Path(earlier)) if earlier is not None and Path(earlier).is_dir() else []
     write_aggregates(out, runs)
     figs = out / "figures"
     hardware = next((r.status.get("hardware") for r in runs if r.status.get("hardware")), {})
@@ -103,11 +144,8 @@ def write_report(out: Path, doc: Path, readme: Path | None = None) -> Path:
         verdicts = claims(runs, protocol)
         if verdicts:
             md += ["### The paper's claims on this protocol", "",
-                   "| claim | verdict | evidence | rule | most likely reason where it does not hold |",
-                   "|---|---|---|---|---|"]
-            md += [f"| {c['claim']} | **{c['verdict']}** | {c['evidence']} | {c['rule']} "
-                   f"| {_reason(c, protocol)} |" for c in verdicts]
-            md += [""]
+                   *_claims_lines(verdicts, protocol, earlier_verdicts(before_runs, protocol),
+                                  _claim_runs(runs, protocol)), ""]
     if any(r.protocol == "beyond" for r in runs):
         md += ["## Beyond the paper: GRU, windowed transformer, LRU (`beyond`, the fast protocol's settings)", "",
                "These memories are not in the paper; they are reported here apart from its tables.", "",
