@@ -38,6 +38,11 @@ from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
 
+import worker_server  # recipes/worker_server.py: the standard library only
+
+if __name__ == "__main__":
+    worker_server.start(sys.argv[1:])  # before the heavy imports below, so they overlap
+
 import hydra
 import se2_utils  # recipes/se2_utils.py: the env=se2 builders
 import torch

@@ -221,6 +221,18 @@ def _children(pid: int) -> list[tuple[int, str]]:
     return out
 
 
+def _workers(pid: int) -> list[int]:
+    """The collector workers of the recipe ``pid``: spawned children, or the children of
+    its forkserver (the recipe's default start on Linux, ``recipes/worker_server.py``)."""
+    out = []
+    for child, cmd in _children(pid):
+        if "spawn_main" in cmd:
+            out.append(child)
+        elif "forkserver" in cmd:
+            out += [grandchild for grandchild, _ in _children(child)]
+    return out
+
+
 def _blocks_sigint(pid: int) -> bool:
     """Whether the main thread of process ``pid`` has ``SIGINT`` in its signal mask."""
     for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
@@ -322,7 +334,7 @@ def test_ctrl_c_of_the_process_group_saves_quietly_and_prints_the_resume_command
     _wait_for_updates(proc, tmp_path, 2)
     # the workers block SIGINT: none can raise KeyboardInterrupt, so the ending below does
     # not depend on where each worker happens to be (it used to fail by chance)
-    workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
+    workers = _workers(proc.pid)
     assert len(workers) == 2, _children(proc.pid)
     assert [_blocks_sigint(pid) for pid in workers] == [True, True]
     assert not _blocks_sigint(proc.pid)  # the learner handles it
@@ -360,7 +372,7 @@ def test_sigterm_saves_and_the_printed_command_resumes_without_repeating_log_row
 def test_a_killed_worker_saves_and_prints_the_resume_command(tmp_path, start):
     proc = start("model.arch=ff")
     _wait_for_updates(proc, tmp_path, 2)
-    workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
+    workers = _workers(proc.pid)
     assert len(workers) == 2, _children(proc.pid)
     os.kill(workers[0], signal.SIGKILL)
     out, err = _finish(proc)
