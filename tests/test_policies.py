@@ -584,3 +584,74 @@ def test_intermediate_keys_are_the_outputs_under_hidden_key(arch):
         written = sorted(k for k in out.keys(True, True) if k[: len(prefix)] == prefix)
         assert sorted(policy.intermediate_keys) == written
         assert (arch == "ff") == (written == [])
+
+
+# --- the direct backbone call ------------------------------------------------------------
+
+
+def _same_outputs(a, b):
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a.get(key), b.get(key)), key
+
+
+_HEADS = {
+    "discrete": {},
+    "log_prob": {"return_log_prob": True},
+    "gaussian": {"num_actions": 2, "action": "continuous"},
+    "mixture": {"num_actions": 2, "action": "continuous", "continuous_head": "mixture"},
+}
+
+
+@pytest.mark.parametrize("head", list(_HEADS))
+@pytest.mark.parametrize("arch", ARCHS)
+def test_the_direct_backbone_call_equals_the_wrapped_one_bit_for_bit(arch, head):
+    """Steps with the state carried and episodes restarting, then the recurrent window
+    and its gradients: the same keys and the same tensors (torch.equal) with
+    direct_backbone on as through tensordict's per-layer wrappers, actions drawn from the
+    same seed alike."""
+    runs = []
+    for direct in (True, False):
+        policy = _tiny(arch, **_HEADS[head])
+        policy.direct_backbone = direct
+        g = torch.Generator().manual_seed(3)
+        td = TensorDict(
+            {"observation": torch.randn(4, 145, generator=g),
+             "is_init": torch.ones(4, 1, dtype=torch.bool)}, [4],
+        )  # fmt: skip
+        with torch.no_grad():  # the zero state at every key, as a primer would write it
+            first = policy(td.clone()).get("next", TensorDict({}, [4]))
+        td.update(first.apply(torch.zeros_like))
+        steps = []
+        torch.manual_seed(7)
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            for t in range(4):
+                out = policy(td.clone())
+                steps.append(out)
+                td = out.get("next", TensorDict({}, [4])).clone().update(
+                    {"observation": torch.randn(4, 145, generator=g),
+                     "is_init": torch.tensor([[t == 1], [False], [t == 2], [False]])}
+                )  # fmt: skip
+        window = torch.stack([s.exclude("next", "action", "action_log_prob") for s in steps], 1)
+        with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+            trained = policy(window.clone())
+        key = "loc" if head in ("gaussian", "mixture") else "logits"
+        trained[key].square().sum().backward()
+        runs.append((steps, trained, [p.grad for p in policy.parameters()]))
+    (steps_a, trained_a, grads_a), (steps_b, trained_b, grads_b) = runs
+    for a, b in zip(steps_a, steps_b):
+        _same_outputs(a, b)
+    _same_outputs(trained_a.detach(), trained_b.detach())
+    for a, b in zip(grads_a, grads_b):
+        assert (a is None) == (b is None) and (a is None or torch.equal(a, b))
+
+
+def test_a_hook_on_a_backbone_layer_still_fires_on_the_direct_call():
+    policy = _tiny("dnc")
+    seen = []
+    front = policy.det_part.module[0].module[0]  # obs -> FC -> FC, a TensorDictModule
+    front.register_forward_hook(lambda mod, args, out: seen.append(out["hidden", "fc2"].shape))
+    with torch.no_grad():
+        policy(TensorDict({"observation": torch.randn(3, 145),
+                           "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3]))
+    assert seen == [torch.Size([3, 16])]

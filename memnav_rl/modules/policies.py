@@ -61,7 +61,9 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn.probabilistic import interaction_type, set_interaction_type
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded as BoundedSpec
@@ -69,6 +71,7 @@ from torchrl.data import Categorical as CategoricalSpec
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 from torchrl.modules import GRUModule, LSTMModule, ProbabilisticActor
 
+from memnav_rl.modules._direct_call import direct_chain, run_chain
 from memnav_rl.modules._recurrent_core import (
     IS_INIT_KEY,
     _check_key,
@@ -360,7 +363,14 @@ class MemoryPolicy(ProbabilisticActor):
     ``"dnc_reg"``); :meth:`penalty` is ``l2_lambda · Σ_θ ‖θ‖²`` over that group. With
     ``return_log_prob=True`` the actor also writes the log-probability of the action it
     took under ``log_prob_key`` (``"<action_key>_log_prob"`` by default).
+
+    A call runs the backbone's layers without tensordict's per-layer wrappers
+    (:mod:`memnav_rl.modules._direct_call`): the same values under the same keys, for
+    less bookkeeping per call; ``policy.direct_backbone = False`` runs it through them.
     """
+
+    direct_backbone: bool = True
+    """Run the backbone's plain layers without their per-layer wrappers (same outputs)."""
 
     def __init__(
         self,
@@ -422,6 +432,34 @@ class MemoryPolicy(ProbabilisticActor):
         self._regularized_modules = regularized
         self.state_keys: list[NestedKey] = recurrent_state_keys(backbone)
         self.intermediate_keys: list[NestedKey] = list(intermediate_keys)
+
+    def get_dist_params(
+        self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs
+    ) -> TensorDictBase:
+        """The backbone's outputs (``"features"``, ``"logits"``, ...) written to ``tensordict``.
+
+        ``ProbabilisticTensorDictSequential``'s, with the backbone run as one flat chain
+        (:attr:`direct_backbone`) where nothing asks for the wrappers.
+        """
+        if not self.direct_backbone or tensordict_out is not None or kwargs:
+            return super().get_dist_params(tensordict, tensordict_out, **kwargs)
+        chain = self.__dict__.get("_direct_chain")
+        if chain is None:
+            chain = self.__dict__["_direct_chain"] = direct_chain(self.det_part)
+        # the interaction type the deterministic part runs under, as the parent sets it
+        kind = interaction_type()
+        if kind is None:
+            for module in reversed(list(self._module_iter())):
+                if hasattr(module, "default_interaction_type"):
+                    kind = module.default_interaction_type
+                    break
+            else:
+                raise ValueError("Could not find a default interaction in the modules.")
+        with set_interaction_type(kind):
+            out = run_chain(*chain, tensordict)
+            if out is not None:
+                return out
+        return super().get_dist_params(tensordict, tensordict_out, **kwargs)
 
     @property
     def recurrent(self) -> bool:
