@@ -142,6 +142,29 @@ def test_a_collector_holding_the_state_leaves_it_out_of_the_env():
     assert "AStarExpert" in transforms and "TensorDictPrimer" not in transforms, transforms
 
 
+@pytest.mark.parametrize("primer", [False, True])
+def test_the_trainers_acting_policy_leaves_the_inner_layers_out_too(primer):
+    """Behind the trainer's ExpertMixing (the workers' acting policy) the windows leave the
+    inner layers' outputs out as for the bare policy: every other entry is the same, bit
+    for bit, plus the mixing's own two."""
+    from memnav_rl.trainers import ExpertMixing, WindowStateCollector
+
+    class _Mixed(WindowStateCollector):
+        def __init__(self, env, policy, **kwargs):
+            super().__init__(env, ExpertMixing(policy), **kwargs)
+
+    policy, bare = _collect_windows("dnc", WindowStateCollector, windows=4, primer=primer)
+    _, mixed = _collect_windows("dnc", _Mixed, windows=4, primer=primer)
+    assert policy.intermediate_keys == [("hidden", "fc2"), ("hidden", "dnc")]
+    for b, m in zip(bare, mixed):
+        assert "hidden" not in b.keys() and "hidden" not in m.keys()
+        assert set(m.keys(True, True)) == set(b.keys(True, True)) | {
+            "policy_version", "expert_acted"
+        }
+        for key in b.keys(True, True):
+            assert torch.equal(b[key], m[key]), key
+
+
 def test_a_partly_carried_state_is_refused():
     from torchrl.envs import TensorDictPrimer, TransformedEnv
     from torchrl.envs.utils import ExplorationType

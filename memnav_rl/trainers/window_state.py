@@ -73,9 +73,12 @@ def _whole_nodes(tensordict: TensorDictBase, keys: Sequence[tuple[str, ...]]) ->
 
 
 def _intermediate_keys(policy) -> list[tuple[str, ...]]:
-    """The policy's inner-layer outputs (``MemoryPolicy.intermediate_keys``; none for
+    """The inner-layer outputs (``MemoryPolicy.intermediate_keys``) of the policy or of the
+    policies it wraps (the trainer's :class:`~memnav_rl.trainers.ExpertMixing`; none for
     another policy): training recomputes them, so a window leaves them out."""
-    return [_key_tuple(k) for k in getattr(policy, "intermediate_keys", ())]
+    modules = policy.modules() if isinstance(policy, nn.Module) else [policy]
+    keys = (_key_tuple(k) for m in modules for k in getattr(m, "intermediate_keys", ()))
+    return list(dict.fromkeys(keys))
 
 
 class _HeldState:
