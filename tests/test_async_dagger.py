@@ -121,6 +121,62 @@ def test_a_raising_worker_surfaces_its_error_and_leaves_no_process():
     assert mp.active_children() == []
 
 
+class _ResetFails(GridNavEnv):
+    """A GridNavEnv whose second reset raises (a worker that breaks at an episode start)."""
+
+    def _reset(self, tensordict=None, **kwargs):
+        self.resets = getattr(self, "resets", 0) + 1
+        if self.resets > 1:
+            raise RuntimeError("reset broke on purpose")
+        return super()._reset(tensordict, **kwargs)
+
+
+def test_a_workers_env_reports_its_failures_without_a_layer_of_its_own(tmp_path):
+    """The env a worker builds (error reports on) is env_fn's env itself, stepping to the
+    same outputs bit for bit; a failing step or reset leaves its traceback in the folder."""
+    import os
+
+    from memnav_rl.trainers.async_dagger import _EnvMaker
+
+    def env_fn(cls=GridNavEnv, fail=None):
+        env = TransformedEnv(cls(map_set("train")[:4], batch_size=[3], max_steps=8, seed=0),
+                             AStarExpert())  # fmt: skip
+        if fail is not None:
+            env.append_transform(fail_after(fail, "step broke on purpose"))
+        return env
+
+    policy = _ff()
+    made = _EnvMaker(env_fn, policy, error_dir=str(tmp_path), primer=False)()
+    plain = env_fn()
+    assert type(made) is TransformedEnv and isinstance(made.base_env, GridNavEnv)
+    assert type(made.transform).__name__ == "AStarExpert"
+    actions = torch.Generator().manual_seed(0)
+    out = (made.reset(), plain.reset())
+    for _ in range(20):
+        action = torch.randint(4, (3,), generator=actions)
+        steps = [e.step_and_maybe_reset(o.set("action", action)) for e, o in zip((made, plain), out)]
+        for a, b in zip(*steps):
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
+            for key in a.keys(True, True):
+                assert torch.equal(a[key], b[key]), key
+        out = (steps[0][1], steps[1][1])
+    report = tmp_path / f"worker-{os.getpid()}.txt"
+    assert not report.exists()
+    failing = _EnvMaker(functools.partial(env_fn, fail=2), policy, str(tmp_path), primer=False)()
+    td = failing.reset()
+    with pytest.raises(RuntimeError, match="step broke on purpose"):
+        for _ in range(3):
+            td = failing.step(td.set("action", torch.zeros(3, dtype=torch.long)))["next"]
+    assert "step broke on purpose" in report.read_text()
+    report.unlink()
+    failing = _EnvMaker(functools.partial(env_fn, _ResetFails), policy, str(tmp_path),
+                        primer=False)()  # fmt: skip
+    failing.reset()
+    with pytest.raises(RuntimeError, match="reset broke on purpose"):
+        failing.reset()
+    assert "reset broke on purpose" in report.read_text()
+
+
 _SIGINT_SCRIPT = """
 import multiprocessing as mp, os, signal, time
 from memnav_rl.trainers.async_dagger import _children_block_sigint

@@ -103,30 +103,33 @@ def _primer_of(policy: nn.Module):
     return get_primers_from_module(policy, warn=False)
 
 
-class _ReportingEnv(TransformedEnv):
-    """A TransformedEnv that writes the traceback of a failing step/reset to a file, so the
-    learner can show a worker's error instead of only its exit code."""
+def _report_failures(env: EnvBase, error_dir: str) -> EnvBase:
+    """``env``, its failing steps and resets writing their traceback to a file in
+    ``error_dir``, so the learner can show a worker's error instead of only its exit code.
 
-    _error_dir: str | None = None
+    The env's own ``_step`` and ``_reset`` are wrapped on the instance (``EnvBase.step`` and
+    ``reset`` call them), rather than the env in one more ``TransformedEnv``: that layer
+    would clone every step's tensordict once more and redo TorchRL's step bookkeeping.
+    """
+    step, reset = env._step, env._reset
+    path = Path(error_dir) / f"worker-{os.getpid()}.txt"
 
-    def _record(self) -> None:
-        if self._error_dir is not None:
-            path = Path(self._error_dir) / f"worker-{os.getpid()}.txt"
+    def _step(tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return step(tensordict)
+        except Exception:
             path.write_text(traceback.format_exc())
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        try:
-            return super()._step(tensordict)
-        except Exception:
-            self._record()
             raise
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         try:
-            return super()._reset(tensordict, **kwargs)
+            return reset(tensordict, **kwargs)
         except Exception:
-            self._record()
+            path.write_text(traceback.format_exc())
             raise
+
+    env._step, env._reset = _step, _reset
+    return env
 
 
 class _EnvMaker:
@@ -167,9 +170,7 @@ class _EnvMaker:
                 env = TransformedEnv(env, self.primer.clone(), auto_unwrap=True)
         if self.error_dir is None:
             return env
-        wrapped = _ReportingEnv(env, auto_unwrap=False)
-        wrapped._error_dir = self.error_dir
-        return wrapped
+        return _report_failures(env, self.error_dir)
 
 
 class GreedyValidation:
