@@ -425,6 +425,36 @@ def test_push_weights_sends_the_scheduled_beta_to_the_workers():
     assert 0.2 < acted[1] < 0.8  # 30 draws at 0.5
 
 
+def test_the_pushed_weights_are_the_learners_current_ones_at_every_push():
+    """The weights handed to the workers are built once and follow the learner in place
+    (optimizer steps, beta, version); a replaced tensor rebuilds them. Each push equals a
+    fresh TensorDict.from_module of the learner's acting copy, bit for bit."""
+    from tensordict import TensorDict
+
+    trainer = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+        total_frames=200, beta=LinearBeta(1.0, 0.0, 100), progress_bar=False,
+    )  # fmt: skip
+    actor = trainer._learner_actor
+    pushed = []
+    with trainer:
+        for batch in trainer.collect():
+            trainer.update(batch)
+            trainer.push_weights()
+            weights = trainer._acting_weights()
+            fresh = TensorDict.from_module(actor).data
+            assert set(weights.keys(True, True)) == set(fresh.keys(True, True))
+            for key in fresh.keys(True, True):
+                assert torch.equal(weights[key], fresh[key]), key
+            pushed.append(weights)
+            if len(pushed) == 3:  # a replaced parameter: the next push holds the new one
+                readout = trainer.policy.module[0].module[-1].module
+                readout.bias = torch.nn.Parameter(torch.full_like(readout.bias, 7.0))
+                trainer.optimizer.add_param_group({"params": [readout.bias]})
+    assert pushed[0] is pushed[1] is pushed[2] and pushed[3] is not pushed[2]
+    assert float(pushed[-1]["beta"]) == 0.0 and int(pushed[-1]["version"]) == len(pushed)
+
+
 def test_max_grad_norm_clips_the_update_to_that_norm():
     # With SGD at lr = 1 the update is minus the clipped gradient: -c g / |g| when |g| > c.
     # g is recomputed on a copy of the network from the same window.

@@ -679,10 +679,25 @@ class AsyncDAgger:
         self._learner_actor.beta.fill_(self._beta_now())
         self._learner_actor.version.fill_(int(self.counters["updates"]))
         if self.collector is not None:
+            self.backend.push_weights(self.collector, self._acting_weights())
+
+    def _acting_weights(self) -> TensorDictBase:
+        """``TensorDict.from_module(acting).data`` of the learner's acting copy, built once.
+
+        Its leaves are detached views of the parameters and buffers, which the optimizer
+        and ``fill_`` update in place, so the same tensordict holds the current weights at
+        every push; it is built again only when a tensor was replaced (e.g. ``.to()`` or a
+        new parameter), found by the tensors' identities and storage addresses.
+        """
+        actor = self._learner_actor
+        tensors = [*actor.parameters(), *actor.buffers()]
+        stamp = [(id(t), t.data_ptr()) for t in tensors]
+        cached = getattr(self, "_weights_cache", None)
+        if cached is None or cached[0] != stamp:
             from tensordict import TensorDict
 
-            weights = TensorDict.from_module(self._learner_actor).data
-            self.backend.push_weights(self.collector, weights)
+            cached = self._weights_cache = (stamp, TensorDict.from_module(actor).data)
+        return cached[1]
 
     def log(self, metrics: Mapping[str, float]) -> dict[str, float] | None:
         """Record the update's scalars; validate and checkpoint when due.
