@@ -121,6 +121,62 @@ def test_a_raising_worker_surfaces_its_error_and_leaves_no_process():
     assert mp.active_children() == []
 
 
+class _ResetFails(GridNavEnv):
+    """A GridNavEnv whose second reset raises (a worker that breaks at an episode start)."""
+
+    def _reset(self, tensordict=None, **kwargs):
+        self.resets = getattr(self, "resets", 0) + 1
+        if self.resets > 1:
+            raise RuntimeError("reset broke on purpose")
+        return super()._reset(tensordict, **kwargs)
+
+
+def test_a_workers_env_reports_its_failures_without_a_layer_of_its_own(tmp_path):
+    """The env a worker builds (error reports on) is env_fn's env itself, stepping to the
+    same outputs bit for bit; a failing step or reset leaves its traceback in the folder."""
+    import os
+
+    from memnav_rl.trainers.async_dagger import _EnvMaker
+
+    def env_fn(cls=GridNavEnv, fail=None):
+        env = TransformedEnv(cls(map_set("train")[:4], batch_size=[3], max_steps=8, seed=0),
+                             AStarExpert())  # fmt: skip
+        if fail is not None:
+            env.append_transform(fail_after(fail, "step broke on purpose"))
+        return env
+
+    policy = _ff()
+    made = _EnvMaker(env_fn, policy, error_dir=str(tmp_path), primer=False)()
+    plain = env_fn()
+    assert type(made) is TransformedEnv and isinstance(made.base_env, GridNavEnv)
+    assert type(made.transform).__name__ == "AStarExpert"
+    actions = torch.Generator().manual_seed(0)
+    out = (made.reset(), plain.reset())
+    for _ in range(20):
+        action = torch.randint(4, (3,), generator=actions)
+        steps = [e.step_and_maybe_reset(o.set("action", action)) for e, o in zip((made, plain), out)]
+        for a, b in zip(*steps):
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
+            for key in a.keys(True, True):
+                assert torch.equal(a[key], b[key]), key
+        out = (steps[0][1], steps[1][1])
+    report = tmp_path / f"worker-{os.getpid()}.txt"
+    assert not report.exists()
+    failing = _EnvMaker(functools.partial(env_fn, fail=2), policy, str(tmp_path), primer=False)()
+    td = failing.reset()
+    with pytest.raises(RuntimeError, match="step broke on purpose"):
+        for _ in range(3):
+            td = failing.step(td.set("action", torch.zeros(3, dtype=torch.long)))["next"]
+    assert "step broke on purpose" in report.read_text()
+    report.unlink()
+    failing = _EnvMaker(functools.partial(env_fn, _ResetFails), policy, str(tmp_path),
+                        primer=False)()  # fmt: skip
+    failing.reset()
+    with pytest.raises(RuntimeError, match="reset broke on purpose"):
+        failing.reset()
+    assert "reset broke on purpose" in report.read_text()
+
+
 _SIGINT_SCRIPT = """
 import multiprocessing as mp, os, signal, time
 from memnav_rl.trainers.async_dagger import _children_block_sigint
@@ -367,6 +423,36 @@ def test_push_weights_sends_the_scheduled_beta_to_the_workers():
     acted = [h["expert_acted"] for h in hist]
     assert acted[0] == 1.0 and acted[2] == acted[3] == 0.0
     assert 0.2 < acted[1] < 0.8  # 30 draws at 0.5
+
+
+def test_the_pushed_weights_are_the_learners_current_ones_at_every_push():
+    """The weights handed to the workers are built once and follow the learner in place
+    (optimizer steps, beta, version); a replaced tensor rebuilds them. Each push equals a
+    fresh TensorDict.from_module of the learner's acting copy, bit for bit."""
+    from tensordict import TensorDict
+
+    trainer = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+        total_frames=200, beta=LinearBeta(1.0, 0.0, 100), progress_bar=False,
+    )  # fmt: skip
+    actor = trainer._learner_actor
+    pushed = []
+    with trainer:
+        for batch in trainer.collect():
+            trainer.update(batch)
+            trainer.push_weights()
+            weights = trainer._acting_weights()
+            fresh = TensorDict.from_module(actor).data
+            assert set(weights.keys(True, True)) == set(fresh.keys(True, True))
+            for key in fresh.keys(True, True):
+                assert torch.equal(weights[key], fresh[key]), key
+            pushed.append(weights)
+            if len(pushed) == 3:  # a replaced parameter: the next push holds the new one
+                readout = trainer.policy.module[0].module[-1].module
+                readout.bias = torch.nn.Parameter(torch.full_like(readout.bias, 7.0))
+                trainer.optimizer.add_param_group({"params": [readout.bias]})
+    assert pushed[0] is pushed[1] is pushed[2] and pushed[3] is not pushed[2]
+    assert float(pushed[-1]["beta"]) == 0.0 and int(pushed[-1]["version"]) == len(pushed)
 
 
 def test_max_grad_norm_clips_the_update_to_that_norm():
