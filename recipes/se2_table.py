@@ -1,21 +1,33 @@
 """The SE(2) table of docs/se2.md: short ``env=se2`` DAgger runs of FF, LSTM and DNC on
-cul-de-sacs, each evaluated on the interpolation set's cul-de-sacs (does memory help the
-velocity-actuated robot as it helps the grid robot?).
+cul-de-sacs, each evaluated on the interpolation set's cul-de-sacs, its parallel walls and
+the extrapolation set's cul-de-sacs (does memory help the velocity-actuated robot as it
+helps the grid robot?).
 
     python recipes/se2_table.py                          # 3 archs x 3 seeds, then the table
     python recipes/se2_table.py --seeds 0 --archs ff lstm
     python recipes/se2_table.py --report-only            # the table from the runs on disk
     python recipes/se2_table.py --docs docs/se2.md       # also rewrite the table in the page
+    python recipes/se2_table.py --expert lattice         # taught by SE2LatticeExpert
 
 Each run is ``recipes/dagger_dnc.py env=se2`` with the overrides printed before it starts
 (:func:`run_overrides`), under ``--out/<arch>_seed<seed>``; its final evaluation writes
 ``eval_interp.json`` there (:class:`~memnav_rl.evaluation.SE2EvalResult`). A run whose
-JSON exists is not repeated. The table gives, per arch, the mean over seeds and each
+JSON exists is not repeated. ``--expert`` picks the teacher (``env.expert``): ``pursuit``
+(``SE2Expert``, the default, so that the committed pursuit tables regenerate as they were)
+or ``lattice`` (``SE2LatticeExpert``, planning in the primitives: the one DAgger learns
+from, docs/se2.md). Each finished run's ``checkpoints/best.pt`` is then evaluated greedily
+on every other set of ``--sets`` (:data:`SETS`, :func:`set_eval`) into
+``eval_interp_parallel_walls.json`` and ``eval_extrap_cul_de_sac.json`` beside
+``eval_interp.json``; a JSON already there is kept, so an interrupted table resumes. The
+table first gives the success per set (the extrapolation set with 95 % intervals, over
+seeds and over the pooled episodes) and a sentence per target of the issue's table
+(:data:`TARGETS`), then each set in detail. The detail gives, per arch, the mean over seeds and each
 seed's figure: success, collision and time-out rates, the path-length ratio against the
 expert's own path and the time to goal (over successful episodes), and the agreement
 with the expert on the policy's own trajectories. The page's table lies between the
 markers ``<!-- se2-table:start -->`` and ``<!-- se2-table:end -->`` (``--marker`` names
-others, for a second table).
+others, for a second table). ``--zoo DIR`` writes ``DIR/se2_<arch>.pt``, the weights of
+each arch's lowest finished seed (:func:`write_zoo`).
 """
 
 from __future__ import annotations
@@ -36,9 +48,12 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "recipes"))
 import study  # noqa: E402  (hydra_value)
 
-from memnav_rl.evaluation import SE2EvalResult  # noqa: E402
+from memnav_rl.evaluation import SE2EvalResult, seed_interval, wilson_interval  # noqa: E402
 
 ARCHS = ("ff", "lstm", "dnc")
+#: ``--expert``: the teacher of the runs (``env.expert``; recipes/se2_utils.py's EXPERTS).
+#: ``pursuit`` stays the default, so that the committed tables regenerate as they were.
+EXPERTS = ("pursuit", "lattice")
 START, END = "<!-- se2-table:start -->", "<!-- se2-table:end -->"
 
 
@@ -47,14 +62,28 @@ def markers(name: str = "se2-table") -> tuple[str, str]:
     return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
 
 
+def check_expert(expert: str) -> str:
+    """``expert``, checked against :data:`EXPERTS`; raises ``ValueError`` naming the value
+    and the accepted ones.
+
+    >>> check_expert("lattice")
+    'lattice'
+    """
+    if expert not in EXPERTS:
+        raise ValueError(f"expert must be one of {EXPERTS}, got {expert!r}")
+    return expert
+
+
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
-                  train_kind: str = "cul_de_sac") -> list[str]:
+                  train_kind: str = "cul_de_sac", expert: str = "pursuit") -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
-    (``"cul_de_sac"`` or ``"both"``), a short budget, beta 1 -> 0 over the first half,
-    validation on every 4th training map, evaluation on the interp cul-de-sacs."""
+    (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
+    or ``lattice``), a short budget, beta 1 -> 0 over the first half, validation on every
+    4th training map, evaluation on the interp cul-de-sacs."""
     return [
         "env=se2",
         f"env.action={action}",
+        f"env.expert={check_expert(expert)}",
         f"env.train_kind={'null' if train_kind == 'both' else train_kind}",
         "env.eval_kind=cul_de_sac",
         "env.envs_per_worker=8",
@@ -73,8 +102,10 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
     ]
 
 
-def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str) -> None:
-    cmd = [sys.executable, str(RECIPE), *run_overrides(arch, seed, frames, action, out, train_kind)]
+def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
+         expert: str = "pursuit") -> None:
+    cmd = [sys.executable, str(RECIPE),
+           *run_overrides(arch, seed, frames, action, out, train_kind, expert)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -86,6 +117,80 @@ def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: 
         raise SystemExit(f"se2_table.py: the {arch} seed {seed} run failed (exit "
                          f"{done.returncode}); see {log}")
     print(f"  done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+#: The test sets of the table: name -> (``se2_eval_set`` name, map kind). The first is the
+#: run's own final evaluation (``eval.set=interp``, ``env.eval_kind=cul_de_sac``, written
+#: as ``eval_interp.json`` by the recipe); each other is evaluated afterwards on the run's
+#: ``checkpoints/best.pt`` (:func:`set_eval`) into ``eval_<name>.json``.
+SETS = {
+    "interp_cul_de_sac": ("interp", "cul_de_sac"),
+    "interp_parallel_walls": ("interp", "parallel_walls"),
+    "extrap_cul_de_sac": ("extrap", "cul_de_sac"),
+}
+#: The column heads of :data:`SETS`.
+SET_TITLES = {
+    "interp_cul_de_sac": "Interp cul-de-sacs",
+    "interp_parallel_walls": "Interp parallel walls",
+    "extrap_cul_de_sac": "Extrap cul-de-sacs",
+}
+#: The issue's greedy success targets, in %: (arch, set) -> (threshold, per seed or mean).
+TARGETS = {
+    ("lstm", "interp_cul_de_sac"): (95.0, "each seed"),
+    ("dnc", "interp_cul_de_sac"): (95.0, "each seed"),
+    ("ff", "interp_parallel_walls"): (95.0, "mean"),
+    ("lstm", "interp_parallel_walls"): (95.0, "mean"),
+    ("dnc", "interp_parallel_walls"): (95.0, "mean"),
+}
+
+
+def eval_file(name: str) -> str:
+    """The JSON a run's evaluation on the set ``name`` (:data:`SETS`) is written to.
+
+    >>> eval_file("interp_cul_de_sac"), eval_file("extrap_cul_de_sac")
+    ('eval_interp.json', 'eval_extrap_cul_de_sac.json')
+    """
+    if name not in SETS:
+        raise ValueError(f"set name must be one of {tuple(SETS)}, got {name!r}")
+    return "eval_interp.json" if name == "interp_cul_de_sac" else f"eval_{name}.json"
+
+
+def set_env(env_cfg: dict, name: str) -> tuple[dict, str]:
+    """The run's ``env`` section with ``eval_kind`` set to the map kind of the set ``name``,
+    and the ``se2_eval_set`` name: the arguments of ``se2_utils.make_evaluator``.
+
+    >>> set_env({"name": "se2", "eval_kind": "cul_de_sac"}, "interp_parallel_walls")
+    ({'name': 'se2', 'eval_kind': 'parallel_walls'}, 'interp')
+    """
+    eval_file(name)  # checks the name
+    set_name, kind = SETS[name]
+    return {**env_cfg, "eval_kind": kind}, set_name
+
+
+def set_eval(run_dir: Path, names: list[str]) -> list[Path]:
+    """Evaluate a finished run's ``checkpoints/best.pt`` greedily on each set of ``names``
+    (those other than the run's own ``interp_cul_de_sac``) with ``se2_utils.make_evaluator``,
+    as the recipe's final evaluation does, into ``run_dir/eval_<name>.json``; a JSON already
+    there is kept. A run without its ``best.pt`` (a copy of the results without the
+    checkpoints) is left as it is. Returns the JSONs written or found."""
+    paths = {n: run_dir / eval_file(n) for n in names if n != "interp_cul_de_sac"}
+    missing = [n for n, p in paths.items() if not p.is_file()]
+    best = run_dir / "checkpoints" / "best.pt"
+    if missing and best.is_file():
+        import se2_utils
+        import yaml
+
+        from memnav_rl.trainers import load_policy
+
+        cfg = yaml.safe_load((run_dir / "hydra" / ".hydra" / "config.yaml").read_text())
+        policy, _ = load_policy(best)
+        for name in missing:
+            t0 = time.perf_counter()
+            env_cfg, set_name = set_env(cfg["env"], name)
+            evaluate = se2_utils.make_evaluator(env_cfg, set_name)
+            evaluate(policy, label=cfg["model"]["arch"]).to_json(paths[name])
+            print(f"  {run_dir.name} on {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+    return [p for p in paths.values() if p.is_file()]
 
 
 SAMPLED = "eval_interp_sampled{draw}.json"
@@ -159,19 +264,14 @@ def _versus_ff(out: Path, archs: list[str], seeds: list[int], draws: int) -> str
     return ("Mean success over seeds, " + "; ".join(parts) + ".") if parts else ""
 
 
-def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,
-          train_kind: str = "cul_de_sac", draws: int = 0) -> str:
-    """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
-    success with sampled actions (mean over that many draws per run)."""
-    head = ("| Arch | Seeds | Success % | Collision % | Time-out % | Path ratio | "
-            "Time to goal (s) | Agreement % |")
-    rule = "|---|---|---|---|---|---|---|---|"
-    if draws:
-        head, rule = head + f" Success %, sampled ({draws} draws) |", rule + "---|"
-    lines = [head, rule]
-    n = 0
+def _detail_lines(out: Path, archs: list[str], seeds: list[int], file: str,
+                  draws: int = 0) -> tuple[list[str], int]:
+    """Per arch, the rows of the runs' ``file`` (mean over seeds, each seed in brackets):
+    success, collision, time-out, path ratio, time to goal, agreement; and the episodes
+    per run (0 without any run)."""
+    lines, n = [], 0
     for arch in archs:
-        found = [(s, out / f"{arch}_seed{s}" / "eval_interp.json") for s in seeds]
+        found = [(s, out / f"{arch}_seed{s}" / file) for s in seeds]
         results = [(s, SE2EvalResult.from_json(p)) for s, p in found if p.is_file()]
         if not results:
             continue
@@ -190,18 +290,185 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
             + (f" {_fmt([_sampled_success(out / f'{arch}_seed{s}') for s, _ in results], 100, 1)} |"
                if draws else "")
         )
+    return lines, n
+
+
+DETAIL_HEAD = ("| Arch | Seeds | Success % | Collision % | Time-out % | Path ratio | "
+               "Time to goal (s) | Agreement % |")
+DETAIL_RULE = "|---|---|---|---|---|---|---|---|"
+
+
+def set_successes(out: Path, arch: str, seeds: list[int], name: str) -> dict[int, SE2EvalResult]:
+    """``{seed: result}`` of the runs of ``arch`` whose evaluation on the set ``name`` is on
+    disk."""
+    paths = {s: out / f"{arch}_seed{s}" / eval_file(name) for s in seeds}
+    return {s: SE2EvalResult.from_json(p) for s, p in paths.items() if p.is_file()}
+
+
+def intervals(results: list[SE2EvalResult]) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Two 95 % intervals of a success rate, in %, from one result per seed: Student's t
+    over the seeds' rates (``seed_interval``, clipped to [0, 100]; NaN with fewer than two
+    seeds) and Wilson over the seeds' episodes pooled (``wilson_interval``).
+
+    >>> ep = lambda ok: {"kind": "cul_de_sac", "success": ok}
+    >>> r = [SE2EvalResult([ep(True), ep(False)], 400, "primitives"),
+    ...      SE2EvalResult([ep(True), ep(True)], 400, "primitives")]
+    >>> (low, high), (wl, wh) = intervals(r)
+    >>> round(low, 1), high, round(wl, 1), round(wh, 1)  # 75 ± 12.706 · 35.36 / √2; 3 of 4
+    (0.0, 100.0, 30.1, 95.4)
+    """
+    rates = [100 * sum(bool(e["success"]) for e in r.episodes) / len(r) for r in results if len(r)]
+    _, low, high = seed_interval(rates, bounds=(0.0, 100.0))
+    wins = sum(int(e["success"]) for r in results for e in r.episodes)
+    trials = sum(len(r) for r in results)
+    wl, wh = wilson_interval(wins, trials) if trials else (math.nan, math.nan)
+    return (low, high), (100 * wl, 100 * wh)
+
+
+def _interval(pair: tuple[float, float]) -> str:
+    return "–" if any(math.isnan(v) for v in pair) else f"[{pair[0]:.1f}, {pair[1]:.1f}]"
+
+
+def target_lines(out: Path, archs: list[str], seeds: list[int], names: list[str]) -> list[str]:
+    """One sentence per target of :data:`TARGETS` among ``archs`` and ``names``: met or
+    missed, and by how many points (each seed's rate, or the mean over seeds)."""
+    lines = []
+    for (arch, name), (threshold, rule) in TARGETS.items():
+        if arch not in archs or name not in names:
+            continue
+        found = set_successes(out, arch, seeds, name)
+        what = f"{arch.upper()} on the {SET_TITLES[name].lower()} (≥ {threshold:.0f} % {'on each seed' if rule == 'each seed' else 'mean over seeds'})"
+        if not found:
+            lines.append(f"{what}: not measured (no run on disk).")
+            continue
+        rates = {s: 100 * r.summary()["success"] for s, r in found.items()}
+        partial = ("" if len(found) == len(seeds) else
+                   f"; only seed{'s' if len(found) > 1 else ''} {', '.join(map(str, found))} of "
+                   f"{', '.join(map(str, seeds))} on disk")
+        if rule == "each seed":
+            short = {s: threshold - v for s, v in rates.items() if v < threshold}
+            verdict = ("met: " + ", ".join(f"seed {s} {v:.1f} %" for s, v in rates.items())
+                       if not short else
+                       "missed: " + ", ".join(f"seed {s} {rates[s]:.1f} % ({d:.1f} points short)"
+                                              for s, d in short.items()))
+        else:
+            mean = sum(rates.values()) / len(rates)
+            verdict = (f"met: {mean:.1f} %" if mean >= threshold
+                       else f"missed: {mean:.1f} % ({threshold - mean:.1f} points short)")
+        lines.append(f"{what}: {verdict}{partial}.")
+    return lines
+
+
+def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str]) -> str:
+    """The Markdown table of greedy success per set of ``names`` (one column each: mean
+    over seeds, each seed in brackets; an ``extrap`` set also gets its two 95 % intervals,
+    :func:`intervals`), then one sentence per target (:func:`target_lines`)."""
+    extrap = [n for n in names if SETS[n][0] == "extrap"]
+    head = "| Arch | Seeds | " + " | ".join(f"{SET_TITLES[n]} success %" for n in names) + " |"
+    for n in extrap:
+        head += (f" {SET_TITLES[n]}: 95 % interval over seeds (t) | "
+                 f"{SET_TITLES[n]}: 95 % interval, pooled episodes (Wilson) |")
+    lines = [head, "|" + "---|" * (2 + len(names) + 2 * len(extrap))]
+    for arch in archs:
+        per_set = {n: set_successes(out, arch, seeds, n) for n in names}
+        have = sorted({s for found in per_set.values() for s in found})
+        if not have:
+            continue
+        cells = [_fmt([100 * per_set[n][s].summary()["success"] if s in per_set[n] else math.nan
+                       for s in have], 1, 1) for n in names]
+        for n in extrap:
+            seed_ci, pooled = intervals(list(per_set[n].values()))
+            cells += [_interval(seed_ci), _interval(pooled)]
+        lines.append(f"| {arch.upper()} | {', '.join(map(str, have))} | " + " | ".join(cells) + " |")
+    targets = target_lines(out, archs, seeds, names)
+    return "\n".join(lines) + ("\n\nTargets: " + " ".join(targets) if targets else "")
+
+
+def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,
+          train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
+          names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",)) -> str:
+    """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
+    success with sampled actions (mean over that many draws per run). With more ``names``
+    than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
+    (:func:`sets_table`), then the interp cul-de-sacs in detail, then each other set's."""
+    names = list(names)
+    head, rule = DETAIL_HEAD, DETAIL_RULE
+    if draws:
+        head, rule = head + f" Success %, sampled ({draws} draws) |", rule + "---|"
+    rows, n = _detail_lines(out, archs, seeds, "eval_interp.json", draws)
+    lines = [head, rule, *rows]
     verdict = _versus_ff(out, archs, seeds, draws)
+    default_sets = names == list(SETS)
+    command = (
+        f"`python recipes/se2_table.py --seeds {' '.join(map(str, seeds))} --frames {frames}"
+        f"{'' if action == 'primitives' else ' --action ' + action}"
+        f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
+        f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
+        f"{' --sampled ' + str(draws) if draws else ''}"
+        f"{'' if names == ['interp_cul_de_sac'] or default_sets else ' --sets ' + ' '.join(names)}`"
+    )
+    teacher = "" if expert == "pursuit" else f", taught by the {expert} expert"
     note = (
         (f"\n\n{verdict}" if verdict else "")
         + f"\n\n{n} interp cul-de-sacs per run, greedy{' (and sampled: each action drawn from the policy, sample seeds 0..' + str(draws - 1) + ')' if draws else ''}, {action} actions; {frames:,} training "
         f"frames per run on the {'cul-de-sac' if train_kind == 'cul_de_sac' else 'train'} "
-        f"maps; mean over seeds, each seed's figure in brackets. Generated by "
-        f"`python recipes/se2_table.py --seeds {' '.join(map(str, seeds))} --frames {frames}"
-        f"{'' if action == 'primitives' else ' --action ' + action}"
-        f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
-        f"{' --sampled ' + str(draws) if draws else ''}`."
+        f"maps{teacher}; mean over seeds, each seed's figure in brackets. Generated by "
+        + command + "."
     )
-    return "\n".join(lines) + note
+    text = "\n".join(lines) + note
+    others = [name for name in names if name != "interp_cul_de_sac"]
+    if not others:
+        return text
+    parts = [sets_table(out, archs, seeds, names),
+             f"Each set in detail. {SET_TITLES['interp_cul_de_sac']} (the runs' own "
+             f"evaluation):", text]
+    for name in others:
+        rows, count = _detail_lines(out, archs, seeds, eval_file(name))
+        parts += [f"{SET_TITLES[name]} ({count} maps per run, greedy, "
+                  f"{SET_SPECS_NOTE[SETS[name][0]]}):",
+                  "\n".join([DETAIL_HEAD, DETAIL_RULE, *rows])]
+    parts.append(
+        "Success, collision and time-out as shares of each run's episodes; path ratio (over "
+        "the pure-pursuit `SE2Expert`'s own path on the map) and time to goal over the "
+        "successful episodes; agreement with `SE2Expert`'s labels (the evaluation's "
+        "reference, whichever expert taught the run). Intervals: Student's t over the "
+        "seeds' success rates (`seed_interval`, clipped to [0, 100]), and Wilson over all "
+        "the seeds' episodes pooled (`wilson_interval`), which counts the episodes but not "
+        "the spread between seeds.")
+    return "\n\n".join(parts)
+
+
+#: How each test set's step limit reads in the table's notes.
+SET_SPECS_NOTE = {"interp": "400-step limit", "extrap": "1500-step limit"}
+
+
+def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[Path]:
+    """One weights-only checkpoint per arch, ``zoo/se2_<arch>.pt``, from the ``best.pt`` of
+    the lowest of ``seeds`` whose run is finished (its ``eval_interp.json`` on disk); its
+    config keeps the ``model`` section (``load_policy``) and the run's ``env`` section (the
+    action interface and ``SE2NavEnv`` settings that ``recipes/evaluate.py`` scores it
+    with). A zoo file already there is replaced. Returns the files written."""
+    import yaml
+
+    from memnav_rl.trainers.checkpoint import load_checkpoint, load_policy, save_checkpoint
+
+    written = []
+    for arch in archs:
+        for seed in sorted(seeds):
+            run_dir = out / f"{arch}_seed{seed}"
+            best = run_dir / "checkpoints" / "best.pt"
+            if not ((run_dir / "eval_interp.json").is_file() and best.is_file()):
+                continue
+            policy, config = load_policy(best)
+            cfg = yaml.safe_load((run_dir / "hydra" / ".hydra" / "config.yaml").read_text())
+            counters = dict(load_checkpoint(best)["counters"])
+            target = Path(zoo) / f"se2_{arch}.pt"
+            save_checkpoint(target, policy, None,
+                            {"model": dict(policy.config), "env": config.get("env", cfg["env"])},
+                            {**counters, "seed": seed})
+            written.append(target)
+            break
+    return written
 
 
 def _write_docs(path: Path, text: str, name: str = "se2-table") -> None:
@@ -222,11 +489,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--action", default="primitives", choices=["primitives", "continuous"])
     parser.add_argument("--train-kind", default="cul_de_sac", choices=["cul_de_sac", "both"],
                         help="training maps: the cul-de-sacs only, or both kinds")
+    parser.add_argument("--expert", default="pursuit", choices=list(EXPERTS),
+                        help="the teacher (env.expert): pursuit (SE2Expert) or lattice "
+                             "(SE2LatticeExpert, which plans in the primitives)")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "se2")
     parser.add_argument("--report-only", action="store_true", help="no training: the table only")
     parser.add_argument("--sampled", type=int, default=0, metavar="DRAWS",
                         help="also evaluate each run's best.pt DRAWS times with sampled actions "
                              "(a greedy primitive policy can lock into a turn-left/turn-right cycle)")
+    parser.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS),
+                        help="the test sets of the table (default: all); each beyond the runs' "
+                             "own interp_cul_de_sac is evaluated on each finished run's best.pt")
+    parser.add_argument("--zoo", type=Path, default=None, metavar="DIR",
+                        help="also write DIR/se2_<arch>.pt: the weights of the lowest seed's best.pt")
     parser.add_argument("--docs", type=Path, default=None, help="rewrite the table in this page")
     parser.add_argument("--marker", default="se2-table",
                         help="the page's markers: <!-- MARKER:start --> ... <!-- MARKER:end -->")
@@ -238,18 +513,30 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
-                    _run(arch, seed, args.frames, args.action, out, args.train_kind)
+                    _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
+    sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
+    if "interp_cul_de_sac" not in sets:
+        parser.error(f"--sets must include interp_cul_de_sac (the runs' own evaluation), got {args.sets}")
+    for seed in args.seeds:
+        for arch in args.archs:
+            run_dir = out / f"{arch}_seed{seed}"
+            if (run_dir / "eval_interp.json").is_file():
+                set_eval(run_dir, sets)
     if args.sampled:
         for seed in args.seeds:
             for arch in args.archs:
                 run_dir = out / f"{arch}_seed{seed}"
                 if (run_dir / "eval_interp.json").is_file():
                     sampled_eval(run_dir, args.sampled)
-    text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind, args.sampled)
+    text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
+                 args.sampled, args.expert, sets)
     (out / "table.md").write_text(text + "\n")
     print(text)
+    if args.zoo is not None:
+        for path in write_zoo(out, args.zoo, args.archs, args.seeds):
+            print(f"wrote {path}")
     if args.docs is not None:
         _write_docs(args.docs, text, args.marker)
         print(f"\nwrote the table into {args.docs}")

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import se2_table
+import torch
 
 from memnav_rl.evaluation import SE2EvalResult
 
@@ -111,3 +112,142 @@ def test_the_table_says_whether_each_memory_arch_is_above_the_ff(tmp_path):
     _write(tmp_path, "dnc", 0, [_episode(False, True)] * 2)  # 0 %
     text = se2_table.table(tmp_path, ["ff", "lstm", "dnc"], [0], 1000, "primitives")
     assert "greedy: FF 50.0 %, LSTM 100.0 % (above the FF), DNC 0.0 % (not above the FF)." in text
+
+
+# --- the teacher, the extra test sets, the targets and the zoo -------------------------------
+
+
+def test_the_expert_option_reaches_the_recipe_and_an_unknown_one_is_refused(tmp_path, capsys):
+    assert "env.expert=pursuit" in se2_table.run_overrides("ff", 0, 1000, "primitives", tmp_path)
+    lattice = se2_table.run_overrides("ff", 0, 1000, "primitives", tmp_path, "both", "lattice")
+    assert "env.expert=lattice" in lattice and "env.train_kind=null" in lattice
+    with pytest.raises(ValueError, match=r"expert must be one of \('pursuit', 'lattice'\), got 'astar'"):
+        se2_table.run_overrides("ff", 0, 1000, "primitives", tmp_path, "both", "astar")
+    with pytest.raises(SystemExit):
+        se2_table.main(["--expert", "astar", "--report-only", "--out", str(tmp_path)])
+    assert "argument --expert: invalid choice: 'astar'" in capsys.readouterr().err
+    # the recipe's own checks accept both names: they are its env.expert values
+    import se2_utils
+    assert set(se2_table.EXPERTS) == set(se2_utils.EXPERTS)
+
+
+def _set_episode(kind, success, collision=False):
+    return {**_episode(success, collision, 1.0 if success else math.nan, 10.0 if success else math.nan),
+            "kind": kind}
+
+
+def _write_set(out, arch, seed, name, hits):
+    kind = se2_table.SETS[name][1]
+    SE2EvalResult([_set_episode(kind, h, not h) for h in hits], 400, "primitives", label=arch).to_json(
+        out / f"{arch}_seed{seed}" / se2_table.eval_file(name))
+
+
+def test_the_sets_table_gives_each_sets_success_its_intervals_and_the_targets(tmp_path):
+    from scipy.stats import t
+
+    # LSTM: interp cul-de-sacs 100 / 90 %, parallel walls 100 / 100 %, extrap 60 / 80 %
+    # DNC: one seed, 100 % interp, 90 % walls, no extrap JSON
+    for seed, (culs, walls, extrap) in enumerate([(10, 10, 3), (9, 10, 4)]):
+        _write_set(tmp_path, "lstm", seed, "interp_cul_de_sac", [True] * culs + [False] * (10 - culs))
+        _write_set(tmp_path, "lstm", seed, "interp_parallel_walls", [True] * walls + [False] * (10 - walls))
+        _write_set(tmp_path, "lstm", seed, "extrap_cul_de_sac", [True] * extrap + [False] * (5 - extrap))
+    _write_set(tmp_path, "dnc", 0, "interp_cul_de_sac", [True] * 4)
+    _write_set(tmp_path, "dnc", 0, "interp_parallel_walls", [True] * 9 + [False])
+    text = se2_table.table(tmp_path, ["ff", "lstm", "dnc"], [0, 1], 1000, "primitives", "both",
+                           expert="lattice", names=list(se2_table.SETS))
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in text.split("\n\n")[0].splitlines()[2:]}
+    assert "FF" not in rows
+    assert rows["LSTM"][:4] == ["0, 1", "95.0 (100.0, 90.0)", "100.0 (100.0, 100.0)", "70.0 (60.0, 80.0)"]
+    # t over the seeds: 70 ± t_{0.975, 1} · s / √2 with s = √200, clipped to [0, 100]
+    half = t.ppf(0.975, 1) * math.sqrt(200) / math.sqrt(2)
+    assert rows["LSTM"][4] == f"[{max(0.0, 70 - half):.1f}, {min(100.0, 70 + half):.1f}]" == "[0.0, 100.0]"
+    # Wilson over the 10 pooled episodes, 7 successes, by hand
+    z, p, n = 1.959963984540054, 0.7, 10
+    centre, width = (p + z * z / (2 * n)) / (1 + z * z / n), z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert rows["LSTM"][5] == f"[{100 * (centre - width):.1f}, {100 * (centre + width):.1f}]" == "[39.7, 89.2]"
+    assert rows["DNC"][:4] == ["0", "100.0", "90.0", "–"] and rows["DNC"][4:] == ["–", "–"]
+    assert ("LSTM on the interp cul-de-sacs (≥ 95 % on each seed): missed: seed 1 90.0 % "
+            "(5.0 points short).") in text
+    assert "DNC on the interp cul-de-sacs (≥ 95 % on each seed): met: seed 0 100.0 %; only seed 0 of 0, 1 on disk." in text
+    assert "LSTM on the interp parallel walls (≥ 95 % mean over seeds): met: 100.0 %." in text
+    assert "DNC on the interp parallel walls (≥ 95 % mean over seeds): missed: 90.0 % (5.0 points short)" in text
+    assert "FF on the interp parallel walls (≥ 95 % mean over seeds): not measured (no run on disk)." in text
+    # the detail tables: the walls' collisions are the failures written above
+    walls = text.split("Interp parallel walls (10 maps per run")[1]
+    assert "| DNC | 0 | 90.0 | 10.0 | 0.0 | 1.00 | 10.0 | 50.0 |" in walls
+    assert "taught by the lattice expert" in text and "--train-kind both --expert lattice`" in text
+    # the runs' own set only: today's table, unchanged
+    only = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both")
+    assert only.startswith(se2_table.DETAIL_HEAD) and "Targets" not in only
+
+
+def _fake_run(out, arch, seed, finished=True):
+    """A run folder as the recipe leaves it: its hydra config, an untrained SE(2) policy's
+    best.pt, and (finished) its eval_interp.json."""
+    import yaml
+
+    from memnav_rl.modules import make_policy
+    from memnav_rl.trainers.checkpoint import save_checkpoint
+
+    run_dir = out / f"{arch}_seed{seed}"
+    torch.manual_seed(seed)
+    model = {"arch": arch, "obs_dim": 146, "num_actions": 7, "hidden": 8}
+    env = {"name": "se2", "action": "primitives", "eval_kind": "cul_de_sac", "expert": "lattice"}
+    policy = make_policy(**model)
+    save_checkpoint(run_dir / "checkpoints" / "best.pt", policy, None, {"model": model, "env": env},
+                    {"frames": 1000 + seed})
+    (run_dir / "hydra" / ".hydra").mkdir(parents=True)
+    (run_dir / "hydra" / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"env": env, "model": model}))
+    if finished:
+        _write_set(out, arch, seed, "interp_cul_de_sac", [True])
+    return run_dir, policy
+
+
+def test_set_eval_scores_best_pt_on_each_sets_maps_and_keeps_what_is_there(tmp_path, monkeypatch):
+    import se2_utils
+
+    from memnav_rl.evaluation import se2_eval_set
+
+    calls = []
+
+    def fake_evaluate(policy, maps, max_steps, **kwargs):
+        calls.append(([(m.kind, m.length) for m in maps], max_steps, kwargs["action"]))
+        return SE2EvalResult([_set_episode(m.kind, True) for m in maps], max_steps, kwargs["action"])
+
+    monkeypatch.setattr(se2_utils, "evaluate_se2", fake_evaluate)
+    run_dir, _ = _fake_run(tmp_path, "ff", 0)
+    written = se2_table.set_eval(run_dir, list(se2_table.SETS))
+    assert [p.name for p in written] == ["eval_interp_parallel_walls.json", "eval_extrap_cul_de_sac.json"]
+    for (maps, max_steps, action), (set_name, kind) in zip(calls, [("interp", "parallel_walls"),
+                                                                   ("extrap", "cul_de_sac")]):
+        expected = [(m.kind, m.length) for m in se2_eval_set(set_name).maps if m.kind == kind]
+        assert maps == expected and max_steps == se2_eval_set(set_name).max_steps
+        assert action == "primitives"
+    assert len(calls[0][0]) == 50 and len(calls[1][0]) == 101
+    se2_table.set_eval(run_dir, list(se2_table.SETS))  # both JSONs there: nothing runs again
+    assert len(calls) == 2
+    (run_dir / "eval_extrap_cul_de_sac.json").unlink()
+    (run_dir / "checkpoints" / "best.pt").unlink()  # a copy without its checkpoints: left as is
+    assert [p.name for p in se2_table.set_eval(run_dir, list(se2_table.SETS))] == [
+        "eval_interp_parallel_walls.json"]
+    assert len(calls) == 2
+    with pytest.raises(ValueError, match="set name must be one of"):
+        se2_table.set_env({}, "extrap_walls")
+
+
+def test_the_zoo_takes_the_lowest_finished_seeds_weights_and_its_env(tmp_path):
+    from memnav_rl.trainers import load_policy
+    from memnav_rl.trainers.checkpoint import load_checkpoint
+
+    _fake_run(tmp_path, "lstm", 0, finished=False)  # still training: not the zoo's
+    _, seed1 = _fake_run(tmp_path, "lstm", 1)
+    _fake_run(tmp_path, "lstm", 2)
+    written = se2_table.write_zoo(tmp_path, tmp_path / "zoo", ["ff", "lstm"], [2, 1, 0])
+    assert written == [tmp_path / "zoo" / "se2_lstm.pt"]
+    policy, config = load_policy(written[0])
+    assert config["env"]["name"] == "se2" and config["env"]["expert"] == "lattice"
+    ckpt = load_checkpoint(written[0])
+    assert ckpt["optimizer"] is None and ckpt["counters"] == {"frames": 1001, "seed": 1}
+    for key, value in seed1.state_dict().items():
+        assert torch.equal(policy.state_dict()[key], value), key
