@@ -171,19 +171,19 @@ def set_eval(run_dir: Path, names: list[str]) -> list[Path]:
     """Evaluate a finished run's ``checkpoints/best.pt`` greedily on each set of ``names``
     (those other than the run's own ``interp_cul_de_sac``) with ``se2_utils.make_evaluator``,
     as the recipe's final evaluation does, into ``run_dir/eval_<name>.json``; a JSON already
-    there is kept. A run without its ``best.pt`` (a copy of the results without the
-    checkpoints) is left as it is. Returns the JSONs written or found."""
+    there is kept. The policy, its ``env`` section and its arch come from the checkpoint.
+    A run without its ``best.pt`` is left as it is. Returns the JSONs written or found."""
     paths = {n: run_dir / eval_file(n) for n in names if n != "interp_cul_de_sac"}
     missing = [n for n, p in paths.items() if not p.is_file()]
     best = run_dir / "checkpoints" / "best.pt"
     if missing and best.is_file():
         import se2_utils
-        import yaml
 
         from memnav_rl.trainers import load_policy
 
-        cfg = yaml.safe_load((run_dir / "hydra" / ".hydra" / "config.yaml").read_text())
-        policy, _ = load_policy(best)
+        # the checkpoint's own config (the recipe stores the whole run config in it), so
+        # that a committed best.pt alone is enough, without the run's hydra folder
+        policy, cfg = load_policy(best)
         for name in missing:
             t0 = time.perf_counter()
             env_cfg, set_name = set_env(cfg["env"], name)
@@ -448,8 +448,6 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
     config keeps the ``model`` section (``load_policy``) and the run's ``env`` section (the
     action interface and ``SE2NavEnv`` settings that ``recipes/evaluate.py`` scores it
     with). A zoo file already there is replaced. Returns the files written."""
-    import yaml
-
     from memnav_rl.trainers.checkpoint import load_checkpoint, load_policy, save_checkpoint
 
     written = []
@@ -460,11 +458,9 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
             if not ((run_dir / "eval_interp.json").is_file() and best.is_file()):
                 continue
             policy, config = load_policy(best)
-            cfg = yaml.safe_load((run_dir / "hydra" / ".hydra" / "config.yaml").read_text())
             counters = dict(load_checkpoint(best)["counters"])
             target = Path(zoo) / f"se2_{arch}.pt"
-            save_checkpoint(target, policy, None,
-                            {"model": dict(policy.config), "env": config.get("env", cfg["env"])},
+            save_checkpoint(target, policy, None, {"model": dict(policy.config), "env": config["env"]},
                             {**counters, "seed": seed})
             written.append(target)
             break

@@ -183,10 +183,8 @@ def test_the_sets_table_gives_each_sets_success_its_intervals_and_the_targets(tm
 
 
 def _fake_run(out, arch, seed, finished=True):
-    """A run folder as the recipe leaves it: its hydra config, an untrained SE(2) policy's
-    best.pt, and (finished) its eval_interp.json."""
-    import yaml
-
+    """A run folder as the results keep it: an untrained SE(2) policy's best.pt with the
+    run's config, and (finished) its eval_interp.json."""
     from memnav_rl.modules import make_policy
     from memnav_rl.trainers.checkpoint import save_checkpoint
 
@@ -197,8 +195,6 @@ def _fake_run(out, arch, seed, finished=True):
     policy = make_policy(**model)
     save_checkpoint(run_dir / "checkpoints" / "best.pt", policy, None, {"model": model, "env": env},
                     {"frames": 1000 + seed})
-    (run_dir / "hydra" / ".hydra").mkdir(parents=True)
-    (run_dir / "hydra" / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"env": env, "model": model}))
     if finished:
         _write_set(out, arch, seed, "interp_cul_de_sac", [True])
     return run_dir, policy
