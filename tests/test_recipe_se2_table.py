@@ -1,6 +1,7 @@
 """recipes/se2_table.py: the SE(2) table from the runs' evaluation files, and the page rewrite."""
 
 import math
+from pathlib import Path
 
 import pytest
 import se2_table
@@ -247,3 +248,36 @@ def test_the_zoo_takes_the_lowest_finished_seeds_weights_and_its_env(tmp_path):
     assert ckpt["optimizer"] is None and ckpt["counters"] == {"frames": 1001, "seed": 1}
     for key, value in seed1.state_dict().items():
         assert torch.equal(policy.state_dict()[key], value), key
+
+
+ZOO = Path(__file__).resolve().parents[1] / "results" / "zoo"
+LATTICE_RUNS = Path(__file__).resolve().parents[1] / "results" / "se2_lattice"
+
+
+@pytest.mark.parametrize("arch", ["ff", "lstm"])
+def test_the_committed_se2_zoo_policy_is_the_primitives_interface_and_drives_as_its_run(arch):
+    from memnav_rl.envs import SE2NavEnv
+    from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
+    from memnav_rl.evaluation import evaluate_se2, se2_eval_set
+    from memnav_rl.trainers import load_policy
+    from memnav_rl.trainers.checkpoint import load_checkpoint
+
+    path = ZOO / f"se2_{arch}.pt"
+    policy, config = load_policy(path)
+    assert load_checkpoint(path)["optimizer"] is None  # weights only
+    assert config["env"]["name"] == "se2" and config["env"]["action"] == "primitives"
+    assert config["env"]["expert"] == "lattice"
+    assert policy.config["arch"] == arch and "action" not in policy.config  # the categorical head
+    probe = SE2NavEnv(se2_eval_set("interp").maps[:1], batch_size=[1])
+    assert policy.config["obs_dim"] == probe.observation_spec["observation"].shape[-1] == 146
+    assert policy.config["num_actions"] == len(DEFAULT_PRIMITIVES) == 7
+    # the zoo's weights are the run's best.pt: greedy, they drive the first interp cul-de-sacs
+    # (and the first one the run failed, if any) exactly as the run's committed evaluation says
+    seed = load_checkpoint(path)["counters"]["seed"]
+    ref = SE2EvalResult.from_json(LATTICE_RUNS / f"{arch}_seed{seed}" / "eval_interp.json").episodes
+    culs = [m for m in se2_eval_set("interp").maps if m.kind == "cul_de_sac"]
+    picks = [0, 1, *[i for i, e in enumerate(ref) if not e["success"]][:1]]
+    got = evaluate_se2(policy, [culs[i] for i in picks], 400, action="primitives").episodes
+    for i, e in zip(picks, got):
+        assert (e["success"], e["collision"], e["steps"]) == (ref[i]["success"], ref[i]["collision"], ref[i]["steps"])
+        assert e["path_length"] == pytest.approx(ref[i]["path_length"], abs=1e-6)
