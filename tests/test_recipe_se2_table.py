@@ -254,7 +254,7 @@ ZOO = Path(__file__).resolve().parents[1] / "results" / "zoo"
 LATTICE_RUNS = Path(__file__).resolve().parents[1] / "results" / "se2_lattice"
 
 
-@pytest.mark.parametrize("arch", ["ff", "lstm"])
+@pytest.mark.parametrize("arch", ["ff", "lstm", "dnc"])
 def test_the_committed_se2_zoo_policy_is_the_primitives_interface_and_drives_as_its_run(arch):
     from memnav_rl.envs import SE2NavEnv
     from memnav_rl.envs.se2 import DEFAULT_PRIMITIVES
