@@ -381,7 +381,8 @@ def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str]) 
             cells += [_interval(seed_ci), _interval(pooled)]
         lines.append(f"| {arch.upper()} | {', '.join(map(str, have))} | " + " | ".join(cells) + " |")
     targets = target_lines(out, archs, seeds, names)
-    return "\n".join(lines) + ("\n\nTargets: " + " ".join(targets) if targets else "")
+    return "\n".join(lines) + ("\n\nTargets (greedy success):\n\n" + "\n".join(f"- {t}" for t in targets)
+                              if targets else "")
 
 
 def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,

@@ -168,8 +168,8 @@ def test_the_sets_table_gives_each_sets_success_its_intervals_and_the_targets(tm
     centre, width = (p + z * z / (2 * n)) / (1 + z * z / n), z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     assert rows["LSTM"][5] == f"[{100 * (centre - width):.1f}, {100 * (centre + width):.1f}]" == "[39.7, 89.2]"
     assert rows["DNC"][:4] == ["0", "100.0", "90.0", "–"] and rows["DNC"][4:] == ["–", "–"]
-    assert ("LSTM on the interp cul-de-sacs (≥ 95 % on each seed): missed: seed 1 90.0 % "
-            "(5.0 points short).") in text
+    assert ("Targets (greedy success):\n\n- LSTM on the interp cul-de-sacs (≥ 95 % on each seed): "
+            "missed: seed 1 90.0 % (5.0 points short).\n- DNC") in text
     assert "DNC on the interp cul-de-sacs (≥ 95 % on each seed): met: seed 0 100.0 %; only seed 0 of 0, 1 on disk." in text
     assert "LSTM on the interp parallel walls (≥ 95 % mean over seeds): met: 100.0 %." in text
     assert "DNC on the interp parallel walls (≥ 95 % mean over seeds): missed: 90.0 % (5.0 points short)" in text
