@@ -243,3 +243,58 @@ def test_one_stratum_is_the_unstratified_interval_and_labels_must_pair_up():
     assert math.isnan(lonely[0]) and lonely[3] == 0
     with pytest.raises(ValueError, match="strata must label every pair, got 3 labels for 12"):
         rank_correlation_interval(x, y, strata=["a", "b", "c"])
+
+
+def test_rank_correlation_boundaries_defaults_and_constant_resamples():
+    from memnav_rl.evaluation.confidence import rank_correlation_interval
+
+    # three pairs are enough for a coefficient, two are not
+    assert rank_correlation_interval([1, 2, 3], [1, 3, 2])[0] == pytest.approx(0.5)
+    assert math.isnan(rank_correlation_interval([1, 2], [1, 2])[0])
+    # None is a missing value, as NaN is
+    assert rank_correlation_interval([1, None, 2, 3, 4], [1, 5, 2, 3, 4])[3] == 4
+    # the documented defaults: 2000 resamples, seed 0
+    x, y = [3, 1, 4, 1, 5, 9, 2, 6], [2, 7, 1, 8, 2, 8, 1, 8]
+    assert rank_correlation_interval(x, y) == rank_correlation_interval(x, y, n_resamples=2000, seed=0)
+    # one resample is a valid request: its interval is that resample's coefficient
+    _est, lo, hi, _n = rank_correlation_interval(x, y, n_resamples=1, seed=3)
+    assert math.isfinite(lo) and lo == hi
+    _est, lo, hi, _n = rank_correlation_interval(x, y, n_resamples=1, seed=3, strata=["a"] * 8)
+    assert math.isfinite(lo) and lo == hi
+    # x takes its larger value only at the largest y: every resample with both values of x
+    # ranks positive, and the ~32 % of resamples where x is constant are left out (not 0)
+    for method in ("spearman", "kendall"):
+        assert rank_correlation_interval([1, 1, 1, 2], [1, 2, 3, 4], method)[1] > 0
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="confidence must be in"):
+            rank_correlation_interval(x, y, confidence=bad)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="n_resamples must be an int >= 1"):
+            rank_correlation_interval(x, y, n_resamples=bad)
+
+
+def test_stratified_counts_a_stratum_of_three_skips_a_constant_one_and_mixed_labels():
+    from scipy.stats import spearmanr
+
+    from memnav_rl.evaluation.confidence import rank_correlation_interval
+
+    # stratum 0: constant x, no coefficient (sorted first: must not end the loop);
+    # stratum 1: 3 pairs; stratum "b": 5 pairs
+    x = [5, 5, 5, 1, 2, 3, 1, 2, 3, 4, 5]
+    y = [1, 2, 3, 3, 1, 2, 5, 3, 4, 1, 2]
+    labels = [0, 0, 0, 1, 1, 1, "b", "b", "b", "b", "b"]
+    est, _lo, _hi, n = rank_correlation_interval(x, y, strata=labels, n_resamples=200)
+    want = (3 * spearmanr(x[3:6], y[3:6])[0] + 5 * spearmanr(x[6:], y[6:])[0]) / 8
+    assert n == 8 and est == pytest.approx(want, abs=1e-12)
+
+
+def test_a_resample_whose_stratum_is_constant_leaves_that_stratum_out_of_its_mean():
+    from memnav_rl.evaluation.confidence import rank_correlation_interval
+
+    # stratum a always ranks +1 where defined, b always -1; 3 pairs each, so about 1 in 9
+    # resamples of each is constant. Means: 0 (both), +1 (only a), -1 (only b); a
+    # constant stratum given any weight would pull those to ±0.75.
+    x = [1, 2, 3, 1, 2, 3]
+    y = [1, 2, 3, 3, 2, 1]
+    est, lo, hi, _n = rank_correlation_interval(x, y, strata=list("aaabbb"), n_resamples=4000)
+    assert est == 0.0 and (lo, hi) == (-1.0, 1.0)
