@@ -253,6 +253,10 @@ def test_rank_correlation_boundaries_defaults_and_constant_resamples():
     assert math.isnan(rank_correlation_interval([1, 2], [1, 2])[0])
     # None is a missing value, as NaN is
     assert rank_correlation_interval([1, None, 2, 3, 4], [1, 5, 2, 3, 4])[3] == 4
+    # ... in y too, and the rest is ranked as if the pair had never been there
+    with_gap = rank_correlation_interval([1, 5, 2, 3, 4], [1, None, 2, 4, 3])
+    assert with_gap == rank_correlation_interval([1, 2, 3, 4], [1, 2, 4, 3])
+    assert with_gap[0] == pytest.approx(0.8) and with_gap[3] == 4
     # the documented defaults: 2000 resamples, seed 0
     x, y = [3, 1, 4, 1, 5, 9, 2, 6], [2, 7, 1, 8, 2, 8, 1, 8]
     assert rank_correlation_interval(x, y) == rank_correlation_interval(x, y, n_resamples=2000, seed=0)

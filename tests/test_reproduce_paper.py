@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import study
 from study.claims import _reason, claims, rank_correlation
-from study.regularization import _sweep_verdict, sweep_choice
+from study.regularization import _sweep_verdict, default_stands, sweep_choice
 from study.report import HEADLINE_END, HEADLINE_START, write_report
 from study.runs import load_runs, run_metrics
 
@@ -232,13 +232,41 @@ def test_the_sweep_choice_skips_a_lambda_that_loses_interpolation_and_tests_like
     assert ("significant at the 5 % level after the correction" in lines) == (4 * p < 0.05)
 
 
+def test_a_default_stands_unless_the_sweeps_best_beats_its_own_seeds_significantly(tmp_path):
+    from scipy.stats import t as student
+
+    out = tmp_path / "results"
+    # extrap successes of 4 per seed; λ = 1 loses interpolation on seed 1
+    extrap = {0.1: (2, 2, 3), 1.0: (4, 4, 4), 10.0: (3, 4, 4), 1000.0: (0, 0, 1)}
+    for lam, hits in extrap.items():
+        for seed, k in enumerate(hits):
+            interp = _hits(2) if (lam == 1.0 and seed == 1) else _hits(4)
+            _write_run(out, "dnc_reg", seed, interp, _hits(k), 1.0, 1.0, protocol="reg_sweep",
+                       name=f"dnc_reg-l2={lam:.0e}", variant={"l2_lambda": lam, "l2_norm": "mean"})
+    runs = load_runs(out)
+    assert default_stands(sweep_choice(runs, "reg_sweep", "dnc_reg", default=10.0), 10.0)  # the best
+    # Welch by hand, 3 eligible λ: every group of three seeds here has the variance 208.33
+    var = ((75 - 275 / 3) ** 2 + 2 * (100 - 275 / 3) ** 2) / 2
+    for default, diff, stands in ((0.1, 100 / 3, True), (1000.0, 250 / 3, False)):
+        c = sweep_choice(runs, "reg_sweep", "dnc_reg", default=default)
+        v = c["vs"][f"the default λ = {default:g}"]
+        p = 2 * student.sf(diff / (2 * var / 3) ** 0.5, 4)
+        assert v["diff"] == pytest.approx(diff) and v["p_adjusted"] == pytest.approx(3 * p, rel=1e-9)
+        assert (3 * p < 0.05) == (not stands)  # 0.1: p_adj 0.19; 1000: p_adj 0.008
+        assert default_stands(c, default) is stands
+    # a default that loses interpolation on a seed never stands, however close its mean
+    assert not default_stands(sweep_choice(runs, "reg_sweep", "dnc_reg", default=1.0), 1.0)
+    assert "the default λ = 10" not in sweep_choice(runs, "reg_sweep", "dnc_reg", default=10.0)["vs"]
+
+
 def test_the_front_doors_dnc_reg_default_is_the_committed_sweeps_choice():
     # recipes/config/dagger_dnc.yaml against results/reg_sweep: a default changed without the
     # evidence (or evidence that moved) fails here
     runs = load_runs(RECIPES.parent / "results", ("fast", "reg_sweep"))
-    c = sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg")
-    assert c["complete"]
-    assert study.default_l2() == (c["best"], study.PAPER_L2_NORM)
+    lam, norm = study.default_l2()
+    c = sweep_choice(runs, "reg_sweep", "dnc_reg", "dnc_reg", default=lam)
+    assert c["complete"] and norm == study.PAPER_L2_NORM
+    assert default_stands(c, lam)  # the sweep's best, or no significantly better λ
     # the study that keeps every policy runs fast's dnc_reg at the front door's default
     assert all(r.overrides == ("model.arch=dnc_reg", f"env.seed={r.seed}")
                for r in study.protocol_runs("fast") if r.arch == "dnc_reg")

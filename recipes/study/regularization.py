@@ -27,7 +27,7 @@ from .runs import RunResult, _extrap_cds, _group, _order, _sweep_points, run_met
 
 
 def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference: str | None = None,
-                 min_interp: float = 95.0) -> dict:
+                 min_interp: float = 95.0, default: float | None = None) -> dict:
     """The λ of a sweep with the highest mean extrapolation cul-de-sac success, among the λ
     whose every seed keeps interpolation (cul-de-sac success ≥ ``min_interp`` %), tested
     against λ = 0 and against the ``fast`` protocol's ``reference`` arch (Welch's t over
@@ -37,6 +37,8 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
     "eligible", "vs": {name: {"mean", "lo", "hi", "n", "diff", "p"}}}``; ``best`` is
     ``None`` while no λ > 0 has a finished seed. ``p_adjusted`` is Bonferroni's, ``p`` times
     the number of eligible λ: the best λ is picked from the same runs it is tested on.
+    With ``default`` (a λ of the sweep, e.g. the front door's), ``vs`` also holds the best
+    against that λ's own seeds, under ``"the default λ = <default>"``, unless it is the best.
     """
     points = _sweep_points(runs, protocol, arch)
     planned = {r.key for r in protocol_runs(protocol)}
@@ -53,6 +55,8 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
     best_vals = _extrap_cds(points[best])
     out.update(best=best, seeds=len(best_vals))
     others = {"λ = 0": _extrap_cds(points.get(0.0, []))}
+    if default is not None and not math.isclose(default, best):
+        others[_default_name(default)] = _extrap_cds(points.get(float(default), []))
     if reference is not None:
         others[f"fast {reference}"] = _extrap_cds([r for r in runs if r.protocol == "fast" and r.name == reference])
     for name, vals in others.items():
@@ -64,6 +68,28 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
                            "diff": by_lambda[best][0] - mean, "p": p,
                            "p_adjusted": min(1.0, p * len(eligible)) if math.isfinite(p) else p}
     return out
+
+
+def _default_name(default: float) -> str:
+    return f"the default λ = {default:g}"
+
+
+def default_stands(choice: dict, default: float) -> bool:
+    """Whether a sweep's :func:`sweep_choice` (made with ``default=``) leaves the default
+    where it is: the default is the best λ, or the best's gain over the default's own seeds
+    is not significant at the 5 % level after Bonferroni. A default moves on evidence
+    that survives the seed spread, not on the best mean. ``False`` while the sweep has no
+    best λ, where the default is not eligible (it loses interpolation on a seed), or where
+    it has no spread to compare with."""
+    best = choice.get("best")
+    if best is None or not any(math.isclose(default, lam) for lam in choice["eligible"]):
+        return False  # no choice yet, or a default that loses interpolation on a seed
+    if math.isclose(default, best):
+        return True
+    v = choice["vs"].get(_default_name(default))
+    if v is None or not math.isfinite(v["p"]):
+        return False
+    return not (v["p_adjusted"] < 0.05 and v["diff"] > 0)
 
 
 def _choice_lines(runs: Sequence[RunResult]) -> list[str]:
@@ -150,7 +176,8 @@ def _p(v: dict) -> str:
 def _sweep_verdict(runs: Sequence[RunResult], protocol: str, arch: str, reference: str | None) -> list[str]:
     """The sweep's choice in words: the best λ, how far it is from λ = 0 (and from the fast
     protocol's ``reference``), whether the front door's default follows it (dnc_reg)."""
-    c = sweep_choice(runs, protocol, arch, reference)
+    lam, norm = default_l2()
+    c = sweep_choice(runs, protocol, arch, reference, default=lam if arch == "dnc_reg" else None)
     name = ARCH_NAMES.get(arch, arch)
     if c["best"] is None:
         return [f"**{name}** (`{protocol}`): no λ has a finished seed yet.", ""]
@@ -171,13 +198,19 @@ def _sweep_verdict(runs: Sequence[RunResult], protocol: str, arch: str, referenc
              "differences between λ.")
     lines = [text, ""]
     if arch == "dnc_reg":
-        lam, norm = default_l2()
-        follows = norm == PAPER_L2_NORM and math.isclose(lam, c["best"])
-        lines += [
-            f"dnc_reg's default (`recipes/config/dagger_dnc.yaml`): `loss.l2_lambda={lam:g}`, `loss.l2_norm={norm}`"
-            + (" — the sweep's best λ under the normalisation the study keeps: the best estimate the seeds give, "
-               "an interpolation kept on every seed, and one normalisation for the front door and the paper "
-               "protocol. The `fast` protocol's dnc_reg runs keep the earlier default (λ = 1e-3 under Σθ², "
-               "pinned in `recipes/study/protocols.py`), so their committed results stay what they were."
-               if follows else f" — not the sweep's best (λ = {c['best']:g} under `{PAPER_L2_NORM}`)."), ""]
+        head = f"dnc_reg's default (`recipes/config/dagger_dnc.yaml`): `loss.l2_lambda={lam:g}`, `loss.l2_norm={norm}`"
+        if norm == PAPER_L2_NORM and math.isclose(lam, c["best"]):
+            text = (" — the sweep's best λ under the normalisation the study keeps: the best estimate the seeds "
+                    "give, an interpolation kept on every seed, and one normalisation for the front door and "
+                    "the paper protocol.")
+        elif norm == PAPER_L2_NORM and default_stands(c, lam):
+            v = c["vs"][_default_name(lam)]
+            text = (f" — not the sweep's best (λ = {c['best']:g}), but the best's gain over the default's own "
+                    f"{v['n']} seeds, {v['diff']:+.1f} points, is not significant ({_p(v)}), so the default "
+                    "stays: a default moves on a gain that survives the seed spread, and the committed runs "
+                    "that ran it (`fast`, `confirm`) stay the front door's.")
+        else:
+            text = (f" — not the sweep's best (λ = {c['best']:g} under `{PAPER_L2_NORM}`), which is "
+                    "significantly better or the default has no seeds to compare with: the default should move.")
+        lines += [head + text, ""]
     return lines
