@@ -448,15 +448,24 @@ def cmd_one(args: argparse.Namespace) -> int:
     return 0
 
 
+def default_earlier(out: Path) -> Path | None:
+    """The earlier study a report of ``out`` compares with: ``out/earlier`` where a study
+    that replaced another keeps it, else the committed ``results/`` for a study under way
+    in ``results/next``, else none."""
+    if (Path(out) / "earlier").is_dir():
+        return Path(out) / "earlier"
+    if Path(out).resolve() == (ROOT / "results" / "next").resolve():
+        return ROOT / "results"
+    return None
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from study.report import write_report
 
     readme = args.readme
     if readme is None and args.out.resolve() == (ROOT / "results").resolve():
         readme = ROOT / "README.md"  # the committed study updates the README's headline
-    earlier = args.earlier
-    if earlier is None and args.out.resolve() == (ROOT / "results" / "next").resolve():
-        earlier = ROOT / "results"  # the study under way, against the committed one
+    earlier = default_earlier(args.out) if args.earlier is None else args.earlier
     path = write_report(args.out, args.doc, readme, earlier=earlier)
     print(f"wrote {path} and the figures under {args.out / 'figures'}")
     return 0
@@ -517,7 +526,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         "(default: the project's README when --out is the project's results/)")
     p.add_argument("--earlier", type=Path, default=None,
                    help="results folder of an earlier study: each claims table gives its verdicts "
-                        "and names those that changed (default: results/ when --out is results/next)")
+                        "and names those that changed (default: <out>/earlier where it exists, results/ "
+                        "when --out is results/next)")
     p = sub.add_parser("zoo")
     common(p)
     args = parser.parse_args(argv)

@@ -198,6 +198,18 @@ def test_the_report_names_the_verdicts_that_changed_from_an_earlier_study(tmp_pa
     assert "earlier study" not in plain and "changed with more seeds" not in plain
 
 
+def test_a_report_compares_with_the_study_its_results_replaced(tmp_path):
+    import reproduce_paper
+
+    out = tmp_path / "results"
+    out.mkdir()
+    assert reproduce_paper.default_earlier(out) is None
+    (out / "earlier").mkdir()
+    assert reproduce_paper.default_earlier(out) == out / "earlier"
+    root = reproduce_paper.ROOT / "results"
+    assert reproduce_paper.default_earlier(root / "next") == root  # a study under way
+
+
 def _hits(k: int, n: int = 4) -> list[bool]:
     return [True] * k + [False] * (n - k)
 
