@@ -2,16 +2,21 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 
 from memnav_rl.envs import MapSpec, SE2NavEnv
 from memnav_rl.evaluation import (
     SE2_MAX_STEPS,
+    TWO_STEP_CYCLE_STEPS,
     SE2EvalResult,
     SE2Validation,
+    ends_in_two_step_cycle,
     eval_set,
     evaluate,
     evaluate_se2,
@@ -279,3 +284,101 @@ def test_agreement_is_reported_under_both_weightings():
     old = [{k: v for k, v in r.items() if k not in ("scored_steps", "agree_steps")} for r in rows]
     # without the counts every step weighs: (0.25 * 10 + 1.0 * 2) / 12
     assert SE2EvalResult(old, 400, "primitives").summary()["agreement_steps"] == pytest.approx(4.5 / 12)
+
+
+def _alternating(first=5, second=6):
+    """A policy that turns in place one way, then the other: ``first`` on even steps."""
+
+    def act(count):
+        return torch.where(count.reshape(-1) % 2 == 0, first, second).long()
+
+    return TensorDictModule(act, ["step_count"], ["action"])
+
+
+def _alternates_brute_force(actions, truncated, steps):
+    """The definition written out: timed out, and in the last ``steps`` actions the even
+    places hold one primitive, the odd places another."""
+    tail = list(actions)[-steps:]
+    return (truncated and len(actions) >= steps and len(set(tail[0::2])) == 1
+            and len(set(tail[1::2])) == 1 and tail[0] != tail[1])
+
+
+def test_a_two_step_cycle_is_an_alternation_of_two_primitives_up_to_the_time_out():
+    k = TWO_STEP_CYCLE_STEPS
+    cycle = [0] * 7 + [5, 6] * (k // 2)
+    assert ends_in_two_step_cycle(cycle, truncated=True)
+    assert ends_in_two_step_cycle(np.asarray(cycle), truncated=True)  # an array works too
+    assert not ends_in_two_step_cycle([5, 6, 0] * k, truncated=True)  # period 3
+    assert not ends_in_two_step_cycle([5] * 2 * k, truncated=True)  # one primitive, period 1
+    assert not ends_in_two_step_cycle([*cycle, 0], truncated=True)  # stops before the end
+    assert not ends_in_two_step_cycle(cycle, truncated=False)  # a collision (or the goal)
+    assert not ends_in_two_step_cycle([5, 6] * (k // 2 - 1), truncated=True)  # too short
+    # the window is exactly k: k - 1 alternating steps after a repeat are not enough
+    almost = [0, 5] + [5, 6] * ((k - 2) // 2) + [5]
+    assert len(almost) == k + 1 and not ends_in_two_step_cycle(almost, truncated=True)
+    assert ends_in_two_step_cycle(almost, truncated=True, steps=k - 1)
+    with pytest.raises(ValueError, match="steps must be an int >= 2, got 1"):
+        ends_in_two_step_cycle(cycle, truncated=True, steps=1)
+    with pytest.raises(ValueError, match="actions must be a 1-d sequence of primitive"):
+        ends_in_two_step_cycle([[5, 6]] * k, truncated=True)
+    with pytest.raises(ValueError, match="actions must be a 1-d sequence of primitive"):
+        ends_in_two_step_cycle([0.0, 1.0] * k, truncated=True)
+
+
+@given(st.lists(st.integers(0, 2), max_size=14), st.booleans(), st.integers(2, 8))
+def test_two_step_cycles_match_the_definition_written_out(actions, truncated, steps):
+    assert ends_in_two_step_cycle(actions, truncated, steps) == _alternates_brute_force(
+        actions, truncated, steps)
+
+
+def test_evaluation_counts_a_turn_left_turn_right_policy_as_a_cycle_and_the_expert_not(tmp_path):
+    alternating = evaluate_se2(_alternating(), MAPS, 40, label="alternating")
+    for ep, traj in zip(alternating.episodes, alternating.trajectories):
+        assert ep["truncated"] and not ep["collision"] and ep["cycle"] is True
+        assert traj.actions.tolist() == [5, 6] * 20
+        # turning in place: the robot stays where it started, its heading back every 2 steps
+        np.testing.assert_allclose(traj.poses[:, :2], traj.poses[:1, :2].repeat(41, 0), atol=1e-6)
+        back = np.angle(np.exp(1j * (traj.poses[::2, 2] - traj.poses[0, 2])))  # wrapped
+        np.testing.assert_allclose(back, 0.0, atol=1e-5)
+    assert alternating.summary()["cycle"] == 1.0
+    # the same policy shifted by one step alternates too; one that only turns one way does not
+    assert all(e["cycle"] for e in evaluate_se2(_alternating(6, 5), MAPS[:1], 40).episodes)
+    assert not any(e["cycle"] for e in evaluate_se2(_constant(5), MAPS[:1], 40).episodes)
+    expert = evaluate_se2(SE2ExpertPolicy("primitives"), MAPS, 300)
+    assert [e["cycle"] for e in expert.episodes] == [False] * len(MAPS)
+    assert expert.summary()["cycle"] == 0.0
+    # the flag survives JSON; continuous actions and older JSON have none (NaN share)
+    back = SE2EvalResult.from_json(alternating.to_json(tmp_path / "a.json"))
+    assert [e["cycle"] for e in back.episodes] == [True] * len(MAPS) and back.trajectories == []
+    continuous = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS[:1], 300, action="continuous")
+    assert "cycle" not in continuous.episodes[0] and math.isnan(continuous.summary()["cycle"])
+    old = [{k: v for k, v in e.items() if k != "cycle"} for e in alternating.episodes]
+    assert math.isnan(SE2EvalResult(old, 40, "primitives").summary()["cycle"])
+
+
+def test_the_trajectory_is_the_episode_s_poses_actions_and_the_expert_s_final_map():
+    """Against an independent loop: one env per map, driven step by step."""
+    result = evaluate_se2(SE2ExpertPolicy("primitives"), MAPS, 300)
+    for spec, traj, ep in zip(MAPS, result.trajectories, result.episodes):
+        expert = SE2Expert()
+        env = TransformedEnv(SE2NavEnv([spec], batch_size=[1], max_steps=300, seed=0,
+                                       action="primitives"), expert)
+        td = env.reset()
+        poses, actions = [td["pose"][0].double().numpy()], []
+        while True:
+            td["action"] = td["expert_primitive"].clone()
+            actions.append(int(td["action"]))
+            nxt = env.step(td)["next"]
+            poses.append(nxt["pose"][0].double().numpy())
+            if bool(nxt["done"].any()):
+                break
+            td = nxt
+        assert len(traj.poses) == ep["steps"] + 1 == len(poses)
+        np.testing.assert_allclose(traj.poses, np.stack(poses), atol=1e-9)
+        assert traj.actions.tolist() == actions == traj.expert_actions.tolist()
+        h, w = spec.shape
+        assert traj.known.shape == (h, w)
+        np.testing.assert_array_equal(traj.known, expert.occupancy[0, :h, :w].numpy())
+        # it saw some walls and no cell it marked occupied is free on the true map
+        grid, _, _ = spec.build()
+        assert (traj.known == 2).any() and grid[traj.known == 2].all()

@@ -4,7 +4,9 @@ Metrics: :func:`evaluate` scores a policy on a test set (success, classification
 accuracy, A* ratio), :class:`EvalResult` aggregates the episodes as in Tables III–IV and
 Fig. 5, :func:`interpolation_set` / :func:`extrapolation_set` are the paper's fixed sets.
 :func:`evaluate_se2` and :class:`SE2EvalResult` are the same for the SE(2) robot (success,
-collision rate, path-length ratio against the expert, time to goal, per length).
+collision rate, path-length ratio against the expert, time to goal, per length;
+:func:`ends_in_two_step_cycle` flags a greedy episode locked in a turn-left/turn-right
+cycle).
 
 The VC estimate and the other generalization measures (paper §VI) live in the sub-package
 :mod:`memnav_rl.evaluation.generalization`; their old module paths
@@ -47,8 +49,11 @@ from memnav_rl.evaluation.results import (
 from memnav_rl.evaluation.se2_eval import (  # the SE(2) robot (beyond the paper)
     EXPLORATIONS,
     SE2_MAX_STEPS,
+    TWO_STEP_CYCLE_STEPS,
     SE2EvalResult,
+    SE2Trajectory,
     SE2Validation,
+    ends_in_two_step_cycle,
     evaluate_se2,
     se2_eval_set,
     se2_labelled_env,
@@ -65,10 +70,12 @@ __all__ = [
     "INTERP_MAX_STEPS",
     "PAPER_RESULTS",
     "SE2_MAX_STEPS",
+    "TWO_STEP_CYCLE_STEPS",
     "Ball",
     "EvalResult",
     "EvalSet",
     "SE2EvalResult",
+    "SE2Trajectory",
     "SE2Validation",
     "SVMResult",
     "Trajectory",
@@ -78,6 +85,7 @@ __all__ = [
     "bootstrap_interval",
     "collect_vc_dataset",
     "comparison_markdown",
+    "ends_in_two_step_cycle",
     "estimate_vc",
     "eval_set",
     "evaluate",

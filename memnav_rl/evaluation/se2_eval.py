@@ -26,8 +26,13 @@ episodes (:data:`SE2_MAX_STEPS`). Per episode:
   within ``tolerance`` in both components), and their share of ``scored_steps`` (NaN
   when none counted). ``action_error``: the mean ``|a − a_expert|`` over the counted
   steps and the components (continuous only; NaN for primitives).
+- ``cycle`` (primitives only; absent for continuous actions): the episode ends in a
+  two-step cycle (:func:`ends_in_two_step_cycle`): it timed out without collision, its
+  last :data:`TWO_STEP_CYCLE_STEPS` primitives alternating between two.
 
-:class:`SE2EvalResult` aggregates the episodes per map type (as Tables III–IV) and per
+Each episode's poses, actions, labels and the expert's map at its end are kept on the
+result as an :class:`SE2Trajectory` (``result.trajectories``, for pictures; not written to
+JSON). :class:`SE2EvalResult` aggregates the episodes per map type (as Tables III–IV) and per
 obstacle length (as Fig. 5). :class:`SE2Validation` is the cheap version used during
 training (no expert reference run): success and agreement on fixed maps.
 """
@@ -59,8 +64,11 @@ from memnav_rl.experts import SE2Expert, SE2ExpertPolicy
 __all__ = [
     "EXPLORATIONS",
     "SE2_MAX_STEPS",
+    "TWO_STEP_CYCLE_STEPS",
     "SE2EvalResult",
+    "SE2Trajectory",
     "SE2Validation",
+    "ends_in_two_step_cycle",
     "evaluate_se2",
     "se2_eval_set",
     "se2_labelled_env",
@@ -101,6 +109,72 @@ def _check_action(action: object) -> str:
     return str(action)
 
 
+#: The steps over which :func:`ends_in_two_step_cycle` asks for an A-B-A-B... alternation:
+#: 20 steps, 10 s at the default ``dt``, ten periods. The SE(2) experts' own alternations
+#: are short: driving every train and interp map once with primitives, started facing the
+#: goal, the longest A-B-A-B... run is 4 steps for ``SE2Expert`` and 6 for
+#: ``SE2LatticeExpert``. A policy still alternating after 20 steps, at the step limit, is
+#: locked in, not steering. A greedy policy whose state repeats after two steps never
+#: leaves such a cycle, so its episode alternates up to the step limit and is counted with
+#: any window shorter than that.
+TWO_STEP_CYCLE_STEPS = 20
+
+
+def ends_in_two_step_cycle(
+    actions: Sequence[int] | np.ndarray, truncated: bool, steps: int = TWO_STEP_CYCLE_STEPS
+) -> bool:
+    """Whether an episode of primitives ends in a two-step cycle.
+
+    It does when it timed out (``truncated``: neither goal nor collision within the step
+    limit) and its last ``steps`` primitives alternate between two different ones,
+    ``A, B, A, B, ...`` with ``A != B``: the greedy turn-left / turn-right lock of
+    docs/se2.md. One primitive repeated (period 1) and longer periods are not two-step
+    cycles; an episode with fewer than ``steps`` actions, one that ended at the goal or in
+    a collision, is not one either.
+
+    Args:
+        actions: ``[T]`` the episode's primitive indices, in order.
+        truncated: the episode reached the step limit without goal or collision.
+        steps: how many final steps must alternate (>= 2; :data:`TWO_STEP_CYCLE_STEPS`).
+
+    >>> ends_in_two_step_cycle([0, 0, 5, 6, 5, 6], truncated=True, steps=4)
+    True
+    >>> ends_in_two_step_cycle([5, 6, 5, 6, 0, 0], truncated=True, steps=4)
+    False
+    >>> ends_in_two_step_cycle([0, 0, 5, 6, 5, 6], truncated=False, steps=4)
+    False
+    """
+    steps = _int_at_least("steps", steps, 2)
+    seq = np.asarray(actions)
+    if seq.ndim != 1 or (seq.size and not np.issubdtype(seq.dtype, np.integer)):
+        raise ValueError(
+            f"actions must be a 1-d sequence of primitive indices, got dtype {seq.dtype} "
+            f"and shape {seq.shape}"
+        )
+    if not bool(truncated) or seq.size < steps:
+        return False
+    tail = seq[-steps:]
+    return bool(tail[0] != tail[1] and (tail[2:] == tail[:-2]).all())
+
+
+@dataclass
+class SE2Trajectory:
+    """What one SE(2) episode drove and saw, for pictures.
+
+    Attributes:
+        poses: ``[T + 1, 3]`` float64 ``(x, y, θ)`` (metres, radians), the start first; a
+            colliding last step leaves the pose where it was, as the env does.
+        actions: ``[T]`` int64 primitives, or ``[T, 2]`` float ``(v, ω)``.
+        expert_actions: the expert's labels for the same history, shaped as ``actions``.
+        known: ``[H, W]`` uint8, the expert's occupancy grid of the map at the episode's
+            end (0 unknown, 1 free, 2 occupied; :attr:`SE2Expert.occupancy`), i.e. every
+            cell the lidar had shown so far.
+    """
+
+    poses: np.ndarray
+    actions: np.ndarray
+    expert_actions: np.ndarray
+    known: np.ndarray
 
 
 def se2_labelled_env(
@@ -127,6 +201,15 @@ class _Run:
     counts: Rollout
     abs_error: np.ndarray  # sum over counted steps of the mean |a - a_expert| (continuous)
     path: np.ndarray  # metres driven
+    trajectories: list[SE2Trajectory] = field(default_factory=list)  # with record=True
+
+
+def _expert_of(env: TransformedEnv) -> SE2Expert:
+    """The :class:`SE2Expert` among ``env``'s transforms (:func:`se2_labelled_env`)."""
+    found = [t for t in env.transform.modules() if isinstance(t, SE2Expert)]
+    if not found:
+        raise ValueError("the env has no SE2Expert transform (build it with se2_labelled_env)")
+    return found[0]
 
 
 def _rollout(
@@ -135,12 +218,17 @@ def _rollout(
     action: str,
     max_steps: int,
     tolerance: float,
+    maps: Sequence[MapSpec] | None = None,
 ) -> _Run:
-    """The first episode of every env of ``env``, scored against ``action``'s label."""
+    """The first episode of every env of ``env``, scored against ``action``'s label; with
+    ``maps`` (env ``i`` runs ``maps[i]``), each episode's :class:`SE2Trajectory` too."""
     batch = env.batch_size[0]
     label_key = _LABEL_KEYS[action]
     abs_error = torch.zeros(batch, dtype=torch.float64)
     path = torch.zeros(batch, dtype=torch.float64)
+    poses: list[torch.Tensor] = []
+    actions: list[torch.Tensor] = []
+    labels: list[torch.Tensor] = []
 
     def agree(td: TensorDictBase) -> torch.Tensor:
         act = td.get("action", None)
@@ -169,6 +257,12 @@ def _rollout(
         xy = td.get("pose")[:, :2].double()
         new_xy = td.get(("next", "pose"))[:, :2].double()
         path.add_(torch.where(active, torch.linalg.vector_norm(new_xy - xy, dim=-1), 0.0))
+        if maps is not None:
+            if not poses:
+                poses.append(td.get("pose").double().clone())
+            poses.append(td.get(("next", "pose")).double().clone())
+            actions.append(td.get("action").clone())
+            labels.append(td.get(label_key).clone())
         if action == "continuous":
             # the action error follows the accuracy rule: counted steps only
             flag = td.get(REACHABLE_KEY, None)
@@ -177,7 +271,19 @@ def _rollout(
             abs_error.add_(torch.where(counted, diff.mean(-1), 0.0))
 
     counts = rollout_episodes(env, policy, max_steps, agree=agree, on_step=record)
-    return _Run(counts, abs_error.numpy(), path.numpy())
+    trajectories = []
+    if maps is not None:
+        # Finished envs no longer step (partial steps), so the expert's map of each env is
+        # the one at its episode's end.
+        known = _expert_of(env).occupancy.numpy()
+        pose = torch.stack(poses, 1).numpy()  # [B, T + 1, 3]
+        act, lab = torch.stack(actions, 1).numpy(), torch.stack(labels, 1).numpy()
+        for i, spec in enumerate(maps):
+            n = int(counts.steps[i])
+            h, w = spec.shape  # env i's map lies at the top-left of the canvas
+            trajectories.append(SE2Trajectory(pose[i, : n + 1], act[i, :n], lab[i, :n],
+                                              known[i, :h, :w].copy()))
+    return _Run(counts, abs_error.numpy(), path.numpy(), trajectories)
 
 
 def _freeze(kwargs: Mapping[str, Any] | None) -> tuple:
@@ -323,7 +429,7 @@ def evaluate_se2(
                         _EXPLORATION_TYPES[exploration]
                     ):
                         torch.manual_seed(sample_seed + start)
-                        parts.append(_rollout(env, policy, action, max_steps, tolerance))
+                        parts.append(_rollout(env, policy, action, max_steps, tolerance, chunk))
                 finally:
                     env.close()
     finally:
@@ -332,12 +438,17 @@ def evaluate_se2(
     run = Rollout.concat([p.counts for p in parts])
     path = np.concatenate([p.path for p in parts])
     abs_error = np.concatenate([p.abs_error for p in parts])
+    trajectories = [t for p in parts for t in p.trajectories]
     agreement = run.accuracy()
     episodes = []
     for i, spec in enumerate(maps):
         steps = int(run.steps[i])
         expert_steps, expert_ok, expert_path = _EXPERT_CACHE[(spec, max_steps, action, frozen)]
         success, collision = bool(run.success[i]), bool(run.collision[i])
+        # continuous actions have no primitives to alternate: no "cycle" field
+        cycle = {} if action == "continuous" else {
+            "cycle": ends_in_two_step_cycle(trajectories[i].actions, not (success or collision))
+        }
         episodes.append(
             {
                 "index": i,
@@ -362,13 +473,14 @@ def evaluate_se2(
                 "action_error": float(abs_error[i]) / int(run.scored_steps[i])
                 if action == "continuous" and run.scored_steps[i]
                 else math.nan,
+                **cycle,
             }
         )
     extra = {"exploration": exploration}
     if exploration == "sampled":
         extra["sample_seed"] = sample_seed
     return SE2EvalResult(episodes, max_steps=max_steps, action=action, dt=dt, label=label,
-                         extra=extra)
+                         extra=extra, trajectories=trajectories)
 
 
 def _pooled_agreement(rows: list[dict[str, Any]]) -> float:
@@ -402,7 +514,17 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "agreement": _nanmean([r["agreement"] for r in rows]),
         "agreement_steps": _pooled_agreement(rows),
         "action_error": _nanmean([r["action_error"] for r in rows]),
+        "cycle": _cycle_share(rows),
     }
+
+
+def _cycle_share(rows: list[dict[str, Any]]) -> float:
+    """The share of ``rows`` that end in a two-step cycle; NaN unless every row says
+    (continuous actions, and JSON written before the field, have no ``"cycle"``)."""
+    flags = [r.get("cycle") for r in rows]
+    if not flags or any(not isinstance(f, (bool, np.bool_)) for f in flags):
+        return math.nan
+    return sum(bool(f) for f in flags) / len(flags)
 
 
 _KIND_NAMES = {"parallel_walls": "Parallel Walls", "cul_de_sac": "Cul-de-sac"}
@@ -423,8 +545,13 @@ class SE2EvalResult:
     ``collision`` and ``truncated`` as fractions of episodes (``success_ci``: the 95 %
     Wilson interval), ``path_ratio`` and ``time_to_goal`` (seconds) as means over the
     successful episodes, ``agreement`` and ``action_error`` as means over episodes
-    (``accuracy_episodes``), and ``agreement_steps``: the counted steps of all episodes
-    pooled (``accuracy_steps``).
+    (``accuracy_episodes``), ``agreement_steps``: the counted steps of all episodes
+    pooled (``accuracy_steps``), and ``cycle``: the share of episodes ending in a two-step
+    cycle (:func:`ends_in_two_step_cycle`; NaN where a row has no ``"cycle"``: continuous
+    actions, or JSON written before the field).
+
+    ``trajectories`` holds one :class:`SE2Trajectory` per episode when the result comes
+    from :func:`evaluate_se2`; it is empty when read back from JSON.
     """
 
     episodes: list[dict[str, Any]]
@@ -433,6 +560,7 @@ class SE2EvalResult:
     dt: float = 0.5
     label: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    trajectories: list[SE2Trajectory] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.episodes)
