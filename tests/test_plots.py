@@ -1,16 +1,20 @@
-"""Tests of memnav_rl.evaluation.plots: Fig. 5 curves, trajectory pictures, episode choice."""
+"""Tests of memnav_rl.evaluation.plots: Fig. 5 curves, trajectory pictures (grid and SE(2)),
+episode choice."""
 
 import math
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
+from tensordict.nn import TensorDictModule
 
 from memnav_rl.envs import MapSpec
 from memnav_rl.evaluation.plots import (
     _corridor,
     cul_de_sac_round_trips,
     plot_metric_vs_length,
+    plot_se2_trajectory,
     plot_trajectory,
     save_trajectory_gif,
 )
@@ -197,3 +201,93 @@ def test_trajectory_png_and_gif(tmp_path):
         save_trajectory_gif(spec, traj, tmp_path / "s.png")
     with pytest.raises(TypeError, match="MapSpec"):
         plot_trajectory("map", traj, tmp_path / "u.png")
+
+
+def _saved_figure(monkeypatch, draw):
+    """Run ``draw()`` and return the Figure it saved (before it is closed) and the PNG."""
+    from matplotlib.figure import Figure
+
+    saved = []
+    original = Figure.savefig
+
+    def record(fig, *a, **k):
+        saved.append(fig)
+        return original(fig, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", record)
+    png = draw()
+    assert len(saved) == 1
+    return saved[0], np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+
+def _pixel(fig, image, xy):
+    """The PNG's pixel at image coordinates ``xy`` of the figure's first axes."""
+    x, y = fig.axes[0].transData.transform(xy)
+    return image[round(image.shape[0] - y), round(x)]
+
+
+def _close(pixel, rgb, tol=12):
+    return np.abs(np.asarray(pixel) - np.asarray(rgb)).max() <= tol
+
+
+def test_se2_picture_shows_the_known_map_the_path_start_goal_and_the_end(tmp_path, monkeypatch):
+    from matplotlib.colors import to_rgb
+
+    from memnav_rl.evaluation import evaluate_se2
+    from memnav_rl.evaluation.plots import _SE2_CELL_COLOURS
+    from memnav_rl.experts import SE2ExpertPolicy
+
+    spec = MapSpec("cul_de_sac", 5, 90)
+    result = evaluate_se2(SE2ExpertPolicy("primitives"), [spec], 300)
+    traj, ep = result.trajectories[0], result.episodes[0]
+    assert ep["success"]
+    fig, img = _saved_figure(
+        monkeypatch, lambda: plot_se2_trajectory(spec, traj, tmp_path / "a" / "e.png", "success"))
+    grid, _, goal = spec.build()
+    rgb = {name: (255 * np.asarray(c)).round() for name, c in _SE2_CELL_COLOURS.items()}
+    assert _close(_pixel(fig, img, (goal[1], goal[0])), 255 * np.asarray(to_rgb("tab:red")))
+    xy = traj.poses[:, :2] - 0.5
+    assert _close(_pixel(fig, img, xy[0]), 255 * np.asarray(to_rgb("tab:green")))
+    # every cell whose centre is a cell away from the path and the markers shows what the
+    # expert's map knew of it, against the true walls
+    seen = set()
+    for r, c in np.ndindex(grid.shape):
+        if np.hypot(xy[:, 0] - c, xy[:, 1] - r).min() < 1.0 or abs(r - goal[0]) + abs(c - goal[1]) < 2:
+            continue
+        known = traj.known[r, c]
+        name = ("wall, seen" if known == 2 else "wall, not seen" if grid[r, c]
+                else "free, seen" if known == 1 else "not seen")
+        assert _close(_pixel(fig, img, (c, r)), rgb[name], tol=3), (r, c, name)
+        seen.add(name)
+    assert seen == set(rgb)  # each kind of cell was checked somewhere
+    # a vertex half-way along the path shows the path's colour (viridis, by step), no cell's
+    mid = len(xy) // 2
+    pixel = _pixel(fig, img, xy[mid])
+    assert all(not _close(pixel, c, tol=20) for c in rgb.values())
+    assert Image.open(tmp_path / "a" / "e.png").size[0] > 200
+
+
+def test_se2_picture_marks_where_a_collision_ended(tmp_path, monkeypatch):
+    from memnav_rl.evaluation import evaluate_se2
+
+    spec = MapSpec("cul_de_sac", 4, 0)
+    straight = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], dtype=torch.long),
+                                ["observation"], ["action"])
+    result = evaluate_se2(straight, [spec], 300)
+    traj = result.trajectories[0]
+    assert result.episodes[0]["collision"]
+    fig, img = _saved_figure(
+        monkeypatch, lambda: plot_se2_trajectory(spec, traj, tmp_path / "c.png", "collision"))
+    end = traj.poses[-1, :2] - 0.5
+    assert _close(_pixel(fig, img, end), (255, 0, 255))  # the magenta cross
+    # the robot drove straight along the corridor's axis into the closed end: the cell
+    # ahead of its last centre is the U's end wall, which it had seen
+    grid, _, _ = spec.build()
+    r, c = int(traj.poses[-1, 1]), int(traj.poses[-1, 0]) + 1
+    assert grid[r, c] and traj.known[r, c] == 2
+    with pytest.raises(ValueError, match=r"outcome must be one of \('success', .*got 'crash'"):
+        plot_se2_trajectory(spec, traj, tmp_path / "x.png", "crash")
+    with pytest.raises(TypeError, match="SE2Trajectory"):
+        plot_se2_trajectory(spec, "path", tmp_path / "x.png", "collision")
+    with pytest.raises(ValueError, match=r"trajectory\.known must have the map's shape"):
+        plot_se2_trajectory(MapSpec("cul_de_sac", 6, 0), traj, tmp_path / "x.png", "collision")

@@ -1,5 +1,10 @@
 """Figures of paper §VII: metrics against obstacle length (Fig. 5) and driven trajectories.
 
+:func:`plot_trajectory` draws a grid episode, :func:`plot_se2_trajectory` an SE(2) one
+(beyond the paper: the continuous path over the map as the expert's lidar mapping knew
+it); both are drawn with the same helpers (figure size, the path coloured by step, the
+start and goal markers).
+
 Matplotlib is an optional dependency (the ``recipes`` extra); it is imported, with the
 non-interactive Agg backend, only when a figure is drawn.
 """
@@ -17,11 +22,14 @@ import torch
 from memnav_rl.envs import MapSpec
 from memnav_rl.evaluation.paper_tables import ARCH_NAMES, KIND_NAMES
 from memnav_rl.evaluation.results import EvalResult, Trajectory
+from memnav_rl.evaluation.se2_eval import SE2Trajectory
 
 __all__ = [
     "METRIC_LABELS",
+    "SE2_OUTCOMES",
     "cul_de_sac_round_trips",
     "plot_metric_vs_length",
+    "plot_se2_trajectory",
     "plot_trajectory",
     "save_trajectory_gif",
 ]
@@ -187,6 +195,39 @@ def _lane_segments(pos: np.ndarray, offset: float = 0.18) -> np.ndarray:
     return np.stack([start + shift, end + shift], axis=1)
 
 
+def _map_axes(shape: tuple[int, int]) -> tuple[Any, Any]:
+    """A figure and axes sized to a map of ``shape`` cells (at most 12 x 8 inches)."""
+    plt = _pyplot()
+    h, w = shape
+    scale = min(12.0 / w, 8.0 / h, 0.5)
+    return plt.subplots(figsize=(max(3.0, w * scale), max(2.0, h * scale + 0.6)), dpi=120)
+
+
+def _draw_path(fig: Any, ax: Any, segments: np.ndarray) -> None:
+    """``[T, 2, 2]`` segments in image coordinates ``(x, y)``, coloured by step (viridis),
+    with a colour bar."""
+    from matplotlib.collections import LineCollection
+
+    lines = LineCollection(segments, cmap="viridis", linewidths=1.6)
+    lines.set_array(np.arange(len(segments), dtype=float))
+    ax.add_collection(lines)
+    bar = fig.colorbar(lines, ax=ax, fraction=0.03, pad=0.01)
+    bar.set_label("step", fontsize=7)
+    bar.ax.tick_params(labelsize=6)
+
+
+def _draw_start_goal(ax: Any, start: tuple[float, float], goal: tuple[float, float]) -> None:
+    """The start (green dot) and the goal (red star), at image coordinates ``(x, y)``."""
+    ax.scatter([start[0]], [start[1]], s=40, color="tab:green", zorder=4, label="start")
+    ax.scatter([goal[0]], [goal[1]], s=80, marker="*", color="tab:red", zorder=4, label="goal")
+
+
+def _finish(ax: Any, title: str) -> None:
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=8)
+
+
 def plot_trajectory(
     spec: MapSpec,
     trajectory: Trajectory,
@@ -205,32 +246,115 @@ def plot_trajectory(
         raise TypeError(f"spec must be a MapSpec, got {type(spec).__name__}")
     if not isinstance(trajectory, Trajectory):
         raise TypeError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
-    plt = _pyplot()
     grid, start, goal = spec.build()
     pos, wrong = _trajectory_arrays(trajectory)
-    h, w = grid.shape
-    scale = min(12.0 / w, 8.0 / h, 0.5)
-    fig, ax = plt.subplots(figsize=(max(3.0, w * scale), max(2.0, h * scale + 0.6)), dpi=120)
+    fig, ax = _map_axes(grid.shape)
     ax.imshow(grid, cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
     if len(pos) > 1:
-        from matplotlib.collections import LineCollection
-
-        segments = _lane_segments(pos)
-        lines = LineCollection(segments[:, :, ::-1], cmap="viridis", linewidths=1.6)
-        lines.set_array(np.arange(len(segments), dtype=float))
-        ax.add_collection(lines)
-        bar = fig.colorbar(lines, ax=ax, fraction=0.03, pad=0.01)
-        bar.set_label("step", fontsize=7)
-        bar.ax.tick_params(labelsize=6)
+        _draw_path(fig, ax, _lane_segments(pos)[:, :, ::-1])
     if wrong.any():
         bad = pos[:-1][wrong]
         ax.scatter(bad[:, 1], bad[:, 0], s=10, color="tab:red", zorder=3, label="action ≠ expert")
         ax.legend(fontsize=6, loc="upper right")
-    ax.scatter([start[1]], [start[0]], s=40, color="tab:green", zorder=4)
-    ax.scatter([goal[1]], [goal[0]], s=80, marker="*", color="tab:red", zorder=4)
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_title(title or f"{KIND_NAMES[spec.kind]}, length {spec.length}", fontsize=8)
+    _draw_start_goal(ax, (start[1], start[0]), (goal[1], goal[0]))
+    _finish(ax, title or f"{KIND_NAMES[spec.kind]}, length {spec.length}")
+    return _save(fig, path)
+
+
+#: How an SE(2) episode ended, as :func:`plot_se2_trajectory` marks it: at the goal, in a
+#: wall, timed out, or timed out in a two-step cycle
+#: (:func:`~memnav_rl.evaluation.ends_in_two_step_cycle`).
+SE2_OUTCOMES = ("success", "collision", "time-out", "cycle")
+# RGB in [0, 1] of the cells of an SE(2) picture, by what the expert's map knew of them.
+_SE2_CELL_COLOURS = {
+    "wall, seen": (0.12, 0.12, 0.12),
+    "wall, not seen": (0.62, 0.62, 0.62),
+    "free, seen": (0.80, 0.88, 0.97),
+    "not seen": (1.0, 1.0, 1.0),
+}
+# The marker of the last pose of a failed episode: (marker, colour, size, legend).
+_SE2_END_MARKERS = {
+    "collision": ("X", "magenta", 70, "collision"),
+    "time-out": ("s", "tab:orange", 40, "time-out"),
+    "cycle": ("s", "tab:orange", 40, "time-out, two-step cycle"),
+}
+
+
+def _known_map_image(grid: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """``[H, W, 3]`` float RGB of the true walls ``grid`` ``[H, W]`` bool over the expert's
+    occupancy ``known`` ``[H, W]`` (0 unknown, 1 free, 2 occupied): what it marked
+    occupied, the walls it had not seen, what it marked free, the rest."""
+    image = np.empty((*grid.shape, 3))
+    image[...] = _SE2_CELL_COLOURS["not seen"]
+    image[known == 1] = _SE2_CELL_COLOURS["free, seen"]
+    image[grid & (known != 2)] = _SE2_CELL_COLOURS["wall, not seen"]
+    image[known == 2] = _SE2_CELL_COLOURS["wall, seen"]
+    return image
+
+
+def plot_se2_trajectory(
+    spec: MapSpec,
+    trajectory: SE2Trajectory,
+    path: str | os.PathLike,
+    outcome: str,
+    title: str | None = None,
+) -> Path:
+    """A PNG of one SE(2) episode: the true walls, what the robot had seen, its path.
+
+    Cells are coloured by the expert's occupancy grid at the episode's end
+    (``trajectory.known``, mapped from the lidar): walls it had seen are near black,
+    walls it had not seen grey, cells it had seen free light blue, the cells it had not
+    seen white. The path joins the robot's centres, one vertex per step, coloured by step
+    as in :func:`plot_trajectory`; the start is a green dot, the goal cell's centre a red
+    star; a failed episode's last pose is marked (a magenta cross for a collision, an
+    orange square for a time-out, with or without a two-step cycle). World coordinates
+    ``(x, y)`` are drawn at image coordinates ``(x - 0.5, y - 0.5)``, so cell ``(r, c)``
+    is the image's pixel block centred at ``(c, r)``, as in the grid picture.
+
+    Args:
+        spec: the episode's map.
+        trajectory: its :class:`~memnav_rl.evaluation.SE2Trajectory`
+            (``evaluate_se2(...).trajectories[i]``).
+        path: the PNG to write; parent folders are created.
+        outcome: one of :data:`SE2_OUTCOMES`.
+        title: figure title (default: the map and the outcome).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    if not isinstance(spec, MapSpec):
+        raise TypeError(f"spec must be a MapSpec, got {type(spec).__name__}")
+    if not isinstance(trajectory, SE2Trajectory):
+        raise TypeError(f"trajectory must be an SE2Trajectory, got {type(trajectory).__name__}")
+    if outcome not in SE2_OUTCOMES:
+        raise ValueError(f"outcome must be one of {SE2_OUTCOMES}, got {outcome!r}")
+    grid, _, goal = spec.build()
+    known = np.asarray(trajectory.known)
+    if known.shape != grid.shape:
+        raise ValueError(
+            f"trajectory.known must have the map's shape {grid.shape}, got {known.shape}"
+        )
+    xy = np.asarray(trajectory.poses, dtype=float)[:, :2] - 0.5  # image coordinates
+    from matplotlib.patches import Patch
+
+    fig, ax = _map_axes(grid.shape)
+    ax.imshow(_known_map_image(grid, known), interpolation="nearest")
+    if len(xy) > 1:
+        _draw_path(fig, ax, np.stack([xy[:-1], xy[1:]], axis=1))
+    _draw_start_goal(ax, tuple(xy[0]), (goal[1], goal[0]))
+    if outcome in _SE2_END_MARKERS:
+        marker, colour, size, name = _SE2_END_MARKERS[outcome]
+        ax.scatter([xy[-1, 0]], [xy[-1, 1]], s=size, marker=marker, color=colour, zorder=5,
+                   label=name)
+    h, w = grid.shape
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)  # rows grow downwards, as in the image
+    handles = [Patch(facecolor=c, edgecolor="0.5", label=n) for n, c in _SE2_CELL_COLOURS.items()]
+    handles += ax.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.01),
+              ncol=4, frameon=False)
+    _finish(ax, title or f"{KIND_NAMES[spec.kind]}, length {spec.length}: {outcome}, "
+                         f"{len(xy) - 1} steps")
     return _save(fig, path)
 
 
