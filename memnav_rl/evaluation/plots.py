@@ -12,6 +12,7 @@ non-interactive Agg backend, only when a figure is drawn.
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -351,10 +352,12 @@ def plot_se2_trajectory(
     ax.set_ylim(h - 0.5, -0.5)  # rows grow downwards, as in the image
     handles = [Patch(facecolor=c, edgecolor="0.5", label=n) for n, c in _SE2_CELL_COLOURS.items()]
     handles += ax.get_legend_handles_labels()[0]
+    # a tall map gives a narrow figure: fewer legend columns, the title wrapped to fit
+    width = float(fig.get_size_inches()[0])
     ax.legend(handles=handles, fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.01),
-              ncol=4, frameon=False)
-    _finish(ax, title or f"{KIND_NAMES[spec.kind]}, length {spec.length}: {outcome}, "
-                         f"{len(xy) - 1} steps")
+              ncol=4 if width >= 5.0 else 2, frameon=False)
+    text = title or f"{KIND_NAMES[spec.kind]}, length {spec.length}: {outcome}, {len(xy) - 1} steps"
+    _finish(ax, textwrap.fill(text, max(20, int(11 * width))))
     return _save(fig, path)
 
 
