@@ -28,6 +28,17 @@ with the expert on the policy's own trajectories. The page's table lies between 
 markers ``<!-- se2-table:start -->`` and ``<!-- se2-table:end -->`` (``--marker`` names
 others, for a second table). ``--zoo DIR`` writes ``DIR/se2_<arch>.pt``, the weights of
 each arch's lowest finished seed (:func:`write_zoo`).
+
+``--pictures DIR`` does none of that (no run, no table): it evaluates the zoo's
+checkpoints (``--from-zoo``, default ``results/zoo``) greedily on the 50 interp
+cul-de-sacs, draws per arch the episodes :func:`pick_episodes` names into ``DIR``
+(:func:`draw_pictures`), and counts the episodes that end in a two-step cycle, beside the
+time-outs without collision of the pure-pursuit-taught runs under ``--before`` (default
+``results/se2_both_300k``), whose checkpoints are not kept: an upper bound on their cycles
+(:func:`cycle_rows`). It writes ``DIR/cycles.csv`` and ``DIR/cycles.md`` and, with
+``--docs``, the table between the page's ``se2-cycles`` markers:
+
+    python recipes/se2_table.py --pictures results/se2_lattice/pictures --docs docs/se2.md
 """
 
 from __future__ import annotations
@@ -48,7 +59,12 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "recipes"))
 import study  # noqa: E402  (hydra_value)
 
-from memnav_rl.evaluation import SE2EvalResult, seed_interval, wilson_interval  # noqa: E402
+from memnav_rl.evaluation import (  # noqa: E402
+    TWO_STEP_CYCLE_STEPS,
+    SE2EvalResult,
+    seed_interval,
+    wilson_interval,
+)
 
 ARCHS = ("ff", "lstm", "dnc")
 #: ``--expert``: the teacher of the runs (``env.expert``; recipes/se2_utils.py's EXPERTS).
@@ -468,6 +484,201 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
     return written
 
 
+def outcome(episode: dict) -> str:
+    """How an episode row ended: ``"success"``, ``"collision"``, ``"cycle"`` (a time-out in
+    a two-step cycle) or ``"time-out"`` (``plots.SE2_OUTCOMES``).
+
+    >>> outcome({"success": False, "collision": False, "cycle": True})
+    'cycle'
+    """
+    if episode["success"]:
+        return "success"
+    if episode["collision"]:
+        return "collision"
+    return "cycle" if episode.get("cycle") is True else "time-out"
+
+
+def pick_episodes(result: SE2EvalResult) -> list[int]:
+    """The episodes of ``result`` to draw: the longest U it solved, then, if it failed any,
+    the longest U it failed (equal lengths: the lowest index).
+
+    >>> rows = [{"length": n, "success": ok} for n, ok in [(3, False), (9, True), (9, True),
+    ...                                                      (5, False), (7, True)]]
+    >>> pick_episodes(SE2EvalResult(rows, 400, "primitives"))
+    [1, 3]
+    """
+    picks = []
+    for solved in (True, False):
+        found = [(-e["length"], i) for i, e in enumerate(result.episodes)
+                 if bool(e["success"]) == solved]
+        if found:
+            picks.append(min(found)[1])
+    return picks
+
+
+#: The set the pictures and the cycle counts are made on (:data:`SETS`).
+PICTURE_SET = "interp_cul_de_sac"
+
+
+def zoo_results(zoo: Path, archs: list[str]) -> dict[str, SE2EvalResult]:
+    """Each arch's zoo checkpoint ``zoo/se2_<arch>.pt`` (``load_policy``), evaluated greedily
+    on :data:`PICTURE_SET` with ``se2_utils.make_evaluator`` and the checkpoint's ``env``
+    section, as the run's own final evaluation was, the run's seed in ``extra["seed"]``;
+    archs without a checkpoint are left out."""
+    import se2_utils
+
+    from memnav_rl.trainers import load_policy
+    from memnav_rl.trainers.checkpoint import load_checkpoint
+
+    results = {}
+    for arch in archs:
+        path = Path(zoo) / f"se2_{arch}.pt"
+        if not path.is_file():
+            continue
+        policy, cfg = load_policy(path)
+        env_cfg, set_name = set_env(cfg["env"], PICTURE_SET)
+        result = se2_utils.make_evaluator(env_cfg, set_name)(policy, label=arch)
+        result.extra["seed"] = load_checkpoint(path)["counters"].get("seed")  # the run's seed
+        results[arch] = result
+    return results
+
+
+def draw_pictures(results: dict[str, SE2EvalResult], out: Path) -> list[Path]:
+    """One PNG per episode of :func:`pick_episodes`, per arch, into ``out``
+    (``plots.plot_se2_trajectory``), named ``<arch>_interp_<index>_cul_de_sac_L<length>_
+    <orientation>deg_<outcome>.png``. ``results`` must come from ``evaluate_se2`` (with
+    trajectories) on :data:`PICTURE_SET`'s maps, in order."""
+    import se2_utils
+
+    from memnav_rl.evaluation.plots import plot_se2_trajectory
+
+    set_name, kind = SETS[PICTURE_SET]
+    maps = se2_utils.maps_of(set_name, kind)
+    written = []
+    for arch, result in results.items():
+        if len(result.trajectories) != len(maps):
+            raise ValueError(f"results[{arch!r}] must hold the {len(maps)} trajectories of "
+                             f"{PICTURE_SET}, got {len(result.trajectories)}")
+        for i in pick_episodes(result):
+            e, spec = result.episodes[i], maps[i]
+            how = outcome(e)
+            name = (f"{arch}_interp_{i:03d}_cul_de_sac_L{spec.length}_{spec.orientation}deg_"
+                    f"{how}.png")
+            title = (f"{arch.upper()} (zoo) — interp cul-de-sac L={spec.length}, "
+                     f"{spec.orientation}°: {how}, {e['steps']} steps "
+                     f"(expert {e['expert_steps']})")
+            written.append(plot_se2_trajectory(spec, result.trajectories[i], Path(out) / name,
+                                               how, title))
+    return written
+
+
+def cycle_rows(after: dict[str, SE2EvalResult], before: Path, archs: list[str],
+               seeds: list[int]) -> list[dict]:
+    """One row per run: ``teacher`` (``"lattice"``: the zoo's ``after`` results;
+    ``"pursuit"``: the runs ``before/<arch>_seed<seed>/eval_interp.json``), ``arch``,
+    ``seed``, ``episodes``, ``timeouts``: time-outs without collision, and ``cycles``: the
+    episodes ending in a two-step cycle where the rows say (``None`` for JSON written
+    before the ``"cycle"`` field: then ``timeouts`` is an upper bound on them, since a
+    cycle is a time-out without collision)."""
+    rows = []
+
+    def row(teacher: str, arch: str, seed: object, result: SE2EvalResult) -> dict:
+        eps = result.episodes
+        flags = [e.get("cycle") for e in eps]
+        known = all(isinstance(f, bool) for f in flags)
+        return {"teacher": teacher, "arch": arch, "seed": seed, "episodes": len(eps),
+                "timeouts": sum(bool(e["truncated"]) and not bool(e["collision"]) for e in eps),
+                "cycles": sum(flags) if known else None}
+
+    for arch in archs:
+        for seed, result in set_successes(before, arch, seeds, PICTURE_SET).items():
+            rows.append(row("pursuit", arch, seed, result))
+        if arch in after:
+            rows.append(row("lattice", arch, after[arch].extra.get("seed"), after[arch]))
+    return rows
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository where it lies inside it (no machine paths in
+    the page)."""
+    path = Path(path).absolute()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def cycles_table(rows: list[dict], archs: list[str], before: Path, pictures: list[Path],
+                 command: str, page_dir: Path | None = None) -> str:
+    """The Markdown of :func:`cycle_rows`: per arch, the pure-pursuit runs' time-outs
+    without collision (summed over their seeds, each seed in brackets: an upper bound on
+    their cycles) beside the zoo's episodes that end in a two-step cycle; then what the
+    numbers are, the pictures drawn (shown as images linked relative to ``page_dir``, the
+    folder of the page the text goes to; without it, only named), and the ``command`` that
+    generated it."""
+    head = ("| Arch | Before: pure-pursuit teacher, seeds | Before: time-outs without "
+            "collision (upper bound on the cycles) | After: lattice teacher (zoo), seed | "
+            "After: episodes ending in a two-step cycle | After: time-outs without collision |")
+    lines = [head, "|---|---|---|---|---|---|"]
+    for arch in archs:
+        old = [r for r in rows if r["arch"] == arch and r["teacher"] == "pursuit"]
+        new = [r for r in rows if r["arch"] == arch and r["teacher"] == "lattice"]
+        if not (old or new):
+            continue
+        if old:
+            each = ", ".join(str(r["timeouts"]) for r in old)
+            bound = (f"{sum(r['timeouts'] for r in old)} of {sum(r['episodes'] for r in old)}"
+                     + (f" ({each})" if len(old) > 1 else ""))
+            if all(r["cycles"] is not None for r in old):  # newer JSON: the exact count too
+                bound += f"; cycles: {sum(r['cycles'] for r in old)}"
+            seeds = ", ".join(str(r["seed"]) for r in old)
+        else:
+            bound, seeds = "–", "–"
+        if new:
+            (z,) = new
+            after = (f"{z['cycles']} of {z['episodes']}", f"{z['timeouts']} of {z['episodes']}",
+                     str(z["seed"]))
+        else:
+            after = ("–", "–", "–")
+        lines.append(f"| {arch.upper()} | {seeds} | {bound} | {after[2]} | {after[0]} | "
+                     f"{after[1]} |")
+    note = (
+        f"Greedy, {SET_TITLES[PICTURE_SET].lower()} (50 maps, 400-step limit) per run. "
+        f"Before: the committed evaluations under `{_shown(before)}` (runs taught by the "
+        "pure-pursuit `SE2Expert`), whose checkpoints were not kept, so their cycles cannot "
+        "be counted again; an episode that ends in a two-step cycle is a time-out without "
+        "collision, so those time-outs are an upper bound on the cycles, not a count. "
+        "After: the zoo's checkpoints (`results/zoo/se2_<arch>.pt`, taught by "
+        "`SE2LatticeExpert`) evaluated again, each episode checked with "
+        "`ends_in_two_step_cycle` (timed out, its last "
+        f"{TWO_STEP_CYCLE_STEPS} primitives alternating between two).")
+    drawn = "Pictures (one per arch of the longest U it solved, and of the longest it " \
+            "failed, if any): " + ", ".join(f"`{_shown(p)}`" for p in pictures) + "."
+    if page_dir is not None and pictures:
+        drawn += "\n\n" + " ".join(
+            f"![{Path(p).stem}]({Path(os.path.relpath(Path(p).absolute(), Path(page_dir).absolute())).as_posix()})"
+            for p in pictures)
+    return "\n".join(lines) + f"\n\n{note}\n\n{drawn}\n\nGenerated by `{command}`."
+
+
+def pictures_and_cycles(out: Path, zoo: Path, before: Path, archs: list[str],
+                        seeds: list[int], command: str, page: Path | None = None) -> str:
+    """The ``--pictures`` job: :func:`zoo_results`, :func:`draw_pictures` into ``out``,
+    :func:`cycle_rows` into ``out/cycles.csv`` and :func:`cycles_table` into
+    ``out/cycles.md``; returns the table, its images linked from ``page``'s folder (or
+    ``out``)."""
+    from memnav_rl.evaluation import write_rows_csv
+
+    after = zoo_results(zoo, archs)
+    if not after:
+        raise SystemExit(f"se2_table.py: no zoo checkpoint se2_<arch>.pt for {archs} in {zoo}")
+    drawn = draw_pictures(after, out)
+    rows = cycle_rows(after, before, archs, seeds)
+    write_rows_csv(rows, Path(out) / "cycles.csv",
+                   ["teacher", "arch", "seed", "episodes", "timeouts", "cycles"])
+    (Path(out) / "cycles.md").write_text(cycles_table(rows, archs, before, drawn, command, out)
+                                         + "\n")
+    return cycles_table(rows, archs, before, drawn, command,
+                        out if page is None else Path(page).parent)
+
+
 def _write_docs(path: Path, text: str, name: str = "se2-table") -> None:
     start, end = markers(name)
     page = path.read_text()
@@ -500,9 +711,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--zoo", type=Path, default=None, metavar="DIR",
                         help="also write DIR/se2_<arch>.pt: the weights of the lowest seed's best.pt")
     parser.add_argument("--docs", type=Path, default=None, help="rewrite the table in this page")
-    parser.add_argument("--marker", default="se2-table",
-                        help="the page's markers: <!-- MARKER:start --> ... <!-- MARKER:end -->")
+    parser.add_argument("--marker", default=None,
+                        help="the page's markers: <!-- MARKER:start --> ... <!-- MARKER:end --> "
+                             "(default: se2-table; se2-cycles with --pictures)")
+    parser.add_argument("--pictures", type=Path, default=None, metavar="DIR",
+                        help="instead of runs and the table: draw the zoo's interp cul-de-sac "
+                             "episodes into DIR and count the greedy two-step cycles, before "
+                             "(--before) and after (--from-zoo)")
+    parser.add_argument("--from-zoo", type=Path, default=REPO / "results" / "zoo", metavar="DIR",
+                        help="--pictures: the zoo read (se2_<arch>.pt)")
+    parser.add_argument("--before", type=Path, default=REPO / "results" / "se2_both_300k",
+                        metavar="DIR", help="--pictures: the pure-pursuit-taught runs whose "
+                                            "time-outs bound their cycles")
     args = parser.parse_args(argv)
+    if args.pictures is not None:
+        command = ("python recipes/se2_table.py --pictures "
+                   + shlex.join([_shown(args.pictures)]
+                                + ([] if args.archs == list(ARCHS) else ["--archs", *args.archs])
+                                + ([] if args.seeds == [0, 1, 2]
+                                   else ["--seeds", *map(str, args.seeds)])
+                                + ([] if args.before.absolute() == REPO / "results" / "se2_both_300k"
+                                   else ["--before", _shown(args.before)])
+                                + ([] if args.from_zoo.absolute() == REPO / "results" / "zoo"
+                                   else ["--from-zoo", _shown(args.from_zoo)])))
+        text = pictures_and_cycles(args.pictures, args.from_zoo, args.before, args.archs,
+                                   args.seeds, command, args.docs)
+        print(text)
+        if args.docs is not None:
+            _write_docs(args.docs, text, args.marker or "se2-cycles")
+            print(f"\nwrote the table into {args.docs}")
+        return
+    args.marker = args.marker or "se2-table"
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
