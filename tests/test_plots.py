@@ -69,6 +69,11 @@ def test_metric_vs_length_png(tmp_path, metric):
 
 def _drawn_figure(monkeypatch, *args):
     """Call plot_metric_vs_length and return the Figure it saved (before it is closed)."""
+    return _recorded_figure(monkeypatch, lambda: plot_metric_vs_length(*args))[0]
+
+
+def _recorded_figure(monkeypatch, draw):
+    """Run ``draw()``; return the one Figure it saved (before it is closed) and what it returned."""
     from matplotlib.figure import Figure
 
     saved = []
@@ -79,9 +84,9 @@ def _drawn_figure(monkeypatch, *args):
         return original(fig, *a, **k)
 
     monkeypatch.setattr(Figure, "savefig", record)
-    plot_metric_vs_length(*args)
+    out = draw()
     assert len(saved) == 1
-    return saved[0]
+    return saved[0], out
 
 
 def test_astar_ratio_plot_draws_the_ratios_and_their_per_kind_means(tmp_path, monkeypatch):
@@ -205,19 +210,8 @@ def test_trajectory_png_and_gif(tmp_path):
 
 def _saved_figure(monkeypatch, draw):
     """Run ``draw()`` and return the Figure it saved (before it is closed) and the PNG."""
-    from matplotlib.figure import Figure
-
-    saved = []
-    original = Figure.savefig
-
-    def record(fig, *a, **k):
-        saved.append(fig)
-        return original(fig, *a, **k)
-
-    monkeypatch.setattr(Figure, "savefig", record)
-    png = draw()
-    assert len(saved) == 1
-    return saved[0], np.asarray(Image.open(png).convert("RGB")).astype(int)
+    fig, png = _recorded_figure(monkeypatch, draw)
+    return fig, np.asarray(Image.open(png).convert("RGB")).astype(int)
 
 
 def _pixel(fig, image, xy):
