@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import qpsolvers
 import threadpoolctl
 
 from memnav_rl.evaluation.generalization.proxqp import centre_exactly, solve_dense
@@ -107,6 +106,8 @@ def _farthest_points(y: np.ndarray, k: int) -> np.ndarray:
 
 def _solve_simplex_qp(y: np.ndarray, x0: np.ndarray | None, eps: float) -> np.ndarray:
     """[M] weights p minimising pᵀYYᵀp − Σ|yᵢ|²pᵢ on the simplex, by ProxQP (qpsolvers)."""
+    import qpsolvers  # imported where it is used, as in proxqp.solve_dense
+
     m = y.shape[0]
     gram = y @ y.T
     problem = qpsolvers.Problem(

@@ -10,9 +10,12 @@ problem.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import qpsolvers
+
+if TYPE_CHECKING:  # imported where a QP is solved: see solve_dense
+    import qpsolvers
 
 
 def centre_exactly(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -53,6 +56,10 @@ def solve_dense(
     >>> solve_dense(qp, None, 1e-9, "a box QP").x.round(6).tolist()
     [0.5, 0.5]
     """
+    # imported here, not at the top: qpsolvers (and the SciPy it loads) would cost every
+    # `import memnav_rl` a few tenths of a CPU second, and training never solves a QP
+    import qpsolvers
+
     solution = qpsolvers.solve_problem(
         problem,
         solver="proxqp",

@@ -37,9 +37,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import qpsolvers
-import scipy.linalg
-import scipy.optimize
 import threadpoolctl
 
 from memnav_rl._checks import _as_signs
@@ -121,6 +118,8 @@ def _solve_dual(
     dimensionless and ``eps`` means the same for any C.
     Returns (α [M], multiplier of the equality constraint, which is the bias at the optimum).
     """
+    import qpsolvers  # imported where it is used, as in proxqp.solve_dense
+
     m = z.shape[0]
     problem = qpsolvers.Problem(
         P=c * (z @ z.T),
@@ -294,6 +293,8 @@ def _bounded_multipliers(
     `_equality_solve`; ``c`` [N]); None when its residual is above rounding, i.e. no such α
     exists and a held point must be released.
     """
+    import scipy.optimize  # imported where it is used, as in proxqp.solve_dense
+
     free, at_c = state == _FREE, state == _AT_C
     diag = np.ones(zh.shape[1])
     diag[-1] = 0.0
@@ -338,6 +339,8 @@ def _active_set(
     of smallest index whose αᵢ left its bounds, and the ratio test's ties to the smallest
     index (Bland's rule), so no partition comes back.
     """
+    import scipy.linalg  # imported where it is used, as in proxqp.solve_dense
+
     n = y.size
     c = np.broadcast_to(np.asarray(c, dtype=np.float64), (n,))
     zh = y[:, None] * np.hstack([f, np.ones((n, 1))])
