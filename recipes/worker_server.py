@@ -13,9 +13,15 @@ import os
 # What a worker process imports before it can collect: with "forkserver" one server process
 # imports these once, at the top of the recipe, while the learner runs its own imports,
 # and each worker is then forked from it ready to go (with "spawn" every worker re-imports
-# them all, ~5 s each on 2 shared cores, after the learner has set up).
+# them all, ~5 s each on 2 shared cores, after the learner has set up). "worker_preload"
+# last: the recipe's own module (which every worker otherwise runs again) and numba's
+# kernels (recipes/worker_preload.py).
 PRELOAD = ("torch", "torchrl.collectors", "memnav_rl.envs", "memnav_rl.experts",
-           "memnav_rl.modules", "memnav_rl.trainers", "utils", "se2_utils")
+           "memnav_rl.modules", "memnav_rl.trainers", "utils", "se2_utils", "worker_preload")
+#: How the server learns the main script's path (``worker_preload.MAIN_PATH_ENV``).
+MAIN_PATH_ENV = "MEMNAV_RL_WORKER_MAIN"
+#: This folder: the preload list's recipe modules live here.
+RECIPES = os.path.dirname(os.path.abspath(__file__))
 
 
 def start(argv: list[str]) -> str | None:
@@ -35,7 +41,7 @@ def start(argv: list[str]) -> str | None:
     mp.set_start_method(wanted)
     if wanted == "forkserver":
         import signal
-        from multiprocessing import forkserver, resource_tracker
+        from multiprocessing import forkserver, resource_tracker, spawn
 
         mp.set_forkserver_preload(list(PRELOAD))
         # Workers are forked from the server and inherit its signal mask: it starts with
@@ -44,8 +50,23 @@ def start(argv: list[str]) -> str | None:
         # it unblocks SIGINT in the caller.
         resource_tracker.ensure_running()
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        # Python 3.11 hands the server neither this process's sys.path nor its main
+        # script, so the recipes' folder (utils, se2_utils, worker_preload) goes first on its
+        # PYTHONPATH and the script's path, as each worker will compare it, in MAIN_PATH_ENV:
+        # only the server's environment holds them (worker_preload takes them out again).
+        main_path = spawn.get_preparation_data("server").get("init_main_from_path")
+        saved = {key: os.environ.get(key) for key in ("PYTHONPATH", MAIN_PATH_ENV)}
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            p for p in (RECIPES, saved["PYTHONPATH"]) if p)
+        os.environ.pop(MAIN_PATH_ENV, None)
+        if main_path:
+            os.environ[MAIN_PATH_ENV] = main_path
         try:
             forkserver.ensure_running()  # the server imports the preload list from here on
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            for key, value in saved.items():
+                os.environ.pop(key, None)
+                if value is not None:
+                    os.environ[key] = value
     return wanted
