@@ -18,6 +18,15 @@ checkpoint scored all the same.
 The table gives per arch the median and range over seeds of the time, of the frames, and
 of both successes; ``--csv`` also writes one row per run.
 
+``--startup`` measures the start-up instead: the recipe run to its first window only
+(``collector.total_frames=1``, then the final validation and checkpoints), ``--repeats``
+times, and per run the CPU seconds of the learner process and of the workers' side (the
+forkserver and the workers it forked), from the kernel's accounts of the processes, with
+the recipe's own wall ``total time``. CPU seconds hold on a busy machine too; the wall
+figure does not (Linux only: it reaps the orphaned server as a child subreaper)::
+
+    python benchmarks/time_to_policy.py --startup --repeats 3 -- env.envs_per_worker=64
+
 It pauses nothing: run it on an otherwise idle machine (no study, no test suite), since
 every figure it prints is a wall time on shared cores.
 """
@@ -90,6 +99,51 @@ def run_once(arch: str, seed: int, target: float, overrides: Sequence[str], work
     }
 
 
+def startup_once(arch: str, seed: int, overrides: Sequence[str], workdir: Path) -> dict:
+    """One recipe run to its first window; CPU seconds of the learner and of the workers' side."""
+    import ctypes
+    import resource
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(36, 1, 0, 0, 0) != 0:  # PR_SET_CHILD_SUBREAPER: the orphaned server comes here
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_CHILD_SUBREAPER) failed")
+    cmd = [
+        sys.executable, str(RECIPE), f"model.arch={arch}", f"env.seed={seed}", "eval.enabled=false",
+        "logger.backend=csv", "logger.progress_bar=false", f"logger.log_dir={workdir}",
+        "logger.exp_name=startup", *overrides, "collector.total_frames=1",
+    ]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)  # earlier runs' processes included
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{err[-3000:]}")
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    learner = usage.ru_utime + usage.ru_stime - before.ru_utime - before.ru_stime
+    rest = 0.0
+    while True:  # the forkserver (and the workers it reaped), the resource tracker
+        try:
+            _, _, usage = os.wait4(-1, 0)
+        except ChildProcessError:
+            break
+        rest += usage.ru_utime + usage.ru_stime
+    wall = next((float(line.split()[2]) for line in out.splitlines() if line.startswith("total time:")),
+                float("nan"))
+    return {"arch": arch, "seed": seed, "learner_cpu_s": learner, "workers_cpu_s": rest,
+            "total_cpu_s": learner + rest, "wall_s": wall}
+
+
+def startup_table(rows: Sequence[dict]) -> str:
+    """The markdown table of ``--startup``: median [min, max] over the runs."""
+    lines = ["| arch | runs | learner CPU (s) | forkserver + workers CPU (s) | total CPU (s) | wall (s) |",
+             "|---|---|---|---|---|---|"]
+    for arch in dict.fromkeys(r["arch"] for r in rows):
+        group = [r for r in rows if r["arch"] == arch]
+        cells = [_spread([r[k] for r in group], ".2f")
+                 for k in ("learner_cpu_s", "workers_cpu_s", "total_cpu_s", "wall_s")]
+        lines.append(f"| {arch} | {len(group)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _spread(values: Sequence[float], fmt: str) -> str:
     values = [v for v in values if v == v]  # NaN: the target was not reached
     if not values:
@@ -129,12 +183,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--csv", type=Path, default=None, help="also write one row per run")
+    parser.add_argument("--startup", action="store_true",
+                        help="CPU seconds of the start-up: each run stops at its first window")
+    parser.add_argument("--repeats", type=int, default=3, help="--startup runs per arch")
     parser.add_argument("--keep", type=Path, default=None,
                         help="keep the runs' folders (logs, checkpoints) here (default: a temp folder)")
     args = parser.parse_args(argv)
     if not 0 < args.target <= 1:
         parser.error(f"--target must be in (0, 1], got {args.target}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.startup:
+        with tempfile.TemporaryDirectory(prefix="time_to_policy_") as tmp:
+            rows = [startup_once(arch, args.seeds[0], overrides, Path(tmp))
+                    for arch in args.arch for _ in range(args.repeats)]
+        print(f"\nstart-up to the first window: recipes/dagger_dnc.py {' '.join(overrides) or '(defaults)'}; "
+              f"{os.cpu_count()} CPUs; {time.strftime('%Y-%m-%d')}\n")
+        print(startup_table(rows))
+        return
     rows = []
     with tempfile.TemporaryDirectory(prefix="time_to_policy_") as tmp:
         workdir = Path(tmp) if args.keep is None else args.keep.absolute()
