@@ -7,13 +7,12 @@
     python recipes/reproduce_paper.py report                            # docs/reproduction.md from results/
     python recipes/reproduce_paper.py zoo                               # weights-only checkpoints, one per arch
 
-The study that keeps every run's policy runs under ``results/next`` until it is complete
-(``recipes/study/protocols.py``): ``run --out results/next --protocols fast reg_sweep lstm_reg beyond
-reg_norm confirm paper``, then ``measure --out results/next`` and ``report --out results/next
---doc docs/reproduction_next.md``.
+The whole study, every run keeping its policy: ``run --protocols fast reg_sweep lstm_reg beyond
+reg_norm confirm paper``, then ``measure`` and ``report`` (``--out results``, the default). The
+study it replaced lies in ``results/earlier/``, and the report names the verdicts that changed.
 
-Protocols (``recipes/study/protocols.py``): ``fast`` (the front door's small default, 5 seeds),
-``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 3 seeds),
+Protocols (``recipes/study/protocols.py``): ``fast`` (the front door's small default, 10 seeds),
+``paper`` (RMSProp 1e-4, beta = 0 from the first frame, no clipping, 1M frames, 5 seeds),
 ``reg_norm`` (the L2 normalisations at the paper's lambda = 0.1), ``reg_sweep`` and
 ``lstm_reg`` (lambda over four decades for the regularized DNC and the LSTM, 3 seeds), ``beyond`` (the
 fast protocol for GRU, windowed transformer and LRU, reported apart), and ``confirm`` (the

@@ -210,6 +210,65 @@ def test_a_report_compares_with_the_study_its_results_replaced(tmp_path):
     assert reproduce_paper.default_earlier(root / "next") == root  # a study under way
 
 
+def test_the_fast_dnc_reg_label_names_the_penalty_its_runs_trained_with(tmp_path):
+    from study.regularization import dnc_reg_l2_label
+
+    out = tmp_path / "results"
+    for seed in range(3):
+        _write_run(out, "dnc_reg", seed, _hits(4), _hits(4), 1.0, 1.0)
+    runs = load_runs(out)
+    lam, norm = study.default_l2()
+    earlier = "λ = 0.001 under `sum` (the earlier default)"
+    today = f"λ = {lam:g} under `{norm}` (the front door's default)"
+    # no policy.pt: runs made before runs kept their policy, at the default of then
+    assert dnc_reg_l2_label(runs) == earlier
+    for r in runs:  # the study that keeps every policy ran at today's default
+        (r.path / "policy.pt").write_bytes(b"")
+    assert dnc_reg_l2_label(runs) == today
+    runs[1].status["overrides"] = ["model.arch=dnc_reg", *study.FAST_DNC_REG_L2]  # named outright
+    assert dnc_reg_l2_label(runs) == f"{earlier} on seeds [1], {today} on the others"
+    from study.report import headline
+
+    assert f"| fast | regularized DNC LSTM, {earlier} on seeds [1], {today} on the others | 3 |" in headline(
+        runs, "doc.md")
+
+
+def test_the_confirm_verdict_never_compares_a_run_with_itself_and_names_each_difference(tmp_path):
+    from scipy.stats import ttest_ind
+    from study.regularization import _confirm_lines
+
+    out = tmp_path / "results"
+    reg = {0: 2, 1: 2, 2: 3, 3: 4, 4: 4, 5: 4, 6: 4, 7: 3}  # extrap successes of 4 per seed
+    for seed, k in reg.items():
+        _write_run(out, "dnc_reg", seed, _hits(4), _hits(k), 1.0, 1.0)
+    for seed, k in enumerate((0, 0, 1)):
+        _write_run(out, "ff", seed, _hits(4), _hits(k), 1.0, 1.0)
+    for seed, k in enumerate((4, 4, 4)):
+        _write_run(out, "lstm", seed, _hits(4), _hits(k), 1.0, 1.0)
+    for run in study.protocol_runs("confirm"):  # confirm's runs are fast's dnc_reg runs of those seeds
+        assert run.alias_of == f"fast/dnc_reg/seed{run.seed}"
+        link = out / "confirm" / run.name / f"seed{run.seed}"
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(f"../../fast/dnc_reg/seed{run.seed}")
+    text = "\n".join(_confirm_lines(load_runs(out)))
+    mine = [100, 100, 100, 100, 75]
+    others = {"regularized DNC LSTM": [50, 50, 75], "FF": [0, 0, 25], "LSTM": [100, 100, 100]}
+    # the fast dnc_reg row holds only the seeds confirm does not share, 3 of 8
+    assert "without confirm's own 5 runs | 3 | 58.3" in text
+    for name, theirs in others.items():
+        diff = sum(mine) / 5 - sum(theirs) / 3
+        p = ttest_ind(mine, theirs, equal_var=False).pvalue
+        row = next(line for line in text.splitlines() if line.startswith(f"| {name}"))
+        assert f"| {diff:+.1f} | {p:.3f} |" in row
+    p_ff = ttest_ind(mine, others["FF"], equal_var=False).pvalue
+    p_lstm = ttest_ind(mine, others["LSTM"], equal_var=False).pvalue
+    assert p_ff < 0.05 <= p_lstm  # so the sentence must name one of each
+    assert "a lower one than LSTM" in text
+    assert "Significant at the 5 % level: against FF" in text
+    assert "Within the seed spread (p ≥ 0.05): against LSTM" in text
+    assert "Every difference is significant" not in text
+
+
 def _hits(k: int, n: int = 4) -> list[bool]:
     return [True] * k + [False] * (n - k)
 

@@ -19,13 +19,12 @@ of its selected checkpoint on the paper's test sets and its VC estimate. Runs ar
 A run is *done* when its status says so and its ``policy.pt`` exists: a run finished before
 runs kept their policy is redone from scratch (its folder is cleared first).
 
-The study of every run with its policy, at one code version, is made under
-``results/next/`` (``--out results/next``) while it runs, beside the earlier study under
-``results/`` that ``docs/reproduction.md`` reports; once every protocol is done there, it
-replaces the earlier one. Each run's ``run.json`` names the commit it ran on; to go on with
-the same code version, run from a worktree of that commit
-(``git worktree add ../study <commit>``) with ``--out`` pointing at this checkout's
-``results/next``.
+The study of every run with its policy, at one code version, was made under ``results/next/``
+while it ran, beside the earlier study, and then replaced it in ``results/``; the earlier one
+(fewer seeds, no policies kept) lies in ``results/earlier/``, which the report compares with.
+Each run's ``run.json`` names the commit it ran on; to go on with the same code version, run
+from a worktree of that commit (``git worktree add ../study <commit>``) with ``--out`` pointing
+at this checkout's ``results``.
 
 Some runs of one protocol are the same training as a run of another (the same arch, seed
 and effective settings): ``reg_sweep``'s point at the front door's lambda, ``confirm`` and

@@ -17,6 +17,7 @@ from ._format import _agg, _fmt, _welch
 from .protocols import (
     ARCHS,
     CONFIRM_SEEDS,
+    FAST_DNC_REG_L2,
     L2_SWEEP,
     NORMS,
     PAPER_L2_NORM,
@@ -68,6 +69,24 @@ def sweep_choice(runs: Sequence[RunResult], protocol: str, arch: str, reference:
                            "diff": by_lambda[best][0] - mean, "p": p,
                            "p_adjusted": min(1.0, p * len(eligible)) if math.isfinite(p) else p}
     return out
+
+
+def dnc_reg_l2_label(group: Sequence[RunResult]) -> str:
+    """The penalty the ``fast`` dnc_reg runs of ``group`` trained with, in words: the earlier
+    default (``FAST_DNC_REG_L2``: named in a run's overrides, or the front door's default
+    when the run was made, for the runs made before runs kept their ``policy.pt``), or the
+    front door's default of today (the study that keeps every policy)."""
+    earlier = {r.seed for r in group if set(FAST_DNC_REG_L2) <= set(r.overrides)
+               or r.path is None or not (r.path / "policy.pt").is_file()}
+    pinned = dict(o.split("=", 1) for o in FAST_DNC_REG_L2)
+    old = f"λ = {float(pinned['loss.l2_lambda']):g} under `{pinned['loss.l2_norm']}` (the earlier default)"
+    lam, norm = default_l2()
+    now = f"λ = {lam:g} under `{norm}` (the front door's default)"
+    if len(earlier) == len(group):
+        return old
+    if not earlier:
+        return now
+    return f"{old} on seeds {sorted(earlier)}, {now} on the others"
 
 
 def _default_name(default: float) -> str:
@@ -147,24 +166,31 @@ def _confirm_lines(runs: Sequence[RunResult]) -> list[str]:
              "| against (fast protocol) | seeds | extrap CdS success (%) | difference (points) | Welch's t p |",
              "|---|---|---|---|---|"]
     groups = _group(runs, "fast")
-    above, beaten, level = [], [], []
+    # confirm's runs may be fast's own (aliases): a run is not compared with itself
+    own = {r.path.resolve() for r in confirm if r.path is not None}
+    above, below, significant, level = [], [], [], []
     for name in _order(groups):
         if name not in ARCHS:
             continue
-        theirs = _extrap_cds(groups[name])
+        group = [r for r in groups[name] if r.path is None or r.path.resolve() not in own]
+        theirs = _extrap_cds(group)
+        if not theirs:
+            continue
         p = _welch(mine, theirs)
         diff = float(np.mean(mine) - np.mean(theirs))
-        label = ARCH_NAMES[name] + (" (the earlier default)" if name == "dnc_reg" else "")
+        label = ARCH_NAMES[name] + (f", {dnc_reg_l2_label(group)}" if name == "dnc_reg" else "")
+        if len(group) < len(groups[name]):
+            label += f", without confirm's own {len(groups[name]) - len(group)} runs"
         lines.append(f"| {label} | {len(theirs)} | {_agg(theirs, metric='success')} "
                      f"| {diff:+.1f} | {'–' if not math.isfinite(p) else f'{p:.3f}'} |")
-        (above if diff > 0 else beaten).append(label)
-        if diff > 0 and not (math.isfinite(p) and p < 0.05):
-            level.append(label)
+        (above if diff > 0 else below).append(label)
+        (significant if math.isfinite(p) and p < 0.05 else level).append(label)
     verdict = ("On fresh seeds the default has a higher mean than " + (", ".join(above) or "none of the fast archs")
-               + (f"; below: {', '.join(beaten)}" if beaten else "") + ". "
-               + (f"The difference is within the seed spread (p ≥ 0.05) against {', '.join(level)}."
-                  if level else "Every difference above is significant at the 5 % level."))
-    return [*lines, "", verdict, ""]
+               + (f", a lower one than {', '.join(below)}" if below else "") + ". "
+               + (f"Significant at the 5 % level: against {', '.join(significant)}. " if significant else "")
+               + (f"Within the seed spread (p ≥ 0.05): against {', '.join(level)}." if level
+                  else "Every difference is significant at the 5 % level."))
+    return [*lines, "", verdict.rstrip(), ""]
 
 
 def _p(v: dict) -> str:

@@ -20,8 +20,8 @@ from . import measures
 from ._format import _agg
 from .claims import _reason, claims, rank_correlation
 from .figures import fig4, fig5, learning_curves, sweep_figure
-from .protocols import ARCHS, FAST_DNC_REG_L2, PAPER_L2_NORM, TEST_DRAWS, default_l2
-from .regularization import _choice_lines, sweep_choice
+from .protocols import ARCHS, PAPER_L2_NORM, TEST_DRAWS, default_l2
+from .regularization import _choice_lines, dnc_reg_l2_label, sweep_choice
 from .runs import RunResult, _group, _order, load_runs, run_eta, run_metrics
 from .tables import (
     _draws_table,
@@ -196,16 +196,14 @@ def headline(runs: Sequence[RunResult], doc_link: str) -> str:
         for name in _order(groups):
             if name in ARCHS:
                 label = ARCH_NAMES[name]
-                if protocol == "fast" and name == "dnc_reg":  # pinned: the default before the sweep
-                    pinned = dict(o.split("=", 1) for o in FAST_DNC_REG_L2)
-                    label += (f", λ = {float(pinned['loss.l2_lambda']):g} under "
-                              f"`{pinned['loss.l2_norm']}` (the earlier default)")
+                if protocol == "fast" and name == "dnc_reg":  # which penalty its runs trained with
+                    label += f", {dnc_reg_l2_label(groups[name])}"
                 rows.append((protocol, name, label, groups[name]))
         choice = sweep_choice(runs, "reg_sweep", "dnc_reg") if protocol == "fast" else {"best": None}
-        if choice["best"] is not None:  # the sweep's choice: the front door's dnc_reg default
+        if choice["best"] is not None:  # the sweep's best mean (the default stands unless it is significantly better)
             best = [r for r in runs if r.protocol == "reg_sweep" and r.variant.get("l2_lambda") == choice["best"]]
             rows.append(("fast", "dnc_reg", f"{ARCH_NAMES['dnc_reg']}, λ = {choice['best']:g} under `{PAPER_L2_NORM}` "
-                         "(reg_sweep's choice, its seeds)", best))
+                         "(reg_sweep's best mean, its seeds)", best))
             confirm = [r for r in runs if r.protocol == "confirm"]
             if confirm:
                 lam, norm = default_l2()

@@ -48,6 +48,11 @@ class RunResult:
     def variant(self) -> dict:
         return dict(self.status.get("variant") or {})
 
+    @property
+    def overrides(self) -> tuple[str, ...]:
+        """The Hydra overrides the run trained with (its ``run.json``)."""
+        return tuple(self.status.get("overrides") or ())
+
 
 def _read_csv(path: Path) -> list[dict]:
     if not path.is_file():
