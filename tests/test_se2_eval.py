@@ -165,6 +165,53 @@ def test_aggregates_per_kind_and_length_match_a_hand_count():
     assert "| Cul-de-sac | 2 | 50.0 [" in md and "| All | 3 |" in md
 
 
+def test_the_markdown_table_is_the_hand_count_of_every_column():
+    # four episodes, one per outcome; every cell below is counted by hand
+    nan = math.nan
+    episodes = [
+        {"kind": "cul_de_sac", "length": 3, "success": True, "collision": False, "truncated": False,
+         "path_ratio": 1.2, "time_to_goal": 10.0, "agreement": 0.5, "action_error": nan},
+        {"kind": "cul_de_sac", "length": 3, "success": False, "collision": True, "truncated": False,
+         "path_ratio": nan, "time_to_goal": nan, "agreement": 0.25, "action_error": nan},
+        {"kind": "parallel_walls", "length": 5, "success": True, "collision": False, "truncated": False,
+         "path_ratio": 1.0, "time_to_goal": 4.0, "agreement": 1.0, "action_error": nan},
+        {"kind": "parallel_walls", "length": 7, "success": False, "collision": False, "truncated": True,
+         "path_ratio": nan, "time_to_goal": nan, "agreement": 0.0, "action_error": nan},
+    ]
+
+    def wilson(k, n, z=1.959963984540054):  # the score interval, written out
+        p = k / n
+        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+        half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        return f"[{100 * (centre - half):.0f}, {100 * (centre + half):.0f}]"
+
+    want = [
+        "| Map type | Episodes | Success % | Collision % | Time-out % | Path ratio | "
+        "Time to goal (s) | Agreement, mean of episodes % |",
+        "|---|---|---|---|---|---|---|---|",
+        # path ratio and time to goal over the successful episodes only
+        f"| Parallel Walls | 2 | 50.0 {wilson(1, 2)} | 0.0 | 50.0 | 1.000 | 4.0 | 50.0 |",
+        f"| Cul-de-sac | 2 | 50.0 {wilson(1, 2)} | 50.0 | 0.0 | 1.200 | 10.0 | 37.5 |",
+        f"| All | 4 | 50.0 {wilson(2, 4)} | 25.0 | 25.0 | 1.100 | 7.0 | 43.8 |",
+    ]
+    assert wilson(1, 2) == "[9, 91]" and wilson(2, 4) == "[15, 85]"
+    result = SE2EvalResult(episodes, max_steps=400, action="primitives")
+    assert result.to_markdown().splitlines() == want
+    # per length within one kind: the parallel walls' 5 succeeded, its 7 timed out
+    walls = result.by_length("parallel_walls")
+    assert [(r["length"], r["success"], r["truncated"]) for r in walls] == [(5, 1.0, 0.0), (7, 0.0, 1.0)]
+    assert [(r["length"], r["episodes"]) for r in result.by_length("cul_de_sac")] == [(3, 2)]
+    # a kind with no episode: every rate undefined, not a division by zero
+    empty = result.summary("no_such_kind")
+    assert empty["episodes"] == 0 and all(math.isnan(empty[k]) for k in ("success", "collision", "truncated"))
+    assert all(math.isnan(b) for b in empty["success_ci"])
+    # continuous actions: the mean |a - a_expert| over the episodes that have one
+    errors = [0.2, 0.4, nan, 0.9]
+    cont = SE2EvalResult([{**e, "action_error": a} for e, a in zip(episodes, errors)], 400, "continuous")
+    assert cont.summary()["action_error"] == pytest.approx(0.5)
+    assert cont.summary("cul_de_sac")["action_error"] == pytest.approx(0.3)
+
+
 def test_json_round_trip_keeps_nan(tmp_path):
     result = evaluate_se2(_constant(0), MAPS[:1], 50, action="primitives", label="straight")
     back = SE2EvalResult.from_json(result.to_json(tmp_path / "r.json"))
