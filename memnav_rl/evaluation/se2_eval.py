@@ -201,7 +201,7 @@ class _Run:
     counts: Rollout
     abs_error: np.ndarray  # sum over counted steps of the mean |a - a_expert| (continuous)
     path: np.ndarray  # metres driven
-    trajectories: list[SE2Trajectory] = field(default_factory=list)  # with record=True
+    trajectories: list[SE2Trajectory] = field(default_factory=list)  # when _rollout is given the maps
 
 
 def _expert_of(env: TransformedEnv) -> SE2Expert:
