@@ -429,3 +429,267 @@ def test_the_trajectory_is_the_episode_s_poses_actions_and_the_expert_s_final_ma
         # it saw some walls and no cell it marked occupied is free on the true map
         grid, _, _ = spec.build()
         assert (traj.known == 2).any() and grid[traj.known == 2].all()
+
+
+def test_every_row_names_its_map_and_the_expert_run_it_is_scored_against():
+    """Each row's map fields are its MapSpec's; the expert's own run scores every step."""
+    result = evaluate_se2(SE2ExpertPolicy("primitives"), MAPS, 300)
+    hand = _manual(MAPS, "primitives", lambda td: td["expert_primitive"].clone(), 300)
+    for i, (spec, ep, ref) in enumerate(zip(MAPS, result.episodes, hand)):
+        assert (ep["index"], ep["kind"], ep["length"], ep["orientation"]) == (
+            i, spec.kind, spec.length, spec.orientation)
+        assert ep["expert_success"] is True and ep["expert_steps"] == ref["steps"]
+        # the expert had a path on every step, and agreed with itself on each
+        assert ep["scored_steps"] == ep["agree_steps"] == ref["steps"]
+        assert math.isnan(ep["action_error"])  # primitives have no (v, w) error
+
+
+def test_env_arguments_reach_both_runs_and_the_json_keeps_every_field(tmp_path):
+    """``env_kwargs`` drive the expert's reference run and the policy's, and a reference
+    run at one ``dt`` is never reused at another; the JSON round trip keeps the settings."""
+    default = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS, 600, action="continuous")
+    fine = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS, 600, action="continuous",
+                        env_kwargs={"dt": 0.25})
+    hand = _manual(MAPS, "continuous", lambda td: td["expert_action"].clone(), 600)
+    for ep, slow, ref in zip(fine.episodes, default.episodes, hand):
+        assert slow["steps"] == slow["expert_steps"] == ref["steps"]
+        # half the step, about twice the steps: the expert's run at dt = 0.25 is its own
+        assert ep["success"] and ep["steps"] == ep["expert_steps"] > 1.5 * ref["steps"]
+        assert ep["time_to_goal"] == pytest.approx(0.25 * ep["steps"])
+        assert ep["path_ratio"] == 1.0
+    assert fine.dt == 0.25 and default.dt == 0.5
+    assert len(fine.trajectories) == len(MAPS)
+    assert [len(t.actions) for t in fine.trajectories] == [e["steps"] for e in fine.episodes]
+    back = SE2EvalResult.from_json(fine.to_json(tmp_path / "a" / "b" / "fine.json"))
+    assert (back.action, back.dt, back.max_steps) == ("continuous", 0.25, 600)
+    assert back.episodes == fine.episodes  # the expert's continuous rows hold no NaN
+
+
+def test_batches_of_maps_run_apart_each_with_its_own_seeded_draws():
+    """``batch_size`` splits the maps; chunk ``k`` starting at map ``s`` draws from
+    ``sample_seed + s``, so it equals that chunk evaluated alone with that seed."""
+    maps = [*CULS, MAPS[1]]
+    chunked = evaluate_se2(_biased(0.6), maps, 300, exploration="sampled", sample_seed=5,
+                           batch_size=2)
+    first = evaluate_se2(_biased(0.6), maps[:2], 300, exploration="sampled", sample_seed=5)
+    last = evaluate_se2(_biased(0.6), maps[2:], 300, exploration="sampled", sample_seed=7)
+    assert _steps_paths(chunked) == _steps_paths(first) + _steps_paths(last)
+    assert [e["index"] for e in chunked.episodes] == [0, 1, 2]
+    # all at once, the third map draws from a different stream
+    together = evaluate_se2(_biased(0.6), maps, 300, exploration="sampled", sample_seed=5)
+    assert _steps_paths(together)[2] != _steps_paths(last)[0]
+    with pytest.raises(ValueError, match="batch_size must be an int >= 1, got 0"):
+        evaluate_se2(_constant(0), maps, 10, batch_size=0)
+
+
+def test_the_env_seed_sets_random_start_headings_for_the_expert_and_the_policy():
+    """With ``start_heading="random"`` the seed picks each start: the policy's run and the
+    expert's reference run start alike (the expert driving matches its own reference)."""
+    kwargs = {"start_heading": "random"}
+    for seed in (0, 3):
+        result = (evaluate_se2(SE2ExpertPolicy("primitives"), MAPS, 400, env_kwargs=kwargs)
+                  if seed == 0 else
+                  evaluate_se2(SE2ExpertPolicy("primitives"), MAPS, 400, env_kwargs=kwargs,
+                               seed=seed))
+        env = SE2NavEnv(MAPS, batch_size=[len(MAPS)], seed=seed, sampling="cycle", **kwargs)
+        starts = env.reset()["pose"].double().numpy()
+        for ep, traj, start in zip(result.episodes, result.trajectories, starts):
+            np.testing.assert_allclose(traj.poses[0], start, atol=1e-9)
+            assert ep["steps"] == ep["expert_steps"] and ep["path_ratio"] == 1.0
+    # the two seeds start differently (else the test above could not tell them apart)
+    other = SE2NavEnv(MAPS, batch_size=[len(MAPS)], seed=1, sampling="cycle", **kwargs)
+    assert not torch.equal(other.reset()["pose"], env.reset()["pose"])
+
+
+def _recording(inner, seen):
+    """``inner``, recording its train flag and the exploration type at every call."""
+    from torchrl.envs.utils import exploration_type
+
+    class Recording(torch.nn.Module):
+        def forward(self, td):
+            seen.append((self.training, exploration_type()))
+            return inner(td)
+
+    return Recording()
+
+
+def test_evaluation_runs_the_policy_in_eval_mode_and_gives_its_mode_back():
+    from torchrl.envs.utils import ExplorationType
+
+    for evaluate_with in (lambda p: evaluate_se2(p, MAPS[:1], 10),
+                          lambda p: SE2Validation(MAPS[:1], max_steps=10)(p)):
+        for mode in (True, False):
+            seen = []
+            policy = _recording(_constant(0), seen).train(mode)
+            evaluate_with(policy)
+            assert seen and all(s == (False, ExplorationType.DETERMINISTIC) for s in seen)
+            assert policy.training is mode
+    # a plain callable (no train flag) is evaluated as it is
+    calls = []
+
+    def plain(td):
+        calls.append(1)
+        return _constant(0)(td)
+
+    assert evaluate_se2(plain, MAPS[:1], 10).episodes[0]["steps"] == len(calls) > 0
+    calls.clear()
+    assert SE2Validation(MAPS[:1], max_steps=10)(plain)["episodes"] == 1.0 and calls
+
+    class Flagged:  # a callable with a training flag that is not a torch module
+        training = True
+
+        def __call__(self, td):
+            return _constant(0)(td)
+
+    assert SE2Validation(MAPS[:1], max_steps=10)(Flagged())["episodes"] == 1.0
+
+
+def test_validation_scores_what_evaluate_se2_scores_with_the_same_settings():
+    """Every setting of the validator reaches its run: action, step limit, env arguments,
+    tolerance, seed and the policy's primer (an LSTM reads its recurrent state)."""
+    from memnav_rl.modules import make_policy
+
+    val = SE2Validation(MAPS)
+    assert (val.action, val.max_steps, val.seed, val.env_kwargs) == ("primitives", 400, 0, {})
+    with pytest.raises(ValueError, match="max_steps must be an int >= 1, got 0"):
+        SE2Validation(MAPS, max_steps=0)
+    kwargs = {"dt": 0.25, "start_heading": "random"}
+    wobbly = _constant([0.1, 1.3])  # turns nearly in place: agrees while the expert turns left
+    for seed in (0, 4):
+        got = SE2Validation(MAPS, "continuous", 80, kwargs, tolerance=0.45, seed=seed)(wobbly)
+        ref = evaluate_se2(wobbly, MAPS, 80, action="continuous", env_kwargs=kwargs,
+                           tolerance=0.45, seed=seed).summary()
+        assert got["success"] == ref["success"] and got["collision"] == ref["collision"]
+        assert got["accuracy"] == pytest.approx(ref["agreement_steps"])
+        assert 0 < got["accuracy"] < 1
+    # each of those settings changes the score, so the equality above is not vacuous
+    base = SE2Validation(MAPS, "continuous", 80, kwargs, tolerance=0.45, seed=0)(wobbly)
+    for changed in (SE2Validation(MAPS, "continuous", 80, kwargs, tolerance=0.45, seed=4),
+                    SE2Validation(MAPS, "continuous", 80, kwargs, tolerance=0.2, seed=0),
+                    SE2Validation(MAPS, "continuous", 80, {"start_heading": "random"},
+                                  tolerance=0.45, seed=0)):
+        assert changed(wobbly)["accuracy"] != base["accuracy"]
+    # the defaults are seed 0 and 400 steps
+    assert SE2Validation(MAPS, env_kwargs=kwargs)(_constant(0)) == SE2Validation(
+        MAPS, "primitives", 400, kwargs, seed=0)(_constant(0))
+    lstm = make_policy("lstm", obs_dim=146, num_actions=7, hidden=16)
+    torch.manual_seed(0)
+    got = SE2Validation(CULS, max_steps=30)(lstm)
+    ref = evaluate_se2(lstm, CULS, 30).summary()
+    assert got["success"] == ref["success"] and got["accuracy"] == pytest.approx(ref["agreement_steps"])
+
+
+def test_continuous_agreement_is_within_the_tolerance_inclusive():
+    """The expert's own action agrees at tolerance 0 (``|a - a_expert| <= 0``); a (v, w)
+    off by exactly 0.25 in v agrees at 0.25, not below."""
+    exact = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS[:1], 300, action="continuous",
+                         tolerance=0.0)
+    assert exact.episodes[0]["agreement"] == 1.0
+
+    def off(label):  # v moved by 0.25 = 2**-2 inside [0, v_max]: exact in float32
+        v = label[:, :1]
+        return torch.cat([torch.where(v >= 0.25, v - 0.25, v + 0.25), label[:, 1:]], -1)
+
+    policy = TensorDictModule(off, ["expert_action"], ["action"])
+    at = evaluate_se2(policy, MAPS[:1], 20, action="continuous", tolerance=0.25)
+    below = evaluate_se2(policy, MAPS[:1], 20, action="continuous", tolerance=0.2499)
+    assert at.episodes[0]["agreement"] == 1.0 and below.episodes[0]["agreement"] == 0.0
+
+
+def test_an_action_of_the_wrong_shape_or_type_is_refused_by_name():
+    def ints(shape):
+        return TensorDictModule(lambda obs: torch.zeros(shape, dtype=torch.int64),
+                                ["observation"], ["action"])
+
+    with pytest.raises(ValueError, match=r"action='primitives' the policy's 'action' must be \[1\] int64"):
+        evaluate_se2(ints((1, 1)), MAPS[:1], 10)
+    with pytest.raises(ValueError, match=r"action='continuous' the policy's 'action' must be \[1, 2\] float"):
+        evaluate_se2(ints((1, 2)), MAPS[:1], 10, action="continuous")
+    with pytest.raises(ValueError, match="policy did not write 'action'"):
+        evaluate_se2(TensorDictModule(lambda obs: obs, ["observation"], ["other"]), MAPS[:1], 10)
+    # an int32 primitive is accepted, and the trajectory stores it as int64
+    result = evaluate_se2(_constant(torch.tensor(0, dtype=torch.int32)), CULS, 50)
+    assert all(t.actions.dtype == np.int64 for t in result.trajectories)
+    assert _steps_paths(result) == _steps_paths(evaluate_se2(_constant(0), CULS, 50))
+
+
+def _turn(length):
+    """A (v, w) that turns nearly in place, faster on longer obstacles: ``[B, 2]``."""
+    w = 0.25 * length.reshape(-1, 1).double()
+    return torch.cat([torch.full_like(w, 0.1), w], -1).float()
+
+
+def _sometimes_unreachable(count, length):
+    """:func:`_turn` and, posing as the expert, no path on every third step."""
+    return _turn(length), (count.reshape(-1, 1) % 3 != 0)
+
+
+def test_steps_without_an_expert_path_count_toward_neither_agreement_nor_action_error():
+    """Per map, against a loop driving it alone: the mean |a - a_expert| and the agreement
+    over the steps where the expert had a path only."""
+    policy = TensorDictModule(_sometimes_unreachable, ["step_count", "obstacle_length"],
+                              ["action", "expert_reachable"])
+    maps = CULS  # obstacle lengths 4 and 6: two different turn rates
+    result = evaluate_se2(policy, maps, 30, action="continuous", tolerance=0.45)
+    for spec, ep in zip(maps, result.episodes):
+        env = TransformedEnv(SE2NavEnv([spec], batch_size=[1], max_steps=30, seed=0,
+                                       action="continuous"), SE2Expert())
+        td = env.reset()
+        errors, agree = [], 0
+        for t in range(30):
+            act, label = _turn(td["obstacle_length"]), td["expert_action"]
+            if t % 3 != 0:
+                errors.append(float((act.double() - label.double()).abs().mean()))
+                agree += int(bool(((act - label).abs() <= 0.45).all()))
+            td["action"] = act
+            td = env.step(td)["next"]
+        assert ep["steps"] == 30 and ep["scored_steps"] == len(errors) == 20
+        assert ep["agree_steps"] == agree
+        assert ep["action_error"] == pytest.approx(sum(errors) / len(errors), rel=1e-6)
+    # the two maps' errors differ: each is its own map's, not the batch's mean
+    assert abs(result.episodes[0]["action_error"] - result.episodes[1]["action_error"]) > 0.01
+
+
+def test_a_zigzag_that_reaches_the_goal_is_no_cycle_though_it_alternates_to_the_end():
+    """Only a time-out can end in a cycle: arcs left and right in turn (gentle, at a low
+    w_max) reach the goal through 8 m parallel walls after 26 alternating steps."""
+    maps = [MapSpec("parallel_walls", 8, 0)]
+    result = evaluate_se2(_alternating(1, 2), maps, 300, env_kwargs={"w_max": 0.1})
+    ep, traj = result.episodes[0], result.trajectories[0]
+    assert ep["success"] and ep["steps"] >= TWO_STEP_CYCLE_STEPS
+    assert traj.actions.tolist() == [1, 2] * (ep["steps"] // 2) + [1] * (ep["steps"] % 2)
+    assert ends_in_two_step_cycle(traj.actions, truncated=True)  # had it timed out
+    assert ep["cycle"] is False
+
+
+def test_a_named_set_is_that_set_s_maps_for_the_seed_and_keeps_both():
+    for name in ("interp", "extrap"):
+        s = se2_eval_set(name, seed=2)
+        assert (s.name, s.seed) == (name, 2)
+        assert s.maps == eval_set(name, 2).maps
+    assert se2_eval_set("extrap", seed=2).maps != se2_eval_set("extrap").maps
+
+
+def test_the_labelled_env_runs_the_given_maps_steps_and_arguments():
+    from memnav_rl.evaluation import se2_labelled_env
+
+    env = se2_labelled_env(MAPS)
+    base = env.base_env
+    assert base.batch_size == torch.Size([3]) and base.action_mode == "primitives"
+    td = env.reset()
+    for t in range(1, 401):  # turning in place until the default limit, 400 steps
+        td["action"] = torch.full((3,), 5)
+        td = env.step(td)["next"]
+        assert bool(td["truncated"].all()) is (t == 400)
+    turning = se2_labelled_env(MAPS[:1], "continuous", 7, env_kwargs={"w_max": 0.5})
+    assert turning.base_env.action_mode == "continuous" and turning.base_env.w_max == 0.5
+    td = turning.reset()
+    for _ in range(7):
+        td["action"] = torch.tensor([[0.0, 0.5]])
+        td = turning.step(td)["next"]
+    assert bool(td["truncated"].all())  # the 7-step limit
+    # seed 0 is the default: the random start headings of seed 0, not of seed 1
+    pose = {s: se2_labelled_env(MAPS, seed=s, env_kwargs={"start_heading": "random"}).reset()["pose"]
+            for s in (0, 1)}
+    default = se2_labelled_env(MAPS, env_kwargs={"start_heading": "random"}).reset()["pose"]
+    assert torch.equal(default, pose[0]) and not torch.equal(default, pose[1])

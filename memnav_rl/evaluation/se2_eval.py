@@ -87,7 +87,9 @@ _ACTIONS = ("primitives", "continuous")
 EXPLORATIONS = ("greedy", "sampled")
 _EXPLORATION_TYPES = {"greedy": ExplorationType.DETERMINISTIC, "sampled": ExplorationType.RANDOM}
 _LABEL_KEYS = {"primitives": "expert_primitive", "continuous": "expert_action"}
-# Expert reference runs already made: (map, max_steps, action, env kwargs) -> (steps, ok, path).
+# Expert reference runs already made: (map, max_steps, action, env kwargs, env seed) ->
+# (steps, ok, path). The seed is part of the key: with random start headings it sets the
+# start, and so the expert's run.
 _EXPERT_CACHE: dict[tuple, tuple[int, bool, float]] = {}
 
 
@@ -400,7 +402,7 @@ def evaluate_se2(
     batch_size = len(maps) if batch_size is None else _int_at_least("batch_size", batch_size)
     if exploration not in EXPLORATIONS:
         raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
-    sample_seed = int(sample_seed)
+    sample_seed, seed = int(sample_seed), int(seed)
     env_kwargs = dict(env_kwargs or {})
     dt = float(env_kwargs.get("dt", 0.5))
     frozen = _freeze(env_kwargs)
@@ -412,7 +414,7 @@ def evaluate_se2(
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for start in range(0, len(maps), batch_size):
                 chunk = maps[start : start + batch_size]
-                keys = [(m, max_steps, action, frozen) for m in chunk]
+                keys = [(m, max_steps, action, frozen, seed) for m in chunk]
                 if any(k not in _EXPERT_CACHE for k in keys):
                     env = se2_labelled_env(chunk, action, max_steps, None, seed, env_kwargs)
                     try:
@@ -443,7 +445,7 @@ def evaluate_se2(
     episodes = []
     for i, spec in enumerate(maps):
         steps = int(run.steps[i])
-        expert_steps, expert_ok, expert_path = _EXPERT_CACHE[(spec, max_steps, action, frozen)]
+        expert_steps, expert_ok, expert_path = _EXPERT_CACHE[(spec, max_steps, action, frozen, seed)]
         success, collision = bool(run.success[i]), bool(run.collision[i])
         # continuous actions have no primitives to alternate: no "cycle" field
         cycle = {} if action == "continuous" else {
