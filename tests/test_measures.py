@@ -126,3 +126,73 @@ def test_generalization_measures_of_an_untrained_dnc_are_consistent_and_determin
     assert a["logit_margin_q05"] <= a["logit_margin_q50"] <= a["logit_margin_q95"]
     lstm = generalization_measures(make_policy("lstm"), **kw)
     assert not any(k.startswith("reparam_") for k in lstm)  # no rescaling exists there
+
+
+def test_bad_inputs_are_refused_with_the_argument_named():
+    good = [[1.0, 0.0], [0.0, 1.0]]
+    for labels, match in (([0], r"labels must be \[N\] = \[2\] integers, got shape \(1,\)"),
+                          ([0.0, 1.0], "integers, got shape .* dtype torch.float"),
+                          ([True, False], "dtype torch.bool"),
+                          ([0, 2], r"labels must lie in 0..1, got 0..2"),
+                          ([-1, 0], r"labels must lie in 0..1, got -1..0")):
+        with pytest.raises(ValueError, match=match):
+            logit_margins(good, labels)
+    for logits in ([[1.0], [2.0]], [1.0, 2.0], np.zeros((0, 3))):
+        with pytest.raises(ValueError, match=r"logits must be \[N, K\] with N >= 1 and K >= 2"):
+            cross_entropy(logits, [0, 0][: len(logits)])
+    with pytest.raises(ValueError, match="logits must be finite"):
+        logit_margins([[1.0, math.nan], [0.0, 1.0]], [0, 1])
+    with pytest.raises(ValueError, match="features must be \\[N, H\\] and readout_weight \\[K, H\\]"):
+        normalized_margins([[0.0], [1.0], [2.0]], good, [0, 1], [[1.0], [-1.0]])
+    with pytest.raises(ValueError, match="features must be"):
+        normalized_margins([[0.0], [1.0]], good, [0, 1], [[1.0, 0.0], [-1.0, 0.0]])
+    with pytest.raises(ValueError, match="their total variation is 0"):
+        normalized_margins([[1.0], [1.0]], good, [0, 1], [[1.0], [-1.0]])
+    for values in ([], [[1.0, 2.0]]):
+        with pytest.raises(ValueError, match="values must be a non-empty 1-D array"):
+            quantiles(values)
+    net = nn.Linear(2, 2)
+    for sigma in (0.0, -0.1, math.inf, math.nan, "0.1"):
+        with pytest.raises(ValueError, match="sigma must be a finite number > 0"):
+            sharpness(net, lambda m: (torch.zeros(1, 2), torch.zeros(1, dtype=torch.long)), sigma=sigma)
+    for draws in (0, 1.5, True):
+        with pytest.raises(ValueError, match="draws must be an int >= 1"):
+            sharpness(net, lambda m: (torch.zeros(1, 2), torch.zeros(1, dtype=torch.long)), draws=draws)
+    with pytest.raises(ValueError, match="policy ReLU has no 2-D weight"):
+        weight_matrices(nn.ReLU())
+
+
+def test_one_sharpness_draw_has_no_spread_and_the_draws_follow_the_seed():
+    net = nn.Linear(3, 2)
+    x = torch.randn(20, 3, generator=torch.Generator().manual_seed(0))
+    y = (x[:, 1] > 0).long()
+
+    def logits_of(m):
+        return m(x).detach(), y
+
+    one = sharpness(net, logits_of, sigma=0.3, draws=1, seed=2)
+    assert one.rise_std == 0.0 and one.draws == 1
+    # draw k of seed s is draw 0 of seed s + k
+    two = sharpness(net, logits_of, sigma=0.3, draws=2, seed=1)
+    first = sharpness(net, logits_of, sigma=0.3, draws=1, seed=1)
+    assert two.rise == pytest.approx((first.rise + one.rise) / 2, rel=1e-12)
+    assert two.rise_std == pytest.approx(abs(first.rise - one.rise) / math.sqrt(2), rel=1e-9)
+
+
+def test_a_real_and_imaginary_pair_is_one_complex_matrix_and_a_lone_half_is_real():
+    class Pairs(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.B_real = nn.Parameter(torch.tensor([[3.0, 0.0], [0.0, 0.0]]))
+            self.B_imag = nn.Parameter(torch.tensor([[0.0, 0.0], [0.0, 4.0]]))
+            self.C_imag = nn.Parameter(torch.tensor([[1.0, 2.0]]))  # no C_real: a real matrix
+            self.gain = nn.Parameter(torch.ones(2))  # 1-D: not a matrix
+
+    got = dict(weight_matrices(Pairs()))
+    assert list(got) == ["B", "C_imag"]
+    assert torch.equal(got["B"], torch.tensor([[3.0, 0.0], [0.0, 4.0j]], dtype=torch.complex128))
+    assert got["C_imag"].dtype == torch.float64
+    # |B|_F² = 9 + 16, |C|_F² = 5; spectral norms 4 and √5
+    assert weight_norm(Pairs()) == pytest.approx(math.sqrt(30.0))
+    assert spectral_complexity(Pairs(), 2.0)["log10_spectral_over_margin"] == pytest.approx(
+        math.log10(4.0 * math.sqrt(5.0) / 2.0))
