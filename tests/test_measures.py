@@ -171,7 +171,12 @@ def test_one_sharpness_draw_has_no_spread_and_the_draws_follow_the_seed():
         return m(x).detach(), y
 
     one = sharpness(net, logits_of, sigma=0.3, draws=1, seed=2)
-    assert one.rise_std == 0.0 and one.draws == 1
+    assert one.rise_std == 0.0 and (one.draws, one.sigma) == (1, 0.3)
+    # the defaults: sigma 0.05, 8 draws, seed 0
+    default = sharpness(net, logits_of)
+    assert (default.sigma, default.draws) == (0.05, 8)
+    assert default == sharpness(net, logits_of, sigma=0.05, draws=8, seed=0)
+    assert default.rise != sharpness(net, logits_of, sigma=0.05, draws=8, seed=1).rise
     # draw k of seed s is draw 0 of seed s + k
     two = sharpness(net, logits_of, sigma=0.3, draws=2, seed=1)
     first = sharpness(net, logits_of, sigma=0.3, draws=1, seed=1)
@@ -190,9 +195,37 @@ def test_a_real_and_imaginary_pair_is_one_complex_matrix_and_a_lone_half_is_real
 
     got = dict(weight_matrices(Pairs()))
     assert list(got) == ["B", "C_imag"]
+
+    class Lookalikes(nn.Module):  # names that only look like halves of a pair
+        def __init__(self):
+            super().__init__()
+            self.A = nn.Parameter(torch.ones(1, 1))
+            self.A_imag = nn.Parameter(torch.ones(1, 1))  # no A_real
+            self.D = nn.Parameter(torch.ones(1, 1))
+            self.D_real = nn.Parameter(torch.ones(1, 1))  # no D_imag
+
+    assert [(n, w.dtype) for n, w in weight_matrices(Lookalikes())] == [
+        (n, torch.float64) for n in ("A", "A_imag", "D", "D_real")]
     assert torch.equal(got["B"], torch.tensor([[3.0, 0.0], [0.0, 4.0j]], dtype=torch.complex128))
     assert got["C_imag"].dtype == torch.float64
     # |B|_F² = 9 + 16, |C|_F² = 5; spectral norms 4 and √5
     assert weight_norm(Pairs()) == pytest.approx(math.sqrt(30.0))
     assert spectral_complexity(Pairs(), 2.0)["log10_spectral_over_margin"] == pytest.approx(
         math.log10(4.0 * math.sqrt(5.0) / 2.0))
+
+
+def test_edge_cases_of_the_margins_and_quantiles_by_hand():
+    # one sample is a data set; int32 labels are labels
+    assert logit_margins([[2.0, 0.5]], [0]).tolist() == [1.5]
+    assert logit_margins([[2.0, 0.5], [0.0, 1.0]], np.array([0, 1], dtype=np.int32)).tolist() == [1.5, 1.0]
+    assert quantiles([3.0], (0.1, 0.9)) == {"q10": 3.0, "q90": 3.0}
+    # a margin of 0 (or below) has no finite log: the bound is inf
+    assert spectral_complexity(nn.Linear(2, 2), 0.0)["log10_spectral_over_margin"] == math.inf
+    # float32 inputs are computed in float64: the same digits as float64 inputs
+    rng = np.random.default_rng(3)
+    feats, a = rng.normal(size=(12, 3)).astype(np.float32), rng.normal(size=(2, 3)).astype(np.float32)
+    logits, labels = (feats @ a.T).astype(np.float32), rng.integers(0, 2, 12)
+    np.testing.assert_array_equal(
+        normalized_margins(torch.from_numpy(feats), logits, labels, torch.from_numpy(a)),
+        normalized_margins(feats.astype(np.float64), logits.astype(np.float64), labels,
+                           a.astype(np.float64)))
