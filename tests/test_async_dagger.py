@@ -514,3 +514,22 @@ def test_greedy_validation_takes_any_positive_step_limit_and_closes_its_env_once
     val.close()
     assert val(ExpertPolicy()) == first and val._env is not env
     val.close()
+
+
+@pytest.mark.parametrize("arch", ["dnc_reg", "lstm"])
+def test_greedy_validation_on_the_running_envs_only_scores_as_the_whole_batch_loop(arch):
+    """The validator calls the policy on the running envs only; its scores equal those of
+    the loop that calls the recurrent policy on every env at every step (the computation
+    before), on maps whose episodes end at different steps."""
+    from memnav_rl.evaluation.rollout import rollout_episodes
+
+    maps = TRAIN[::10]
+    env_fn = functools.partial(_env, len(maps), maps, "cycle", 0)
+    torch.manual_seed(3)
+    policy = make_policy(arch, hidden=32)
+    env = TransformedEnv(env_fn(), policy.make_tensordict_primer(), auto_unwrap=True)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        whole = rollout_episodes(env, policy.eval(), 100)
+    assert len(set(whole.steps.tolist())) > 2  # the batch shrinks along the way
+    expected = {**whole.scores(), "episodes": float(len(maps))}
+    assert GreedyValidation(env_fn, 100)(policy) == expected

@@ -180,6 +180,8 @@ class GreedyValidation:
     e.g. ``GridNavEnv(maps, batch_size=[len(maps)], sampling="cycle")``) runs its first
     episode with ``argmax`` actions, in the loop of :func:`evaluate`
     (:func:`memnav_rl.evaluation.rollout.rollout_episodes`), so both count the same steps.
+    As there, the policy is called on the running envs only (``active_only``): the few
+    episodes still running near the step limit cost a few rows, not the whole batch.
 
     Returns ``{"success": fraction of episodes ending in the goal (reward +1),
     "accuracy_steps": fraction of the counted steps (the expert had a path) whose action
@@ -239,7 +241,11 @@ class GreedyValidation:
         policy.eval()
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                run = rollout_episodes(env, policy, self.max_steps)
+                # The policy on the running envs only: each row of a batched policy is
+                # computed on its own, so the episodes are those of the whole batch, and a
+                # long tail of few running episodes (a policy that loops until the step
+                # limit) costs few rows of the policy's call.
+                run = rollout_episodes(env, policy, self.max_steps, active_only=True)
         finally:
             policy.train(was_training)
         out = {**run.scores(), "episodes": float(len(run.steps))}
