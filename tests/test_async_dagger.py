@@ -518,8 +518,8 @@ def test_greedy_validation_takes_any_positive_step_limit_and_closes_its_env_once
 
 @pytest.mark.parametrize("arch", ["dnc_reg", "lstm"])
 def test_greedy_validation_on_the_running_envs_only_scores_as_the_whole_batch_loop(arch):
-    """The validator calls the policy on the running envs only; its scores equal those of
-    the loop that calls the recurrent policy on every env at every step (the computation
+    """The validator calls a memory policy on the running envs only; its scores equal
+    those of the loop that calls the policy on every env at every step (the computation
     before), on maps whose episodes end at different steps."""
     from memnav_rl.evaluation.rollout import rollout_episodes
 

@@ -180,8 +180,11 @@ class GreedyValidation:
     e.g. ``GridNavEnv(maps, batch_size=[len(maps)], sampling="cycle")``) runs its first
     episode with ``argmax`` actions, in the loop of :func:`evaluate`
     (:func:`memnav_rl.evaluation.rollout.rollout_episodes`), so both count the same steps.
-    As there, the policy is called on the running envs only (``active_only``): the few
-    episodes still running near the step limit cost a few rows, not the whole batch.
+    A policy with recurrent state (``policy.recurrent``, as :func:`make_policy`'s LSTM
+    and DNC have) is called on the running envs only (``active_only``, as in
+    ``evaluate``): the few episodes still running near the step limit cost a few rows of
+    its call, not the whole batch. A feed-forward policy's rows cost less than that
+    selection, so it runs on the whole batch. The scores are the same either way.
 
     Returns ``{"success": fraction of episodes ending in the goal (reward +1),
     "accuracy_steps": fraction of the counted steps (the expert had a path) whose action
@@ -241,11 +244,13 @@ class GreedyValidation:
         policy.eval()
         try:
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                # The policy on the running envs only: each row of a batched policy is
-                # computed on its own, so the episodes are those of the whole batch, and a
-                # long tail of few running episodes (a policy that loops until the step
-                # limit) costs few rows of the policy's call.
-                run = rollout_episodes(env, policy, self.max_steps, active_only=True)
+                # A memory policy on the running envs only: each row is computed on its
+                # own, so the episodes are those of the whole batch, and a long tail of
+                # few running episodes (a policy that loops until the step limit) costs
+                # few rows of the DNC's or LSTM's step. An FF's rows are cheaper than
+                # gathering and scattering them (measured: slower with it).
+                active_only = bool(getattr(policy, "recurrent", False))
+                run = rollout_episodes(env, policy, self.max_steps, active_only=active_only)
         finally:
             policy.train(was_training)
         out = {**run.scores(), "episodes": float(len(run.steps))}
