@@ -447,7 +447,9 @@ def test_every_row_names_its_map_and_the_expert_run_it_is_scored_against():
 def test_env_arguments_reach_both_runs_and_the_json_keeps_every_field(tmp_path):
     """``env_kwargs`` drive the expert's reference run and the policy's, and a reference
     run at one ``dt`` is never reused at another; the JSON round trip keeps the settings."""
-    default = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS, 600, action="continuous")
+    # dt named at its default value: the same argument names, another value below
+    default = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS, 600, action="continuous",
+                           env_kwargs={"dt": 0.5})
     fine = evaluate_se2(SE2ExpertPolicy("continuous"), MAPS, 600, action="continuous",
                         env_kwargs={"dt": 0.25})
     hand = _manual(MAPS, "continuous", lambda td: td["expert_action"].clone(), 600)
@@ -478,6 +480,12 @@ def test_batches_of_maps_run_apart_each_with_its_own_seeded_draws():
     # all at once, the third map draws from a different stream
     together = evaluate_se2(_biased(0.6), maps, 300, exploration="sampled", sample_seed=5)
     assert _steps_paths(together)[2] != _steps_paths(last)[0]
+    # the default sample_seed is 0
+    default = evaluate_se2(_biased(0.6), maps, 300, exploration="sampled")
+    assert _steps_paths(default) == _steps_paths(
+        evaluate_se2(_biased(0.6), maps, 300, exploration="sampled", sample_seed=0))
+    assert _steps_paths(default) != _steps_paths(
+        evaluate_se2(_biased(0.6), maps, 300, exploration="sampled", sample_seed=1))
     with pytest.raises(ValueError, match="batch_size must be an int >= 1, got 0"):
         evaluate_se2(_constant(0), maps, 10, batch_size=0)
 
