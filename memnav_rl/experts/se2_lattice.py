@@ -137,17 +137,25 @@ class _Lattice:
         self.moving = (vw[:, 0] != 0).numpy().copy()
         longest = float(chord[:, -1].abs().max())
         self.step = max(longest, 1e-12)
+        # each primitive's collision points (inner and end) in the frame of the node's pose:
+        # the centre and half sides (along, across) of their bounding box, so that a node
+        # finds the cells its check can read from one rotation (the box test)
+        a, b = chord * torch.cos(half), chord * torch.sin(half)
+        lo_a, hi_a = a.min(1).values, a.max(1).values
+        lo_b, hi_b = b.min(1).values, b.max(1).values
+        self.box = torch.stack([(lo_a + hi_a) / 2, (lo_b + hi_b) / 2, (hi_a - lo_a) / 2,
+                                (hi_b - lo_b) / 2], 1).numpy().copy()
         # sub-cells per cell of the BFS bound: side 1 / m >= the longest step (0: no BFS)
         sub = math.floor(1.0 / longest) if 0 < longest <= 1 else 0
         self.sub = sub - 1 if sub > 1 and 1.0 / sub < longest else sub
         self.params = np.array(
             [robot_radius * robot_radius, goal_radius, self.step, xy_resolution,
-             heading_resolution], np.float64,
+             heading_resolution, robot_radius], np.float64,
         )
 
     def geometry(self) -> tuple[np.ndarray, ...]:
         return (self.along, self.across, self.chord_end, self.half_end, self.phi_end,
-                self.moving)
+                self.moving, self.box)
 
 
 # --------------------------------------------------------------------------- numba kernels
@@ -202,6 +210,101 @@ def _arc_hits(occ, extent, x, y, theta, p, geo, r2):
                 return True, ex, ey
     # a turn in place stays where the last step ended (a collision point already checked)
     return _disc_hit(occ, extent, ex, ey, r2), ex, ey
+
+
+_CENTRE = 1 << 4  # the point's own cell in a 3 x 3 neighbourhood mask (bit 3 (i + 1) + j + 1)
+
+
+@njit(cache=True)
+def _neighbourhoods(occ, extent, nb, sat):
+    """The collision check's tables for one search, over the extent's cells: ``nb[i, j]``
+    has bit ``3 (di + 1) + dj + 1`` set when cell ``(i + di, j + dj)`` is blocked
+    (:func:`_blocked`), and ``sat[i, j]`` counts the known obstacles in rows ``< i`` and
+    columns ``< j`` (a summed-area table: any rectangle's count from four entries)."""
+    r0, c0, hh, ww = extent[0], extent[1], extent[2], extent[3]
+    for j in range(ww + 1):
+        sat[0, j] = 0
+    for i in range(hh):
+        sat[i + 1, 0] = 0
+        row = 0
+        for j in range(ww):
+            mask = 0
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    if _blocked(occ, extent, r0 + i + di, c0 + j + dj):
+                        mask |= 1 << (3 * (di + 1) + dj + 1)
+            nb[i, j] = mask
+            row += (mask & _CENTRE) != 0
+            sat[i + 1, j + 1] = sat[i, j + 1] + row
+
+
+@njit(cache=True)
+def _box_clear(sat, extent, x, y, ct, st, box, pad):
+    """Whether no cell that primitive ``box``'s collision check can read from ``(x, y)`` at
+    heading ``(cos θ, sin θ) = (ct, st)`` is blocked, so that the check finds no hit.
+
+    The disc test at a point reads the point's cell and the cells it overlaps, all within
+    ``radius`` of the point in each axis; the points lie in the primitive's box (centre
+    ``box[:2]``, half sides ``box[2:]`` in the pose's frame), rotated here to an
+    axis-aligned one. ``pad`` is the radius plus a margin far above float rounding and far
+    below a cell. A box that leaves the extent is not clear (the outside is blocked)."""
+    cx = x + box[0] * ct - box[1] * st
+    cy = y + box[0] * st + box[1] * ct
+    hx = abs(ct) * box[2] + abs(st) * box[3] + pad
+    hy = abs(st) * box[2] + abs(ct) * box[3] + pad
+    r_lo, r_hi = math.floor(cy - hy) - extent[0], math.floor(cy + hy) - extent[0]
+    c_lo, c_hi = math.floor(cx - hx) - extent[1], math.floor(cx + hx) - extent[1]
+    if r_lo < 0 or c_lo < 0 or r_hi >= extent[2] or c_hi >= extent[3]:
+        return False
+    return sat[r_hi + 1, c_hi + 1] - sat[r_lo, c_hi + 1] - sat[r_hi + 1, c_lo] + sat[r_lo, c_lo] == 0
+
+
+@njit(cache=True)
+def _disc_hit_masked(nb, extent, x, y, r2):
+    """:func:`_disc_hit` read from the neighbourhood masks: the same test on the same cells
+    with the same float expressions, skipping the cells that are not blocked."""
+    r = math.floor(y)
+    c = math.floor(x)
+    i0, j0 = r - extent[0], c - extent[1]
+    if i0 < 0 or i0 >= extent[2] or j0 < 0 or j0 >= extent[3]:
+        return True
+    mask = nb[i0, j0]
+    if mask == 0:
+        return False
+    if mask & _CENTRE:
+        return True
+    fy = y - r
+    fx = x - c
+    for i in range(-1, 2):
+        ey = fy * fy if i < 0 else (0.0 if i == 0 else (1.0 - fy) * (1.0 - fy))
+        for j in range(-1, 2):
+            if mask & (1 << (3 * (i + 1) + j + 1)):
+                ex = fx * fx if j < 0 else (0.0 if j == 0 else (1.0 - fx) * (1.0 - fx))
+                if ey + ex < r2:
+                    return True
+    return False
+
+
+@njit(cache=True)
+def _primitive_hits(nb, sat, extent, x, y, theta, ct, st, p, geo, r2, pad):
+    """:func:`_arc_hits` from the search's tables (same points, same float expressions, same
+    result): the box test first, then the disc test at the end point and the inner points
+    from the last one back (the points nearest the obstacle that blocks the box first; the
+    order does not change whether one hits)."""
+    along, across, chord_end, half_end, moving = geo[0], geo[1], geo[2], geo[3], geo[5]
+    mid = theta + half_end[p]
+    ex = x + chord_end[p] * math.cos(mid)
+    ey = y + chord_end[p] * math.sin(mid)
+    if _box_clear(sat, extent, x, y, ct, st, geo[6][p], pad):
+        return False, ex, ey
+    if _disc_hit_masked(nb, extent, ex, ey, r2):
+        return True, ex, ey
+    if moving[p]:
+        for k in range(along.shape[1] - 1, -1, -1):
+            a, b = along[p, k], across[p, k]
+            if _disc_hit_masked(nb, extent, x + a * ct - b * st, y + a * st + b * ct, r2):
+                return True, ex, ey
+    return False, ex, ey
 
 
 @njit(cache=True)
@@ -333,10 +436,12 @@ def _search(occ, extent, rx, ry, rt, gx, gy, geo, params, m, buf, stamp):
     A bin's table slot holds the lowest ``g`` pushed into it by this search
     (``best_g``) and whether it was expanded (``closed == stamp``)."""
     (nx_, ny_, nt_, ng_, npar, nprim, ngoal, nslot, heap, keys, used, closed, best_g,
-     field, queue) = buf
+     field, queue, nb, sat) = buf
     r2, goal_radius = params[0], params[1]
     if m > 0:
         _goal_field(occ, extent, gx, gy, goal_radius, m, field, queue)
+    _neighbourhoods(occ, extent, nb, sat)
+    pad = params[5] + 1e-9
     cap = nx_.shape[0]
     mask = (1 << _NODE_BITS) - 1
     phi_end = geo[4]
@@ -361,8 +466,9 @@ def _search(occ, extent, rx, ry, rt, gx, gy, geo, params, m, buf, stamp):
             continue  # the bin was expanded, or a cheaper node reached it later
         closed[b] = stamp
         x, y, theta, g = nx_[node], ny_[node], nt_[node], ng_[node] + 1
+        ct, st = math.cos(theta), math.sin(theta)
         for p in range(n_prims):
-            hit, ex, ey = _arc_hits(occ, extent, x, y, theta, p, geo, r2)
+            hit, ex, ey = _primitive_hits(nb, sat, extent, x, y, theta, ct, st, p, geo, r2, pad)
             if hit:
                 continue
             et = _wrap(theta + phi_end[p])
@@ -506,11 +612,12 @@ def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_o
 # --------------------------------------------------------------------------- search buffers
 class _Pool:
     """The search's shared buffers: node pool, open list and bin table (grown on demand), and
-    the BFS bound's table."""
+    the tables of the BFS bound and of the collision check."""
 
     def __init__(self, lattice: _Lattice, h: int, w: int, capacity: int = _FIRST_POOL) -> None:
         shape = (max(1, h * lattice.sub), max(1, w * lattice.sub))
-        self.tables = (np.zeros(shape, np.int32), np.zeros(shape[0] * shape[1], np.int64))
+        self.tables = (np.zeros(shape, np.int32), np.zeros(shape[0] * shape[1], np.int64),
+                       np.zeros((h, w), np.int16), np.zeros((h + 1, w + 1), np.int32))
         self.stamp = np.zeros(1, np.int64)
         self.allocate(capacity)
 
