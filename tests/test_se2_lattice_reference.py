@@ -23,6 +23,7 @@ from memnav_rl.experts.se2_lattice import (
     _key,
     _Lattice,
     _neighbourhoods,
+    _Pool,
     _pop,
     _primitive_hits,
     _push,
@@ -196,11 +197,13 @@ _SMALL = [MapSpec("cul_de_sac", 2, 0), MapSpec("parallel_walls", 2, 0)]  # exact
 def test_searches_on_a_seeded_rollout_give_the_reference_plans(bins):
     """From the known maps and poses a rollout passes through (partly mapped, mid-turn, near
     walls), the module's search returns exactly the reference's plan: the same primitives
-    (so the same tie-breaking) and the same poses, bit for bit, or no plan for both."""
+    (so the same tie-breaking) and the same poses, bit for bit, or no plan for both. The
+    coarse bins use the dense closed set, the exact ones the hash table."""
     if bins == "coarse":
         kwargs, states = _COARSE, _rollout_states(_MAPS, 90, 3)
     else:
         kwargs, states = _EXACT, _rollout_states(_SMALL, 40, 4)
+    assert (_Pool(_lattice(**kwargs), 17, 17).dense > 0) == (bins == "coarse")
     lengths = []
     for occupied, pose, goal in states:
         got = lattice_plan(occupied, pose, goal, _PRIMS, **kwargs)

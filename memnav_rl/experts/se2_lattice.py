@@ -18,7 +18,8 @@ execute exactly. Per env, on every reset and step:
    env's exact disc–square test. Every step costs 1, and a node within ``goal_radius``
    of the goal cell's centre is a goal, as the env's success test. A closed set over bins
    of ``(x, y, θ)`` (``xy_resolution`` metres by ``heading_resolution`` radians, centred
-   on the search's root pose, in a hash table) keeps one expanded node per bin. Goal nodes
+   on the search's root pose; a dense array over the map's bins, or a hash table where
+   that array would be too large, as with fine bins) keeps one expanded node per bin. Goal nodes
    bypass the bins and the search stops when one is popped.
 
    **Optimality.** With bins finer than the distance between any two distinct poses the
@@ -70,8 +71,12 @@ changes (from the same pose, on a map with more obstacles, there is still no pla
 goal (the plan used up) the label is primitive 0 with ``(0, 0)``, reachable.
 
 The batch loop is compiled with numba (``@njit(cache=True)``) on one thread, as the other
-experts' loops; the search's buffers (node pool, open list, hash table of bins) are shared
-by the envs, which plan one after the other, and grow on demand.
+experts' loops; the search's buffers (node pool, open list, closed set of bins) are shared
+by the envs, which plan one after the other, and grow on demand. Before a search, two
+tables of the known map make its collision check cheap without changing its answer: a
+summed-area table of the obstacles, so that a primitive whose points' bounding box (plus
+the radius) holds no blocked cell is passed at once, and each cell's 3 x 3 mask of blocked
+neighbours, so that the disc test reads only the cells that are blocked.
 """
 
 from __future__ import annotations
@@ -105,6 +110,7 @@ _MAX_COST = (1 << _H_BITS) - 1  # f and h saturate here (far beyond any map's pl
 _POOL_FULL = -2
 _NO_PATH = -1
 _FIRST_POOL = 1 << 16
+_MAX_DENSE = 1 << 22  # bins of the largest dense closed set (larger: the hash table)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -379,7 +385,7 @@ def _slot(ix, iy, k, keys, used, stamp):
     """Slot of bin ``(ix, iy, k)`` in the open-addressing table (linear probing) and whether
     it is new; a slot whose ``used`` stamp is not this search's is empty. The table is
     never full (it has twice the node pool's size)."""
-    mask = used.shape[0] - 1
+    mask = keys.shape[0] - 1
     i = ((ix * 73856093) ^ (iy * 19349663) ^ (k * 83492791)) & mask
     while used[i] == stamp:
         if keys[i, 0] == ix and keys[i, 1] == iy and keys[i, 2] == k:
@@ -388,6 +394,36 @@ def _slot(ix, iy, k, keys, used, stamp):
     used[i] = stamp
     keys[i, 0], keys[i, 1], keys[i, 2] = ix, iy, k
     return i, True
+
+
+@njit(cache=True)
+def _dense_range(extent, rx, ry, params):
+    """The closed set's bins as a dense array for a search from ``(rx, ry)``: the lowest
+    ``(i_x, i_y, i_θ)`` and the counts per axis, from the bins of the extent's corners and
+    of ``θ − θ_root = ±π`` (every node's pose lies in the extent, and the binning is
+    monotone in each coordinate), one bin wider on each side."""
+    res, hres = params[3], params[4]
+    ix0 = math.floor((extent[1] - rx) / res + 0.5) - 1
+    iy0 = math.floor((extent[0] - ry) / res + 0.5) - 1
+    k0 = math.floor(-math.pi / hres + 0.5) - 1
+    nx = math.floor((extent[1] + extent[3] - rx) / res + 0.5) + 2 - ix0
+    ny = math.floor((extent[0] + extent[2] - ry) / res + 0.5) + 2 - iy0
+    nk = math.floor(math.pi / hres + 0.5) + 2 - k0
+    return ix0, iy0, k0, nx, ny, nk
+
+
+@njit(cache=True)
+def _bin_slot(ix, iy, k, dense, keys, used, stamp):
+    """Slot of bin ``(ix, iy, k)`` and whether it is new this search: its index in the dense
+    array ``dense = (i_x0, i_y0, i_θ0, n_x, n_y, n_θ)`` when ``n_x > 0``, else
+    :func:`_slot` in the hash table. Both give each bin its own slot, so the search is the
+    same either way."""
+    if dense[3] > 0:
+        i = ((ix - dense[0]) * dense[4] + (iy - dense[1])) * dense[5] + (k - dense[2])
+        new = used[i] != stamp
+        used[i] = stamp
+        return i, new
+    return _slot(ix, iy, k, keys, used, stamp)
 
 
 @njit(cache=True)
@@ -450,7 +486,11 @@ def _search(occ, extent, rx, ry, rt, gx, gy, geo, params, m, buf, stamp):
     h0 = 0 if ngoal[0] else _heuristic(rx, ry, gx, gy, params, extent, m, field)
     if h0 < 0:
         return _NO_PATH
-    slot, _ = _slot(0, 0, 0, keys, used, stamp)
+    ix0, iy0, k0, nx, ny, nk = _dense_range(extent, rx, ry, params)
+    # a dense closed set where it fits (the default bins): no probing, neighbours nearby
+    fits = nx * 1.0 * ny * nk <= used.shape[0]
+    dense = (ix0, iy0, k0, nx if fits else 0, ny, nk)
+    slot, _ = _bin_slot(0, 0, 0, dense, keys, used, stamp)
     nslot[0] = slot
     best_g[slot] = 0
     n_nodes = 1
@@ -481,7 +521,7 @@ def _search(occ, extent, rx, ry, rt, gx, gy, geo, params, m, buf, stamp):
                 if h < 0:
                     continue
                 ix, iy, ik = _bin_of(ex, ey, et, rx, ry, rt, params)
-                b2, new = _slot(ix, iy, ik, keys, used, stamp)
+                b2, new = _bin_slot(ix, iy, ik, dense, keys, used, stamp)
                 if new:
                     closed[b2] = 0
                 elif closed[b2] == stamp or best_g[b2] <= g:
@@ -616,6 +656,12 @@ class _Pool:
 
     def __init__(self, lattice: _Lattice, h: int, w: int, capacity: int = _FIRST_POOL) -> None:
         shape = (max(1, h * lattice.sub), max(1, w * lattice.sub))
+        # the dense closed set of an h x w map from any root (as _dense_range counts it,
+        # rounded up), where it fits under _MAX_DENSE: else the bins use the hash table
+        res, hres = float(lattice.params[3]), float(lattice.params[4])
+        bins = ((math.ceil(w / res) + 4) * (math.ceil(h / res) + 4)
+                * (math.ceil(2 * math.pi / hres) + 5))
+        self.dense = bins if bins <= _MAX_DENSE else 0
         self.tables = (np.zeros(shape, np.int32), np.zeros(shape[0] * shape[1], np.int64),
                        np.zeros((h, w), np.int16), np.zeros((h + 1, w + 1), np.int32))
         self.stamp = np.zeros(1, np.int64)
@@ -630,11 +676,12 @@ class _Pool:
         self.prim = np.zeros(capacity, np.int64)
         self.xyt = tuple(np.zeros(capacity, np.float64) for _ in range(3))
         table = 2 * capacity  # a power of two, at least twice the pool: never full
+        bins = max(table, self.dense)  # a slot per bin: the hash table's or the dense set's
         self.nodes = (
             *self.xyt, self.g, self.parent, self.prim, np.zeros(capacity, np.bool_),
             np.zeros(capacity, np.int64), np.zeros(capacity, np.int64),
-            np.zeros((table, 3), np.int64), np.zeros(table, np.int32),
-            np.zeros(table, np.int32), np.zeros(table, np.int32),
+            np.zeros((table, 3), np.int64), np.zeros(bins, np.int32),
+            np.zeros(bins, np.int32), np.zeros(bins, np.int32),
         )
         self.stamp[0] = 0
 
