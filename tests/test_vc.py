@@ -1,5 +1,7 @@
 """estimate_vc: a configuration with a known margin, one-vs-all against sklearn, the table."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -217,3 +219,106 @@ def test_huge_features_give_a_clear_error_not_nan():
     for row, row_ref in zip(big.classes, ref.classes):
         assert row.eta == pytest.approx(row_ref.eta, rel=1e-6)
         assert row.margin == pytest.approx(np.ldexp(row_ref.margin, 100), rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# what the data set and the estimate hold, field by field
+# ---------------------------------------------------------------------------------------
+
+
+def test_the_data_set_keeps_the_policy_s_own_logits_and_int64_indices():
+    """An FF reads one observation at a time: its logits on the recorded observations are
+    the data set's logits; a policy without logits (a continuous head) gives ``None``."""
+    torch.manual_seed(5)
+    policy = make_policy("ff", hidden=32)
+    data = collect_vc_dataset(policy, episodes=3, seed=2, batch_size=2)
+    with torch.no_grad():
+        out = policy(TensorDict({"observation": data.observations}, [len(data.actions)]))
+    assert data.logits is not None and data.logits.shape == (len(data.actions), 4)
+    torch.testing.assert_close(data.logits, out["logits"], atol=1e-6, rtol=1e-6)
+    assert [t.dtype for t in (data.actions, data.episode, data.step)] == [torch.int64] * 3
+    assert data.episode.tolist() == sorted(data.episode.tolist())  # episode-major
+    continuous = make_policy("ff", hidden=32, num_actions=2, action="continuous",
+                             action_low=[-1.0, -1.0], action_high=[1.0, 1.0])
+    assert collect_vc_dataset(continuous, episodes=2, seed=2).logits is None
+
+
+def test_the_data_set_is_collected_in_eval_mode_and_leaves_the_mode_as_it_was(capsys):
+    policy = make_policy("ff", hidden=16)
+    modes = []
+    policy.register_forward_pre_hook(lambda module, args: modes.append(module.training))
+    for mode in (True, False):
+        modes.clear()
+        collect_vc_dataset(policy.train(mode), episodes=1, seed=0)
+        assert modes and not any(modes) and policy.training is mode
+    collect_vc_dataset(policy, episodes=2, seed=0, batch_size=1, progress=True)
+    err = capsys.readouterr().err
+    assert "VC data set" in err and "2/2" in err and "batch" in err
+    # the defaults: the paper's 100 episodes, 200 steps, 50 side by side, seed 0, no bar
+    import inspect
+
+    params = inspect.signature(collect_vc_dataset).parameters
+    assert {k: params[k].default for k in ("episodes", "max_steps", "batch_size", "seed",
+                                           "progress", "map_set")} == {
+        "episodes": 100, "max_steps": 200, "batch_size": 50, "seed": 0, "progress": False,
+        "map_set": "train"}
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"episodes": 0}, "episodes must be an int >= 1, got 0"),
+    ({"max_steps": 0}, "max_steps must be an int >= 1, got 0"),
+    ({"batch_size": 0}, "batch_size must be an int >= 1, got 0"),
+    ({"seed": 1.5}, "seed must be an int, got 1.5"),
+    ({"seed": True}, "seed must be an int, got True"),
+])
+def test_collect_names_each_bad_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        collect_vc_dataset(make_policy("ff", hidden=8), **{"episodes": 1, **kwargs})
+
+
+def test_collect_refuses_a_map_list_with_something_else_in_it():
+    maps = [*map_set("train")[:2], "cul_de_sac"]
+    with pytest.raises(TypeError, match="map_set must be a map-set name or a sequence of MapSpec"):
+        collect_vc_dataset(make_policy("ff", hidden=8), episodes=1, map_set=maps)
+
+
+def test_the_estimate_keeps_its_ball_and_settings_and_reads_float32_as_float64():
+    x, y = _known_margin_features(2.0)
+    for normalize in (None, "radius", "per_unit"):
+        est = estimate_vc(x, y, C=2.0, normalize=normalize)
+        assert est.normalize == normalize and est.C == 2.0
+        assert est.ball.radius == est.radius and est.ball.center.shape == (x.shape[1],)
+    # float32 features are read in float64: the same estimate as their float64 copy
+    x32 = x.astype(np.float32)
+    a = estimate_vc(x32, y)
+    b = estimate_vc(x32.astype(np.float64), y)
+    assert [c.eta for c in a.classes] == [c.eta for c in b.classes] and a.radius == b.radius
+
+
+def test_a_class_missing_at_the_end_or_holding_every_sample_is_named():
+    x = np.array([[0.0, 1.0], [1.0, 0.0], [2.0, 1.0], [0.5, 0.5]])
+    with pytest.raises(ValueError, match=r"class 'left' \(label 3\) has no sample of the N=4"):
+        estimate_vc(x, [0, 1, 2, 1])
+    with pytest.raises(ValueError, match=r"class 'a' \(label 0\) has every sample of the N=4"):
+        estimate_vc(x, [0, 0, 0, 0], class_names=("a", "b"))
+    with pytest.raises(ValueError, match=r"labels must have shape \[N\] = \(4,\)"):
+        estimate_vc(x, [0, 1, 0])
+
+
+def test_a_class_the_svm_cannot_tell_apart_has_zero_weight_and_zero_eta():
+    """Each feature value carries both labels equally: the best w is 0 exactly (every α at
+    C: w = C·(1 − 1 − 1 + 1)), so η_est = (R·|w|)² = 0 and the margin is infinite."""
+    x, y = np.array([[1.0], [-1.0], [1.0], [-1.0]]), np.array([0, 0, 1, 1])
+    est = estimate_vc(x, y, C=1.0, class_names=("a", "b"))
+    assert est.radius == 1.0
+    assert [(c.eta, c.margin, c.train_error) for c in est.classes] == [(0.0, math.inf, 50.0)] * 2
+
+
+def test_a_hard_margin_class_that_is_not_separable_has_no_support_and_no_error():
+    """Alternating labels on a line: no threshold separates them, for either class."""
+    x, y = np.array([[0.0], [1.0], [2.0], [3.0]]), np.array([0, 1, 0, 1])
+    est = estimate_vc(x, y, C=math.inf, class_names=("a", "b"))
+    assert [c.separable for c in est.classes] == [False, False]
+    for c in est.classes:
+        assert c.n_support == 0 and math.isnan(c.eta) and math.isnan(c.margin)
+        assert math.isnan(c.train_error) and c.count == 2
