@@ -21,10 +21,13 @@ active-set method then solves the KKT conditions exactly: for a partition, (w, b
 from the free points' margins yᵢf(xᵢ) = 1 and stationarity by a null-space solve (no sum of
 αᵢyᵢxᵢ: with a large C̃ those terms are huge and cancel); a ratio test holds the first
 point that reaches its margin, and a held point whose αᵢ leaves [0, C̃] is released.
-Degenerate vertices, where it used to cycle, are handled three ways: repeated (xᵢ, yᵢ)
-pairs are merged into one point of penalty m·C̃; with more held points than coordinates
-the multipliers come from a bounded least-squares solve (they are not unique there); and
-ties go to the smallest index (Bland's rule). For
+Degenerate points, where it used to cycle, are handled three ways: repeated (xᵢ, yᵢ)
+pairs are merged into one point of penalty m·C̃; gaps and rates below the rounding of the
+margins (eps·cond·|zᵢ|·|v|) count as 0, so only independent points are held; and where more
+points lie on their margin than are held, a bounded least-squares solve over all of them
+either certifies v (the multipliers are not unique there) or gives a descent direction,
+along which F's exact minimum leaves the point (ties go to the smallest index, Bland's
+rule, otherwise). For
 1 <= C̃ <= 1e4, where it is fastest, ProxSuite's ProxQP (through qpsolvers) first solves
 the dual by decomposition on a working set (the active set takes over if ProxQP fails).
 Either result is certified against the KKT conditions before it is returned.
@@ -253,12 +256,15 @@ def _smoothed_primal(
 
 
 _AT_ZERO, _FREE, _AT_C = 0, 1, 2
+# Relative rounding of a margin zᵢ·v, in units of |zᵢ|·|v|·cond(Z_F): 64 ulps (a dot
+# product of up to N + 1 terms, and the drift of a few steps, round to less).
+_ROUNDING = 64 * float(np.finfo(np.float64).eps)
 
 
 def _equality_solve(
     zh: np.ndarray, c: float | np.ndarray, state: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(w, b) [R+1] and α of the free points for one partition of the points, in the primal.
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(w, b) [R+1], α of the free points and cond(Z_F) for one partition of the points.
 
     With αᵢ = C on the points ``state == _AT_C``, αᵢ = 0 on ``_AT_ZERO`` and the margins of the
     free points held at 1, the SVM's KKT conditions are linear: z_F·v = 1 and
@@ -266,6 +272,7 @@ def _equality_solve(
     P = diag(1, …, 1, 0). v is solved in the null space of Z_F, never as a sum of αᵢyᵢxᵢ:
     with a large C those terms are huge and cancel, while v stays of order 1. Needs at
     least one free point (else b is not determined). ``c`` is C, or [N] one Cᵢ per point.
+    cond(Z_F) = σ_max/σ_min over the rank kept bounds how far rounding moves the solution.
     """
     dim = zh.shape[1]
     diag = np.ones(dim)
@@ -281,17 +288,19 @@ def _equality_solve(
         reduced = null.T @ (diag[:, None] * null)
         v = v + null @ np.linalg.lstsq(reduced, null.T @ (g - diag * v), rcond=None)[0]
     alpha_free = np.linalg.lstsq(a.T, diag * v - g, rcond=None)[0]
-    return v, alpha_free
+    return v, alpha_free, float(sing[0] / sing[rank - 1])
 
 
 def _bounded_multipliers(
     zh: np.ndarray, c: np.ndarray, state: np.ndarray, v: np.ndarray
-) -> np.ndarray | None:
-    """α of the held points within [0, Cᵢ] that meets the KKT conditions at v, or None.
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """(α of the held points within [0, Cᵢ] that meets the KKT conditions at v, or None; r).
 
     Solves Z_Fᵀα_F = Pv − Σ_{at C} Cᵢzᵢ by bounded least squares (shapes as
-    `_equality_solve`; ``c`` [N]); None when its residual is above rounding, i.e. no such α
-    exists and a held point must be released.
+    `_equality_solve`; ``c`` [N]); None when its residual r [R+1] is above rounding, i.e.
+    no such α exists. Then −r is a descent direction of F at v when the held points are all
+    the points on their margin: by the least squares' optimality conditions zᵢ·r <= 0 where
+    αᵢ = 0, >= 0 where αᵢ = Cᵢ and = 0 between, so F's slope along −r is −|r|².
     """
     import scipy.optimize  # imported where it is used, as in proxqp.solve_dense
 
@@ -300,14 +309,61 @@ def _bounded_multipliers(
     diag[-1] = 0.0
     g = (c[at_c, None] * zh[at_c]).sum(axis=0)
     rhs = diag * v - g
-    scale = float(np.linalg.norm(v) + np.linalg.norm(g) + (c[free, None] * np.abs(zh[free])).sum())
     result = scipy.optimize.lsq_linear(
         zh[free].T, rhs, bounds=(np.zeros(int(free.sum())), c[free]), tol=1e-14
     )
     if not np.all(np.isfinite(result.x)):
-        return None
-    residual = float(np.linalg.norm(zh[free].T @ result.x - rhs))
-    return result.x if residual <= 1e-12 * scale else None
+        return None, np.zeros_like(rhs)
+    r = rhs - zh[free].T @ result.x
+    # rounding of the terms that cancel in r: those of the α found (not Cᵢ, which may be
+    # far larger than any αᵢ of a hard margin)
+    scale = float(np.linalg.norm(v) + np.linalg.norm(g) + result.x @ np.abs(zh[free]).sum(axis=1))
+    return (result.x if float(np.linalg.norm(r)) <= 1e-12 * scale else None), r
+
+
+def _ray_minimum(
+    zh: np.ndarray, c: np.ndarray, v: np.ndarray, d: np.ndarray, gap: np.ndarray
+) -> float:
+    """t >= 0 that minimises F(v + t·d), exactly (F is convex and piecewise quadratic in t).
+
+    ``gap`` [N] = 1 − zᵢ·v with the points on their margin at 0. Walks the breakpoints
+    tᵢ = gapᵢ/(zᵢ·d) in order; on each piece F'(t) = w·d_w + t|d_w|² − Σ_{hinge on} Cᵢ zᵢ·d.
+    """
+    s = zh @ d
+    quad, slope = float(d[:-1] @ d[:-1]), float(v[:-1] @ d[:-1])
+    on = (gap > 0.0) | ((gap == 0.0) & (s < 0.0))  # hinges that are on just after t = 0
+    slope -= float((c * s)[on].sum())  # F'(t) = slope + quad·t on the current piece
+    switch = (gap != 0.0) & (np.sign(gap) == np.sign(s))
+    events = np.flatnonzero(switch)
+    times = gap[events] / s[events]
+    t = 0.0
+    for i in events[np.argsort(times, kind="stable")]:
+        t_next = gap[i] / s[i]
+        if quad > 0.0 and -slope / quad <= t_next:
+            return max(-slope / quad, t)
+        if quad == 0.0 and slope >= 0.0:
+            return t
+        slope += float(c[i] * s[i]) if on[i] else -float(c[i] * s[i])
+        on[i] = not on[i]
+        t = t_next
+    return max(-slope / quad, t) if quad > 0.0 else t
+
+
+def _hold_independent(zh: np.ndarray, state: np.ndarray, candidates: np.ndarray) -> None:
+    """Hold (state ``_FREE``) a linearly independent subset of ``candidates`` (indices)."""
+    import scipy.linalg  # imported where it is used, as in proxqp.solve_dense
+
+    if candidates.size:  # pivoted QR picks the subset
+        r_factor, order = scipy.linalg.qr(zh[candidates].T, mode="r", pivoting=True)
+        pivots = np.abs(np.diag(r_factor))
+        rank = int(np.sum(pivots > pivots[0] * 1e-10))
+        state[candidates[order[:rank]]] = _FREE
+
+
+def _norm(x: np.ndarray) -> float:
+    """|x|, without the overflow of Σxᵢ² (an SVM of C̃ ~ 1e200 has entries ~1e200)."""
+    top = float(np.abs(x).max(initial=0.0))
+    return top * float(np.linalg.norm(x / top)) if top > 0.0 else 0.0
 
 
 def _objective(zh: np.ndarray, c: float | np.ndarray, v: np.ndarray) -> float:
@@ -335,23 +391,20 @@ def _active_set(
     Returns (w [R], b, α [N]) when every held point has αᵢ in [0, C]; RuntimeError after
     ``max_rounds`` rounds. ``c`` is C, or [N] one Cᵢ per point (αᵢ in [0, Cᵢ]).
 
-    Anti-cycling: at a degenerate vertex (a step of length 0) the release goes to the point
-    of smallest index whose αᵢ left its bounds, and the ratio test's ties to the smallest
-    index (Bland's rule), so no partition comes back.
+    Anti-cycling: a solution with more points on their margin than held (a degenerate
+    point, e.g. w = 0 with a whole class on its margin) is certified or left by
+    `_bounded_multipliers` and `_ray_minimum` (F strictly decreases, so it never comes
+    back); after a step of length 0 the release goes to the point of smallest index whose
+    αᵢ left its bounds, and the ratio test's ties to the smallest index (Bland's rule).
     """
-    import scipy.linalg  # imported where it is used, as in proxqp.solve_dense
-
     n = y.size
     c = np.broadcast_to(np.asarray(c, dtype=np.float64), (n,))
     zh = y[:, None] * np.hstack([f, np.ones((n, 1))])
+    row_norms = np.linalg.norm(zh, axis=1)
     margins = zh @ v
     state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
     free = np.flatnonzero((alpha > 1e-6 * c) & (alpha < c * (1.0 - 1e-6)))
-    if free.size:  # hold a linearly independent subset of them (pivoted QR picks it)
-        r_factor, order = scipy.linalg.qr(zh[free].T, mode="r", pivoting=True)
-        pivots = np.abs(np.diag(r_factor))
-        rank = int(np.sum(pivots > pivots[0] * 1e-10))
-        state[free[order[:rank]]] = _FREE
+    _hold_independent(zh, state, free)
     jumped = None
     if free.size:  # jump to the KKT solution of the start's partition, if it is lower
         target = _equality_solve(zh, c, state)[0]
@@ -376,13 +429,27 @@ def _active_set(
             slope = float((c * y)[state == _AT_C].sum())
             direction = np.zeros_like(v)
             direction[-1] = 1.0 if slope > 0 else -1.0
-            target = None
+            target, condition = None, 1.0
         else:
-            target, alpha_free = _equality_solve(zh, c, state)
+            target, alpha_free, condition = _equality_solve(zh, c, state)
             direction = target - v
         rate = zh @ direction
         gap = 1.0 - margins
-        blocking = ((state == _AT_C) & (rate > 0.0)) | ((state == _AT_ZERO) & (rate < 0.0))
+        # A solution of the held points' margins is known to ~eps·cond(Z_F) of its size, and
+        # a margin zᵢ·v to that times |zᵢ| (dimensionless, so the same at any scale of X): a
+        # gap below it is a point on its margin (its step has length 0), and a rate below
+        # it is no motion at all (a point in the span of the held ones has zᵢ·(target − v)
+        # = the rounding of their margins, amplified by the conditioning). Taken at face
+        # value, that noise held dependent points at steps of random length and the
+        # releases cycled at a degenerate point.
+        noise = _ROUNDING * condition * row_norms * max(1.0, _norm(v))
+        gap[np.abs(gap) <= noise] = 0.0
+        if target is not None:
+            noise = _ROUNDING * condition * row_norms * max(1.0, _norm(v), _norm(target))
+        moving = np.abs(rate) > noise
+        blocking = moving & (
+            ((state == _AT_C) & (rate > 0.0)) | ((state == _AT_ZERO) & (rate < 0.0))
+        )
         if released >= 0:
             blocking[released] = False
         steps = np.full(n, np.inf)
@@ -394,16 +461,33 @@ def _active_set(
             alpha[state == _FREE] = alpha_free
             excess = np.where(state == _FREE, np.maximum(alpha - c, -alpha), 0.0)
             outside = excess > 1e-9 * c
-            if outside.any() and (state == _FREE).sum() >= zh.shape[1]:
-                # more points held than v has coordinates: their α is not unique, and the
-                # least-norm one may leave [0, C] where another one does not (a degenerate
-                # vertex, e.g. w = 0 with a whole class on its margin)
-                bounded = _bounded_multipliers(zh, c, state, v)
-                if bounded is not None:
-                    alpha[state == _FREE] = bounded
-                    return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
             if not outside.any():
                 return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
+            gap = 1.0 - margins
+            touching = (state != _FREE) & (np.abs(gap) <= noise)
+            if touching.any():
+                # A degenerate point: more points on their margin than held, e.g. w = 0 with
+                # a whole class on it. Releasing one held point at a time walks its many
+                # partitions with steps of length 0 (hundreds of rounds, or a cycle). The
+                # multipliers of all of them at once, by bounded least squares, either
+                # certify v or give a descent direction, and F's minimum along it leaves
+                # the point for good (F only decreases).
+                trial = np.where(touching, _FREE, state)
+                bounded, residual = _bounded_multipliers(zh, c, trial, v)
+                if bounded is not None:
+                    alpha = np.where(trial == _AT_C, c, 0.0)
+                    alpha[trial == _FREE] = bounded
+                    return v[:-1], float(v[-1]), np.clip(alpha, 0.0, c)
+                gap[np.abs(gap) <= noise] = 0.0
+                t = _ray_minimum(zh, c, v, -residual, gap)
+                moved = v - t * residual
+                if t > 0.0 and _objective(zh, c, moved) < _objective(zh, c, v):
+                    v, margins = moved, zh @ moved
+                    state = np.where(margins < 1.0, _AT_C, _AT_ZERO)
+                    near = _ROUNDING * row_norms * max(1.0, _norm(v))
+                    _hold_independent(zh, state, np.flatnonzero(np.abs(1.0 - margins) <= near))
+                    released, degenerate = -1, False
+                    continue
             # the worst point, or after a step of length 0 the first one (Bland's rule)
             worst = int(np.argmax(outside)) if degenerate else int(np.argmax(excess))
             state[worst] = _AT_C if alpha[worst] > c[worst] else _AT_ZERO
