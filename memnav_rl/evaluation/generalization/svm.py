@@ -292,13 +292,14 @@ def _equality_solve(
 
 
 def _bounded_multipliers(
-    zh: np.ndarray, c: np.ndarray, state: np.ndarray, v: np.ndarray
+    zh: np.ndarray, c: np.ndarray, state: np.ndarray, v: np.ndarray, condition: float = 1.0
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """(α of the held points within [0, Cᵢ] that meets the KKT conditions at v, or None; r).
 
     Solves Z_Fᵀα_F = Pv − Σ_{at C} Cᵢzᵢ by bounded least squares (shapes as
     `_equality_solve`; ``c`` [N]); None when its residual r [R+1] is above rounding, i.e.
-    no such α exists. Then −r is a descent direction of F at v when the held points are all
+    no such α exists (rounding: 1e-12, or eps·``condition`` of the held points' solve, of
+    the terms). Then −r is a descent direction of F at v when the held points are all
     the points on their margin: by the least squares' optimality conditions zᵢ·r <= 0 where
     αᵢ = 0, >= 0 where αᵢ = Cᵢ and = 0 between, so F's slope along −r is −|r|².
     """
@@ -318,7 +319,8 @@ def _bounded_multipliers(
     # rounding of the terms that cancel in r: those of the α found (not Cᵢ, which may be
     # far larger than any αᵢ of a hard margin)
     scale = float(np.linalg.norm(v) + np.linalg.norm(g) + result.x @ np.abs(zh[free]).sum(axis=1))
-    return (result.x if float(np.linalg.norm(r)) <= 1e-12 * scale else None), r
+    tol = max(1e-12, _ROUNDING * condition) * scale
+    return (result.x if float(np.linalg.norm(r)) <= tol else None), r
 
 
 def _ray_minimum(
@@ -473,7 +475,9 @@ def _active_set(
                 # certify v or give a descent direction, and F's minimum along it leaves
                 # the point for good (F only decreases).
                 trial = np.where(touching, _FREE, state)
-                bounded, residual = _bounded_multipliers(zh, c, trial, v)
+                # v is known to eps·cond (near-collinear float32 features: cond ~ 1e9), so
+                # a residual at that level is v's rounding, not a direction to descend
+                bounded, residual = _bounded_multipliers(zh, c, trial, v, condition)
                 if bounded is not None:
                     alpha = np.where(trial == _AT_C, c, 0.0)
                     alpha[trial == _FREE] = bounded
