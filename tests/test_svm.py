@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sklearn.svm import SVC
 
 from memnav_rl.evaluation.generalization.svm import SVMResult, linear_svm
@@ -16,13 +18,21 @@ def _reference(x: np.ndarray, y: np.ndarray, c: float = 1.0) -> SVC:
     return SVC(kernel="linear", C=c, tol=1e-6, max_iter=-1).fit(x, y)
 
 
-def _check_kkt(res: SVMResult, x: np.ndarray, y: np.ndarray, c: float, tol: float = 1e-6) -> None:
+def _check_kkt(
+    res: SVMResult,
+    x: np.ndarray,
+    y: np.ndarray,
+    c: float,
+    tol: float = 1e-6,
+    balance: float = 1e-8,
+    w_atol: float = 1e-8,
+) -> None:
     """Dual feasibility, w = Σαᵢyᵢxᵢ, and complementary slackness on every point."""
     alpha = np.zeros(len(y))
     alpha[res.support] = res.dual_coef
     assert np.all((alpha >= 0) & (alpha <= c * (1 + 1e-12)))
-    assert abs(alpha @ y) < 1e-8 * max(1.0, alpha.sum())
-    np.testing.assert_allclose((alpha * y) @ x, res.weights, atol=1e-8)
+    assert abs(alpha @ y) < balance * max(1.0, alpha.sum())
+    np.testing.assert_allclose((alpha * y) @ x, res.weights, atol=w_atol)
     margins = y * (x @ res.weights + res.bias)
     assert np.all(margins[alpha == 0] >= 1 - tol)
     assert np.all(margins[alpha >= c * (1 - 1e-6)] <= 1 + tol)
@@ -356,3 +366,105 @@ def test_points_beyond_the_margin_are_never_counted_as_support_vectors():
     assert res.n_support == int(ref.n_support_.sum()) == 2
     assert sorted(res.support.tolist()) == sorted(ref.support_.tolist()) == [1, 2]
     np.testing.assert_allclose(res.dual_coef, np.abs(ref.dual_coef_[0]), atol=1e-6)
+
+
+def _dual_objective(res: SVMResult, x: np.ndarray, y: np.ndarray) -> float:
+    """Σαᵢ − ½|Σαᵢyᵢxᵢ|² of the returned α: equal to the primal objective only at the optimum."""
+    alpha = np.zeros(len(y))
+    alpha[res.support] = res.dual_coef
+    w = (alpha * y) @ x
+    return float(alpha.sum() - 0.5 * w @ w)
+
+
+def _check_against_sklearn(res: SVMResult, x: np.ndarray, y: np.ndarray, c: float) -> None:
+    """Optimal, and libsvm's answer no better: F(w, b) − F* >= ½|w − w*|² (F is ½|w|² plus a
+    convex hinge term), so libsvm's excess objective bounds how far its w may be from ours."""
+    ref = SVC(kernel="linear", C=c, tol=1e-10, max_iter=-1).fit(x, y)
+    ours = _primal(res.weights, res.bias, x, y, c)
+    theirs = _primal(ref.coef_[0], ref.intercept_[0], x, y, c)
+    assert ours - _dual_objective(res, x, y) <= 1e-9 * max(1.0, ours)  # the active set's α
+    assert ours <= theirs * (1 + 1e-9) + 1e-12
+    assert theirs - ours <= 1e-6 * max(1.0, ours)
+    distance = np.linalg.norm(ref.coef_[0] - res.weights)
+    assert distance <= np.sqrt(2 * max(theirs - ours, 0.0)) + 1e-9 * max(1.0, ours)
+
+
+def test_two_positives_of_an_untrained_policy_settle():
+    """The reported case: features [30, 16] of an untrained feed-forward policy (float32, 6
+    dead units, rank 10, float32-rounded affine dependencies), one-vs-all for the action
+    with 2 samples, C = 1 (C·spread² = 1/16). The optimum is a hair from w = 0, where all 28
+    negatives sit on their margin: the active set held dependent points on rounding noise
+    and cycled there ("did not settle in 200 rounds"). Stored, not rebuilt from the policy,
+    so that it stays this problem whatever the policy's initialisation becomes."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "svm_few_positives.npz")
+    x = data["X"].astype(np.float64)
+    y = np.where(data["y"] == 0, 1, -1)
+    assert x.shape == (30, 16) and (y > 0).sum() == 2
+    res = linear_svm(x, y, C=1.0)
+    _check_kkt(res, x, y, 1.0)
+    _check_against_sklearn(res, x, y, 1.0)
+    assert 0 < np.linalg.norm(res.weights) < 1e-2  # w ≠ 0, but close: the degenerate point
+    assert res.n_support == 10  # both positives at α = C and 8 negatives on the margin
+
+
+def _few_positives(n: int, dim: int, positives: int, kind: str, seed: int) -> tuple:
+    rng = np.random.default_rng(seed)
+    if kind == "gauss":
+        x = rng.normal(size=(n, dim))
+    else:  # like network features: ReLU of a low-rank map, stored as float32
+        rank = max(1, dim // 2)
+        x = np.maximum(rng.normal(size=(n, rank)) @ rng.normal(size=(rank, dim)), 0.0)
+        x = x.astype(np.float32).astype(np.float64)
+    y = -np.ones(n, dtype=int)
+    y[rng.choice(n, positives, replace=False)] = 1
+    return x, y
+
+
+def _check_against_the_dual_qp(res: SVMResult, x: np.ndarray, y: np.ndarray, c: float) -> None:
+    """Against the whole dual QP solved by ProxQP (libsvm takes up to a minute at C = 1e3 on
+    these): any feasible α gives D(α) <= F* <= F(ours), so a small F(ours) − D(α_ref) proves
+    both near optimal, and |w − w_ref| <= 2·sqrt(2·(F(ours) − D(α_ref))) (strong convexity)."""
+    import qpsolvers
+
+    z = y[:, None] * x
+    beta = qpsolvers.solve_qp(  # in β = α/C, as the module's own dual, so eps means the same
+        c * (z @ z.T), -np.ones(len(y)), A=y[None, :].astype(float), b=np.zeros(1),
+        lb=np.zeros(len(y)), ub=np.ones(len(y)), solver="proxqp", eps_abs=1e-11, eps_rel=0.0,
+    )
+    alpha = c * np.clip(beta, 0.0, 1.0)
+    pos, neg = alpha[y > 0].sum(), alpha[y < 0].sum()  # exactly feasible: Σαᵢyᵢ = 0
+    alpha[y > 0 if pos > neg else y < 0] *= min(pos, neg) / max(pos, neg)
+    w_ref = (alpha * y) @ x
+    lower = alpha.sum() - 0.5 * w_ref @ w_ref
+    ours = _primal(res.weights, res.bias, x, y, c)
+    assert lower <= ours * (1 + 1e-9) + 1e-12
+    # to the certified accuracy: free margins within 1e-5 allow F − F* up to ~1e-5·Σαᵢ (met
+    # by ProxQP's route where C·spread² is in [1, 1e4]: 2.3e-6 above F* for n=10, dim=7,
+    # one positive, C=100, seed=0, where the active set is exact)
+    assert ours - lower <= 1e-5 * max(1.0, ours, alpha.sum())
+    distance = np.linalg.norm(w_ref - res.weights)
+    assert distance <= 2 * np.sqrt(2 * max(ours - lower, 0.0)) + 1e-6 * max(1.0, ours)
+
+
+@settings(max_examples=40)
+@given(
+    n=st.integers(10, 40),
+    dim=st.integers(2, 20),
+    positives=st.integers(1, 3),
+    log_c=st.floats(-3.0, 3.0),
+    kind=st.sampled_from(["gauss", "relu-float32"]),
+    seed=st.integers(0, 2**16),
+)
+def test_few_positives_settle_and_match_the_dual_qp(n, dim, positives, log_c, kind, seed):
+    """One-vs-all splits with 1-3 positives: the optimum is often near w = 0 with a whole
+    class on its margin, a degenerate point (10 of 60 such problems did not settle)."""
+    x, y = _few_positives(n, dim, positives, kind, seed)
+    c = 10.0**log_c
+    res = linear_svm(x, y, C=c)
+    # Σαᵢyᵢ and w − Σαᵢyᵢxᵢ to 1e-6, as certified: where C·spread² is in [1, 1e4] ProxQP's
+    # route leaves ~1e-7 (e.g. n=22, dim=2, one positive, C=1, seed=1), and on collinear
+    # float32 features (cond ~ 1e9) the multipliers are known to no better
+    _check_kkt(res, x, y, c, balance=1e-6, w_atol=1e-6)
+    _check_against_the_dual_qp(res, x, y, c)
