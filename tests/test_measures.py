@@ -229,3 +229,85 @@ def test_edge_cases_of_the_margins_and_quantiles_by_hand():
         normalized_margins(torch.from_numpy(feats), logits, labels, torch.from_numpy(a)),
         normalized_margins(feats.astype(np.float64), logits.astype(np.float64), labels,
                            a.astype(np.float64)))
+
+
+def _mean(values):
+    arr = np.asarray(values, dtype=np.float64)
+    return float(arr.mean()) if np.all(np.isfinite(arr)) else math.nan
+
+
+def test_every_measure_is_its_documented_computation_on_the_expert_driven_data():
+    """Each key of ``generalization_measures``, recomputed from the functions it names
+    (each tested above against a hand-worked case) on the data set the docstring names:
+    ``episodes`` expert-driven episodes on the training maps, seeded by ``seed``."""
+    from memnav_rl.evaluation.generalization import collect_vc_dataset, estimate_vc
+
+    torch.manual_seed(2)
+    policy = make_policy("ff", hidden=16)
+    episodes, seed, sigma, draws = 3, 4, 0.1, 2
+    calls = []
+
+    def train_success(net):
+        calls.append(net)
+        return {"success": 0.75, "steps": 12}
+
+    got = generalization_measures(policy, episodes=episodes, seed=seed, sigma=sigma,
+                                  sharpness_draws=draws, train_success=train_success)
+    data = collect_vc_dataset(policy, episodes=episodes, map_set="train", seed=seed,
+                              batch_size=episodes)
+    feats, labels, logits = data.features, data.actions, data.logits
+    want = {}
+    paper = estimate_vc(feats, labels, C=1.0)
+    want["eta_est"] = _mean([c.eta for c in paper.classes])
+    want["margin"] = _mean([c.margin for c in paper.classes])
+    want["radius"] = paper.radius
+    want["train_error_pct"] = _mean([c.train_error for c in paper.classes])
+    want["eta_est_radius"] = _mean([c.eta for c in estimate_vc(feats, labels, C=1.0, normalize="radius").classes])
+    unit = estimate_vc(feats, labels, C=1.0, normalize="per_unit")
+    want["eta_est_per_unit"] = _mean([c.eta for c in unit.classes])
+    want["dropped_units"] = float(unit.dropped_units)
+    hard = estimate_vc(feats, labels, C=math.inf)
+    want["eta_hard"] = _mean([c.eta for c in hard.classes])
+    want["separable_classes"] = float(sum(bool(c.separable) for c in hard.classes))
+    margins = logit_margins(logits, labels)
+    for q, key in zip((0.05, 0.25, 0.5, 0.75, 0.95), ("q05", "q25", "q50", "q75", "q95")):
+        want[f"logit_margin_{key}"] = float(np.quantile(margins, q))
+    readout = weight_matrices(policy)[-1][1]  # the last matrix: the readout A [K, H]
+    assert readout.shape == (4, 16)
+    normalized = normalized_margins(feats, logits, labels, readout)
+    for q, key in zip((0.05, 0.25, 0.5, 0.75, 0.95), ("q05", "q25", "q50", "q75", "q95")):
+        want[f"normalized_margin_{key}"] = float(np.quantile(normalized, q))
+
+    def logits_of(net):
+        d = collect_vc_dataset(net, episodes=episodes, map_set="train", seed=seed, batch_size=episodes)
+        return d.logits, d.actions
+
+    sharp = sharpness(policy, logits_of, sigma=sigma, draws=draws, seed=seed)
+    want.update(train_cross_entropy=sharp.base, sharpness=sharp.rise, sharpness_std=sharp.rise_std)
+    want.update(spectral_complexity(policy, float(np.quantile(margins, 0.1))))
+    want["weight_norm"] = weight_norm(policy)
+    want.update(train_success=0.75, train_steps=12.0)
+    gen = torch.Generator().manual_seed(seed)  # the per-unit factors: log-uniform in [0.1, 10]
+    per = 10.0 ** (-1 + 2 * torch.rand(16, generator=gen, dtype=torch.float64))
+    for tag, scale, norm in (("0.1", 0.1, "radius"), ("10", 10.0, "radius"),
+                             ("per_unit", per, "per_unit")):
+        d = collect_vc_dataset(rescale_features(policy, scale), episodes=episodes,
+                               map_set="train", seed=seed, batch_size=episodes)
+        est = estimate_vc(d.features, d.actions, C=1.0)
+        want[f"reparam_{tag}_eta_est"] = _mean([c.eta for c in est.classes])
+        want[f"reparam_{tag}_radius"] = est.radius
+        want[f"reparam_{tag}_margin"] = _mean([c.margin for c in est.classes])
+        want[f"reparam_{tag}_eta_est_{norm}"] = _mean(
+            [c.eta for c in estimate_vc(d.features, d.actions, C=1.0, normalize=norm).classes])
+        want[f"reparam_{tag}_max_logit_change"] = float((d.logits - logits).abs().max())
+    assert set(got) == set(want)
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-12, nan_ok=True), key
+    assert calls == [policy] and not policy.training
+    # the numbers are not degenerate: the data has every class it claims, margins vary
+    assert 0 < got["train_error_pct"] < 100 and got["logit_margin_q05"] < got["logit_margin_q95"]
+    assert got["reparam_10_radius"] == pytest.approx(100 * got["reparam_0.1_radius"], rel=1e-5)
+    # without reparametrize the rescaled rows are left out, and nothing else changes
+    plain = generalization_measures(policy, episodes=episodes, seed=seed, sigma=sigma,
+                                    sharpness_draws=draws, reparametrize=False)
+    assert set(plain) == {k for k in want if not k.startswith(("reparam_", "train_s"))}
