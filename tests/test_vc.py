@@ -322,3 +322,42 @@ def test_a_hard_margin_class_that_is_not_separable_has_no_support_and_no_error()
     for c in est.classes:
         assert c.n_support == 0 and math.isnan(c.eta) and math.isnan(c.margin)
         assert math.isnan(c.train_error) and c.count == 2
+
+
+def _hand_estimate(radius, rows):
+    from memnav_rl.evaluation.generalization.vc import VCClassEstimate
+
+    classes = tuple(VCClassEstimate(name, i, count, eta, margin, nsv, err)
+                    for i, (name, count, eta, margin, nsv, err) in enumerate(rows))
+    return VCEstimate(radius=radius, ball=None, classes=classes, n_samples=30, dim=4, C=0.5)
+
+
+def test_table_ii_and_the_csv_rows_of_hand_written_estimates_cell_by_cell():
+    """Every cell written out: η_est with one decimal and thousands grouped, the margin with
+    two, nSV, the error with one; NaN as "nan"; a class the first model has and another
+    lacks is "absent"."""
+    a = _hand_estimate(3.14159, [("down", 10, 12345.678, 0.5, 7, 2.25),
+                                 ("up", 20, math.nan, math.nan, 0, 50.0)])
+    b = _hand_estimate(10.0, [("down", 30, 0.04, 1234.5, 3, 0.0)])
+    assert vc_table({"ff": a, "dnc": b}).splitlines() == [
+        "| Model (radius) | Measure | down | up |",
+        "|---|---|---|---|",
+        "| ff (3.14) | η_est | 12,345.7 | nan |",
+        "|  | margin | 0.50 | nan |",
+        "|  | nSV | 7 | 0 |",
+        "|  | Training Err. (%) | 2.2 | 50.0 |",
+        "| dnc (10.00) | η_est | 0.0 | absent |",
+        "|  | margin | 1,234.50 | absent |",
+        "|  | nSV | 3 | absent |",
+        "|  | Training Err. (%) | 0.0 | absent |",
+    ]
+    assert a.table("ff") == vc_table({"ff": a}) and a.table().startswith(
+        "| Model (radius) | Measure | down | up |\n|---|---|---|---|\n| model (3.14) |")
+    assert a.rows("ff") == [
+        {"model": "ff", "radius": 3.14159, "class": "down", "count": 10, "eta_est": 12345.678,
+         "margin": 0.5, "n_support": 7, "train_error_pct": 2.25, "n_samples": 30, "C": 0.5},
+        {"model": "ff", "radius": 3.14159, "class": "up", "count": 20, "eta_est": a["up"].eta,
+         "margin": a["up"].margin, "n_support": 0, "train_error_pct": 50.0, "n_samples": 30,
+         "C": 0.5},
+    ]
+    assert b.rows()[0]["model"] == ""
