@@ -1,6 +1,7 @@
 """estimate_vc: a configuration with a known margin, one-vs-all against sklearn, the table."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -253,7 +254,8 @@ def test_the_data_set_is_collected_in_eval_mode_and_leaves_the_mode_as_it_was(ca
         assert modes and not any(modes) and policy.training is mode
     collect_vc_dataset(policy, episodes=2, seed=0, batch_size=1, progress=True)
     err = capsys.readouterr().err
-    assert "VC data set" in err and "2/2" in err and "batch" in err
+    assert re.search(r"(^|\r)VC data set: ", err) and "2/2 [" in err
+    assert re.search(r"(batch/s|s/batch)\]", err)
     # the defaults: the paper's 100 episodes, 200 steps, 50 side by side, seed 0, no bar
     import inspect
 
@@ -322,6 +324,7 @@ def test_a_hard_margin_class_that_is_not_separable_has_no_support_and_no_error()
     for c in est.classes:
         assert c.n_support == 0 and math.isnan(c.eta) and math.isnan(c.margin)
         assert math.isnan(c.train_error) and c.count == 2
+    assert [(c.name, c.label) for c in est.classes] == [("a", 0), ("b", 1)]
 
 
 def _hand_estimate(radius, rows):
@@ -361,3 +364,50 @@ def test_table_ii_and_the_csv_rows_of_hand_written_estimates_cell_by_cell():
          "C": 0.5},
     ]
     assert b.rows()[0]["model"] == ""
+
+
+def test_per_unit_standardizing_drops_constant_units_even_with_a_rounded_spread():
+    """A unit constant over the data set has no scale and is dropped; 0.1 repeated has a
+    float64 std of 1.4e-17, not 0, and is dropped all the same. The rest is standardized."""
+    x, y = _known_margin_features(2.0)
+    rng = np.random.default_rng(4)
+    x = x * rng.uniform(0.5, 4.0, x.shape[1])  # unequal unit scales
+    wide = np.hstack([x, np.full((len(x), 1), 0.1), np.full((len(x), 1), 7.0)])
+    assert np.std(wide[:, -2]) > 0.0  # the rounding the rule guards against
+    got = estimate_vc(wide, y, normalize="per_unit")
+    assert got.dropped_units == 2 and estimate_vc(x, y, normalize="per_unit").dropped_units == 0
+    z = (x - x.mean(0)) / x.std(0)
+    ref = estimate_vc(z / min_enclosing_ball(z).radius, y)  # standardized, then unit radius
+    np.testing.assert_allclose([c.eta for c in got.classes], [c.eta for c in ref.classes],
+                               rtol=1e-6)
+    assert got.radius == pytest.approx(1.0)
+
+
+def test_unit_radius_features_stay_as_they_are_and_a_single_point_is_refused():
+    x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # ball radius exactly 1
+    y = np.array([0, 0, 1, 1])
+    got = estimate_vc(x, y, class_names=("a", "b"), normalize="radius")
+    plain = estimate_vc(x, y, class_names=("a", "b"))
+    assert got.radius == plain.radius == 1.0
+    assert [c.eta for c in got.classes] == pytest.approx([c.eta for c in plain.classes])
+    with pytest.raises(ValueError, match="radius"):
+        estimate_vc(np.ones((4, 2)), y, class_names=("a", "b"), normalize="radius")
+
+
+def test_a_named_test_set_is_drawn_with_the_seed_and_a_plain_callable_policy_works():
+    ff = make_policy("ff", hidden=8)
+    data = collect_vc_dataset(ff, episodes=2, map_set="extrap", seed=3)
+    drawn = map_set("extrap", seed=3)  # the extrapolation set's draw of seed 3 ...
+    assert drawn != map_set("extrap", seed=0)  # ... is not seed 0's
+    assert data.maps == collect_vc_dataset(ff, episodes=2, map_set=drawn, seed=3).maps
+    again = collect_vc_dataset(lambda td: ff(td), episodes=2, map_set="extrap", seed=3)
+    assert torch.equal(again.features, data.features) and again.maps == data.maps
+
+
+def test_the_default_data_set_is_the_paper_s_100_seed_0_episodes_without_a_bar(capsys):
+    ff = make_policy("ff", hidden=8)
+    data = collect_vc_dataset(ff)
+    assert len(data.maps) == 100 and int(data.episode.max()) == 99
+    assert capsys.readouterr().err == ""
+    one = collect_vc_dataset(ff, episodes=1, seed=0)
+    assert data.maps[0] == one.maps[0] != collect_vc_dataset(ff, episodes=1, seed=1).maps[0]
