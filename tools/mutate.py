@@ -23,6 +23,16 @@ ignored by git.
 A module is added by one entry in :data:`MODULES`: its path, its test files, and
 optionally the classes or functions to mutate (the others in the file are left alone)
 and a pytest ``-k`` expression that leaves out slow tests of other concerns.
+
+A survivor that was read and found equivalent (it cannot change any result) is named in
+``tools/equivalent_mutants.toml`` with the change it makes and why it is equivalent. A
+module passes when at least 90 % of its mutants are killed or every survivor is named
+there; the script exits 1 when a module does not pass. An entry whose mutant now makes a
+different change (the source moved, mutmut renumbered) counts as unexplained until it
+is read again. ``--draft FILE`` writes an entry per unexplained survivor, its ``why``
+left empty to be filled in (an empty ``why`` names nothing).
+
+    python tools/mutate.py rollout --draft /tmp/rollout.toml
 """
 
 from __future__ import annotations
@@ -95,6 +105,12 @@ MODULES: dict[str, Module] = {
     ),
 }
 
+#: The survivors read and found equivalent, per module: ``[module."mutant name"]`` with
+#: ``change`` (the mutant's changed lines) and ``why``.
+EQUIVALENTS = ROOT / "tools" / "equivalent_mutants.toml"
+#: The share of killed mutants at which a module passes without naming its survivors.
+TARGET = 0.9
+
 _RESULT_LINE = re.compile(r"^\s+(\S+__mutmut_\d+): (.+)$")
 # mutmut's statuses that count as a kill: a failing test, or one that hangs.
 _KILLED = ("killed", "timeout", "caught by type check")
@@ -158,8 +174,113 @@ def _env() -> dict[str, str]:
     return env
 
 
-def run_module(name: str, module: Module, jobs: int, show: bool) -> tuple[int, int, list[str]]:
-    """Mutate one module; returns (mutants, killed, survivors)."""
+def change_of(diff: str) -> str:
+    """The changed lines of a mutant's unified diff: the ``-`` and ``+`` lines of its hunks
+    (not the file headers, the ``@@`` lines or the context), trailing blanks stripped."""
+    lines, in_hunk = [], False
+    for line in diff.splitlines():
+        if line.startswith("@@"):
+            in_hunk = True
+        elif in_hunk and line[:1] in "+-":
+            lines.append(line.rstrip())
+    return "\n".join(lines)
+
+
+def load_equivalents(path: Path = EQUIVALENTS) -> dict[str, dict[str, dict[str, str]]]:
+    """The named equivalent mutants, ``{module: {mutant: {"change", "why"}}}``.
+
+    Raises ``SystemExit`` naming the file and entry where a module is not in :data:`MODULES`
+    or an entry lacks a ``change`` or a ``why`` string (an empty ``why`` is allowed: it is a
+    draft, and names nothing).
+    """
+    if not path.is_file():
+        return {}
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except Exception as err:  # tomllib.TOMLDecodeError, toml.TomlDecodeError
+        raise SystemExit(f"{path}: not valid TOML ({err})") from err
+    for module, entries in data.items():
+        if module not in MODULES:
+            raise SystemExit(f"{path}: [{module}] is not a module of MODULES {list(MODULES)}")
+        if not isinstance(entries, dict):
+            raise SystemExit(f"{path}: [{module}] must be a table of mutants")
+        for mutant, entry in entries.items():
+            if not isinstance(entry, dict) or not all(
+                    isinstance(entry.get(k), str) for k in ("change", "why")):
+                raise SystemExit(f"{path}: [{module}.\"{mutant}\"] needs a change and a why (strings)")
+    return data
+
+
+@dataclass
+class Score:
+    """One module's outcome: every mutant's status, and its survivors sorted by whether they
+    are named equivalent (with a ``why``), or unexplained (unnamed, a draft, or a named
+    entry whose change is no longer the mutant's)."""
+
+    name: str
+    total: int
+    killed: int
+    named: list[str]
+    unexplained: list[str]
+    stale: list[str]  # named, but the mutant now makes another change
+    obsolete: list[str]  # named, but no longer a survivor (killed, or gone)
+
+    @property
+    def score(self) -> float:
+        return self.killed / self.total if self.total else float("nan")
+
+    @property
+    def passes(self) -> bool:
+        return self.total == 0 or self.score >= TARGET or not self.unexplained
+
+
+def classify(name: str, statuses: dict[str, str], changes: dict[str, str],
+             entries: dict[str, dict[str, str]]) -> Score:
+    """Score one module from mutmut's ``statuses`` (mutant -> status), the survivors'
+    ``changes`` (mutant -> :func:`change_of` its diff) and its named ``entries``."""
+    survivors = sorted(k for k, v in statuses.items() if v not in _KILLED)
+    named, unexplained, stale = [], [], []
+    for mutant in survivors:
+        entry = entries.get(mutant)
+        if entry is None or not entry["why"].strip():
+            unexplained.append(mutant)
+        elif entry["change"].strip() != changes.get(mutant, "").strip():
+            stale.append(mutant)
+            unexplained.append(mutant)
+        else:
+            named.append(mutant)
+    obsolete = sorted(set(entries) - set(survivors))
+    return Score(name, len(statuses), len(statuses) - len(survivors), named, unexplained,
+                 stale, obsolete)
+
+
+def draft(scores: list[Score], changes: dict[str, str], entries: dict) -> str:
+    """TOML entries for the unexplained survivors of ``scores``, ``why`` empty (a stale
+    entry keeps its old ``why`` as a comment)."""
+    out = []
+    for s in scores:
+        for mutant in s.unexplained:
+            out.append(f'[{s.name}."{mutant}"]')
+            old = entries.get(s.name, {}).get(mutant, {}).get("why", "")
+            if old:
+                out.append("# was: " + old.replace("\n", " "))
+            out.append(f"change = {_toml_string(changes.get(mutant, ''))}")
+            out.append('why = ""\n')
+    return "\n".join(out)
+
+
+def _toml_string(text: str) -> str:
+    """``text`` as a TOML string: a multi-line literal one where it can be (the diff reads
+    as it is; compared with its ends stripped), else a basic one with escapes."""
+    if "'''" not in text:
+        return f"'''\n{text}\n'''"
+    escaped = text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
+    return f'"{escaped}"'
+
+
+def run_module(name: str, module: Module, jobs: int,
+               show: bool) -> tuple[dict[str, str], dict[str, str]]:
+    """Mutate one module; returns mutmut's status per mutant and the change of each survivor."""
     where = _scratch(name, module)
     mutmut = [sys.executable, "-m", "mutmut"]
     cmd = [*mutmut, "run", "--max-children", str(jobs), *_mutant_globs(module)]
@@ -181,12 +302,14 @@ def run_module(name: str, module: Module, jobs: int, show: bool) -> tuple[int, i
         from fnmatch import fnmatchcase
 
         statuses = {k: v for k, v in statuses.items() if any(fnmatchcase(k, g) for g in keep)}
-    survivors = sorted(k for k, v in statuses.items() if v not in _KILLED)
-    if show:
-        for key in survivors:
-            subprocess.run([*mutmut, "show", key], cwd=where, env=_env(), check=False)
-    killed = len(statuses) - len(survivors)
-    return len(statuses), killed, [f"{k} ({statuses[k]})" for k in survivors]
+    changes = {}
+    for key in sorted(k for k, v in statuses.items() if v not in _KILLED):
+        diff = subprocess.run([*mutmut, "show", key], cwd=where, env=_env(), check=False,
+                              capture_output=True, text=True).stdout
+        if show:
+            print(diff, flush=True)
+        changes[key] = change_of(diff)
+    return statuses, changes
 
 
 def main() -> None:
@@ -195,6 +318,10 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1, help="mutants tested at once (default 1)")
     parser.add_argument("--show", action="store_true", help="print each survivor's diff")
     parser.add_argument("--list", action="store_true", help="list the modules and their tests")
+    parser.add_argument("--equivalents", type=Path, default=EQUIVALENTS,
+                        help="the named equivalent mutants (default tools/equivalent_mutants.toml)")
+    parser.add_argument("--draft", type=Path, default=None,
+                        help="write an entry per unexplained survivor here, why left empty")
     args = parser.parse_args()
     unknown = [m for m in args.modules if m not in MODULES]
     if unknown:
@@ -206,20 +333,39 @@ def main() -> None:
             only = f" ({', '.join(m.names)})" if m.names else ""
             print(f"{name}: {m.path}{only} <- {', '.join(m.tests)}")
         return
-    rows = []
+    entries = load_equivalents(args.equivalents)
+    scores, changes = [], {}
     for name in chosen:
-        total, killed, survivors = run_module(name, MODULES[name], args.jobs, args.show)
-        rows.append((name, total, killed, survivors))
-    print("\n| module | mutants | killed | score |\n|---|---|---|---|")
-    for name, total, killed, _ in rows:
-        score = f"{100 * killed / total:.1f} %" if total else "–"
-        print(f"| {name} | {total} | {killed} | {score} |")
-    for name, _, _, survivors in rows:
-        if survivors:
-            print(f"\nSurvivors in {name} (see: cd mutants/{name} && mutmut show NAME):")
-            for s in survivors:
-                print(f"  {s}")
+        statuses, module_changes = run_module(name, MODULES[name], args.jobs, args.show)
+        changes.update(module_changes)
+        scores.append(classify(name, statuses, module_changes, entries.get(name, {})))
+    print(report(scores, args.equivalents))
+    if args.draft is not None:
+        args.draft.write_text(draft(scores, changes, entries), encoding="utf-8")
+        print(f"\nDraft entries for the unexplained survivors: {args.draft}")
+    if not all(s.passes for s in scores):
+        raise SystemExit(1)
 
+
+def report(scores: list[Score], equivalents: Path = EQUIVALENTS) -> str:
+    """The markdown table of ``scores`` and, per module, its unexplained survivors."""
+    lines = ["", f"| module | mutants | killed | score | named equivalent | unexplained | "
+             f"passes (≥ {TARGET:.0%} killed, or every survivor named) |",
+             "|---|---|---|---|---|---|---|"]
+    for s in scores:
+        score = f"{100 * s.score:.1f} %" if s.total else "–"
+        lines.append(f"| {s.name} | {s.total} | {s.killed} | {score} | {len(s.named)} | "
+                     f"{len(s.unexplained)} | {'yes' if s.passes else 'NO'} |")
+    for s in scores:
+        if s.unexplained:
+            lines.append(f"\nUnexplained survivors in {s.name} "
+                         f"(cd mutants/{s.name} && python -m mutmut show NAME):")
+            lines += [f"  {m}" + ("  (named, but its change differs: re-read)" if m in s.stale else "")
+                      for m in s.unexplained]
+        if s.obsolete:
+            lines.append(f"\nNamed in {equivalents.name} but no longer surviving in {s.name}: "
+                         + ", ".join(s.obsolete))
+    return "\n".join(lines)
 
 if __name__ == "__main__":
     main()
