@@ -533,3 +533,67 @@ def test_greedy_validation_on_the_running_envs_only_scores_as_the_whole_batch_lo
     assert len(set(whole.steps.tolist())) > 2  # the batch shrinks along the way
     expected = {**whole.scores(), "episodes": float(len(maps))}
     assert GreedyValidation(env_fn, 100)(policy) == expected
+
+
+# The hand-worked episodes of test_greedy_validation_counts_each_episode_until_it_ends_only:
+# the toward-goal policy ends them after 8, 10, 10 and 12 steps (success on the two walls).
+_ENDS_AT = [MapSpec("parallel_walls", 3, 0), MapSpec("cul_de_sac", 7, 180),
+            MapSpec("parallel_walls", 5, 90), MapSpec("cul_de_sac", 9, 270)]
+
+
+class _TowardGoal(torch.nn.Module):
+    """The toward-goal policy that records the rows of each call and the exploration type
+    it ran under; ``recurrent`` set as given (absent for None)."""
+
+    in_keys, out_keys = ["position", "goal"], ["action"]
+
+    def __init__(self, recurrent=None):
+        super().__init__()
+        self.rows, self.modes = [], set()
+        if recurrent is not None:
+            self.recurrent = recurrent
+
+    def forward(self, td):
+        from torchrl.envs.utils import exploration_type
+
+        self.rows.append(int(td.batch_size[0]))
+        self.modes.add(exploration_type())
+        return td.set("action", toward_goal_action(td["position"], td["goal"]))
+
+
+@pytest.mark.parametrize("recurrent", [True, False, None])
+def test_greedy_validation_calls_a_memory_policy_on_the_running_envs_only(recurrent):
+    # A policy with recurrent state sees the 4 envs for 8 steps, the 3 still running for 2,
+    # the last one for 2 more; a feed-forward one (recurrent False, or no such attribute) the
+    # whole batch at each of the 12 steps. The scores are the same, under DETERMINISTIC.
+    val = GreedyValidation(functools.partial(_env, 4, _ENDS_AT, "cycle", 0), max_steps=100)
+    policy = _TowardGoal(recurrent)
+    res = val(policy)
+    assert policy.rows == ([4] * 8 + [3] * 2 + [1] * 2 if recurrent else [4] * 12)
+    assert policy.modes == {ExplorationType.DETERMINISTIC}
+    assert (res["success"], res["accuracy"]) == (0.5, (8 + 5 + 10 + 7) / (8 + 10 + 10 + 12))
+
+
+class _CloseCounted(GridNavEnv):
+    """A grid env that is open until closed (as a batched or remote env is) and counts its
+    ``close`` calls."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.is_closed, self.closes = False, 0
+
+    def close(self, *, raise_if_closed: bool = True):
+        self.closes += 1
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def test_greedy_validation_closes_an_open_env_once():
+    maps = TRAIN[:2]
+    env = TransformedEnv(_CloseCounted(maps, batch_size=[2], max_steps=100, sampling="cycle", seed=0),
+                         AStarExpert())
+    val = GreedyValidation(lambda: env, 5)
+    val(ExpertPolicy())
+    assert not env.is_closed
+    val.close()
+    val.close()
+    assert env.is_closed and env.base_env.closes == 1

@@ -384,3 +384,38 @@ def test_one_counted_step_is_an_accuracy_and_no_count_warns():
         assert math.isnan(accuracy_episodes([0, 0], [0, 0]))
         assert np.isnan(episode_accuracy([0], [0])).all()
         assert math.isnan(accuracy_steps([0], [0]))
+
+
+class _RowsAndKeys(torch.nn.Module):
+    """The toward-goal walker, recording per call its rows and the keys it was given."""
+
+    in_keys, out_keys = ["position", "goal"], ["action"]
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def forward(self, td):
+        from reference import toward_goal_action
+
+        self.calls.append((int(td.batch_size[0]), set(td.keys(True, True))))
+        return td.set("action", toward_goal_action(td["position"], td["goal"]))
+
+
+def test_the_running_envs_only_call_gathers_their_rows_and_the_policy_s_in_keys_only():
+    # The hand-worked episodes of tests/test_async_dagger.py: the toward-goal walker ends
+    # them after 8, 10, 10 and 12 steps. With active_only the policy gets the env's whole td
+    # while every env runs (8 steps), then the 3 running rows for 2 steps and 1 for 2,
+    # holding only its in_keys; by default (the plain loop) the whole td at all 12 steps.
+    maps = [MapSpec("parallel_walls", 3, 0), MapSpec("cul_de_sac", 7, 180),
+            MapSpec("parallel_walls", 5, 90), MapSpec("cul_de_sac", 9, 270)]
+    gathered, plain = _RowsAndKeys(), _RowsAndKeys()
+    with torch.no_grad():
+        a = rollout_episodes(_env(maps, 100), gathered, 100, active_only=True)
+        b = rollout_episodes(_env(maps, 100), plain, 100)
+    assert [rows for rows, _ in gathered.calls] == [4] * 8 + [3] * 2 + [1] * 2
+    assert [rows for rows, _ in plain.calls] == [4] * 12
+    assert all({"lidar", "expert_action", "position", "goal"} <= keys
+               for _, keys in gathered.calls[:8] + plain.calls)
+    assert all(keys == {"position", "goal"} for _, keys in gathered.calls[8:])
+    assert a.steps.tolist() == b.steps.tolist() == [8, 10, 10, 12]
