@@ -109,6 +109,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         f"collector.total_frames={frames}",
         f"loss.beta.frames={frames // 2}",
         "optim.lr=2e-3",
+        "optim.decay=null",  # constant, as the committed results/se2_* runs trained
         f"logger.validate_every={frames // 2}",
         "logger.progress_bar=false",
         f"logger.log_dir={study.hydra_value(out)}",

@@ -406,8 +406,9 @@ def test_resume_refuses_another_optimizer_and_applies_a_new_lr(tmp_path):
     assert "Traceback" not in refused.stderr
     assert refused.stderr.strip().count("\n") == 0, refused.stderr
     assert "optimizer Adam, but the optimizer given is RMSprop" in refused.stderr
-    applied = _run(tmp_path, "optim.name=adam", "optim.lr=0.0005", "collector.total_frames=40",
-                   f"+resume={ckpt}")
+    # a constant rate (the default decays it over the budget), so last.pt keeps the rate applied
+    applied = _run(tmp_path, "optim.name=adam", "optim.lr=0.0005", "optim.decay=null",
+                   "collector.total_frames=40", f"+resume={ckpt}")
     assert applied.returncode == 0, applied.stderr[-3000:]
     assert "resume: optimizer lr = 0.0005 applied (the checkpoint had 0.001)" in applied.stdout
     last = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")

@@ -192,6 +192,10 @@ def test_process_start_is_before_this_test_and_after_the_machine_booted():
 
 
 def test_the_lr_schedule_of_the_config():
-    assert utils.make_lr_schedule(_compose().optim, 300_000) is None  # the default: constant
+    # the default: a cosine decay over the budget, to 0; the paper preset: constant
+    default = utils.make_lr_schedule(_compose().optim, 300_000)
+    assert (default.frames_to_end, default.shape, default(150_000), default(300_000)) == (
+        300_000, "cosine", pytest.approx(0.5), pytest.approx(0.0))
+    assert utils.make_lr_schedule(_compose("preset=paper").optim, 300_000) is None
     decay = utils.make_lr_schedule(_compose("optim.decay=linear", "optim.decay_end=0.25").optim, 1000)
     assert (decay.frames_to_end, decay.shape, decay(500), decay(1000)) == (1000, "linear", 0.625, 0.25)

@@ -339,8 +339,43 @@ def test_the_front_doors_dnc_reg_default_is_the_committed_sweeps_choice():
     assert c["complete"] and norm == study.PAPER_L2_NORM
     assert default_stands(c, lam)  # the sweep's best, or no significantly better λ
     # the study that keeps every policy runs fast's dnc_reg at the front door's default
-    assert all(r.overrides == ("model.arch=dnc_reg", f"env.seed={r.seed}")
+    assert all(r.overrides == ("model.arch=dnc_reg", f"env.seed={r.seed}", *study.FAST_PINS)
                for r in study.protocol_runs("fast") if r.arch == "dnc_reg")
+
+
+# The training settings a run's policy.pt records (its whole config) and that the study's
+# protocols fix. optim.decay did not exist when the study ran: a constant rate then.
+_TRAINING_KEYS = (("env", "envs_per_worker"), ("env", "val_stride"), ("env", "val_maps"),
+                  ("env", "max_steps"), ("env", "train_maps"), ("env", "seed"),
+                  ("optim", "name"), ("optim", "lr"), ("optim", "max_grad_norm"),
+                  ("optim", "decay"), ("collector", "window"), ("collector", "total_frames"),
+                  ("collector", "num_workers"), ("model", "arch"), ("model", "hidden"),
+                  ("loss", "l2_lambda"), ("loss", "l2_norm"), ("loss", "beta"),
+                  ("logger", "validate_every"))
+
+
+def test_every_committed_run_s_overrides_compose_the_settings_it_trained_with():
+    # The front door's defaults move (64 envs per worker, every validation map, Adam 2e-3 with
+    # a cosine decay) but the study's protocols must not: composing each run's planned
+    # overrides today gives the config its committed policy.pt recorded, key by key.
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from memnav_rl.trainers import load_checkpoint
+
+    results, checked = RECIPES.parent / "results", 0
+    with initialize_config_dir(str(RECIPES / "config"), version_base="1.3"):
+        for protocol in study.PROTOCOLS:
+            for run in study.protocol_runs(protocol):
+                path = run.dir(results) / study.POLICY_FILE
+                if run.alias_of is not None or not path.is_file():
+                    continue  # trained under its canonical key / before runs kept their policy
+                saved = load_checkpoint(path)["config"]
+                now = OmegaConf.to_container(compose("dagger_dnc", overrides=list(run.overrides)))
+                for section, key in _TRAINING_KEYS:
+                    assert now[section][key] == saved[section].get(key), (run.key, section, key)
+                checked += 1
+    assert checked >= 100  # 107 distinct policies are committed
 
 
 def test_the_confirm_protocol_runs_the_default_on_seeds_the_sweep_never_used():

@@ -28,9 +28,10 @@ model:
 
 optim:
   name: adam               # rmsprop (paper) | adam
-  lr: 1.0e-3
+  lr: 2.0e-3               # with cosine decay and 64 envs per worker (docs/training.md); the
+                           # reproduction study's fast protocol pins its 1e-3, constant
   max_grad_norm: 1.0       # null: no clipping
-  decay: null              # null: a constant lr (the paper) | cosine | linear: from lr down to
+  decay: cosine            # null: a constant lr (the paper) | cosine | linear: from lr down to
   decay_end: 0.0           # decay_end x lr at collector.total_frames (docs/training.md)
 
 loss:

@@ -71,6 +71,14 @@ FAST_DNC_REG_L2 = ("loss.l2_lambda=0.001", "loss.l2_norm=sum")
 # dnc_reg runs of those seeds).
 CONFIRM_SEEDS = (3, 4, 5, 6, 7)
 
+# The front door's settings every committed run trained with, pinned in each run's
+# overrides so that the study's protocols stay what they were when the front door's defaults
+# move (its envs per worker, validation maps and learning rate did, after the study: see
+# docs/training.md, "Time to a trained policy"). The paper preset sets its own learning rate
+# and keeps it constant.
+STUDY_PINS = ("env.envs_per_worker=16", "env.val_stride=2")
+FAST_PINS = (*STUDY_PINS, "optim.lr=0.001", "optim.decay=null")
+
 # Evaluation: every selected checkpoint on three draws of each test set (seeds of the set
 # generator), so that no finding rests on one draw of 100 or 202 maps.
 TEST_SETS = ("interp", "extrap")
@@ -109,7 +117,7 @@ class Run:
 
 def _fast(arch: str, seed: int, extra: Sequence[str] = (), name: str | None = None,
           protocol: str = "fast", variant: dict | None = None, alias_of: str | None = None) -> Run:
-    overrides = (f"model.arch={arch}", f"env.seed={seed}", *extra)
+    overrides = (f"model.arch={arch}", f"env.seed={seed}", *FAST_PINS, *extra)
     return Run(protocol, name or arch, arch, seed, overrides, 300_000, variant or {}, alias_of)
 
 
@@ -125,6 +133,7 @@ def _paper(arch: str, seed: int, frames: int = 1_000_000) -> Run:
         f"collector.total_frames={frames}",
         "logger.validate_every=100000",
         f"loss.l2_norm={PAPER_L2_NORM}",
+        *STUDY_PINS,
     )
     return Run("paper", arch, arch, seed, overrides, frames, {"l2_norm": PAPER_L2_NORM})
 
@@ -135,7 +144,7 @@ def _lam(value: float) -> str:
 
 def protocol_runs(protocol: str) -> list[Run]:
     """Every run of ``protocol``, seeds outermost (a partial study covers every arch)."""
-    if protocol == "fast":  # every arch at the front door's defaults
+    if protocol == "fast":  # every arch at the front door's defaults of the study (FAST_PINS)
         return [_fast(a, s) for s in FAST_SEEDS for a in FAST_ARCHS]
     if protocol == "paper":
         return [_paper(a, s) for s in PAPER_SEEDS for a in ARCHS]

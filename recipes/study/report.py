@@ -111,8 +111,8 @@ def write_report(out: Path, doc: Path, readme: Path | None = None, earlier: Path
         *_status_lines(out, runs),
         "",
     ]
-    for protocol, title in (("fast", "`fast`: the front door's small default (Adam 1e-3, clipping, β schedule, "
-                                     "300k frames; dnc_reg at the front door's λ, which each run's `run.json` "
+    for protocol, title in (("fast", "`fast`: the front door's small default of the study (Adam 1e-3 constant, "
+                                     "clipping, β schedule, 16 envs per worker, 300k frames; dnc_reg at the front door's λ, which each run's `run.json` "
                                      "names: λ = 1e-3 under Σθ² in the runs made before runs kept their policy)"),
                             ("paper", "`paper`: RMSProp 1e-4, β = 0 from the first frame, no clipping, 1M frames, "
                                       f"λ = 0.1 under the `{PAPER_L2_NORM}` normalisation")):

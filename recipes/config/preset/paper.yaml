@@ -1,6 +1,7 @@
 # @package _global_
 # The paper's settings (§V, §VII-C): RMSProp lr 1e-4, truncated BPTT 5 (FF batch 5),
-# actions sampled from the current policy (beta = 0), no gradient clipping, no replay.
+# actions sampled from the current policy (beta = 0), no gradient clipping, no replay, a
+# constant learning rate.
 # Not sized for a laptop: expect hours on a few cores.
 collector:
   window: 5
@@ -8,6 +9,7 @@ collector:
 optim:
   name: rmsprop
   lr: 1.0e-4
+  decay: null              # a constant learning rate
   max_grad_norm: null
 loss:
   l2_lambda: 0.1
