@@ -383,6 +383,26 @@ def test_per_unit_standardizing_drops_constant_units_even_with_a_rounded_spread(
     assert got.radius == pytest.approx(1.0)
 
 
+def test_radius_normalizing_drops_no_unit_and_a_spread_that_underflows_counts_as_constant():
+    """normalize="radius" rescales the whole space: a constant unit stays, nothing is
+    dropped, and the estimate is the plain one's (eta is scale free). Under "per_unit" a
+    unit whose values differ by 1e-200 has a variance that underflows to 0 in float64: it
+    cannot be standardized, and is dropped as a constant one is."""
+    x, y = _known_margin_features(2.0)
+    wide = np.hstack([x, np.full((len(x), 1), 7.0)])
+    radius = estimate_vc(wide, y, normalize="radius")
+    assert radius.dropped_units == 0
+    np.testing.assert_allclose([c.eta for c in radius.classes],
+                               [c.eta for c in estimate_vc(x, y).classes], rtol=1e-6)
+    tiny = np.zeros((len(x), 1))
+    tiny[::2] = 1e-200
+    assert np.any(tiny != tiny[:1]) and np.sqrt(((tiny - tiny.mean()) ** 2).mean()) == 0.0
+    got = estimate_vc(np.hstack([x, tiny]), y, normalize="per_unit")
+    assert got.dropped_units == 1
+    ref = estimate_vc(x, y, normalize="per_unit")
+    np.testing.assert_allclose([c.eta for c in got.classes], [c.eta for c in ref.classes], rtol=1e-9)
+
+
 def test_unit_radius_features_stay_as_they_are_and_a_single_point_is_refused():
     x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # ball radius exactly 1
     y = np.array([0, 0, 1, 1])
