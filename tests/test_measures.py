@@ -60,15 +60,22 @@ def test_quantiles_and_cross_entropy_by_hand():
     assert cross_entropy([[2.0, 0.0], [2.0, 0.0]], [0, 1]) == pytest.approx(want, rel=1e-12)
 
 
-def test_sharpness_of_a_linear_model_against_its_own_perturbations():
-    torch.manual_seed(0)
+def _linear_problem(n, data_seed, unit):
+    """A 3 -> 2 linear net (drawn from the global seed), n standard-normal inputs from
+    ``data_seed``, labels ``x[:, unit] > 0``, and the ``logits_of`` sharpness calls."""
     net = nn.Linear(3, 2)
-    x = torch.randn(40, 3, generator=torch.Generator().manual_seed(1))
-    y = (x[:, 0] > 0).long()
+    x = torch.randn(n, 3, generator=torch.Generator().manual_seed(data_seed))
+    y = (x[:, unit] > 0).long()
 
     def logits_of(m):
         return m(x).detach(), y
 
+    return net, x, y, logits_of
+
+
+def test_sharpness_of_a_linear_model_against_its_own_perturbations():
+    torch.manual_seed(0)
+    net, x, y, logits_of = _linear_problem(40, data_seed=1, unit=0)
     got = sharpness(net, logits_of, sigma=0.2, draws=3, seed=5)
     base = cross_entropy(net(x).detach(), y)
     rises = []
@@ -163,13 +170,7 @@ def test_bad_inputs_are_refused_with_the_argument_named():
 
 
 def test_one_sharpness_draw_has_no_spread_and_the_draws_follow_the_seed():
-    net = nn.Linear(3, 2)
-    x = torch.randn(20, 3, generator=torch.Generator().manual_seed(0))
-    y = (x[:, 1] > 0).long()
-
-    def logits_of(m):
-        return m(x).detach(), y
-
+    net, _, _, logits_of = _linear_problem(20, data_seed=0, unit=1)
     one = sharpness(net, logits_of, sigma=0.3, draws=1, seed=2)
     assert one.rise_std == 0.0 and (one.draws, one.sigma) == (1, 0.3)
     # the defaults: sigma 0.05, 8 draws, seed 0

@@ -179,6 +179,17 @@ def _blocked(occ, extent, r, c):
 
 
 @njit(cache=True)
+def _edge_sq(f, k):
+    """The squared distance along one axis from a centre at offset ``f`` in its cell to
+    the neighbour cell ``k`` (−1, 0, 1) on that axis: ``f²``, 0 or ``(1 − f)²``."""
+    if k < 0:
+        return f * f
+    if k == 0:
+        return 0.0
+    return (1.0 - f) * (1.0 - f)
+
+
+@njit(cache=True)
 def _disc_hit(occ, extent, x, y, r2):
     """The env's disc–square test (``disc_collides``) against the known obstacles: the disc
     at ``(x, y)`` overlaps cell ``(r + i, c + j)`` when ``e_y[i] + e_x[j] < radius²`` with
@@ -190,11 +201,11 @@ def _disc_hit(occ, extent, x, y, r2):
     fy = y - r
     fx = x - c
     for i in range(-1, 2):
-        ey = fy * fy if i < 0 else (0.0 if i == 0 else (1.0 - fy) * (1.0 - fy))
+        ey = _edge_sq(fy, i)
         for j in range(-1, 2):
             if i == 0 and j == 0:
                 continue
-            ex = fx * fx if j < 0 else (0.0 if j == 0 else (1.0 - fx) * (1.0 - fx))
+            ex = _edge_sq(fx, j)
             if ey + ex < r2 and _blocked(occ, extent, r + i, c + j):
                 return True
     return False
@@ -282,10 +293,10 @@ def _disc_hit_masked(nb, extent, x, y, r2):
     fy = y - r
     fx = x - c
     for i in range(-1, 2):
-        ey = fy * fy if i < 0 else (0.0 if i == 0 else (1.0 - fy) * (1.0 - fy))
+        ey = _edge_sq(fy, i)
         for j in range(-1, 2):
             if mask & (1 << (3 * (i + 1) + j + 1)):
-                ex = fx * fx if j < 0 else (0.0 if j == 0 else (1.0 - fx) * (1.0 - fx))
+                ex = _edge_sq(fx, j)
                 if ey + ex < r2:
                     return True
     return False
