@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.modules import set_recurrent_mode
 
-from memnav_rl.envs import map_set
+from memnav_rl.envs import MapSpec, map_set
 from memnav_rl.evaluation.generalization.enclosing_ball import min_enclosing_ball
 from memnav_rl.evaluation.generalization.vc import (
     VCEstimate,
@@ -416,11 +416,14 @@ def test_unit_radius_features_stay_as_they_are_and_a_single_point_is_refused():
 
 def test_a_named_test_set_is_drawn_with_the_seed_and_a_plain_callable_policy_works():
     ff = make_policy("ff", hidden=8)
-    data = collect_vc_dataset(ff, episodes=2, map_set="extrap", seed=3)
+    data = collect_vc_dataset(ff, episodes=3, map_set="extrap", seed=3)
     drawn = map_set("extrap", seed=3)  # the extrapolation set's draw of seed 3 ...
-    assert drawn != map_set("extrap", seed=0)  # ... is not seed 0's
-    assert data.maps == collect_vc_dataset(ff, episodes=2, map_set=drawn, seed=3).maps
-    again = collect_vc_dataset(lambda td: ff(td), episodes=2, map_set="extrap", seed=3)
+    other = map_set("extrap", seed=0)  # ... is not seed 0's, on the third map picked
+    picked = np.random.default_rng(3).permutation(len(drawn))[:3]
+    assert [drawn[i] == other[i] for i in picked] == [True, True, False]
+    assert list(data.maps) == [drawn[i] for i in picked]
+    assert data.maps == collect_vc_dataset(ff, episodes=3, map_set=drawn, seed=3).maps
+    again = collect_vc_dataset(lambda td: ff(td), episodes=3, map_set="extrap", seed=3)
     assert torch.equal(again.features, data.features) and again.maps == data.maps
 
 
@@ -431,3 +434,61 @@ def test_the_default_data_set_is_the_paper_s_100_seed_0_episodes_without_a_bar(c
     assert capsys.readouterr().err == ""
     one = collect_vc_dataset(ff, episodes=1, seed=0)
     assert data.maps[0] == one.maps[0] != collect_vc_dataset(ff, episodes=1, seed=1).maps[0]
+
+
+def test_features_that_require_grad_are_read_as_their_values():
+    # features straight out of a network (autograd on) give the estimate of their values
+    x, y = _known_margin_features(2.0)
+    live = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+    got, ref = estimate_vc(live, y), estimate_vc(x, y)
+    assert [c.eta for c in got.classes] == pytest.approx([c.eta for c in ref.classes], rel=1e-12)
+    assert got.radius == pytest.approx(ref.radius, rel=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1e4])
+def test_the_hard_margin_is_found_at_any_feature_scale(scale):
+    """The penalties tried are in units of the features' span: features scaled by 1e-4 or
+    1e4 give the same hard-margin eta (scale free) and a margin scaled with them, the
+    known a/sqrt(3) of the construction."""
+    x, y = _known_margin_features(2.0)
+    base, scaled = estimate_vc(x, y, C=math.inf), estimate_vc(x * scale, y, C=math.inf)
+    assert [c.eta for c in scaled.classes] == pytest.approx([c.eta for c in base.classes], rel=1e-6)
+    assert [c.margin for c in scaled.classes] == pytest.approx(
+        [scale * 2.0 / math.sqrt(3.0)] * 4, rel=1e-6)
+
+
+def test_a_solver_error_moves_on_to_the_next_penalty_and_is_named_when_every_one_fails(monkeypatch):
+    from memnav_rl.evaluation.generalization import vc
+
+    x, y = _known_margin_features(2.0)
+    ref = estimate_vc(x, y, C=math.inf)
+    real, calls = vc.linear_svm, []
+
+    def fails_first(*args, **kwargs):  # the certificate refuses the first penalty only
+        calls.append(kwargs["C"])
+        if len(calls) == 1:
+            raise RuntimeError("no certificate at this penalty")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(vc, "linear_svm", fails_first)
+    got = estimate_vc(x, y, C=math.inf)
+    assert [c.eta for c in got.classes] == pytest.approx([c.eta for c in ref.classes], rel=1e-6)
+    assert calls[1] > calls[0]  # went on to the next, larger penalty
+
+    def always_fails(*args, **kwargs):
+        raise RuntimeError("no certificate at this penalty")
+
+    monkeypatch.setattr(vc, "linear_svm", always_fails)
+    with pytest.raises(RuntimeError, match=r"did not converge for C up to 1e\+12 \(in units of "
+                                           r"the features' span\): no certificate at this penalty"):
+        estimate_vc(x, y, C=math.inf)
+
+
+def test_an_expert_episode_longer_than_the_step_limit_is_cut_at_200_steps_by_default():
+    # The longest expert episode of the paper's sets: the length-120 U of the extrapolation
+    # set, 362 steps (evaluate(ExpertPolicy(), map_set("extrap"), max_steps=400)); the data
+    # set keeps its first 200 by default, or max_steps of them.
+    u = MapSpec("cul_de_sac", 120, 0)
+    ff = make_policy("ff", hidden=8)
+    assert len(collect_vc_dataset(ff, episodes=1, map_set=[u]).features) == 200
+    assert len(collect_vc_dataset(ff, episodes=1, map_set=[u], max_steps=37).features) == 37
