@@ -32,7 +32,7 @@ different change (the source moved, mutmut renumbered) counts as unexplained unt
 is read again. ``--draft FILE`` writes an entry per unexplained survivor, its ``why``
 left empty to be filled in (an empty ``why`` names nothing).
 
-    python tools/mutate.py rollout --draft /tmp/rollout.toml
+    python tools/mutate.py rollout --draft rollout-draft.toml
 """
 
 from __future__ import annotations
