@@ -4,6 +4,7 @@ primitive sequences), it reaches the goal, and it replans only when it must."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
@@ -247,6 +248,8 @@ def test_bad_input_is_refused_with_a_clear_error():
         SE2LatticeExpert(plan_tolerance=float("nan"))
     with pytest.raises(ValueError, match="plan_capacity"):
         SE2LatticeExpert(plan_capacity=0)
+    with pytest.raises(ValueError, match="threads"):
+        SE2LatticeExpert(threads=0)
     with pytest.raises(RuntimeError, match="append it"):
         SE2LatticeExpert()(env_td := SE2NavEnv([MapSpec("cul_de_sac", 2, 0)]).reset())
     with pytest.raises(RuntimeError, match="reset its env"):
@@ -308,7 +311,8 @@ def test_a_search_that_outgrows_the_node_pool_grows_it_and_gives_the_same_labels
         if tiny:  # start again from a 4-node pool: every search outgrows it
             st = env.transform._state
             h, w = (int(v) for v in st["shapes"].max(0))
-            st["pool"] = _Pool(st["lattice"], h, w, capacity=4)
+            st["pools"] = [_Pool(st["lattice"], h, w, capacity=4)]
+            st["memo"].clear()  # so that the second reset searches again, with that pool
             td = env.reset()
         labels = []
         for _ in range(120):
@@ -319,6 +323,101 @@ def test_a_search_that_outgrows_the_node_pool_grows_it_and_gives_the_same_labels
                 break
         runs.append((torch.stack(labels), env.transform.num_searches.clone()))
         if tiny:
-            assert env.transform._state["pool"].capacity > 4
+            assert env.transform._state["pools"][0].capacity > 4
     assert torch.equal(runs[0][0], runs[1][0])
     assert runs[1][1].tolist() == [1 + s for s in runs[0][1].tolist()]  # one more reset
+
+
+def test_threads_give_the_labels_of_one_thread_env_for_env():
+    """Chunks of the batch shared out among 3 threads, each with its own pool (from 4 nodes,
+    so a thread's first search outgrows it), label as one thread does, step for step, while the
+    driver leaves the plan often (a random primitive on 30 % of the steps: replans)."""
+    from memnav_rl.experts.se2_lattice import _Pool
+
+    maps = map_set("train")[::2]  # 40 maps: 5 chunks of 8 for 3 threads
+    runs = []
+    for threads in (1, 3):
+        env = _env(maps, max_steps=60, threads=threads)
+        td = env.reset()
+        if threads > 1:
+            st = env.transform._state
+            h, w = (int(v) for v in st["shapes"].max(0))
+            st["pools"] = [_Pool(st["lattice"], h, w, capacity=4) for _ in range(threads)]
+            st["memo"].clear()
+            td = env.reset()
+        g = torch.Generator().manual_seed(0)
+        labels = []
+        for _ in range(80):
+            labels.append(td["expert_primitive"].clone())
+            wander = torch.rand(len(maps), generator=g) < 0.3
+            other = torch.randint(7, (len(maps),), generator=g)
+            td["action"] = torch.where(wander, other, td["expert_primitive"])
+            _, td = env.step_and_maybe_reset(td)
+        runs.append((torch.stack(labels), env.transform.num_searches.clone(),
+                     env.transform.num_replans.clone()))
+        if threads > 1:
+            # which thread takes which chunk is up to the scheduler: some pool grew
+            assert any(p.capacity > 4 for p in env.transform._state["pools"])
+    assert int(runs[0][2].sum()) > 40  # the driver did leave the plans
+    assert torch.equal(runs[0][0], runs[1][0])
+    assert runs[1][1].tolist() == [1 + s for s in runs[0][1].tolist()]  # one more reset
+    assert torch.equal(runs[0][2], runs[1][2])
+
+
+def test_a_search_with_an_earlier_search_s_inputs_takes_its_result_and_labels_the_same(
+    monkeypatch,
+):
+    """Starts facing the goal repeat each map's first scan and pose, and the expert's own
+    steps repeat its replans: those searches take the earlier result (known map, pose, goal
+    and extent fix it), and every label is the one a search gives (the reference keeps no
+    results: ``_MEMO_SIZE`` 0)."""
+    from memnav_rl.experts import se2_lattice
+
+    maps = [MapSpec("cul_de_sac", 6, 0), MapSpec("parallel_walls", 4, 90),
+            MapSpec("cul_de_sac", 10, 180)]
+    runs = {}
+    for memo in (True, False):
+        if not memo:
+            monkeypatch.setattr(se2_lattice, "_MEMO_SIZE", 0)
+        env = _env(maps, max_steps=25)  # time-outs: a new episode every 25 steps at most
+        td = env.reset()
+        g = torch.Generator().manual_seed(1)
+        labels = []
+        for _ in range(100):
+            labels.append(td["expert_primitive"].clone())
+            wander = torch.rand(len(maps), generator=g) < 0.2
+            other = torch.randint(7, (len(maps),), generator=g)
+            td["action"] = torch.where(wander, other, td["expert_primitive"])
+            _, td = env.step_and_maybe_reset(td)
+        t = env.transform
+        runs[memo] = (torch.stack(labels), t.num_searches, t.num_reused_plans, t.num_replans)
+    labels, searches, reused, replans = runs[True]
+    assert torch.equal(labels, runs[False][0])
+    assert (runs[False][2] == 0).all()
+    assert (reused >= 3).all()  # at least 4 episodes per env, the first one searched
+    assert torch.equal(searches + reused, runs[False][1])
+    assert (replans <= runs[False][3]).all()
+
+
+def test_a_search_that_found_no_path_is_remembered_and_given_as_no_path():
+    """The memo keeps a failed search too: an env whose next search has the same inputs
+    gets no plan, the failure at its pose, and no search runs."""
+    from memnav_rl.experts import se2_lattice
+
+    env = _env([MapSpec("cul_de_sac", 4, 0), MapSpec("cul_de_sac", 4, 0)])
+    env.reset()
+    t = env.transform
+    st = t._state
+    pose = np.array([[1.5, 2.5, 0.0], [1.5, 2.5, 0.0]])
+    st["has_plan"][0], st["failed"][0] = False, True  # env 0's search found no path
+    t._remember_plans(np.array([0]), pose)
+    assert st["memo"][t._search_key(0, pose)] == se2_lattice._NO_PLAN
+    st["occ"][1] = st["occ"][0]
+    st["pending"][:] = [False, True]
+    st["has_plan"][1], st["failed"][1], st["failed_pose"][1] = True, False, 0.0
+    reused = t.num_reused_plans.clone()
+    left = t._reuse_plans(pose)
+    assert left.tolist() == []
+    assert not st["has_plan"][1] and st["failed"][1]
+    assert st["failed_pose"][1].tolist() == [1.5, 2.5, 0.0]
+    assert (t.num_reused_plans - reused).tolist() == [0, 1]

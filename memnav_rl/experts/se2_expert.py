@@ -133,9 +133,9 @@ def _block(plan, r, c, inflation, extent):
 
 @njit(cache=True)
 def _map_scan(occ, plan, x, y, theta, scan, beam_offsets, max_range, extent, inflation,
-              rows, cols, ts, touch, counts):
+              rows, cols, ts, touch, counts, fresh):
     """Apply one continuous scan to one env's ``occ`` and ``plan``; return how many cells
-    became occupied."""
+    ``n`` became occupied, their ``(row, col)`` in ``fresh[:n]`` (``[K, 2]``)."""
     r0, c0, r1, c1 = extent[0], extent[1], extent[0] + extent[2], extent[1] + extent[3]
     rr, cc = math.floor(y), math.floor(x)
     if occ[rr, cc] == UNKNOWN:
@@ -183,6 +183,7 @@ def _map_scan(occ, plan, x, y, theta, scan, beam_offsets, max_range, extent, inf
         if not explained and n_cand == 1:
             occ[cand_r, cand_c] = OCCUPIED
             _block(plan, cand_r, cand_c, inflation, extent)
+            fresh[n_new, 0], fresh[n_new, 1] = cand_r, cand_c
             n_new += 1
     return n_new
 
@@ -279,7 +280,7 @@ def _best_primitive(occ, x, y, theta, v, w, prims, dt, radius, n_samples, headin
 @njit(cache=True)
 def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, extents, reset,
                  active, beam_offsets, max_range, inflation, rows, cols, ts, touch, counts,
-                 prims, params, action, primitive, reachable):
+                 fresh, prims, params, action, primitive, reachable):
     """Map, plan and label every active env. ``params`` = (lookahead, turn_angle, v_max,
     w_max, dt, radius, n_samples, heading_weight)."""
     lookahead, turn_angle, v_max, w_max, dt = params[0], params[1], params[2], params[3], params[4]
@@ -294,7 +295,7 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
             dirty[b] = True
         x, y, theta = poses[b, 0], poses[b, 1], poses[b, 2]
         n_new = _map_scan(occ[b], plan[b], x, y, theta, scans[b], beam_offsets, max_range,
-                          extents[b], inflation, rows, cols, ts, touch, counts)
+                          extents[b], inflation, rows, cols, ts, touch, counts, fresh)
         if n_new > 0:
             dirty[b] = True
         if dirty[b]:
@@ -319,8 +320,10 @@ def _label_batch(occ, plan, dist, dirty, queue, path, scans, poses, goals, exten
 
 def _scan_buffers(k: int) -> dict[str, np.ndarray]:
     """The work arrays of `_map_scan` for K beams: the cells each beam touches (rows, cols,
-    entry distances ts, hit flags touch, counts [K]) and the beams' angle offsets [K]."""
+    entry distances ts, hit flags touch, counts [K]), the cells a scan newly marks occupied
+    (fresh [K, 2]: at most one per beam) and the beams' angle offsets [K]."""
     return {
+        "fresh": np.zeros((k, 2), np.int64),
         "rows": np.zeros((k, _MAX_TOUCH), np.int64),
         "cols": np.zeros((k, _MAX_TOUCH), np.int64),
         "ts": np.zeros((k, _MAX_TOUCH), np.float64),
@@ -467,7 +470,7 @@ class SE2Expert(_ExpertTransform):
             st["occ"], st["plan"], st["dist"], st["dirty"], st["queue"], st["path"], lidar, pose,
             st["goal"], st["extent"], reset, active, st["offsets"], st["max_range"],
             st["inflation"], st["rows"], st["cols"], st["ts"], st["touch"], st["counts"],
-            st["prims"], st["params"], st["action"], st["primitive"], st["reachable"],
+            st["fresh"], st["prims"], st["params"], st["action"], st["primitive"], st["reachable"],
         )
         return _write_labels(data, st["action"], st["primitive"], st["reachable"])
 

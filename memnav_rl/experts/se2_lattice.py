@@ -70,9 +70,13 @@ with ``(0, 0)`` and ``"expert_reachable"`` False, and it searches again only onc
 changes (from the same pose, on a map with more obstacles, there is still no plan). At the
 goal (the plan used up) the label is primitive 0 with ``(0, 0)``, reachable.
 
-The batch loop is compiled with numba (``@njit(cache=True)``) on one thread, as the other
-experts' loops; the search's buffers (node pool, open list, closed set of bins) are shared
-by the envs, which plan one after the other, and grow on demand. Before a search, two
+A label call maps every env and marks the envs that need a search (compiled with numba,
+``@njit(cache=True, nogil=True)``, as the other experts' loops), answers those searches
+whose inputs (known map, pose, goal, extent) an earlier search had from a memo of results,
+runs the others, and reads each label off its plan. The search's buffers (node pool, open
+list, closed set of bins) are shared by the searches of a thread, which run one after the
+other, and grow on demand. With ``threads > 1`` the mapping's chunks and the searches are
+shared out among that many threads, each with its own buffers: the labels are the same. Before a search, two
 tables of the known map make its collision check cheap without changing its answer: a
 summed-area table of the obstacles, so that a primitive whose points' bounding box (plus
 the radius) holds no blocked cell is passed at once, and each cell's 3 x 3 mask of blocked
@@ -82,6 +86,8 @@ neighbours, so that the disc test reads only the cells that are blocked.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -111,6 +117,8 @@ _POOL_FULL = -2
 _NO_PATH = -1
 _FIRST_POOL = 1 << 16
 _MAX_DENSE = 1 << 22  # bins of the largest dense closed set (larger: the hash table)
+_MEMO_SIZE = 4096  # search results kept for reuse (then the memo starts afresh)
+_NO_PLAN = "no path"  # the memo's entry of a search that found none
 
 
 # --------------------------------------------------------------------------- geometry
@@ -572,18 +580,17 @@ def _near(x, y, theta, pose, tol):
             and abs(_wrap(theta - pose[2])) <= tol)
 
 
-@njit(cache=True)
-def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_offsets,
-                 max_range, rows, cols, ts, touch, counts, geo, vw, params, m, tol, buf, stamp,
-                 plan_prim, plan_pose, plan_len, plan_full, plan_idx, has_plan, failed,
-                 failed_pose, pending, searches, replans, action, primitive, reachable):
-    """Map, (re)plan where needed and label envs ``start..B-1``. Returns ``B`` when done, or
-    the env whose search ran out of node pool (the caller grows it and calls again from
-    there: that env's mapping is idempotent and ``pending`` remembers the search)."""
-    cap = plan_prim.shape[1]
-    nx_, ny_, nt_, ng_, npar, nprim = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
-    used, closed = buf[10], buf[11]
-    for b in range(start, occ.shape[0]):
+@njit(cache=True, nogil=True)
+def _map_batch(lo, hi, occ, scans, poses, extents, reset, active, beam_offsets, max_range,
+               rows, cols, ts, touch, counts, fresh, geo, params, tol, plan_prim, plan_pose,
+               plan_len, plan_full, plan_idx, has_plan, failed, failed_pose, pending):
+    """Map envs ``lo..hi-1`` and move their plans on; set ``pending`` where a search is
+    needed (a reset; the pose left the plan; a new obstacle blocks it; a stored plan ran
+    out; no plan, and the pose moved since the last failed search). Every array written is
+    one env's row or the scan's scratch, so disjoint ranges run at once given their own
+    scratch each."""
+    for b in range(lo, hi):
+        pending[b] = False
         if not active[b]:
             continue
         x, y, theta = poses[b, 0], poses[b, 1], poses[b, 2]
@@ -591,11 +598,10 @@ def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_o
             occ[b, :, :] = UNKNOWN
             has_plan[b] = False
             failed[b] = False
-            pending[b] = True
         # inflation 0 marks exactly the hit cells (the occupancy is its own planning grid)
         n_new = _map_scan(occ[b], occ[b], x, y, theta, scans[b], beam_offsets, max_range,
-                          extents[b], 0.0, rows, cols, ts, touch, counts)
-        need = pending[b]
+                          extents[b], 0.0, rows, cols, ts, touch, counts, fresh)
+        need = bool(reset[b])
         if not need and has_plan[b]:
             i = plan_idx[b]
             if i < plan_len[b] and _near(x, y, theta, plan_pose[b, i + 1], tol):
@@ -606,58 +612,81 @@ def _label_batch(start, occ, scans, poses, goals, extents, reset, active, beam_o
             if not need and i == plan_len[b] and not plan_full[b]:
                 need = True  # a plan longer than the buffer ran out before the goal
             if not need and n_new > 0:
-                # this scan's new obstacles lie within max_range of the robot; a step whose
-                # start is farther than that, a cell's diagonal, the radius and two chords
-                # (more than any arc of at most a half turn strays) away cannot touch them
-                reach = max_range + math.sqrt(2.0) + math.sqrt(params[0]) + 2 * params[2]
+                # the plan ahead cleared every obstacle known before this scan (obstacles
+                # only appear), so only its new cells (fresh[:n_new]) can block it: a step
+                # whose start is farther on either axis from a new cell's centre than half
+                # a cell, the radius and two chords (more than any arc of at most a half
+                # turn strays) cannot touch that cell
+                reach = 0.5 + math.sqrt(params[0]) + 2 * params[2]
                 for j in range(i, plan_len[b]):
-                    dx, dy = plan_pose[b, j, 0] - x, plan_pose[b, j, 1] - y
-                    if dx * dx + dy * dy > reach * reach:
+                    px, py = plan_pose[b, j, 0], plan_pose[b, j, 1]
+                    near = False
+                    for q in range(n_new):
+                        if (abs(fresh[q, 1] + 0.5 - px) <= reach
+                                and abs(fresh[q, 0] + 0.5 - py) <= reach):
+                            near = True
+                            break
+                    if not near:
                         continue
-                    hit, _, _ = _arc_hits(occ[b], extents[b], plan_pose[b, j, 0],
-                                          plan_pose[b, j, 1], plan_pose[b, j, 2],
+                    hit, _, _ = _arc_hits(occ[b], extents[b], px, py, plan_pose[b, j, 2],
                                           plan_prim[b, j], geo, params[0])
                     if hit:
                         need = True  # a new obstacle blocks the plan ahead
                         break
         elif not need:
             need = not (failed[b] and _near(x, y, theta, failed_pose[b], tol))
-        if need:
-            pending[b] = True
-            stamp[0] += 1
-            if stamp[0] >= (1 << 30):  # stamps wrap: forget every bin
-                used[:] = 0
-                closed[:] = 0
-                stamp[0] = 1
-            gx, gy = goals[b, 1] + 0.5, goals[b, 0] + 0.5
-            node = _search(occ[b], extents[b], x, y, theta, gx, gy, geo, params, m, buf,
-                           stamp[0])
-            if node == _POOL_FULL:
-                return b
-            pending[b] = False
-            searches[b] += 1
-            if not reset[b]:
-                replans[b] += 1
-            if node == _NO_PATH:
-                has_plan[b] = False
-                failed[b] = True
-                failed_pose[b, 0], failed_pose[b, 1], failed_pose[b, 2] = x, y, theta
-            else:
-                n = _store(node, ng_, npar, nprim, nx_, ny_, nt_, plan_prim[b], plan_pose[b])
-                plan_len[b] = min(n, cap)
-                plan_full[b] = n <= cap
-                plan_idx[b] = 0
-                has_plan[b] = True
-                failed[b] = False
-        if has_plan[b] and plan_idx[b] < plan_len[b]:
-            p = plan_prim[b, plan_idx[b]]
-            primitive[b] = p
-            action[b, 0], action[b, 1] = vw[p, 0], vw[p, 1]
+        pending[b] = need
+
+
+@njit(cache=True, nogil=True)
+def _search_batch(envs, start, occ, poses, goals, extents, reset, geo, params, m, buf, stamp,
+                  plan_prim, plan_pose, plan_len, plan_full, plan_idx, has_plan, failed,
+                  failed_pose, searches, replans):
+    """Search from the pose of each env ``envs[start:]`` and store its plan (or its
+    failure). Returns ``len(envs)`` when done, or the index in ``envs`` whose search ran
+    out of node pool (the caller grows it and calls again from there). Writes those envs'
+    rows and the pool ``buf`` and ``stamp``: disjoint lists run at once given a pool each."""
+    cap = plan_prim.shape[1]
+    nx_, ny_, nt_, ng_, npar, nprim = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
+    used, closed = buf[10], buf[11]
+    for k in range(start, envs.shape[0]):
+        b = envs[k]
+        x, y, theta = poses[b, 0], poses[b, 1], poses[b, 2]
+        stamp[0] += 1
+        if stamp[0] >= (1 << 30):  # stamps wrap: forget every bin
+            used[:] = 0
+            closed[:] = 0
+            stamp[0] = 1
+        gx, gy = goals[b, 1] + 0.5, goals[b, 0] + 0.5
+        node = _search(occ[b], extents[b], x, y, theta, gx, gy, geo, params, m, buf, stamp[0])
+        if node == _POOL_FULL:
+            return k
+        searches[b] += 1
+        if not reset[b]:
+            replans[b] += 1
+        if node == _NO_PATH:
+            has_plan[b] = False
+            failed[b] = True
+            failed_pose[b, 0], failed_pose[b, 1], failed_pose[b, 2] = x, y, theta
         else:
-            primitive[b] = 0
-            action[b, 0], action[b, 1] = 0.0, 0.0
-        reachable[b] = has_plan[b]
-    return occ.shape[0]
+            n = _store(node, ng_, npar, nprim, nx_, ny_, nt_, plan_prim[b], plan_pose[b])
+            plan_len[b] = min(n, cap)
+            plan_full[b] = n <= cap
+            plan_idx[b] = 0
+            has_plan[b] = True
+            failed[b] = False
+    return envs.shape[0]
+
+
+def _plan_labels(st: dict, active: np.ndarray, vw: np.ndarray):
+    """The labels of the ``active`` envs from their plans: the next primitive, its ``(v, ω)``
+    and whether a plan exists (primitive 0 and ``(0, 0)`` without one, or at its end)."""
+    idx = st["plan_idx"][active]
+    ok = st["has_plan"][active] & (idx < st["plan_len"][active])
+    rows = np.flatnonzero(active)
+    prim = np.where(ok, st["plan_prim"][rows, np.minimum(idx, st["plan_prim"].shape[1] - 1)], 0)
+    action = np.where(ok[:, None], vw[prim], 0.0)
+    return prim, action, st["has_plan"][active]
 
 
 # --------------------------------------------------------------------------- search buffers
@@ -778,6 +807,18 @@ def lattice_plan(
 
 
 # --------------------------------------------------------------------------- the Transform
+_THREAD_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _thread_pool(workers: int) -> ThreadPoolExecutor:
+    """This process's executor of ``workers`` threads (one per process and size: a forked
+    child starts its own)."""
+    key = (os.getpid(), workers)
+    if key not in _THREAD_POOLS:
+        _THREAD_POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="se2-lattice")
+    return _THREAD_POOLS[key]
+
+
 class SE2LatticeExpert(_ExpertTransform):
     """Occupancy mapping + hybrid A* over the env's primitives, replanned only when needed.
 
@@ -791,6 +832,11 @@ class SE2LatticeExpert(_ExpertTransform):
             float32; a different primitive lands ``>= 0.1`` m or 22.5° away by default).
         plan_capacity: the most steps of a plan stored per env (``None``: the number of
             cells of the largest map; a longer plan is searched again when it runs out).
+        threads: envs labelled at once, ``>= 1``. With more than one, the batch is cut into
+            chunks that that many threads take in turn (the compiled loop releases the
+            GIL), each with its own search buffers: the labels are the same as with one
+            thread, env for env. Leave it at 1 where every core already runs a process
+            (DAgger's workers); use the cores of an otherwise idle machine with more.
 
     Reads ``"lidar"`` ``[B, K]``, ``"pose"`` ``[B, 3]`` and ``"goal"`` ``[B, 2]``; writes
     ``"expert_primitive"`` ``[B]`` int64 (the plan's next primitive), ``"expert_action"``
@@ -800,7 +846,11 @@ class SE2LatticeExpert(_ExpertTransform):
     map's extent, the lidar geometry, the primitives, ``dt``, the robot's radius, the goal
     radius and the collision points per step, never the grid. Each env's map and plan are
     cleared when it resets; only envs that step (``"_step"``) are updated.
-    :attr:`num_searches` and :attr:`num_replans` count the searches per env.
+    :attr:`num_searches` and :attr:`num_replans` count the searches run per env. A search
+    is a function of the known map, the pose, the goal and the map's extent; one whose
+    inputs an earlier search had (the same episode start, facing the goal; the expert's own
+    steps again) takes that search's result instead, the same plan
+    (:attr:`num_reused_plans`; the memo keeps up to 4096 results, then starts afresh).
 
     >>> from torchrl.envs import TransformedEnv
     >>> from memnav_rl.envs import MapSpec, SE2NavEnv
@@ -824,8 +874,10 @@ class SE2LatticeExpert(_ExpertTransform):
         heading_resolution: float = math.pi / 8,
         plan_tolerance: float = 1e-3,
         plan_capacity: int | None = None,
+        threads: int = 1,
     ) -> None:
         super().__init__()
+        self.threads = _positive_int("threads", threads)
         self.xy_resolution = _positive("xy_resolution", xy_resolution)
         self.heading_resolution = _positive("heading_resolution", heading_resolution)
         self.plan_tolerance = _positive("plan_tolerance", plan_tolerance)
@@ -852,11 +904,12 @@ class SE2LatticeExpert(_ExpertTransform):
             self._state = {
                 "occ": np.zeros((n, h, w), np.uint8),
                 "lattice": lat,
-                "pool": _Pool(lat, mh, mw),
+                # per thread: the search's buffers and the scan's work arrays
+                "pools": [_Pool(lat, mh, mw) for _ in range(self.threads)],
+                "scans": [_scan_buffers(k) for _ in range(self.threads)],
                 "goal": np.zeros((n, 2), np.int64),
                 "extent": np.tile(np.array([0, 0, h, w], np.int64), (n, 1)),
                 "shapes": shapes,
-                **_scan_buffers(k),
                 "max_range": float(base.max_range),
                 "plan_prim": np.zeros((n, cap), np.int64),
                 "plan_pose": np.zeros((n, cap + 1, 3), np.float64),
@@ -873,6 +926,8 @@ class SE2LatticeExpert(_ExpertTransform):
                 "primitive": np.zeros(n, np.int64),
                 "reachable": np.zeros(n, np.bool_),
                 "seen": np.zeros(n, np.bool_),
+                "reused": np.zeros(n, np.int64),
+                "memo": {},  # known map, pose, goal, extent -> that search's plan
             }
         return base
 
@@ -898,6 +953,12 @@ class SE2LatticeExpert(_ExpertTransform):
         blocked, or ran out)."""
         return torch.from_numpy(self._require_state()["replans"].copy())
 
+    @property
+    def num_reused_plans(self) -> torch.Tensor:
+        """``[B]`` int64: searches per env answered by an earlier search's result, from the
+        same known map, pose, goal and extent (none run: the same plan, or no path)."""
+        return torch.from_numpy(self._require_state()["reused"].copy())
+
     def plan(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The rest of env ``index``'s plan: ``(prims [L] int64, poses [L + 1, 3] float64)``,
         ``poses[0]`` the pose the plan expects now, ``prims[0]`` the current label (``L =
@@ -917,7 +978,7 @@ class SE2LatticeExpert(_ExpertTransform):
     # ------------------------------------------------------------------ labelling
     def _inputs(self, data: TensorDictBase, n: int) -> tuple[np.ndarray, np.ndarray]:
         self._check_inputs(data)
-        k = self._state["rows"].shape[0]
+        k = self._state["scans"][0]["rows"].shape[0]
         lidar, pose, goal = (data.get(key) for key in _IN_KEYS)
         for key, value, shape in (("lidar", lidar, (n, k)), ("pose", pose, (n, 3)),
                                   ("goal", goal, (n, 2))):
@@ -950,22 +1011,120 @@ class SE2LatticeExpert(_ExpertTransform):
             raise ValueError(
                 f"'pose' (x, y) must lie inside each env's map, got {pose[outside, :2].tolist()}"
             )
-        lat, pool = st["lattice"], st["pool"]
+        threads = len(st["pools"])
+        # 1. map every env and move its plan on; mark the envs that need a search
+        size = n if threads == 1 else max(8, -(-n // (4 * threads)))
+        self._run(threads, [(lo, min(lo + size, n)) for lo in range(0, n, size)],
+                  lambda k, lo, hi: self._map_range(lo, hi, k, lidar, pose, reset, active))
+        # 2. a search whose inputs (known map, pose, goal, extent) an earlier search had
+        # gets that search's result; the others search, one env per task
+        envs = self._reuse_plans(pose)
+        if len(envs):
+            tasks = [(envs,)] if threads == 1 else [(envs[i:i + 1],) for i in range(len(envs))]
+            self._run(threads, tasks, lambda k, part: self._search_envs(part, k, pose, reset))
+            self._remember_plans(envs, pose)
+        # 3. the label: the plan's next primitive
+        st["primitive"][active], st["action"][active], st["reachable"][active] = _plan_labels(
+            st, active, st["lattice"].vw)
+        return _write_labels(data, st["action"], st["primitive"], st["reachable"])
+
+    @staticmethod
+    def _run(threads: int, tasks: list, fn) -> None:
+        """``fn(k, *task)`` for every task, thread ``k`` (0: this one) taking them in turn
+        (a list iterator's ``next()`` is atomic), so that one long search does not hold
+        the other threads back."""
+        if threads == 1 or len(tasks) == 1:
+            for task in tasks:
+                fn(0, *task)
+            return
+        queue = iter(tasks)
+
+        def work(k: int) -> None:
+            for task in queue:
+                fn(k, *task)
+
+        futures = [_thread_pool(threads - 1).submit(work, k) for k in range(1, threads)]
+        try:
+            work(0)
+        finally:
+            for future in futures:
+                future.result()
+
+    def _search_key(self, b: int, pose: np.ndarray) -> bytes:
+        """What a search of env ``b`` depends on: its known map, pose, goal and extent."""
+        st = self._state
+        return b"".join((st["occ"][b].tobytes(), pose[b].tobytes(), st["goal"][b].tobytes(),
+                         st["extent"][b].tobytes()))
+
+    def _reuse_plans(self, pose: np.ndarray) -> np.ndarray:
+        """Give each pending env the result of an earlier search from the same known map,
+        pose, goal and extent (the search would find it again); return the envs left to
+        search ``[S]`` int64."""
+        st = self._state
+        memo, left = st["memo"], []
+        for b in np.flatnonzero(st["pending"]).tolist():
+            plan = memo.get(self._search_key(b, pose))
+            if plan is None:
+                left.append(b)
+                continue
+            st["reused"][b] += 1
+            if plan is _NO_PLAN:
+                st["has_plan"][b], st["failed"][b] = False, True
+                st["failed_pose"][b] = pose[b]
+                continue
+            prims, poses, full = plan
+            end = len(prims)
+            st["plan_prim"][b, :end] = prims
+            st["plan_pose"][b, :end + 1] = poses
+            st["plan_len"][b], st["plan_full"][b], st["plan_idx"][b] = end, full, 0
+            st["has_plan"][b], st["failed"][b] = True, False
+        return np.array(left, np.int64)
+
+    def _remember_plans(self, envs: np.ndarray, pose: np.ndarray) -> None:
+        """Keep the searches' results of ``envs`` (the memo starts afresh when full)."""
+        st = self._state
+        memo = st["memo"]
+        if len(memo) + len(envs) > _MEMO_SIZE:
+            memo.clear()
+        for b in envs.tolist():
+            if len(memo) >= _MEMO_SIZE:
+                break
+            if st["has_plan"][b]:
+                end = int(st["plan_len"][b])
+                plan = (st["plan_prim"][b, :end].copy(), st["plan_pose"][b, :end + 1].copy(),
+                        bool(st["plan_full"][b]))
+            else:
+                plan = _NO_PLAN
+            memo[self._search_key(b, pose)] = plan
+
+    def _map_range(self, lo: int, hi: int, k: int, lidar: np.ndarray, pose: np.ndarray,
+                   reset: np.ndarray, active: np.ndarray) -> None:
+        """Map envs ``lo..hi-1`` with thread ``k``'s scan scratch (:func:`_map_batch`)."""
+        st = self._state
+        lat, scan = st["lattice"], st["scans"][k]
+        _map_batch(
+            lo, hi, st["occ"], lidar, pose, st["extent"], reset, active, scan["offsets"],
+            st["max_range"], scan["rows"], scan["cols"], scan["ts"], scan["touch"],
+            scan["counts"], scan["fresh"], lat.geometry(), lat.params, self.plan_tolerance,
+            st["plan_prim"], st["plan_pose"], st["plan_len"], st["plan_full"], st["plan_idx"],
+            st["has_plan"], st["failed"], st["failed_pose"], st["pending"],
+        )
+
+    def _search_envs(self, envs: np.ndarray, k: int, pose: np.ndarray, reset: np.ndarray) -> None:
+        """Search for ``envs`` with thread ``k``'s pool, growing it as needed."""
+        st = self._state
+        lat, pool = st["lattice"], st["pools"][k]
         start = 0
         while True:
-            start = _label_batch(
-                start, st["occ"], lidar, pose, st["goal"], st["extent"], reset, active,
-                st["offsets"], st["max_range"], st["rows"], st["cols"], st["ts"], st["touch"],
-                st["counts"], lat.geometry(), lat.vw, lat.params, lat.sub, self.plan_tolerance,
-                pool.buffers(), pool.stamp, st["plan_prim"], st["plan_pose"],
-                st["plan_len"], st["plan_full"], st["plan_idx"], st["has_plan"], st["failed"],
-                st["failed_pose"], st["pending"], st["searches"], st["replans"], st["action"],
-                st["primitive"], st["reachable"],
+            start = _search_batch(
+                envs, start, st["occ"], pose, st["goal"], st["extent"], reset, lat.geometry(),
+                lat.params, lat.sub, pool.buffers(), pool.stamp, st["plan_prim"],
+                st["plan_pose"], st["plan_len"], st["plan_full"], st["plan_idx"],
+                st["has_plan"], st["failed"], st["failed_pose"], st["searches"], st["replans"],
             )
-            if start == n:
-                break
+            if start == len(envs):
+                return
             pool.grow()  # the node pool ran out: grow it, go on from that env
-        return _write_labels(data, st["action"], st["primitive"], st["reachable"])
 
     def _label_reset(self, data: TensorDictBase, n: int, mask: torch.Tensor | None) -> TensorDictBase:
         base = self._ensure_state(n)
