@@ -70,6 +70,8 @@ ARCHS = ("ff", "lstm", "dnc")
 #: ``--expert``: the teacher of the runs (``env.expert``; recipes/se2_utils.py's EXPERTS).
 #: ``pursuit`` stays the default, so that the committed tables regenerate as they were.
 EXPERTS = ("pursuit", "lattice")
+#: ``--head``: the continuous policy's head (``env.continuous_head``; docs/se2.md).
+HEADS = ("gaussian", "mixture")
 START, END = "<!-- se2-table:start -->", "<!-- se2-table:end -->"
 
 
@@ -91,14 +93,21 @@ def check_expert(expert: str) -> str:
 
 
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
-                  train_kind: str = "cul_de_sac", expert: str = "pursuit") -> list[str]:
+                  train_kind: str = "cul_de_sac", expert: str = "pursuit",
+                  head: str = "gaussian") -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
-    or ``lattice``), a short budget, beta 1 -> 0 over the first half, validation on every
-    4th training map, evaluation on the interp cul-de-sacs."""
+    or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
+    ``gaussian`` or ``mixture``), a short budget, beta 1 -> 0 over the first half,
+    validation on every 4th training map, evaluation on the interp cul-de-sacs."""
+    if head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+    if head != "gaussian" and action != "continuous":
+        raise ValueError(f"head {head!r} is a continuous head: it needs action 'continuous'")
     return [
         "env=se2",
         f"env.action={action}",
+        *([f"env.continuous_head={head}"] if action == "continuous" else []),
         f"env.expert={check_expert(expert)}",
         f"env.train_kind={'null' if train_kind == 'both' else train_kind}",
         "env.eval_kind=cul_de_sac",
@@ -120,9 +129,9 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 
 
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
-         expert: str = "pursuit") -> None:
+         expert: str = "pursuit", head: str = "gaussian") -> None:
     cmd = [sys.executable, str(RECIPE),
-           *run_overrides(arch, seed, frames, action, out, train_kind, expert)]
+           *run_overrides(arch, seed, frames, action, out, train_kind, expert, head)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -158,6 +167,11 @@ TARGETS = {
     ("ff", "interp_parallel_walls"): (95.0, "mean"),
     ("lstm", "interp_parallel_walls"): (95.0, "mean"),
     ("dnc", "interp_parallel_walls"): (95.0, "mean"),
+}
+#: The issue's targets of continuous actions with the mixture head (the primitives' above).
+MIXTURE_TARGETS = {
+    ("lstm", "interp_cul_de_sac"): (85.0, "mean"),
+    ("lstm", "interp_parallel_walls"): (90.0, "mean"),
 }
 
 
@@ -346,11 +360,13 @@ def _interval(pair: tuple[float, float]) -> str:
     return "–" if any(math.isnan(v) for v in pair) else f"[{pair[0]:.1f}, {pair[1]:.1f}]"
 
 
-def target_lines(out: Path, archs: list[str], seeds: list[int], names: list[str]) -> list[str]:
-    """One sentence per target of :data:`TARGETS` among ``archs`` and ``names``: met or
-    missed, and by how many points (each seed's rate, or the mean over seeds)."""
+def target_lines(out: Path, archs: list[str], seeds: list[int], names: list[str],
+                 targets: dict | None = None) -> list[str]:
+    """One sentence per target of ``targets`` (default :data:`TARGETS`) among ``archs``
+    and ``names``: met or missed, and by how many points (each seed's rate, or the mean
+    over seeds)."""
     lines = []
-    for (arch, name), (threshold, rule) in TARGETS.items():
+    for (arch, name), (threshold, rule) in (TARGETS if targets is None else targets).items():
         if arch not in archs or name not in names:
             continue
         found = set_successes(out, arch, seeds, name)
@@ -376,7 +392,8 @@ def target_lines(out: Path, archs: list[str], seeds: list[int], names: list[str]
     return lines
 
 
-def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str]) -> str:
+def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str],
+               targets: dict | None = None) -> str:
     """The Markdown table of greedy success per set of ``names`` (one column each: mean
     over seeds, each seed in brackets; an ``extrap`` set also gets its two 95 % intervals,
     :func:`intervals`), then one sentence per target (:func:`target_lines`)."""
@@ -397,29 +414,31 @@ def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str]) 
             seed_ci, pooled = intervals(list(per_set[n].values()))
             cells += [_interval(seed_ci), _interval(pooled)]
         lines.append(f"| {arch.upper()} | {', '.join(map(str, have))} | " + " | ".join(cells) + " |")
-    targets = target_lines(out, archs, seeds, names)
+    targets = target_lines(out, archs, seeds, names, targets)
     return "\n".join(lines) + ("\n\nTargets (greedy success):\n\n" + "\n".join(f"- {t}" for t in targets)
                               if targets else "")
 
 
 def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,
           train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
-          names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",)) -> str:
+          names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
+          head: str = "gaussian") -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
     (:func:`sets_table`), then the interp cul-de-sacs in detail, then each other set's."""
     names = list(names)
-    head, rule = DETAIL_HEAD, DETAIL_RULE
+    header, rule = DETAIL_HEAD, DETAIL_RULE
     if draws:
-        head, rule = head + f" Success %, sampled ({draws} draws) |", rule + "---|"
+        header, rule = header + f" Success %, sampled ({draws} draws) |", rule + "---|"
     rows, n = _detail_lines(out, archs, seeds, "eval_interp.json", draws)
-    lines = [head, rule, *rows]
+    lines = [header, rule, *rows]
     verdict = _versus_ff(out, archs, seeds, draws)
     default_sets = names == list(SETS)
     command = (
         f"`python recipes/se2_table.py --seeds {' '.join(map(str, seeds))} --frames {frames}"
         f"{'' if action == 'primitives' else ' --action ' + action}"
+        f"{'' if head == 'gaussian' else ' --head ' + head}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -437,7 +456,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
     others = [name for name in names if name != "interp_cul_de_sac"]
     if not others:
         return text
-    parts = [sets_table(out, archs, seeds, names),
+    parts = [sets_table(out, archs, seeds, names, MIXTURE_TARGETS if head == "mixture" else None),
              f"Each set in detail. {SET_TITLES['interp_cul_de_sac']} (the runs' own "
              f"evaluation):", text]
     for name in others:
@@ -696,6 +715,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--frames", type=int, default=30000, help="training frames per run")
     parser.add_argument("--action", default="primitives", choices=["primitives", "continuous"])
+    parser.add_argument("--head", default="gaussian", choices=list(HEADS),
+                        help="--action continuous: the policy's head (env.continuous_head); "
+                             "mixture: the issue's continuous targets")
     parser.add_argument("--train-kind", default="cul_de_sac", choices=["cul_de_sac", "both"],
                         help="training maps: the cul-de-sacs only, or both kinds")
     parser.add_argument("--expert", default="pursuit", choices=list(EXPERTS),
@@ -743,6 +765,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"\nwrote the table into {args.docs}")
         return
     args.marker = args.marker or "se2-table"
+    if args.head != "gaussian" and args.action != "continuous":
+        parser.error(f"--head {args.head} is a continuous head: add --action continuous")
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
@@ -750,7 +774,8 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
-                    _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert)
+                    _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
+                         args.head)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -768,7 +793,7 @@ def main(argv: list[str] | None = None) -> None:
                 if (run_dir / "eval_interp.json").is_file():
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
-                 args.sampled, args.expert, sets)
+                 args.sampled, args.expert, sets, args.head)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

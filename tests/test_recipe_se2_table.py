@@ -363,3 +363,37 @@ def test_the_pictures_command_draws_counts_and_rewrites_its_own_marker(tmp_path,
     # the images are linked from the page's folder, and from cycles.md's in cycles.md
     assert "(pics/ff_interp_001_cul_de_sac_L5_90deg_success.png)" in text
     assert "(ff_interp_001_cul_de_sac_L5_90deg_success.png)" in (out / "cycles.md").read_text()
+
+
+def test_the_mixture_head_reaches_the_recipe_and_only_with_continuous_actions(tmp_path, capsys):
+    mixture = se2_table.run_overrides("lstm", 0, 3000, "continuous", tmp_path, "both",
+                                      "lattice", "mixture")
+    assert "env.continuous_head=mixture" in mixture and "env.action=continuous" in mixture
+    gaussian = se2_table.run_overrides("lstm", 0, 3000, "continuous", tmp_path)
+    assert "env.continuous_head=gaussian" in gaussian
+    assert not any("continuous_head" in o for o in
+                   se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path))
+    with pytest.raises(ValueError, match="needs action 'continuous'"):
+        se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, head="mixture")
+    with pytest.raises(ValueError, match="head must be one of"):
+        se2_table.run_overrides("lstm", 0, 3000, "continuous", tmp_path, head="flow")
+    with pytest.raises(SystemExit):
+        se2_table.main(["--report-only", "--head", "mixture", "--out", str(tmp_path)])
+    assert "add --action continuous" in capsys.readouterr().err
+
+
+def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
+    # interp cul-de-sacs 100 % and 60 %: mean 80 %, 5 points short of 85; walls 100 %, 90 %
+    for seed, (culs, walls) in enumerate([(5, 10), (3, 9)]):
+        _write(tmp_path, "lstm", seed, [_episode(i < culs, i >= culs) for i in range(5)])
+        SE2EvalResult([_episode(i < walls, False) for i in range(10)], 400, "continuous",
+                      label="lstm").to_json(
+            tmp_path / f"lstm_seed{seed}" / "eval_interp_parallel_walls.json")
+    names = ["interp_cul_de_sac", "interp_parallel_walls"]
+    text = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "continuous", "both",
+                           expert="lattice", names=names, head="mixture")
+    assert ("LSTM on the interp cul-de-sacs (≥ 85 % mean over seeds): missed: 80.0 % "
+            "(5.0 points short).") in text
+    assert "LSTM on the interp parallel walls (≥ 90 % mean over seeds): met: 95.0 %." in text
+    assert "≥ 95 %" not in text  # the primitives' targets are not judged here
+    assert "--action continuous --head mixture --train-kind both --expert lattice" in text
