@@ -328,6 +328,20 @@ def test_a_search_that_outgrows_the_node_pool_grows_it_and_gives_the_same_labels
     assert runs[1][1].tolist() == [1 + s for s in runs[0][1].tolist()]  # one more reset
 
 
+def _wander(env, td, steps: int, share: float, seed: int) -> torch.Tensor:
+    """Drive ``steps`` steps by the expert's label, a random primitive instead on ``share``
+    of the env steps (seeded); return the labels ``[steps, B]``."""
+    g = torch.Generator().manual_seed(seed)
+    n, labels = env.batch_size[0], []
+    for _ in range(steps):
+        labels.append(td["expert_primitive"].clone())
+        wander = torch.rand(n, generator=g) < share
+        td["action"] = torch.where(wander, torch.randint(7, (n,), generator=g),
+                                   td["expert_primitive"])
+        _, td = env.step_and_maybe_reset(td)
+    return torch.stack(labels)
+
+
 def test_threads_give_the_labels_of_one_thread_env_for_env():
     """Chunks of the batch shared out among 3 threads, each with its own pool (from 4 nodes,
     so a thread's first search outgrows it), label as one thread does, step for step, while the
@@ -345,15 +359,8 @@ def test_threads_give_the_labels_of_one_thread_env_for_env():
             st["pools"] = [_Pool(st["lattice"], h, w, capacity=4) for _ in range(threads)]
             st["memo"].clear()
             td = env.reset()
-        g = torch.Generator().manual_seed(0)
-        labels = []
-        for _ in range(80):
-            labels.append(td["expert_primitive"].clone())
-            wander = torch.rand(len(maps), generator=g) < 0.3
-            other = torch.randint(7, (len(maps),), generator=g)
-            td["action"] = torch.where(wander, other, td["expert_primitive"])
-            _, td = env.step_and_maybe_reset(td)
-        runs.append((torch.stack(labels), env.transform.num_searches.clone(),
+        labels = _wander(env, td, 80, 0.3, seed=0)
+        runs.append((labels, env.transform.num_searches.clone(),
                      env.transform.num_replans.clone()))
         if threads > 1:
             # which thread takes which chunk is up to the scheduler: some pool grew
@@ -380,17 +387,9 @@ def test_a_search_with_an_earlier_search_s_inputs_takes_its_result_and_labels_th
         if not memo:
             monkeypatch.setattr(se2_lattice, "_MEMO_SIZE", 0)
         env = _env(maps, max_steps=25)  # time-outs: a new episode every 25 steps at most
-        td = env.reset()
-        g = torch.Generator().manual_seed(1)
-        labels = []
-        for _ in range(100):
-            labels.append(td["expert_primitive"].clone())
-            wander = torch.rand(len(maps), generator=g) < 0.2
-            other = torch.randint(7, (len(maps),), generator=g)
-            td["action"] = torch.where(wander, other, td["expert_primitive"])
-            _, td = env.step_and_maybe_reset(td)
+        labels = _wander(env, env.reset(), 100, 0.2, seed=1)
         t = env.transform
-        runs[memo] = (torch.stack(labels), t.num_searches, t.num_reused_plans, t.num_replans)
+        runs[memo] = (labels, t.num_searches, t.num_reused_plans, t.num_replans)
     labels, searches, reused, replans = runs[True]
     assert torch.equal(labels, runs[False][0])
     assert (runs[False][2] == 0).all()
