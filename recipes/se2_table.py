@@ -94,20 +94,24 @@ def check_expert(expert: str) -> str:
 
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   train_kind: str = "cul_de_sac", expert: str = "pursuit",
-                  head: str = "gaussian") -> list[str]:
+                  head: str = "gaussian", components: int | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
-    ``gaussian`` or ``mixture``), a short budget, beta 1 -> 0 over the first half,
+    ``gaussian`` or ``mixture``; ``components``: the mixture's K, ``env.components``, when
+    given), a short budget, beta 1 -> 0 over the first half,
     validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
     if head != "gaussian" and action != "continuous":
         raise ValueError(f"head {head!r} is a continuous head: it needs action 'continuous'")
+    if components is not None and head != "mixture":
+        raise ValueError(f"components (the mixture's K) needs head 'mixture', got {head!r}")
     return [
         "env=se2",
         f"env.action={action}",
         *([f"env.continuous_head={head}"] if action == "continuous" else []),
+        *([f"env.components={components}"] if components is not None else []),
         f"env.expert={check_expert(expert)}",
         f"env.train_kind={'null' if train_kind == 'both' else train_kind}",
         "env.eval_kind=cul_de_sac",
@@ -129,9 +133,9 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 
 
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
-         expert: str = "pursuit", head: str = "gaussian") -> None:
+         expert: str = "pursuit", head: str = "gaussian", components: int | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
-           *run_overrides(arch, seed, frames, action, out, train_kind, expert, head)]
+           *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -422,7 +426,7 @@ def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str],
 def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,
           train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
-          head: str = "gaussian") -> str:
+          head: str = "gaussian", components: int | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -439,6 +443,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"`python recipes/se2_table.py --seeds {' '.join(map(str, seeds))} --frames {frames}"
         f"{'' if action == 'primitives' else ' --action ' + action}"
         f"{'' if head == 'gaussian' else ' --head ' + head}"
+        f"{'' if components is None else ' --components ' + str(components)}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -718,6 +723,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--head", default="gaussian", choices=list(HEADS),
                         help="--action continuous: the policy's head (env.continuous_head); "
                              "mixture: the issue's continuous targets")
+    parser.add_argument("--components", type=int, default=None,
+                        help="--head mixture: the mixture's K (env.components; default the "
+                             "config's)")
     parser.add_argument("--train-kind", default="cul_de_sac", choices=["cul_de_sac", "both"],
                         help="training maps: the cul-de-sacs only, or both kinds")
     parser.add_argument("--expert", default="pursuit", choices=list(EXPERTS),
@@ -767,6 +775,8 @@ def main(argv: list[str] | None = None) -> None:
     args.marker = args.marker or "se2-table"
     if args.head != "gaussian" and args.action != "continuous":
         parser.error(f"--head {args.head} is a continuous head: add --action continuous")
+    if args.components is not None and (args.head != "mixture" or args.components < 1):
+        parser.error(f"--components must be >= 1 and needs --head mixture, got {args.components}")
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
@@ -775,7 +785,7 @@ def main(argv: list[str] | None = None) -> None:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
-                         args.head)
+                         args.head, args.components)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -793,7 +803,7 @@ def main(argv: list[str] | None = None) -> None:
                 if (run_dir / "eval_interp.json").is_file():
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
-                 args.sampled, args.expert, sets, args.head)
+                 args.sampled, args.expert, sets, args.head, args.components)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

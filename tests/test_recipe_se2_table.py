@@ -380,6 +380,15 @@ def test_the_mixture_head_reaches_the_recipe_and_only_with_continuous_actions(tm
     with pytest.raises(SystemExit):
         se2_table.main(["--report-only", "--head", "mixture", "--out", str(tmp_path)])
     assert "add --action continuous" in capsys.readouterr().err
+    k7 = se2_table.run_overrides("lstm", 0, 3000, "continuous", tmp_path, head="mixture",
+                                 components=7)
+    assert "env.components=7" in k7
+    with pytest.raises(ValueError, match="needs head 'mixture'"):
+        se2_table.run_overrides("lstm", 0, 3000, "continuous", tmp_path, components=7)
+    with pytest.raises(SystemExit):
+        se2_table.main(["--report-only", "--action", "continuous", "--components", "0",
+                        "--head", "mixture", "--out", str(tmp_path)])
+    assert "--components must be >= 1" in capsys.readouterr().err
 
 
 def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
@@ -397,3 +406,6 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
     assert "LSTM on the interp parallel walls (≥ 90 % mean over seeds): met: 95.0 %." in text
     assert "≥ 95 %" not in text  # the primitives' targets are not judged here
     assert "--action continuous --head mixture --train-kind both --expert lattice" in text
+    k7 = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "continuous", "both",
+                         expert="lattice", names=names, head="mixture", components=7)
+    assert "--head mixture --components 7 --train-kind both" in k7
