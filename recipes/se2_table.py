@@ -94,12 +94,14 @@ def check_expert(expert: str) -> str:
 
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   train_kind: str = "cul_de_sac", expert: str = "pursuit",
-                  head: str = "gaussian", components: int | None = None) -> list[str]:
+                  head: str = "gaussian", components: int | None = None,
+                  start_offsets: list[int] | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
     ``gaussian`` or ``mixture``; ``components``: the mixture's K, ``env.components``, when
-    given), a short budget, beta 1 -> 0 over the first half,
+    given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), a
+    short budget, beta 1 -> 0 over the first half,
     validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
@@ -112,6 +114,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         f"env.action={action}",
         *([f"env.continuous_head={head}"] if action == "continuous" else []),
         *([f"env.components={components}"] if components is not None else []),
+        *([f"env.start_offsets=[{','.join(map(str, start_offsets))}]"] if start_offsets else []),
         f"env.expert={check_expert(expert)}",
         f"env.train_kind={'null' if train_kind == 'both' else train_kind}",
         "env.eval_kind=cul_de_sac",
@@ -133,9 +136,11 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 
 
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
-         expert: str = "pursuit", head: str = "gaussian", components: int | None = None) -> None:
+         expert: str = "pursuit", head: str = "gaussian", components: int | None = None,
+         start_offsets: list[int] | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
-           *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components)]
+           *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components,
+                          start_offsets)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -426,7 +431,8 @@ def sets_table(out: Path, archs: list[str], seeds: list[int], names: list[str],
 def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: str,
           train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
-          head: str = "gaussian", components: int | None = None) -> str:
+          head: str = "gaussian", components: int | None = None,
+          start_offsets: list[int] | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -444,6 +450,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"{'' if action == 'primitives' else ' --action ' + action}"
         f"{'' if head == 'gaussian' else ' --head ' + head}"
         f"{'' if components is None else ' --components ' + str(components)}"
+        f"{' --start-offsets ' + ' '.join(map(str, start_offsets)) if start_offsets else ''}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -723,6 +730,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--head", default="gaussian", choices=list(HEADS),
                         help="--action continuous: the policy's head (env.continuous_head); "
                              "mixture: the issue's continuous targets")
+    parser.add_argument("--start-offsets", type=int, nargs="+", default=None,
+                        help="each training map once per start offset (env.start_offsets)")
     parser.add_argument("--components", type=int, default=None,
                         help="--head mixture: the mixture's K (env.components; default the "
                              "config's)")
@@ -785,7 +794,7 @@ def main(argv: list[str] | None = None) -> None:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
-                         args.head, args.components)
+                         args.head, args.components, args.start_offsets)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -803,7 +812,7 @@ def main(argv: list[str] | None = None) -> None:
                 if (run_dir / "eval_interp.json").is_file():
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
-                 args.sampled, args.expert, sets, args.head, args.components)
+                 args.sampled, args.expert, sets, args.head, args.components, args.start_offsets)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

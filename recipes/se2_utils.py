@@ -10,6 +10,7 @@ final evaluator and where its episodes go. Each takes the ``env`` config section
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -87,6 +88,7 @@ def check_env(env_cfg: Mapping[str, Any]) -> None:
         check_number(f"env.{key}", env_cfg.get(key), optional=True)
     if env_cfg.get("start_heading") is not None:
         check_choice("env.start_heading", env_cfg["start_heading"], START_HEADINGS)
+    start_offsets_of(env_cfg)
     check_choice("env.expert", env_cfg.get("expert", "pursuit"), tuple(EXPERTS))
 
 
@@ -108,6 +110,34 @@ def _build_env(maps: list[MapSpec], batch_size: int, max_steps: int, action: str
     return TransformedEnv(env, EXPERTS[expert]())
 
 
+def start_offsets_of(env_cfg: Mapping[str, Any]) -> list[int] | None:
+    """``env.start_offsets``, checked: ``None`` (the maps' own start, 3 cells before the
+    obstacle) or a non-empty list of ints ``>= 1``, each training map repeated once per
+    offset."""
+    offsets = env_cfg.get("start_offsets")
+    if offsets is None:
+        return None
+    if isinstance(offsets, (str, bytes)) or not hasattr(offsets, "__iter__") or not list(offsets):
+        raise ConfigError("env.start_offsets", offsets, "null or a non-empty list of ints >= 1")
+    return [check_int(f"env.start_offsets[{i}]", o) for i, o in enumerate(offsets)]
+
+
+def training_maps(env_cfg: Mapping[str, Any]) -> list[MapSpec]:
+    """The training maps: ``env.train_maps`` of ``env.train_kind``, each once per
+    ``env.start_offsets`` entry when given (the same obstacle, the robot that many cells
+    before it; the goal stays as far past it).
+
+    >>> [(m.length, m.start_offset) for m in training_maps(
+    ...     {"train_kind": "cul_de_sac", "start_offsets": [2, 4]})][:3]
+    [(2, 2), (2, 4), (2, 2)]
+    """
+    maps = maps_of(str(env_cfg.get("train_maps", "train")), env_cfg.get("train_kind"))
+    offsets = start_offsets_of(env_cfg)
+    if offsets is None:
+        return maps
+    return [dataclasses.replace(m, start_offset=o) for m in maps for o in offsets]
+
+
 def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
     """A picklable factory of one worker's env: ``SE2NavEnv`` on the training maps + the
     expert of ``env.expert`` (``pursuit``: :class:`SE2Expert`; ``lattice``:
@@ -117,7 +147,7 @@ def make_env(env_cfg: Mapping[str, Any]) -> Callable[[], EnvBase]:
     >>> sorted(k for k in env.reset().keys() if k.startswith("expert"))
     ['expert_action', 'expert_primitive', 'expert_reachable']
     """
-    maps = maps_of(str(env_cfg.get("train_maps", "train")), env_cfg.get("train_kind"))
+    maps = training_maps(env_cfg)
     return functools.partial(
         _build_env, maps, int(env_cfg.get("envs_per_worker", 16)),
         int(env_cfg.get("max_steps", 400)), action_of(env_cfg), None, env_kwargs(env_cfg),

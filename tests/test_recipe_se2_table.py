@@ -409,3 +409,8 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
     k7 = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "continuous", "both",
                          expert="lattice", names=names, head="mixture", components=7)
     assert "--head mixture --components 7 --train-kind both" in k7
+    offsets = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both",
+                              expert="lattice", start_offsets=[2, 3, 4])
+    assert "--frames 1000 --start-offsets 2 3 4 --train-kind both" in offsets
+    assert "env.start_offsets=[2,3,4]" in se2_table.run_overrides(
+        "lstm", 0, 3000, "primitives", tmp_path, start_offsets=[2, 3, 4])

@@ -98,3 +98,20 @@ def test_env_expert_picks_the_teacher_whose_labels_the_workers_write(expert):
         assert torch.equal(a["expert_primitive"], b["expert_primitive"]), t
         a = env.step(a.set("action", actions[t]))["next"]
         b = ref.step(b.set("action", actions[t]))["next"]
+
+
+def test_start_offsets_repeat_each_training_map_at_each_offset():
+    import dataclasses
+
+    import se2_utils
+
+    base = se2_utils.training_maps({"train_kind": "cul_de_sac"})
+    mixed = se2_utils.training_maps({"train_kind": "cul_de_sac", "start_offsets": [2, 4]})
+    assert mixed == [dataclasses.replace(m, start_offset=o) for m in base for o in (2, 4)]
+    assert {m.start_offset for m in base} == {3}
+    env = se2_utils.make_env({"train_kind": "cul_de_sac", "start_offsets": [2, 4],
+                              "envs_per_worker": 2, "max_steps": 50})()
+    assert env.base_env.maps == mixed
+    for bad in ([], [0], "3", [2, 1.5]):
+        with pytest.raises(se2_utils.ConfigError, match="start_offsets"):
+            se2_utils.check_env({"start_offsets": bad})

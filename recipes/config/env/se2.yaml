@@ -25,3 +25,5 @@ w_max: 1.5707963267948966  # rad/s (pi / 2), omega in [-w_max, w_max]
 robot_radius: 0.25       # m, the disc robot
 goal_radius: 0.5         # m
 start_heading: goal      # goal | random
+start_offsets: null      # training maps only: null (the maps' own start, 3 cells before the
+                         # obstacle) | a list, e.g. [2, 3, 4]: each map once per offset
