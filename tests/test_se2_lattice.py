@@ -409,14 +409,14 @@ def test_a_search_that_found_no_path_is_remembered_and_given_as_no_path():
     st = t._state
     pose = np.array([[1.5, 2.5, 0.0], [1.5, 2.5, 0.0]])
     st["has_plan"][0], st["failed"][0] = False, True  # env 0's search found no path
-    t._remember_plans(np.array([0]), pose)
+    t._remember_plans(np.array([0]), [t._search_key(0, pose)])
     assert st["memo"][t._search_key(0, pose)] == se2_lattice._NO_PLAN
     st["occ"][1] = st["occ"][0]
     st["pending"][:] = [False, True]
     st["has_plan"][1], st["failed"][1], st["failed_pose"][1] = True, False, 0.0
     reused = t.num_reused_plans.clone()
-    left = t._reuse_plans(pose)
-    assert left.tolist() == []
+    left, keys = t._reuse_plans(pose)
+    assert left.tolist() == [] and keys == []
     assert not st["has_plan"][1] and st["failed"][1]
     assert st["failed_pose"][1].tolist() == [1.5, 2.5, 0.0]
     assert (t.num_reused_plans - reused).tolist() == [0, 1]

@@ -76,11 +76,12 @@ whose inputs (known map, pose, goal, extent) an earlier search had from a memo o
 runs the others, and reads each label off its plan. The search's buffers (node pool, open
 list, closed set of bins) are shared by the searches of a thread, which run one after the
 other, and grow on demand. With ``threads > 1`` the mapping's chunks and the searches are
-shared out among that many threads, each with its own buffers: the labels are the same. Before a search, two
-tables of the known map make its collision check cheap without changing its answer: a
-summed-area table of the obstacles, so that a primitive whose points' bounding box (plus
-the radius) holds no blocked cell is passed at once, and each cell's 3 x 3 mask of blocked
-neighbours, so that the disc test reads only the cells that are blocked.
+shared out among that many threads, each with its own buffers: the labels are the same.
+Before a search, two tables of the known map make its collision check cheap without
+changing its answer: a summed-area table of the obstacles, so that a primitive whose
+points' bounding box (plus the radius) holds no blocked cell is passed at once, and each
+cell's 3 x 3 mask of blocked neighbours, so that the disc test reads only the cells that
+are blocked.
 """
 
 from __future__ import annotations
@@ -832,10 +833,10 @@ class SE2LatticeExpert(_ExpertTransform):
             float32; a different primitive lands ``>= 0.1`` m or 22.5° away by default).
         plan_capacity: the most steps of a plan stored per env (``None``: the number of
             cells of the largest map; a longer plan is searched again when it runs out).
-        threads: envs labelled at once, ``>= 1``. With more than one, the batch is cut into
-            chunks that that many threads take in turn (the compiled loop releases the
-            GIL), each with its own search buffers: the labels are the same as with one
-            thread, env for env. Leave it at 1 where every core already runs a process
+        threads: threads that label at once, ``>= 1``. With more than one, the batch's
+            mapping is cut into chunks and its searches are shared out, which that many
+            threads take in turn (the compiled loops release the GIL), each with its own
+            search buffers: the labels are the same as with one thread, env for env. Leave it at 1 where every core already runs a process
             (DAgger's workers); use the cores of an otherwise idle machine with more.
 
     Reads ``"lidar"`` ``[B, K]``, ``"pose"`` ``[B, 3]`` and ``"goal"`` ``[B, 2]``; writes
@@ -1018,11 +1019,11 @@ class SE2LatticeExpert(_ExpertTransform):
                   lambda k, lo, hi: self._map_range(lo, hi, k, lidar, pose, reset, active))
         # 2. a search whose inputs (known map, pose, goal, extent) an earlier search had
         # gets that search's result; the others search, one env per task
-        envs = self._reuse_plans(pose)
+        envs, keys = self._reuse_plans(pose)
         if len(envs):
             tasks = [(envs,)] if threads == 1 else [(envs[i:i + 1],) for i in range(len(envs))]
             self._run(threads, tasks, lambda k, part: self._search_envs(part, k, pose, reset))
-            self._remember_plans(envs, pose)
+            self._remember_plans(envs, keys)
         # 3. the label: the plan's next primitive
         st["primitive"][active], st["action"][active], st["reachable"][active] = _plan_labels(
             st, active, st["lattice"].vw)
@@ -1056,16 +1057,18 @@ class SE2LatticeExpert(_ExpertTransform):
         return b"".join((st["occ"][b].tobytes(), pose[b].tobytes(), st["goal"][b].tobytes(),
                          st["extent"][b].tobytes()))
 
-    def _reuse_plans(self, pose: np.ndarray) -> np.ndarray:
+    def _reuse_plans(self, pose: np.ndarray) -> tuple[np.ndarray, list[bytes]]:
         """Give each pending env the result of an earlier search from the same known map,
         pose, goal and extent (the search would find it again); return the envs left to
-        search ``[S]`` int64."""
+        search ``[S]`` int64 and their memo keys."""
         st = self._state
-        memo, left = st["memo"], []
+        memo, left, keys = st["memo"], [], []
         for b in np.flatnonzero(st["pending"]).tolist():
-            plan = memo.get(self._search_key(b, pose))
+            key = self._search_key(b, pose)
+            plan = memo.get(key)
             if plan is None:
                 left.append(b)
+                keys.append(key)
                 continue
             st["reused"][b] += 1
             if plan is _NO_PLAN:
@@ -1078,15 +1081,16 @@ class SE2LatticeExpert(_ExpertTransform):
             st["plan_pose"][b, :end + 1] = poses
             st["plan_len"][b], st["plan_full"][b], st["plan_idx"][b] = end, full, 0
             st["has_plan"][b], st["failed"][b] = True, False
-        return np.array(left, np.int64)
+        return np.array(left, np.int64), keys
 
-    def _remember_plans(self, envs: np.ndarray, pose: np.ndarray) -> None:
-        """Keep the searches' results of ``envs`` (the memo starts afresh when full)."""
+    def _remember_plans(self, envs: np.ndarray, keys: list[bytes]) -> None:
+        """Keep the searches' results of ``envs`` under their ``keys`` (the memo starts
+        afresh when full)."""
         st = self._state
         memo = st["memo"]
         if len(memo) + len(envs) > _MEMO_SIZE:
             memo.clear()
-        for b in envs.tolist():
+        for b, key in zip(envs.tolist(), keys):
             if len(memo) >= _MEMO_SIZE:
                 break
             if st["has_plan"][b]:
@@ -1095,7 +1099,7 @@ class SE2LatticeExpert(_ExpertTransform):
                         bool(st["plan_full"][b]))
             else:
                 plan = _NO_PLAN
-            memo[self._search_key(b, pose)] = plan
+            memo[key] = plan
 
     def _map_range(self, lo: int, hi: int, k: int, lidar: np.ndarray, pose: np.ndarray,
                    reset: np.ndarray, active: np.ndarray) -> None:
