@@ -95,20 +95,23 @@ def check_expert(expert: str) -> str:
 def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   train_kind: str = "cul_de_sac", expert: str = "pursuit",
                   head: str = "gaussian", components: int | None = None,
-                  start_offsets: list[int] | None = None) -> list[str]:
+                  start_offsets: list[int] | None = None,
+                  window: int | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
     ``gaussian`` or ``mixture``; ``components``: the mixture's K, ``env.components``, when
-    given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), a
-    short budget, beta 1 -> 0 over the first half,
-    validation on every 4th training map, evaluation on the interp cul-de-sacs."""
+    given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), the
+    truncated-BPTT ``window`` (``collector.window``, when given), a short budget, beta
+    1 -> 0 over the first half, validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
     if head != "gaussian" and action != "continuous":
         raise ValueError(f"head {head!r} is a continuous head: it needs action 'continuous'")
     if components is not None and head != "mixture":
         raise ValueError(f"components (the mixture's K) needs head 'mixture', got {head!r}")
+    if window is not None and window < 1:
+        raise ValueError(f"window (collector.window) must be >= 1, got {window}")
     return [
         "env=se2",
         f"env.action={action}",
@@ -123,6 +126,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         f"env.seed={seed}",
         f"model.arch={arch}",
         f"collector.total_frames={frames}",
+        *([f"collector.window={window}"] if window is not None else []),
         f"loss.beta.frames={frames // 2}",
         "optim.lr=2e-3",
         "optim.decay=null",  # constant, as the committed results/se2_* runs trained
@@ -137,10 +141,10 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
          expert: str = "pursuit", head: str = "gaussian", components: int | None = None,
-         start_offsets: list[int] | None = None) -> None:
+         start_offsets: list[int] | None = None, window: int | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
            *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components,
-                          start_offsets)]
+                          start_offsets, window)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -432,7 +436,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
           train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
           head: str = "gaussian", components: int | None = None,
-          start_offsets: list[int] | None = None) -> str:
+          start_offsets: list[int] | None = None, window: int | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -451,6 +455,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"{'' if head == 'gaussian' else ' --head ' + head}"
         f"{'' if components is None else ' --components ' + str(components)}"
         f"{' --start-offsets ' + ' '.join(map(str, start_offsets)) if start_offsets else ''}"
+        f"{'' if window is None else ' --window ' + str(window)}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -732,6 +737,9 @@ def main(argv: list[str] | None = None) -> None:
                              "mixture: the issue's continuous targets")
     parser.add_argument("--start-offsets", type=int, nargs="+", default=None,
                         help="each training map once per start offset (env.start_offsets)")
+    parser.add_argument("--window", type=int, default=None,
+                        help="the truncated-BPTT window, steps per learner per update "
+                             "(collector.window; default the config's 5)")
     parser.add_argument("--components", type=int, default=None,
                         help="--head mixture: the mixture's K (env.components; default the "
                              "config's)")
@@ -786,6 +794,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--head {args.head} is a continuous head: add --action continuous")
     if args.components is not None and (args.head != "mixture" or args.components < 1):
         parser.error(f"--components must be >= 1 and needs --head mixture, got {args.components}")
+    if args.window is not None and args.window < 1:
+        parser.error(f"--window must be >= 1, got {args.window}")
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
@@ -794,7 +804,7 @@ def main(argv: list[str] | None = None) -> None:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
-                         args.head, args.components, args.start_offsets)
+                         args.head, args.components, args.start_offsets, args.window)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -812,7 +822,8 @@ def main(argv: list[str] | None = None) -> None:
                 if (run_dir / "eval_interp.json").is_file():
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
-                 args.sampled, args.expert, sets, args.head, args.components, args.start_offsets)
+                 args.sampled, args.expert, sets, args.head, args.components, args.start_offsets,
+                 args.window)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

@@ -414,3 +414,12 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
     assert "--frames 1000 --start-offsets 2 3 4 --train-kind both" in offsets
     assert "env.start_offsets=[2,3,4]" in se2_table.run_overrides(
         "lstm", 0, 3000, "primitives", tmp_path, start_offsets=[2, 3, 4])
+    windowed = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both",
+                               expert="lattice", window=20)
+    assert "--frames 1000 --window 20 --train-kind both" in windowed
+    overrides = se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, window=20)
+    assert "collector.window=20" in overrides
+    assert not any(o.startswith("collector.window") for o in se2_table.run_overrides(
+        "lstm", 0, 3000, "primitives", tmp_path))
+    with pytest.raises(ValueError, match="window"):
+        se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, window=0)
