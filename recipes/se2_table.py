@@ -71,7 +71,7 @@ ARCHS = ("ff", "lstm", "dnc")
 #: ``pursuit`` stays the default, so that the committed tables regenerate as they were.
 EXPERTS = ("pursuit", "lattice")
 #: ``--head``: the continuous policy's head (``env.continuous_head``; docs/se2.md).
-HEADS = ("gaussian", "mixture")
+HEADS = ("gaussian", "mixture", "anchored")
 START, END = "<!-- se2-table:start -->", "<!-- se2-table:end -->"
 
 
@@ -473,7 +473,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
     others = [name for name in names if name != "interp_cul_de_sac"]
     if not others:
         return text
-    parts = [sets_table(out, archs, seeds, names, MIXTURE_TARGETS if head == "mixture" else None),
+    parts = [sets_table(out, archs, seeds, names, MIXTURE_TARGETS if head in ("mixture", "anchored") else None),
              f"Each set in detail. {SET_TITLES['interp_cul_de_sac']} (the runs' own "
              f"evaluation):", text]
     for name in others:
@@ -734,7 +734,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--action", default="primitives", choices=["primitives", "continuous"])
     parser.add_argument("--head", default="gaussian", choices=list(HEADS),
                         help="--action continuous: the policy's head (env.continuous_head); "
-                             "mixture: the issue's continuous targets")
+                             "mixture, anchored: the issue's continuous targets")
     parser.add_argument("--start-offsets", type=int, nargs="+", default=None,
                         help="each training map once per start offset (env.start_offsets)")
     parser.add_argument("--window", type=int, default=None,

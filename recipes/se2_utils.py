@@ -45,7 +45,8 @@ EXPERTS = {"pursuit": SE2Expert, "lattice": SE2LatticeExpert}
 CONTINUOUS_OBJECTIVES = ("gaussian_nll", "mse")
 #: ``loss.continuous`` per ``env.continuous_head``; ``null`` takes the first, the head's
 #: own negative log-likelihood.
-HEAD_OBJECTIVES = {"gaussian": CONTINUOUS_OBJECTIVES, "mixture": ("mixture_nll",)}
+HEAD_OBJECTIVES = {"gaussian": CONTINUOUS_OBJECTIVES, "mixture": ("mixture_nll",),
+                   "anchored": ("anchored_nll", "mixture_nll")}
 #: The ``env`` keys passed to ``SE2NavEnv`` as they are.
 ENV_KEYS = ("dt", "v_max", "w_max", "robot_radius", "goal_radius", "start_heading")
 
@@ -64,8 +65,8 @@ def action_of(env_cfg: Mapping[str, Any]) -> str:
 
 
 def continuous_head_of(env_cfg: Mapping[str, Any]) -> str:
-    """``env.continuous_head``, checked: ``"gaussian"`` (default) or ``"mixture"`` (the
-    ``(v, ω)`` head of ``env.action=continuous``)."""
+    """``env.continuous_head``, checked: ``"gaussian"`` (default), ``"mixture"`` or
+    ``"anchored"`` (the ``(v, ω)`` head of ``env.action=continuous``)."""
     return check_choice("env.continuous_head", env_cfg.get("continuous_head", "gaussian"),
                         CONTINUOUS_HEADS)
 
@@ -161,7 +162,9 @@ def policy_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
     Primitives: ``num_actions`` = the number of primitives (a categorical head).
     Continuous: a 2-d ``(v, ω)`` head on the env's box ``[0, v_max] x [−w_max, w_max]``:
     one Gaussian, or with ``env.continuous_head=mixture`` a mixture of ``env.components``
-    Gaussians (default 5).
+    Gaussians (default 5), or with ``env.continuous_head=anchored`` one Gaussian component
+    per motion primitive, each anchored at the primitive's ``(v, ω)`` (the env's own
+    float32 values, so a mean on its anchor is the primitive exactly).
 
     >>> policy_kwargs({"action": "continuous", "continuous_head": "mixture", "components": 3})[
     ...     "components"]
@@ -181,6 +184,9 @@ def policy_kwargs(env_cfg: Mapping[str, Any]) -> dict[str, Any]:
     if continuous_head_of(env_cfg) == "mixture":
         kwargs["continuous_head"] = "mixture"
         kwargs["components"] = int(env_cfg.get("components") or MIXTURE_COMPONENTS)
+    elif continuous_head_of(env_cfg) == "anchored":
+        kwargs["continuous_head"] = "anchored"
+        kwargs["anchors"] = probe.primitives.tolist()
     return kwargs
 
 

@@ -268,7 +268,7 @@ def test_every_arch_takes_the_mixture_head_and_the_config_rebuilds_it(arch):
 
 
 def test_bad_head_settings_and_a_mismatched_objective_are_refused():
-    with pytest.raises(ValueError, match=r"continuous_head must be one of \('gaussian', 'mixture'\), got 'gmm'"):
+    with pytest.raises(ValueError, match=r"continuous_head must be one of \('gaussian', 'mixture', 'anchored'\), got 'gmm'"):
         make_policy("ff", num_actions=2, action="continuous", continuous_head="gmm")
     with pytest.raises(ValueError, match=r"continuous_head='mixture' is for action='continuous', got action='discrete'"):
         make_policy("ff", continuous_head="mixture")

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+from tensordict import TensorDict
 
 from memnav_rl.trainers import load_checkpoint, load_policy
 
@@ -154,12 +156,14 @@ def test_the_l2_settings_reach_the_loss_and_the_optimizer(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("action", ["primitives", "continuous"])
-def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action):
+@pytest.mark.parametrize("action, head", [("primitives", None), ("continuous", None),
+                                          ("continuous", "anchored")])
+def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action, head):
     import json
 
     cmd = [
         sys.executable, str(RECIPE), "env=se2", f"env.action={action}", "model.arch=lstm",
+        *([f"env.continuous_head={head}", "env.expert=lattice"] if head else []),
         "collector.mode=single", "collector.total_frames=400", "env.envs_per_worker=8",
         "env.val_stride=20", "env.eval_kind=cul_de_sac", "logger.validate_every=200",
         "logger.progress_bar=false", f"logger.log_dir={tmp_path}", "logger.exp_name=se2",
@@ -179,5 +183,19 @@ def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action
     if action == "continuous":
         assert policy.config["action"] == "continuous" and policy.config["num_actions"] == 2
         assert policy.config["action_high"] == pytest.approx([1.0, 1.5707963])
+        assert policy.continuous_head == (head or "gaussian")
+        if head == "anchored":
+            # trained by anchored_nll on the lattice expert's (v, omega), which are the
+            # primitives bit for bit: the residuals got no gradient, so the greedy action
+            # is a primitive exactly, whatever the observation
+            from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+            primitives = torch.tensor(policy.config["anchors"])
+            assert len(primitives) == 7
+            td = TensorDict({"observation": torch.randn(32, 146),
+                             "is_init": torch.ones(32, 1, dtype=torch.bool)}, [32])
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                greedy = policy(td)["action"]
+            assert bool((greedy[:, None] == primitives).all(-1).any(-1).all()), greedy
     else:
         assert "action" not in policy.config and policy.config["num_actions"] == 7

@@ -414,6 +414,12 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
     assert "--frames 1000 --start-offsets 2 3 4 --train-kind both" in offsets
     assert "env.start_offsets=[2,3,4]" in se2_table.run_overrides(
         "lstm", 0, 3000, "primitives", tmp_path, start_offsets=[2, 3, 4])
+    anchored = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "continuous", "both",
+                               expert="lattice", names=names, head="anchored")
+    assert "--head anchored --train-kind both" in anchored
+    assert "LSTM on the interp parallel walls (≥ 90 % mean over seeds): met: 95.0 %." in anchored
+    assert "env.continuous_head=anchored" in se2_table.run_overrides(
+        "lstm", 0, 3000, "continuous", tmp_path, head="anchored")
     windowed = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both",
                                expert="lattice", window=20)
     assert "--frames 1000 --window 20 --train-kind both" in windowed

@@ -38,7 +38,7 @@ def test_the_mixture_head_is_a_config_key_with_its_own_objective():
     assert "continuous_head" not in se2_utils.policy_kwargs({"action": "continuous"})
     assert se2_utils.loss_kwargs({"action": "continuous", "continuous_head": "gaussian"},
                                  {"continuous": None}) == {"objective": "gaussian_nll"}
-    with pytest.raises(ValueError, match=r"env.continuous_head must be one of \('gaussian', 'mixture'\), got 'gmm'"):
+    with pytest.raises(ValueError, match=r"env.continuous_head must be one of \('gaussian', 'mixture', 'anchored'\), got 'gmm'"):
         se2_utils.check_env({"continuous_head": "gmm"})
     with pytest.raises(ValueError, match=r"env.components must be an int >= 1, got 0"):
         se2_utils.check_env({"components": 0})
@@ -46,6 +46,32 @@ def test_the_mixture_head_is_a_config_key_with_its_own_objective():
                                          r"with env.continuous_head='mixture', got 'mse'"):
         se2_utils.loss_kwargs(mixture, {"continuous": "mse"})
     se2_utils.check_env({"action": "continuous", **mixture})
+
+
+def test_the_anchored_head_is_anchored_at_the_env_s_own_primitives():
+    import torch
+
+    from memnav_rl.envs import MapSpec, SE2NavEnv
+    from memnav_rl.modules import make_policy
+    from memnav_rl.objectives import DAggerLoss
+
+    anchored = {"action": "continuous", "continuous_head": "anchored", "v_max": 0.8}
+    kw = se2_utils.policy_kwargs(anchored)
+    env = SE2NavEnv([MapSpec("cul_de_sac", 2, 0)], batch_size=[1], v_max=0.8)
+    # the env's float32 (v, omega) table, value for value: a mean on its anchor is the
+    # primitive itself once the env reads the action back as float32
+    assert torch.equal(torch.tensor(kw["anchors"], dtype=torch.float32), env.primitives)
+    assert "components" not in kw
+    policy = make_policy("lstm", hidden=8, **kw)
+    assert policy.continuous_head == "anchored" and policy.config["anchors"] == kw["anchors"]
+    assert se2_utils.loss_kwargs(anchored, {}) == {"objective": "anchored_nll"}
+    assert se2_utils.loss_kwargs(anchored, {"continuous": "mixture_nll"}) == {
+        "objective": "mixture_nll"}
+    DAggerLoss(policy, **se2_utils.loss_kwargs(anchored, {}))
+    with pytest.raises(ValueError, match=r"loss.continuous must be one of \('anchored_nll', "
+                                         r"'mixture_nll'\) or null with env.continuous_head="
+                                         r"'anchored', got 'gaussian_nll'"):
+        se2_utils.loss_kwargs(anchored, {"continuous": "gaussian_nll"})
 
 
 def test_maps_filter_by_kind_and_stride_and_the_env_uses_them():

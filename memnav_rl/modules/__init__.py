@@ -18,9 +18,11 @@ from memnav_rl.modules.lstm import LSTMCore
 from memnav_rl.modules.memory import DNCMemory
 from memnav_rl.modules.mixture import (
     MIXTURE_COMPONENTS,
+    AnchoredMixtureHead,
     ClampedMixture,
     MixtureHead,
     mixture_log_prob,
+    residual_bounds,
 )
 from memnav_rl.modules.policies import (
     ACTION_HEADS,
@@ -44,6 +46,7 @@ __all__ = [
     "CONTINUOUS_HEADS",
     "MIXTURE_COMPONENTS",
     "WINDOW_STATE_KEY",
+    "AnchoredMixtureHead",
     "ClampedMixture",
     "ClampedNormal",
     "DNCMemory",
@@ -59,6 +62,7 @@ __all__ = [
     "make_policy",
     "mixture_log_prob",
     "recurrent_state_keys",
+    "residual_bounds",
     "unpack_window_state",
     "window_state_layout",
 ]

@@ -22,6 +22,30 @@ component, not the mixture mean, which would average the modes again; a sampled 
 (``RANDOM``) draws a component ``k ~ π``, then ``a ~ N(loc_k, scale_k²)``, clipped to the
 box. :func:`mixture_log_prob` is ``log p(a)``, by a log-sum-exp over the components; the
 DAgger loss's ``objective="mixture_nll"`` is its negative.
+
+:class:`AnchoredMixtureHead` is the same mixture with one component per given action
+(``anchors`` ``[K, A]``, e.g. the SE(2) env's seven motion primitives): component ``k``'s
+mean is ``anchor_k`` plus a bounded, state-dependent residual,
+
+    loc_k = anchor_k + bound · tanh(R_k f + c_k),
+
+with ``R`` and ``c`` zero at initialisation, so every mean starts exactly on its anchor.
+``bound`` ``[A]`` is, in each dimension, half the smallest gap between two anchors'
+different coordinates there (:func:`residual_bounds`), so no mean can reach another
+anchor: the components cannot trade places. The categorical over the components is then
+a classifier over the anchors, and the residual moves a mean off its anchor only as far
+as the labels pull it.
+
+Its objective, :func:`anchored_log_prob`, does not leave the component latent: a label's
+component is its nearest anchor ``k*`` (in half-ranges of the box), and the term is
+``log π_k* + log N(a; loc_k*, scale_k*²)``, the log-likelihood of the pair (component,
+action), a lower bound on :func:`mixture_log_prob`. Each label then moves only its own
+component's mean, and a label that is an anchor itself (``SE2LatticeExpert``'s
+``"expert_action"``, a primitive's ``(v, ω)``) leaves that mean on the anchor exactly:
+the residual's gradient is zero there. Under the latent mixture's likelihood every label
+also pulls, by its small responsibility, on the other components' means; an adaptive
+optimiser such as Adam scales those small, consistent pulls up, and the means drift off
+their anchors (docs/se2.md, "The continuous head, trained").
 """
 
 from __future__ import annotations
@@ -35,11 +59,15 @@ __all__ = [
     "LOG_STD_MAX",
     "LOG_STD_MIN",
     "MIXTURE_COMPONENTS",
+    "AnchoredMixtureHead",
     "ClampedMixture",
     "MixtureHead",
+    "anchored_log_prob",
     "diagonal_gaussian_nll",
     "greedy_component_mean",
     "mixture_log_prob",
+    "nearest_anchor",
+    "residual_bounds",
 ]
 
 MIXTURE_COMPONENTS = 5
@@ -104,6 +132,59 @@ def mixture_log_prob(
     log_weights = torch.log_softmax(logits, dim=-1)
     log_density = -diagonal_gaussian_nll(value.unsqueeze(-2), loc, scale)  # [*B, K]
     return torch.logsumexp(log_weights + log_density, dim=-1)
+
+
+def nearest_anchor(
+    value: torch.Tensor, anchors: torch.Tensor, half_range: torch.Tensor
+) -> torch.Tensor:
+    """The index of the anchor nearest ``value``, in Euclidean distance measured in
+    half-ranges of the box (so that ``v`` and ``ω`` weigh alike); ties go to the lowest
+    index.
+
+    Args:
+        value: ``[*B, A]``. anchors: ``[K, A]``. half_range: ``[A]`` (> 0).
+
+    Returns:
+        ``[*B]`` int64.
+
+    >>> nearest_anchor(torch.tensor([[0.9, 0.1], [0.5, 0.5]]),
+    ...                torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.ones(2))
+    tensor([0, 0])
+    """
+    gap = (value.unsqueeze(-2) - anchors) / half_range  # [*B, K, A]
+    return gap.pow(2).sum(-1).argmin(-1)
+
+
+def anchored_log_prob(
+    logits: torch.Tensor,
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    value: torch.Tensor,
+    anchors: torch.Tensor,
+    half_range: torch.Tensor,
+) -> torch.Tensor:
+    """``log π_k* + log N(value; loc_k*, diag(scale_k*²))``, ``k*`` the
+    :func:`nearest_anchor` of ``value`` (module doc): the log-likelihood of the component
+    and the action together, ``<= mixture_log_prob(logits, loc, scale, value)``.
+
+    Args:
+        logits: ``[*B, K]``. loc, scale: ``[*B, K, A]`` (``scale > 0``).
+        value: ``[*B, A]``. anchors: ``[K, A]``. half_range: ``[A]``.
+
+    Returns:
+        ``[*B]``, nats.
+
+    >>> lp = anchored_log_prob(torch.zeros(2), torch.tensor([[0.0], [1.0]]), torch.ones(2, 1),
+    ...                        torch.zeros(1), torch.tensor([[0.0], [1.0]]), torch.ones(1))
+    >>> round(float(lp), 4) == round(math.log(0.5) - 0.5 * math.log(2 * math.pi), 4)
+    True
+    """
+    k = nearest_anchor(value, anchors, half_range)  # [*B]
+    log_weight = torch.log_softmax(logits, dim=-1).gather(-1, k.unsqueeze(-1)).squeeze(-1)
+    index = k[..., None, None].expand(*loc.shape[:-2], 1, loc.shape[-1])
+    own_loc = loc.gather(-2, index).squeeze(-2)
+    own_scale = scale.expand_as(loc).gather(-2, index).squeeze(-2)
+    return log_weight - diagonal_gaussian_nll(value, own_loc, own_scale)
 
 
 def greedy_component_mean(logits: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
@@ -190,6 +271,23 @@ class ClampedMixture(torch.distributions.MixtureSameFamily):
         return mixture_log_prob(self.logits, self.loc, self.scale, value)
 
 
+def _log_std_layer(hidden: int, width: int) -> nn.Linear:
+    """The linear map of the features to ``width`` raw log-std values, whose bias starts
+    the squashed log-std (:func:`_bounded_scale`) at ``_LOG_STD_INIT``."""
+    layer = nn.Linear(hidden, width)
+    with torch.no_grad():
+        fraction = (_LOG_STD_INIT - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
+        layer.bias.fill_(math.log(fraction / (1.0 - fraction)))
+    return layer
+
+
+def _bounded_scale(raw: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
+    """``half · exp(log_std)``, with ``log_std`` the sigmoid of ``raw`` mapped onto
+    ``[LOG_STD_MIN, LOG_STD_MAX]``; ``raw`` ``[*S, A]``, ``half_range`` ``[A]``."""
+    log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * torch.sigmoid(raw)
+    return half_range * log_std.exp()
+
+
 class MixtureHead(nn.Module):
     """``features [*B, H] -> (logits [*B, K], loc [*B, K, A], scale [*B, K, A])`` on a box.
 
@@ -212,15 +310,13 @@ class MixtureHead(nn.Module):
         width = self.components * self.action_dim
         self.logits = nn.Linear(hidden, self.components)
         self.loc = nn.Linear(hidden, width)
-        self.log_std = nn.Linear(hidden, width)
+        # log_std starts near _LOG_STD_INIT (exactly there for zero features).
+        self.log_std = _log_std_layer(hidden, width)
         with torch.no_grad():
             # Spread the components' initial means over the box: with nn.Linear's small
             # default bias they would start on top of one another, and components that
             # start alike get alike gradients and stay alike.
             self.loc.bias.uniform_(-1.0, 1.0)
-            # log_std starts near _LOG_STD_INIT (exactly there for zero features).
-            fraction = (_LOG_STD_INIT - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
-            self.log_std.bias.fill_(math.log(fraction / (1.0 - fraction)))
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
 
@@ -229,6 +325,92 @@ class MixtureHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         shape = (*features.shape[:-1], self.components, self.action_dim)
         loc = self.center + self.half_range * torch.tanh(self.loc(features).reshape(shape))
-        unit = torch.sigmoid(self.log_std(features).reshape(shape))
-        log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * unit
-        return self.logits(features), loc, self.half_range * log_std.exp()
+        scale = _bounded_scale(self.log_std(features).reshape(shape), self.half_range)
+        return self.logits(features), loc, scale
+
+
+def residual_bounds(anchors: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
+    """``[A]``: in each dimension, half the smallest gap between two different anchor
+    coordinates, or ``half_range`` there where all anchors share one coordinate.
+
+    A mean within this bound of its own anchor stays at least half a gap from every other
+    anchor, which differs from its own by at least a full gap in some dimension (a
+    saturated ``tanh`` can put it on the midpoint, no further).
+
+    Args:
+        anchors: ``[K, A]``. half_range: ``[A]``.
+
+    >>> residual_bounds(torch.tensor([[1.0, 0.0], [1.0, 0.5], [0.0, -1.0]]), torch.ones(2))
+    tensor([0.5000, 0.2500])
+    """
+    bounds = half_range.clone().to(anchors.dtype)
+    for d in range(anchors.shape[1]):
+        values = torch.unique(anchors[:, d])  # sorted
+        if values.numel() > 1:
+            bounds[d] = (values[1:] - values[:-1]).min() / 2
+    return bounds
+
+
+class AnchoredMixtureHead(nn.Module):
+    """``features [*B, H] -> (logits [*B, K], loc [*B, K, A], scale [*B, K, A])``, one
+    component per anchor (module doc).
+
+    ``loc_k = anchor_k + bound · tanh(R_k f + c_k)``, with ``R``, ``c`` zero at
+    initialisation (every mean starts exactly on its anchor) and ``bound`` the
+    :func:`residual_bounds` of the anchors; the logits and the scales as
+    :class:`MixtureHead`'s. A mean may leave the box near an anchor on its edge (the
+    straight primitive's ``v = v_max``); :class:`ClampedMixture` clips the action.
+
+    Args:
+        hidden: ``H``.
+        anchors: ``[K, A]``, each inside ``[low, high]``.
+        low, high: ``[A]`` float tensors, ``high > low``.
+
+    Raises:
+        ValueError: for anchors that are not ``[K, A]`` (``K >= 1``), not finite, outside
+            the box, or repeated.
+
+    >>> head = AnchoredMixtureHead(8, torch.tensor([[1.0, 0.0], [0.0, 1.0]]),
+    ...                            torch.tensor([0.0, -1.0]), torch.ones(2))
+    >>> logits, loc, scale = head(torch.randn(4, 8))
+    >>> loc[0].tolist()  # exactly the anchors before any training
+    [[1.0, 0.0], [0.0, 1.0]]
+    """
+
+    def __init__(self, hidden: int, anchors: torch.Tensor, low: torch.Tensor,
+                 high: torch.Tensor) -> None:
+        super().__init__()
+        anchors = torch.as_tensor(anchors, dtype=torch.float32)
+        if anchors.ndim != 2 or anchors.shape[0] < 1 or anchors.shape[1] != low.numel():
+            raise ValueError(
+                f"anchors must be [K, A] with K >= 1 and A = {low.numel()} (the action's "
+                f"dimension), got shape {list(anchors.shape)}"
+            )
+        outside = ~torch.isfinite(anchors).all(-1) | (anchors < low).any(-1) | (anchors > high).any(-1)
+        if bool(outside.any()):
+            raise ValueError(
+                f"anchors must lie inside the action box [{low.tolist()}, {high.tolist()}], "
+                f"got {anchors[outside].tolist()} (rows {outside.nonzero().flatten().tolist()})"
+            )
+        if torch.unique(anchors, dim=0).shape[0] != anchors.shape[0]:
+            raise ValueError(f"anchors must be distinct, got {anchors.tolist()}")
+        self.components, self.action_dim = int(anchors.shape[0]), int(anchors.shape[1])
+        width = self.components * self.action_dim
+        self.logits = nn.Linear(hidden, self.components)
+        self.residual = nn.Linear(hidden, width)
+        self.log_std = _log_std_layer(hidden, width)
+        with torch.no_grad():
+            self.residual.weight.zero_()
+            self.residual.bias.zero_()
+        self.register_buffer("anchors", anchors.clone())
+        self.register_buffer("half_range", (high - low) / 2)
+        self.register_buffer("bound", residual_bounds(anchors, self.half_range))
+
+    def forward(
+        self, features: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        shape = (*features.shape[:-1], self.components, self.action_dim)
+        offset = torch.tanh(self.residual(features).reshape(shape))
+        loc = self.anchors + self.bound * offset
+        scale = _bounded_scale(self.log_std(features).reshape(shape), self.half_range)
+        return self.logits(features), loc, scale

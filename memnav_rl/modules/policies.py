@@ -53,6 +53,11 @@ SE(2) robot of ``memnav_rl.envs.SE2NavEnv``):
   component's ``loc`` under ``DETERMINISTIC`` and, under ``RANDOM``, a component drawn
   from ``softmax(logits)`` and then a draw of its Gaussian, clipped to the box
   (:class:`~memnav_rl.modules.mixture.ClampedMixture`).
+- ``"continuous"`` with ``continuous_head="anchored"``: the same mixture with one component
+  per given action (``anchors`` ``[K, A]``, e.g. an env's motion primitives), each mean its
+  anchor plus a bounded residual that starts at zero
+  (:class:`~memnav_rl.modules.mixture.AnchoredMixtureHead`): a categorical over the anchors
+  with a Gaussian residual each, same keys and distribution as the mixture's.
 """
 
 from __future__ import annotations
@@ -83,15 +88,23 @@ from memnav_rl.modules.gru import GRU_KEYS, GRUCore
 from memnav_rl.modules.lru import LRUModule
 from memnav_rl.modules.lstm import LSTM_KEYS, LSTMCore
 from memnav_rl.modules.memory import _positive_int
-from memnav_rl.modules.mixture import MIXTURE_COMPONENTS, ClampedMixture, MixtureHead
+from memnav_rl.modules.mixture import (
+    MIXTURE_COMPONENTS,
+    AnchoredMixtureHead,
+    ClampedMixture,
+    MixtureHead,
+)
 from memnav_rl.modules.transformer import WindowTransformerModule
 
 ACTION_HEADS: tuple[str, ...] = ("discrete", "continuous")
 """The accepted ``action`` values of :func:`make_policy` (module doc, "Action heads")."""
 
-CONTINUOUS_HEADS: tuple[str, ...] = ("gaussian", "mixture")
+CONTINUOUS_HEADS: tuple[str, ...] = ("gaussian", "mixture", "anchored")
 """The accepted ``continuous_head`` values of :func:`make_policy` for ``action="continuous"``:
-one diagonal Gaussian, or a mixture of ``components`` of them (module doc, "Action heads")."""
+one diagonal Gaussian, a mixture of ``components`` of them, or a mixture with one component
+per anchor (module doc, "Action heads")."""
+
+_MIXTURE_HEADS = ("mixture", "anchored")  # heads whose distribution is a ClampedMixture
 
 LOG_STD_INIT = -1.0
 """Initial ``log_std`` of the continuous head: ``scale`` starts at ``e^-1 ≈ 0.37`` of each
@@ -351,7 +364,8 @@ class MemoryPolicy(ProbabilisticActor):
 
     With ``action="continuous"`` it is a :class:`ClampedNormal` actor over ``"loc"`` and
     ``"scale"`` instead, with a ``Bounded`` spec on ``[action_low, action_high]``; with
-    ``continuous_head="mixture"`` too, a :class:`~memnav_rl.modules.mixture.ClampedMixture`
+    ``continuous_head="mixture"`` or ``"anchored"`` too, a
+    :class:`~memnav_rl.modules.mixture.ClampedMixture`
     actor over ``"logits"``, ``"loc"`` and ``"scale"`` (:attr:`continuous_head` says which;
     ``None`` for a discrete policy).
     Built by :func:`make_policy`; ``config`` holds the keyword arguments that rebuild it
@@ -394,7 +408,7 @@ class MemoryPolicy(ProbabilisticActor):
         continuous_head: str | None = None,
     ) -> None:
         extra = {} if log_prob_key is None else {"log_prob_key": log_prob_key}
-        if action == "continuous" and continuous_head == "mixture":
+        if action == "continuous" and continuous_head in _MIXTURE_HEADS:
             low, high = action_box
             head = {
                 "in_keys": {"logits": logits_key, "loc": loc_key, "scale": scale_key},
@@ -679,6 +693,7 @@ def make_policy(
     scale_key: NestedKey = SCALE_KEY,
     continuous_head: str = "gaussian",
     components: int | None = None,
+    anchors: Any = None,
     **memory_kwargs: Any,
 ) -> MemoryPolicy:
     """Build one of the paper's policies as a TorchRL actor.
@@ -698,7 +713,7 @@ def make_policy(
         observation_key: the input, ``[*B, obs_dim]`` (default ``"observation"``).
         features_key: the last upstream layer Ψ, ``[*B, H]`` (default ``"features"``).
         logits_key: the readout, ``[*B, num_actions]`` (default ``"logits"``); with
-            ``continuous_head="mixture"``, the component logits ``[*B, K]``.
+            ``continuous_head="mixture"`` or ``"anchored"``, the component logits ``[*B, K]``.
         action_key: the action, ``[*B]`` int64 (default ``"action"``).
         log_prob_key: where ``return_log_prob`` writes (default ``"<action_key>_log_prob"``,
             ``"action_log_prob"``: the key TorchRL's PPO losses read by default).
@@ -721,11 +736,16 @@ def make_policy(
             ``SE2NavEnv``'s spec. Refused with ``action="discrete"``.
         loc_key, scale_key: where the continuous head writes (``"loc"``, ``"scale"``).
         continuous_head: with ``action="continuous"``, one of :data:`CONTINUOUS_HEADS`:
-            ``"gaussian"`` (default: ``"loc"``, ``"scale"`` ``[*B, A]``) or ``"mixture"``
-            (``logits_key`` ``[*B, K]``, ``"loc"``, ``"scale"`` ``[*B, K, A]``; module doc).
+            ``"gaussian"`` (default: ``"loc"``, ``"scale"`` ``[*B, A]``), ``"mixture"``
+            (``logits_key`` ``[*B, K]``, ``"loc"``, ``"scale"`` ``[*B, K, A]``; module doc)
+            or ``"anchored"`` (the same keys, one component per anchor).
         components: the mixture's ``K`` (default
             :data:`~memnav_rl.modules.mixture.MIXTURE_COMPONENTS`, 5); only with
             ``continuous_head="mixture"``.
+        anchors: ``continuous_head="anchored"`` only (and required there): ``K``
+            actions of ``A`` floats each, inside the box, one component's anchor each
+            (e.g. ``SE2NavEnv(...).primitives.tolist()``); each mean stays within the
+            :func:`~memnav_rl.modules.mixture.residual_bounds` of its anchor.
         **memory_kwargs: for the DNC archs: ``memory_size`` (N, 128), ``word_size``
             (W, 32), ``num_reads`` (R, 2), ``detach_memory`` (True) and, for ``"dnc_reg"``,
             ``l2_lambda`` (0.1). For ``"transformer"``: ``context`` (K, 32), ``num_layers``
@@ -772,7 +792,7 @@ def make_policy(
             f"continuous_head must be one of {CONTINUOUS_HEADS}, got {continuous_head!r}"
         )
     mixture = action == "continuous" and continuous_head == "mixture"
-    if continuous_head != "gaussian" and not mixture:
+    if continuous_head != "gaussian" and action != "continuous":
         raise ValueError(
             f"continuous_head={continuous_head!r} is for action='continuous', got action={action!r}"
         )
@@ -780,6 +800,17 @@ def make_policy(
         raise ValueError(
             f"components is the mixture's K, for continuous_head='mixture'; got "
             f"components={components!r} with action={action!r}, continuous_head={continuous_head!r}"
+        )
+    anchored = action == "continuous" and continuous_head == "anchored"
+    if not anchored and anchors is not None:
+        raise ValueError(
+            f"anchors are for continuous_head='anchored'; got anchors={anchors!r} with "
+            f"action={action!r}, continuous_head={continuous_head!r}"
+        )
+    if anchored and anchors is None:
+        raise ValueError(
+            "continuous_head='anchored' needs anchors: K actions of num_actions floats each "
+            "(e.g. an SE2NavEnv's primitives.tolist())"
         )
     if mixture:
         components = _positive_int(
@@ -827,6 +858,15 @@ def make_policy(
         config.update(action=action, action_low=box[0].tolist(), action_high=box[1].tolist())
         if mixture:
             config.update(continuous_head=continuous_head, components=components)
+        if anchored:
+            try:
+                anchor_rows = torch.as_tensor(anchors, dtype=torch.float32)
+            except (TypeError, ValueError, RuntimeError) as err:
+                raise ValueError(
+                    f"anchors must be K actions of {num_actions} floats each, got {anchors!r}"
+                ) from err
+            head_module = AnchoredMixtureHead(hidden, anchor_rows, *box)
+            config.update(continuous_head=continuous_head, anchors=anchor_rows.tolist())
     config.update({k: v for k, v in keys.items() if v != _KEY_DEFAULTS[k]})
     config.update(memory_kwargs)
 
@@ -843,7 +883,7 @@ def make_policy(
         if action == "continuous"
         else {}
     )
-    if action == "discrete" or mixture:  # the mixture's logits are over its components
+    if action == "discrete" or mixture or anchored:  # a mixture's logits: its components
         head_keys["logits_key"] = logits_k
     _check_distinct_keys(
         {
@@ -871,9 +911,9 @@ def make_policy(
     }
 
     first = _ObservationLayer(obs_dim, hidden, obs_k)
-    if mixture:
+    if mixture or anchored:
         readout = TensorDictModule(
-            MixtureHead(hidden, components, *box),
+            head_module if anchored else MixtureHead(hidden, components, *box),
             [feat_k],
             [logits_k, keys["loc_key"], keys["scale_key"]],
         )

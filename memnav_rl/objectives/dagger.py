@@ -54,6 +54,18 @@ each of the expert's modes (drive at ``v_max``, turn in place at ``v = 0``) inst
 between them; with ``K = 1`` it is exactly the Gaussian NLL above. Its ``"accuracy"`` and
 ``"action_error"`` are those of the greedy action, the most probable component's mean.
 
+With ``objective="anchored_nll"`` the policy's head is an
+:class:`~memnav_rl.modules.mixture.AnchoredMixtureHead` (``continuous_head="anchored"``:
+one component per anchor, e.g. per SE(2) motion primitive), and the label's component is
+not latent but its nearest anchor ``k*``:
+
+    nll_t = -log softmax(logits)_k* - log N(a; loc_k*, diag(scale_k*^2))
+
+(:func:`~memnav_rl.modules.mixture.anchored_log_prob`): the cross-entropy of the anchors'
+classifier plus the Gaussian NLL of the residual, an upper bound on the mixture's NLL.
+A label on an anchor leaves that component's mean on it (the module's doc says why the
+latent mixture's does not). The loss reads the anchors from the policy's head.
+
 The objective is named, not inferred from the policy, as for the other objectives: the
 loss reads tensordict keys and works with any module that writes them (a bare
 ``TensorDictModule`` as in the example below), and a mixture's ``"loc"`` ``[*B, T, K, A]``
@@ -75,6 +87,8 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from memnav_rl.modules.mixture import (
+    AnchoredMixtureHead,
+    anchored_log_prob,
     diagonal_gaussian_nll,
     greedy_component_mean,
     mixture_log_prob,
@@ -84,10 +98,11 @@ from memnav_rl.modules.window_state import unpack_window_state, window_state_lay
 __all__ = ["DAGGER_OBJECTIVES", "L2_NORMS", "DAggerLoss"]
 
 _REDUCTIONS = ("window", "step")
-DAGGER_OBJECTIVES = ("cross_entropy", "gaussian_nll", "mse", "mixture_nll")
+DAGGER_OBJECTIVES = ("cross_entropy", "gaussian_nll", "mse", "mixture_nll", "anchored_nll")
 """The per-step terms of :class:`DAggerLoss`: the paper's cross-entropy over discrete
-actions, and the Gaussian NLL, mean squared error or Gaussian-mixture NLL over continuous
-ones (module doc)."""
+actions, and the Gaussian NLL, mean squared error, Gaussian-mixture NLL or anchored
+mixture NLL over continuous ones (module doc)."""
+_MIXTURE_OBJECTIVES = ("mixture_nll", "anchored_nll")  # over a mixture's [K] components
 L2_NORMS = ("sum", "half_sum", "mean")
 """How the L2 penalty over the group Θ is normalised (the paper does not say):
 ``"sum"`` λ·Σθ², ``"half_sum"`` ½λ·Σθ², ``"mean"`` λ·Σθ²/|Θ| (the mean over the group's
@@ -111,7 +126,8 @@ class DAggerLoss(LossModule):
 
     With ``objective="gaussian_nll"`` or ``"mse"`` the target is a continuous action and
     the policy's ``"loc"`` (and ``"scale"``) replace the logits; with ``"mixture_nll"``
-    the logits are a mixture's component logits, beside its ``"loc"`` and ``"scale"``
+    the logits are a mixture's component logits, beside its ``"loc"`` and ``"scale"``;
+    ``"anchored_nll"`` is over the same keys, for a policy with an anchored head
     (module doc).
 
     Args:
@@ -119,8 +135,10 @@ class DAggerLoss(LossModule):
             (recurrent policies must honour :func:`torchrl.modules.set_recurrent_mode`,
             which this loss switches on); for the continuous objectives ``"loc"``
             ``[*B, T, A]`` and, for ``"gaussian_nll"``, ``"scale"`` ``[*B, T, A]`` (> 0);
-            for ``"mixture_nll"`` ``"logits"`` ``[*B, T, K]``, ``"loc"`` and ``"scale"``
-            ``[*B, T, K, A]``.
+            for ``"mixture_nll"`` and ``"anchored_nll"`` ``"logits"`` ``[*B, T, K]``,
+            ``"loc"`` and ``"scale"`` ``[*B, T, K, A]``; for ``"anchored_nll"`` it holds
+            one :class:`~memnav_rl.modules.mixture.AnchoredMixtureHead`, whose anchors
+            the loss reads.
 
     Keyword Args:
         l2_lambda: ``lambda`` of the L2 penalty. ``None`` (default) takes the policy's own
@@ -140,11 +158,12 @@ class DAggerLoss(LossModule):
             the learners — the leading batch dimensions) or ``"step"`` (mean over valid
             steps).
         objective: one of :data:`DAGGER_OBJECTIVES`: ``"cross_entropy"`` (default, integer
-            labels ``[*B, T]``), ``"gaussian_nll"``, ``"mse"`` or ``"mixture_nll"`` (float
-            labels ``[*B, T, A]``, e.g. the SE(2) expert's ``(v, ω)``).
+            labels ``[*B, T]``), ``"gaussian_nll"``, ``"mse"``, ``"mixture_nll"`` or
+            ``"anchored_nll"`` (float labels ``[*B, T, A]``, e.g. the SE(2) expert's
+            ``(v, ω)``).
         accuracy_tolerance: continuous objectives only: a step counts as correct for
             ``"accuracy"`` when ``|loc_i - a_i| <= tol_i`` in every dimension ``i`` (for
-            ``"mixture_nll"``, ``loc`` of the most probable component); a
+            the mixtures, ``loc`` of the most probable component); a
             float or one per dimension, in the action's units (default 0.1: 0.1 m/s and
             0.1 rad/s for the SE(2) robot).
 
@@ -219,6 +238,17 @@ class DAggerLoss(LossModule):
         if objective not in DAGGER_OBJECTIVES:
             raise ValueError(f"objective must be one of {DAGGER_OBJECTIVES}, got {objective!r}")
         self.objective = objective
+        self._anchored_head: tuple[AnchoredMixtureHead, ...] = ()  # a tuple: not a submodule
+        if objective == "anchored_nll":
+            heads = [m for m in policy.modules() if isinstance(m, AnchoredMixtureHead)] if (
+                isinstance(policy, nn.Module)) else []
+            if len(heads) != 1:
+                raise ValueError(
+                    f"objective='anchored_nll' needs a policy with one AnchoredMixtureHead "
+                    f"(make_policy(..., action='continuous', continuous_head='anchored', "
+                    f"anchors=...)), found {len(heads)}"
+                )
+            self._anchored_head = (heads[0],)
         self.accuracy_tolerance = _check_tolerance(accuracy_tolerance)
         if l2_norm not in L2_NORMS:
             raise ValueError(f"l2_norm must be one of {L2_NORMS}, got {l2_norm!r}")
@@ -312,8 +342,8 @@ class DAggerLoss(LossModule):
         value = work.get(key, default=None)
         if value is None:
             head = (
-                "action='continuous', continuous_head='mixture'"
-                if self.objective == "mixture_nll"
+                "action='continuous', continuous_head='mixture' or 'anchored'"
+                if self.objective in _MIXTURE_OBJECTIVES
                 else "action='continuous'"
             )
             raise KeyError(
@@ -328,13 +358,13 @@ class DAggerLoss(LossModule):
         """Per-step loss ``[*B, T]``, per-step correctness and the summed absolute error of
         the policy's point action (``loc``; the greedy component's ``loc`` for a mixture)."""
         loc = self._required(work, "loc")
-        if self.objective == "mixture_nll":
+        if self.objective in _MIXTURE_OBJECTIVES:
             logits = self._required(work, "logits")
             components = logits.shape[-1] if logits.ndim else 0
             expected = (*target.shape[:-1], components, target.shape[-1])
             if logits.shape[:-1] != target.shape[:-1] or loc.shape != expected:
                 raise ValueError(
-                    f"objective='mixture_nll' needs {self.tensor_keys.logits!r} [*B, T, K] and "
+                    f"objective={self.objective!r} needs {self.tensor_keys.logits!r} [*B, T, K] and "
                     f"{self.tensor_keys.loc!r} [*B, T, K, A] for {self.tensor_keys.expert_action!r} "
                     f"of shape {tuple(target.shape)}, got {tuple(logits.shape)} and "
                     f"{tuple(loc.shape)} (a single Gaussian's loc goes with 'gaussian_nll')"
@@ -359,9 +389,18 @@ class DAggerLoss(LossModule):
         elif self.objective == "gaussian_nll":
             scale = self._required(work, "scale").expand_as(loc)
             per_step = diagonal_gaussian_nll(safe, loc, scale)
-        else:
+        elif self.objective == "mixture_nll":
             scale = self._required(work, "scale").expand_as(loc)
             per_step = -mixture_log_prob(logits, loc, scale, safe)
+        else:
+            scale = self._required(work, "scale").expand_as(loc)
+            head = self._anchored_head[0]
+            if head.components != logits.shape[-1]:
+                raise ValueError(
+                    f"objective='anchored_nll': the policy's anchored head has {head.components} "
+                    f"anchors, but {self.tensor_keys.logits!r} has {logits.shape[-1]} components"
+                )
+            per_step = -anchored_log_prob(logits, loc, scale, safe, head.anchors, head.half_range)
         with torch.no_grad():
             diff = point - safe
             tol = torch.as_tensor(self.accuracy_tolerance, dtype=loc.dtype, device=loc.device)

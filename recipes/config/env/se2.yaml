@@ -6,7 +6,9 @@ action: primitives       # primitives: Categorical(7) motion primitives, cross-e
                          # continuous: (v, omega) in a Bounded box, loss.continuous objective
 continuous_head: gaussian  # env.action=continuous: gaussian (one N(loc, scale^2), the mean can
                          # fall between the expert's modes) | mixture (components Gaussians,
-                         # greedy = the most probable one's mean; loss mixture_nll)
+                         # greedy = the most probable one's mean; loss mixture_nll) |
+                         # anchored (one component per primitive, its mean the primitive's
+                         # (v, omega) plus a residual that starts at 0; loss mixture_nll)
 components: 5            # the mixture's K (continuous_head=mixture only)
 expert: pursuit          # the teacher of training: pursuit (SE2Expert, pure pursuit along the
                          # A* path) | lattice (SE2LatticeExpert, plans in the primitives)
