@@ -17,6 +17,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memnav_rl.modules import make_policy
 from memnav_rl.modules.mixture import (
+    ANCHORED_LOG_STD_MIN,
+    LOG_STD_MIN,
     AnchoredMixtureHead,
     anchored_log_prob,
     diagonal_gaussian_nll,
@@ -62,6 +64,19 @@ def test_means_start_on_their_anchors_and_never_reach_another(seed):
         differ = anchors[k] != anchors[j]
         other = (loc[:, k] - anchors[j]).abs()[:, differ]
         assert bool((other >= head.bound[differ]).any(-1).all())
+
+
+def test_scales_start_at_the_mixture_s_and_floor_at_the_anchored_bound():
+    low, high = torch.tensor(LOW), torch.tensor(HIGH)
+    half = (high - low) / 2
+    head = AnchoredMixtureHead(8, torch.tensor(ANCHORS), low, high)
+    with torch.no_grad():
+        _, _, start = head(torch.zeros(3, 8))
+        torch.testing.assert_close(start, (half * math.exp(-1.0)).expand(3, 4, 2))
+        head.log_std.bias.fill_(-60.0)
+        _, _, floor = head(torch.zeros(3, 8))
+    torch.testing.assert_close(floor, (half * math.exp(ANCHORED_LOG_STD_MIN)).expand(3, 4, 2))
+    assert ANCHORED_LOG_STD_MIN < LOG_STD_MIN
 
 
 def test_a_single_shared_coordinate_gets_the_whole_half_range():
