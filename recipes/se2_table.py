@@ -96,13 +96,14 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   train_kind: str = "cul_de_sac", expert: str = "pursuit",
                   head: str = "gaussian", components: int | None = None,
                   start_offsets: list[int] | None = None,
-                  window: int | None = None) -> list[str]:
+                  window: int | None = None, noise: float | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
     ``gaussian`` or ``mixture``; ``components``: the mixture's K, ``env.components``, when
     given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), the
-    truncated-BPTT ``window`` (``collector.window``, when given), a short budget, beta
+    truncated-BPTT ``window`` (``collector.window``, when given), the acting policy's
+    ``noise`` (``loss.noise``, when given), a short budget, beta
     1 -> 0 over the first half, validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
@@ -112,6 +113,8 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         raise ValueError(f"components (the mixture's K) needs head 'mixture', got {head!r}")
     if window is not None and window < 1:
         raise ValueError(f"window (collector.window) must be >= 1, got {window}")
+    if noise is not None and not 0 <= noise <= 1:
+        raise ValueError(f"noise (loss.noise) must be in [0, 1], got {noise}")
     return [
         "env=se2",
         f"env.action={action}",
@@ -128,6 +131,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         f"collector.total_frames={frames}",
         *([f"collector.window={window}"] if window is not None else []),
         f"loss.beta.frames={frames // 2}",
+        *([f"loss.noise={noise}"] if noise is not None else []),
         "optim.lr=2e-3",
         "optim.decay=null",  # constant, as the committed results/se2_* runs trained
         f"logger.validate_every={frames // 2}",
@@ -141,10 +145,11 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
          expert: str = "pursuit", head: str = "gaussian", components: int | None = None,
-         start_offsets: list[int] | None = None, window: int | None = None) -> None:
+         start_offsets: list[int] | None = None, window: int | None = None,
+         noise: float | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
            *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components,
-                          start_offsets, window)]
+                          start_offsets, window, noise)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -436,7 +441,8 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
           train_kind: str = "cul_de_sac", draws: int = 0, expert: str = "pursuit",
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
           head: str = "gaussian", components: int | None = None,
-          start_offsets: list[int] | None = None, window: int | None = None) -> str:
+          start_offsets: list[int] | None = None, window: int | None = None,
+          noise: float | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -456,6 +462,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"{'' if components is None else ' --components ' + str(components)}"
         f"{' --start-offsets ' + ' '.join(map(str, start_offsets)) if start_offsets else ''}"
         f"{'' if window is None else ' --window ' + str(window)}"
+        f"{'' if noise is None else ' --noise ' + str(noise)}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -740,6 +747,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=int, default=None,
                         help="the truncated-BPTT window, steps per learner per update "
                              "(collector.window; default the config's 5)")
+    parser.add_argument("--noise", type=float, default=None,
+                        help="the probability per step that the acting action is a uniform "
+                             "random one (loss.noise; default the config's 0)")
     parser.add_argument("--components", type=int, default=None,
                         help="--head mixture: the mixture's K (env.components; default the "
                              "config's)")
@@ -796,6 +806,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--components must be >= 1 and needs --head mixture, got {args.components}")
     if args.window is not None and args.window < 1:
         parser.error(f"--window must be >= 1, got {args.window}")
+    if args.noise is not None and not 0 <= args.noise <= 1:
+        parser.error(f"--noise must be in [0, 1], got {args.noise}")
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
@@ -804,7 +816,7 @@ def main(argv: list[str] | None = None) -> None:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
-                         args.head, args.components, args.start_offsets, args.window)
+                         args.head, args.components, args.start_offsets, args.window, args.noise)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -823,7 +835,7 @@ def main(argv: list[str] | None = None) -> None:
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
                  args.sampled, args.expert, sets, args.head, args.components, args.start_offsets,
-                 args.window)
+                 args.window, args.noise)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

@@ -162,6 +162,9 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         check_int("loss.beta.frames", beta.get("frames", 1))
     elif beta is not None and not 0 <= check_number("loss.beta", beta, positive=False) <= 1:
         raise ConfigError("loss.beta", beta, "a number in [0, 1] or {start, end, frames}")
+    noise = loss.get("noise")
+    if noise is not None and not 0 <= check_number("loss.noise", noise, positive=False) <= 1:
+        raise ConfigError("loss.noise", noise, "a number in [0, 1] (or null: no noise)")
     check_choice("logger.backend", logger.get("backend", "csv") or "", LOGGERS)
     for key in ("log_every", "validate_every"):
         if key in logger:

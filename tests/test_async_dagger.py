@@ -597,3 +597,20 @@ def test_greedy_validation_closes_an_open_env_once():
     val.close()
     val.close()
     assert env.is_closed and env.base_env.closes == 1
+
+
+@pytest.mark.parametrize("mode", ["single", "sync"])
+def test_noise_reaches_the_acting_policy_wherever_it_runs(mode):
+    # noise 1: every acting action is a random one, the expert's (beta 1) included, also in
+    # the worker processes of mode="sync", which receive the acting copy whole
+    trainer = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode=mode, num_workers=1, frames_per_batch=20,
+        total_frames=40, beta=1.0, noise=1.0, progress_bar=False,
+    )
+    with trainer:
+        batches = [batch for batch in trainer.collect()]
+    assert batches and all(bool(b["noise_acted"].all()) for b in batches)
+    assert not any(bool(b["expert_acted"].any()) for b in batches)
+    with pytest.raises(ValueError, match="noise must lie in"):
+        AsyncDAgger(_ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+                    total_frames=40, noise=-0.1, progress_bar=False)

@@ -108,3 +108,61 @@ def test_the_version_stamp_is_int64_and_a_continuous_expert_keeps_the_policy_dty
     assert out["action"].dtype == torch.float32
     assert out["action"].tolist() == expert.tolist()
     assert out["policy_version"].dtype == torch.int64 and out["expert_acted"].all()
+
+
+def test_noise_replaces_the_acting_action_exactly_where_its_draw_falls():
+    from torchrl.data import Categorical
+
+    spec = Categorical(7)
+    mix = ExpertMixing(_constant_policy(0), beta=0.5, noise=0.25, action_spec=spec)
+    td = TensorDict({"observation": torch.zeros(256, 3), "expert_action": torch.full((256,), 1)}, [256])
+    torch.manual_seed(11)
+    out = mix(td)
+    torch.manual_seed(11)  # the same draws, in the same order: beta's, noise's, the actions
+    take = torch.rand(256) < 0.5
+    swap = torch.rand(256) < 0.25
+    random = spec.rand((256,))
+    expected = torch.where(swap, random, take.long())
+    assert torch.equal(out["action"], expected) and torch.equal(out["noise_acted"], swap)
+    assert torch.equal(out["expert_acted"], take & ~swap)  # a swapped step is noise's
+    assert 40 < int(swap.sum()) < 90  # 64 expected: the draw is the documented one
+    assert {"beta", "noise", "version"} <= set(mix.state_dict())
+    assert mix.out_keys[-1] == "noise_acted"
+
+
+def test_noise_draws_from_the_policy_s_own_spec_continuous_ones_inside_the_box():
+    from memnav_rl.modules import make_policy
+
+    policy = make_policy("ff", obs_dim=3, num_actions=2, hidden=8, action="continuous",
+                         action_low=[0.0, -1.5], action_high=[1.0, 1.5])
+    mix = ExpertMixing(policy, noise=1.0)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        out = mix(TensorDict({"observation": torch.zeros(500, 3),
+                              "expert_action": torch.zeros(500, 2)}, [500]))
+    action = out["action"]
+    assert bool(out["noise_acted"].all()) and not out["expert_acted"].any()
+    assert bool(((action >= torch.tensor([0.0, -1.5])) & (action <= torch.tensor([1.0, 1.5]))).all())
+    # uniform on the box: each dimension's mean near the box's centre, and spread over it
+    assert action.mean(0).tolist() == pytest.approx([0.5, 0.0], abs=0.1)
+    assert float(action[:, 1].min()) < -1.3 and float(action[:, 1].max()) > 1.3
+    discrete = ExpertMixing(make_policy("ff", obs_dim=3, num_actions=7, hidden=8), noise=1.0)
+    torch.manual_seed(0)
+    picks = discrete(TensorDict({"observation": torch.zeros(700, 3),
+                                 "expert_action": torch.zeros(700, dtype=torch.long)}, [700]))["action"]
+    assert sorted(picks.unique().tolist()) == list(range(7))
+
+
+def test_bad_noise_is_refused_and_zero_noise_draws_nothing():
+    with pytest.raises(ValueError, match=r"noise must lie in \[0, 1\], got 1.5"):
+        ExpertMixing(_constant_policy(0), noise=1.5)
+    with pytest.raises(ValueError, match=r"noise=0\.1 needs an action spec"):
+        ExpertMixing(_constant_policy(0), noise=0.1)
+    mix = ExpertMixing(_constant_policy(0), beta=0.3)
+    td = TensorDict({"observation": torch.zeros(8, 3), "expert_action": torch.ones(8, dtype=torch.long)}, [8])
+    torch.manual_seed(2)
+    mix(td)
+    after = torch.rand(1)
+    torch.manual_seed(2)
+    torch.rand(8)  # beta's draw only
+    assert torch.equal(after, torch.rand(1)) and "noise_acted" not in mix.out_keys

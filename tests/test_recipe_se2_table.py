@@ -429,3 +429,10 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
         "lstm", 0, 3000, "primitives", tmp_path))
     with pytest.raises(ValueError, match="window"):
         se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, window=0)
+    noisy = se2_table.table(tmp_path, ["lstm"], [0, 1], 1000, "primitives", "both",
+                            expert="lattice", noise=0.1)
+    assert "--frames 1000 --noise 0.1 --train-kind both" in noisy
+    assert "loss.noise=0.1" in se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path,
+                                                       noise=0.1)
+    with pytest.raises(ValueError, match="noise"):
+        se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=1.5)

@@ -286,6 +286,9 @@ class AsyncDAgger:
         optimizer: defaults to ``RMSprop(policy.parameters(), lr=1e-4)`` (the paper).
         beta: expert share of the acting policy: a float or a callable ``frames -> beta``
             (e.g. :class:`LinearBeta`); ``0.0`` is the paper.
+        noise: probability per env and step that the acting action is replaced by a
+            uniform draw from the policy's action spec (:class:`ExpertMixing`; DART-style
+            noise injection); ``0.0`` (default) is the paper.
         max_grad_norm: clip the gradient norm to this value (``None``: no clipping).
         lr_schedule: a callable ``frames -> factor`` (e.g. :class:`LRDecay`): before each
             optimizer step every parameter group's learning rate is set to the rate it was
@@ -359,6 +362,7 @@ class AsyncDAgger:
         loss_module: DAggerLoss | None = None,
         optimizer: torch.optim.Optimizer | None = None,
         beta: float | Callable[[int], float] = 0.0,
+        noise: float = 0.0,
         max_grad_norm: float | None = None,
         lr_schedule: Callable[[int], float] | None = None,
         validator: Callable[[TensorDictModuleBase], Mapping[str, float]] | None = None,
@@ -465,7 +469,8 @@ class AsyncDAgger:
         # The acting copy is separate from the learner: the workers receive it whole.
         keys = getattr(self.loss_module, "tensor_keys", None)  # the label the loss fits
         self._learner_actor = ExpertMixing(
-            policy, beta=self._beta_now(), expert_key=getattr(keys, "expert_action", "expert_action")
+            policy, beta=self._beta_now(), noise=noise,
+            expert_key=getattr(keys, "expert_action", "expert_action"),
         )
         self.collector = None
         self._error_dir: str | None = None

@@ -5,6 +5,13 @@
 replaced by the expert's with probability ``beta`` per environment and step, stamped with
 the version of the weights that acted. ``beta = 0`` is the paper (the policy always acts;
 Algorithm 1 labels every visited state with the expert's action all the same).
+
+With ``noise > 0`` the acting action, whoever chose it, is replaced by a uniform draw
+from the action spec with that probability per environment and step: noise injected into
+the acting policy, as DART does into the supervisor's (Laskey et al. 2017, "DART: Noise
+Injection for Robust Imitation Learning"). The visited states then include the recoveries
+from actions neither the expert nor the policy would take, and each is labelled by the
+expert as any other.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Composite, TensorSpec
 
 __all__ = ["ExpertMixing", "LinearBeta"]
 
@@ -53,6 +61,24 @@ class LinearBeta:
         return f"LinearBeta(start={self.start}, end={self.end}, frames_to_end={self.frames_to_end})"
 
 
+def _check_noise(value: float) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
+        raise ValueError(f"noise must be a float in [0, 1], got {value!r}")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"noise must lie in [0, 1], got {value!r}")
+    return float(value)
+
+
+def _action_spec_of(policy: TensorDictModuleBase) -> TensorSpec | None:
+    """``policy.spec["action"]`` (a ProbabilisticActor's), or ``None``."""
+    spec = getattr(policy, "spec", None)
+    if spec is None:
+        return None
+    if isinstance(spec, Composite):
+        return spec.get("action", None) if "action" in spec.keys() else None
+    return spec
+
+
 def _check_beta(value: float, frames: int) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
         raise TypeError(f"the beta schedule returned {value!r} at frames={frames}; expected a float")
@@ -67,10 +93,17 @@ class ExpertMixing(TensorDictModuleBase):
     Runs ``policy`` (so its recurrent state advances every step), then, per environment
     and step, replaces ``"action"`` by ``"expert_action"`` (``expert_key``: e.g. the SE(2)
     expert's ``"expert_primitive"``) with probability ``beta``; a continuous action
-    ``[*B, A]`` is replaced whole. Writes
+    ``[*B, A]`` is replaced whole. With probability ``noise`` the action is then replaced
+    by ``action_spec.rand()`` (default: the policy's own ``spec["action"]``, as
+    ``make_policy``'s actors have; module doc). Writes
     ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
-    acted, and ``"expert_acted"`` ``[*B]`` bool. ``beta`` and ``version`` are buffers, so
-    they travel to the workers with the weights.
+    acted, ``"expert_acted"`` ``[*B]`` bool (the expert's action was taken) and, with
+    ``noise > 0``, ``"noise_acted"`` ``[*B]`` bool (a random action was). ``beta``,
+    ``noise`` and ``version`` are buffers, so they travel to the workers with the weights.
+
+    Raises:
+        ValueError: for ``beta`` or ``noise`` outside ``[0, 1]``, or ``noise > 0`` without
+            an action spec to draw from.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -85,18 +118,32 @@ class ExpertMixing(TensorDictModuleBase):
     """
 
     def __init__(
-        self, policy: TensorDictModuleBase, beta: float = 0.0, expert_key: Any = "expert_action"
+        self,
+        policy: TensorDictModuleBase,
+        beta: float = 0.0,
+        expert_key: Any = "expert_action",
+        noise: float = 0.0,
+        action_spec: TensorSpec | None = None,
     ) -> None:
         super().__init__()
         self.policy = policy
         self.expert_key = expert_key
         self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
+        self.register_buffer("noise", torch.tensor(_check_noise(noise)))
         self.register_buffer("version", torch.zeros((), dtype=torch.int64))
+        self.action_spec = action_spec if action_spec is not None else _action_spec_of(policy)
+        if float(self.noise) > 0 and self.action_spec is None:
+            raise ValueError(
+                f"noise={noise} needs an action spec to draw random actions from: pass "
+                "action_spec, or use a policy with spec['action'] (make_policy's actors)"
+            )
         in_keys = list(policy.in_keys)
         if expert_key not in in_keys:
             in_keys.append(expert_key)
         self.in_keys = in_keys
         self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
+        if float(self.noise) > 0:
+            self.out_keys.append("noise_acted")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.policy(tensordict)
@@ -111,6 +158,14 @@ class ExpertMixing(TensorDictModuleBase):
             tensordict.set("action", action)
         else:
             take = torch.zeros(batch, dtype=torch.bool, device=action.device)
+        noise = float(self.noise)
+        if noise > 0.0:  # no draws at 0: the acting policy stays what it was without noise
+            swap = torch.rand(batch, device=action.device) < noise
+            random = self.action_spec.rand(batch).to(device=action.device, dtype=action.dtype)
+            wide = swap.reshape(*batch, *([1] * (action.ndim - len(batch))))
+            tensordict.set("action", torch.where(wide, random, action))
+            take = take & ~swap
+            tensordict.set("noise_acted", swap)
         tensordict.set("expert_acted", take)
         tensordict.set("policy_version", self.version.expand(batch).clone())
         return tensordict

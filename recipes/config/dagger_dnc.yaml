@@ -44,11 +44,14 @@ loss:
   mask_unreachable: true
   reduction: window        # window: sum over each learner's j_max steps (Alg. 1) | step: mean
   continuous: null         # env=se2 env.action=continuous: null (the head's own NLL: gaussian_nll,
-                           # or mixture_nll for env.continuous_head=mixture) | gaussian_nll | mse
+                           # mixture_nll for env.continuous_head=mixture, anchored_nll for
+                           # anchored) | gaussian_nll | mse | mixture_nll (anchored)
   beta:                    # expert share of the acting policy, linear in frames
     start: 1.0             # the expert drives first, so episodes reach the U's far end
     end: 0.0               # ... then only the policy acts (the paper's beta = 0)
     frames: 100000
+  noise: 0.0               # probability per step that the acting action is a uniform random
+                           # one instead (DART-style noise injection; 0: the paper)
 
 logger:
   backend: csv             # csv | tensorboard | wandb | "" (none)
