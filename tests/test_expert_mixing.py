@@ -14,6 +14,16 @@ def _constant_policy(action: int):
     )
 
 
+def _next_draw_after(mix, batch, seed):
+    """The global generator's next draw after ``mix`` acted once on ``batch`` envs from
+    ``seed``: what the mixing consumed shows in it."""
+    td = TensorDict({"observation": torch.zeros(batch, 3),
+                     "expert_action": torch.ones(batch, dtype=torch.long)}, [batch])
+    torch.manual_seed(seed)
+    mix(td)
+    return torch.rand(1)
+
+
 def test_linear_beta_is_the_straight_line_then_flat_and_round_trips_its_repr():
     beta = LinearBeta(0.1, 0.9, 8)  # rising, too: the schedule is any line in [0, 1]
     assert [beta(f) for f in (0, 2, 4, 8, 80)] == pytest.approx([0.1, 0.3, 0.5, 0.9, 0.9])
@@ -89,11 +99,7 @@ def test_a_bool_or_a_string_beta_is_refused_as_a_type():
 def test_beta_zero_draws_no_random_number():
     """beta = 0 (the paper) leaves the random stream as a plain policy would: the mixture
     draws nothing, so a run with mixing off is the run without it."""
-    mix = ExpertMixing(_constant_policy(1), beta=0.0)
-    td = TensorDict({"observation": torch.zeros(6, 3), "expert_action": torch.zeros(6, dtype=torch.long)}, [6])
-    torch.manual_seed(3)
-    mix(td)
-    after = torch.rand(1)
+    after = _next_draw_after(ExpertMixing(_constant_policy(1), beta=0.0), 6, seed=3)
     torch.manual_seed(3)
     assert torch.equal(after, torch.rand(1))
 
@@ -159,10 +165,7 @@ def test_bad_noise_is_refused_and_zero_noise_draws_nothing():
     with pytest.raises(ValueError, match=r"noise=0\.1 needs an action spec"):
         ExpertMixing(_constant_policy(0), noise=0.1)
     mix = ExpertMixing(_constant_policy(0), beta=0.3)
-    td = TensorDict({"observation": torch.zeros(8, 3), "expert_action": torch.ones(8, dtype=torch.long)}, [8])
-    torch.manual_seed(2)
-    mix(td)
-    after = torch.rand(1)
+    after = _next_draw_after(mix, 8, seed=2)
     torch.manual_seed(2)
     torch.rand(8)  # beta's draw only
     assert torch.equal(after, torch.rand(1)) and "noise_acted" not in mix.out_keys
