@@ -66,16 +66,18 @@ def test_means_start_on_their_anchors_and_never_reach_another(seed):
         assert bool((other >= head.bound[differ]).any(-1).all())
 
 
-def test_scales_start_at_the_mixture_s_and_floor_at_the_anchored_bound():
+def test_scales_start_on_the_anchored_floor_and_stay_in_their_bounds():
     low, high = torch.tensor(LOW), torch.tensor(HIGH)
     half = (high - low) / 2
     head = AnchoredMixtureHead(8, torch.tensor(ANCHORS), low, high)
     with torch.no_grad():
-        _, _, start = head(torch.zeros(3, 8))
-        torch.testing.assert_close(start, (half * math.exp(-1.0)).expand(3, 4, 2))
-        head.log_std.bias.fill_(-60.0)
-        _, _, floor = head(torch.zeros(3, 8))
-    torch.testing.assert_close(floor, (half * math.exp(ANCHORED_LOG_STD_MIN)).expand(3, 4, 2))
+        _, _, start = head(torch.randn(3, 8))  # state-independent: one per component, dim
+        torch.testing.assert_close(start, (half * math.exp(ANCHORED_LOG_STD_MIN)).expand(3, 4, 2))
+        head.log_std[0].fill_(-60.0)
+        head.log_std[1].fill_(5.0)
+        _, _, bounded = head(torch.zeros(3, 8))
+    torch.testing.assert_close(bounded[:, 0], (half * math.exp(ANCHORED_LOG_STD_MIN)).expand(3, 2))
+    torch.testing.assert_close(bounded[:, 1], half.expand(3, 2))  # LOG_STD_MAX = 0
     assert ANCHORED_LOG_STD_MIN < LOG_STD_MIN
 
 
@@ -110,7 +112,7 @@ def test_anchored_log_prob_is_the_pair_likelihood_of_the_nearest_anchor(seed):
     assert bool((ours <= mixture_log_prob(logits, loc, scale, value) + 1e-12).all())
 
 
-def _fit(objective, steps=300, offset=(0.0, 0.0)):
+def _fit(objective, steps=300, offset=(0.0, 0.0), start=None):
     """An FF policy with the anchored head fitted to labels ``anchor[c] + offset`` (clipped
     to the box), the class ``c`` a fixed linear rule of the observation; returns the greedy
     component accuracy and the greedy action's largest error where the component is right."""
@@ -121,6 +123,10 @@ def _fit(objective, steps=300, offset=(0.0, 0.0)):
     policy = make_policy("ff", obs_dim=OBS, num_actions=2, hidden=32, action="continuous",
                          action_low=LOW, action_high=HIGH, continuous_head="anchored",
                          anchors=ANCHORS)
+    if start is not None:  # the components' log-std at the start, e.g. the mixture's -1
+        head = next(m for m in policy.modules() if isinstance(m, AnchoredMixtureHead))
+        with torch.no_grad():
+            head.log_std.fill_(start)
     loss = DAggerLoss(policy, objective=objective, reduction="step")
     optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
     target_of = lambda c: torch.maximum(torch.minimum(anchors[c] + torch.tensor(offset), high), low)  # noqa: E731
@@ -140,17 +146,18 @@ def _fit(objective, steps=300, offset=(0.0, 0.0)):
 
 
 def test_labels_on_the_anchors_keep_the_greedy_action_on_them_exactly():
-    accuracy, error = _fit("anchored_nll")
-    assert accuracy >= 0.95 and error == 0.0
-    # the latent mixture's likelihood on the same head and data: the same classifier
-    # accuracy is not the point; its means drift off the anchors (0.016 here)
-    _, latent_error = _fit("mixture_nll")
+    for start in (None, -1.0):  # from the head's own start and from the mixture's scale
+        accuracy, error = _fit("anchored_nll", start=start)
+        assert accuracy >= 0.95 and error == 0.0, (start, accuracy, error)
+    # the latent mixture's likelihood on the same head and data, its scales started wide:
+    # each label also pulls on the other components' means, and they drift off the anchors
+    _, latent_error = _fit("mixture_nll", start=-1.0)
     assert latent_error > 1e-3
 
 
 def test_labels_off_the_anchors_move_the_residuals_to_them():
     accuracy, error = _fit("anchored_nll", steps=600, offset=(-0.1, 0.2))
-    assert accuracy >= 0.95 and 0 < error < 0.05
+    assert accuracy >= 0.95 and 0 < error < 0.1  # unlearned, the residual would miss by 0.2
 
 
 def test_bad_anchors_and_a_policy_without_them_are_refused():

@@ -272,22 +272,20 @@ class ClampedMixture(torch.distributions.MixtureSameFamily):
         return mixture_log_prob(self.logits, self.loc, self.scale, value)
 
 
-def _log_std_layer(hidden: int, width: int, low: float = LOG_STD_MIN) -> nn.Linear:
+def _log_std_layer(hidden: int, width: int) -> nn.Linear:
     """The linear map of the features to ``width`` raw log-std values, whose bias starts
-    the squashed log-std (:func:`_bounded_scale`, floor ``low``) at ``_LOG_STD_INIT``."""
+    the squashed log-std (:func:`_bounded_scale`) at ``_LOG_STD_INIT``."""
     layer = nn.Linear(hidden, width)
     with torch.no_grad():
-        fraction = (_LOG_STD_INIT - low) / (LOG_STD_MAX - low)
+        fraction = (_LOG_STD_INIT - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
         layer.bias.fill_(math.log(fraction / (1.0 - fraction)))
     return layer
 
 
-def _bounded_scale(
-    raw: torch.Tensor, half_range: torch.Tensor, low: float = LOG_STD_MIN
-) -> torch.Tensor:
+def _bounded_scale(raw: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
     """``half · exp(log_std)``, with ``log_std`` the sigmoid of ``raw`` mapped onto
-    ``[low, LOG_STD_MAX]``; ``raw`` ``[*S, A]``, ``half_range`` ``[A]``."""
-    log_std = low + (LOG_STD_MAX - low) * torch.sigmoid(raw)
+    ``[LOG_STD_MIN, LOG_STD_MAX]``; ``raw`` ``[*S, A]``, ``half_range`` ``[A]``."""
+    log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * torch.sigmoid(raw)
     return half_range * log_std.exp()
 
 
@@ -333,15 +331,22 @@ class MixtureHead(nn.Module):
 
 
 ANCHORED_LOG_STD_MIN = -7.0
-"""Lower bound of an :class:`AnchoredMixtureHead` component's ``log_std`` (``scale >= e^-7
-≈ 0.0009`` half-ranges: 0.0005 m/s and 0.0014 rad/s on the SE(2) box). The free mixture
-needs its floor at ``LOG_STD_MIN`` (-3) because a latent component can win the
-responsibilities from one exactly repeated dimension alone; under ``"anchored_nll"`` the
-component is the label's nearest anchor, not latent, so that cannot happen. A low floor
-lets a sampled action stay as close to the primitive as the lattice expert's labels are:
-with the floor at -3 the sampled ``ω`` of a DAgger worker strays by 0.078 rad/s (one
-standard deviation), which turns the robot off the primitives' heading lattice within a
-few steps, and an LSTM of seed 0 reached 46 % of the interp cul-de-sacs (docs/se2.md)."""
+"""Lower bound, and start, of an :class:`AnchoredMixtureHead` component's ``log_std``
+(``scale >= e^-7 ≈ 0.0009`` half-ranges: 0.0005 m/s and 0.0014 rad/s on the SE(2) box).
+
+- *Why this low.* The free mixture needs its floor at ``LOG_STD_MIN`` (-3) because a
+  latent component can win the responsibilities from one exactly repeated dimension
+  alone; under ``"anchored_nll"`` the component is the label's nearest anchor, not latent,
+  so that cannot happen. A low floor keeps a sampled action as close to its primitive as
+  the lattice expert's labels are: with the floor at -3 the sampled ``ω`` of a DAgger
+  worker strays by 0.078 rad/s (one standard deviation), which turns the robot off the
+  primitives' heading lattice within a few steps.
+- *Why it starts there.* A label on its anchor pulls the scale toward the floor. Started
+  at the mixture's e^-1, that pull takes about as many Adam steps as a 300,000-frame run
+  has, with the sampled actions off the primitives meanwhile; and under a state-dependent
+  scale it also steered the features, so that an LSTM of seed 0 trained by DAgger ended
+  with near-uniform logits (0 % of the interp cul-de-sacs, docs/se2.md). A label off its
+  anchor pulls the scale up from the floor instead, at the optimiser's pace."""
 
 
 def residual_bounds(anchors: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
@@ -372,9 +377,14 @@ class AnchoredMixtureHead(nn.Module):
 
     ``loc_k = anchor_k + bound · tanh(R_k f + c_k)``, with ``R``, ``c`` zero at
     initialisation (every mean starts exactly on its anchor) and ``bound`` the
-    :func:`residual_bounds` of the anchors; the logits as :class:`MixtureHead`'s, the
-    scales too but with ``log_std`` in ``[ANCHORED_LOG_STD_MIN, LOG_STD_MAX]``. A mean may leave the box near an anchor on its edge (the
+:func:`residual_bounds` of the anchors; the logits as :class:`MixtureHead`'s; the
+    scales ``half · exp(log_std_k)``, one learned ``log_std`` per component and dimension
+    (state-independent, as the Gaussian head's), clamped to
+    ``[ANCHORED_LOG_STD_MIN, LOG_STD_MAX]`` and starting on the floor. A mean may leave the box near an anchor on its edge (the
     straight primitive's ``v = v_max``); :class:`ClampedMixture` clips the action.
+
+    The residuals are a linear map of the features *detached*: only the logits' gradient
+    reaches the layers below, so the classifier over the anchors owns the features.
 
     Args:
         hidden: ``H``.
@@ -413,7 +423,8 @@ class AnchoredMixtureHead(nn.Module):
         width = self.components * self.action_dim
         self.logits = nn.Linear(hidden, self.components)
         self.residual = nn.Linear(hidden, width)
-        self.log_std = _log_std_layer(hidden, width, ANCHORED_LOG_STD_MIN)
+        self.log_std = nn.Parameter(torch.full((self.components, self.action_dim),
+                                               ANCHORED_LOG_STD_MIN))
         with torch.no_grad():
             self.residual.weight.zero_()
             self.residual.bias.zero_()
@@ -425,9 +436,10 @@ class AnchoredMixtureHead(nn.Module):
         self, features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         shape = (*features.shape[:-1], self.components, self.action_dim)
-        offset = torch.tanh(self.residual(features).reshape(shape))
+        # the residuals are read off the features but do not shape them: the classifier's
+        # cross-entropy alone does (class doc)
+        offset = torch.tanh(self.residual(features.detach()).reshape(shape))
         loc = self.anchors + self.bound * offset
-        scale = _bounded_scale(
-            self.log_std(features).reshape(shape), self.half_range, ANCHORED_LOG_STD_MIN
-        )
+        log_std = self.log_std.clamp(ANCHORED_LOG_STD_MIN, LOG_STD_MAX)
+        scale = (self.half_range * log_std.exp()).expand(shape)
         return self.logits(features), loc, scale
