@@ -186,16 +186,15 @@ def test_tiny_se2_run_trains_evaluates_and_writes_the_se2_table(tmp_path, action
         assert policy.continuous_head == (head or "gaussian")
         if head == "anchored":
             # trained by anchored_nll on the lattice expert's (v, omega), which are the
-            # primitives bit for bit: the residuals got no gradient, so the greedy action
-            # is a primitive exactly, whatever the observation
-            from torchrl.envs.utils import ExplorationType, set_exploration_type
+            # env's primitives bit for bit: the residuals got no gradient, so every
+            # component's mean is still its primitive exactly, whatever the observation
+            from memnav_rl.envs import MapSpec, SE2NavEnv
 
-            primitives = torch.tensor(policy.config["anchors"])
-            assert len(primitives) == 7
+            primitives = SE2NavEnv([MapSpec("cul_de_sac", 2, 0)], action="primitives").primitives
             td = TensorDict({"observation": torch.randn(32, 146),
                              "is_init": torch.ones(32, 1, dtype=torch.bool)}, [32])
-            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                greedy = policy(td)["action"]
-            assert bool((greedy[:, None] == primitives).all(-1).any(-1).all()), greedy
+            with torch.no_grad():
+                loc = policy(td)["loc"]
+            assert torch.equal(loc, primitives.expand(32, 7, 2)), (loc - primitives).abs().amax()
     else:
         assert "action" not in policy.config and policy.config["num_actions"] == 7
