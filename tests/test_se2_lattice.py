@@ -420,3 +420,32 @@ def test_a_search_that_found_no_path_is_remembered_and_given_as_no_path():
     assert not st["has_plan"][1] and st["failed"][1]
     assert st["failed_pose"][1].tolist() == [1.5, 2.5, 0.0]
     assert (t.num_reused_plans - reused).tolist() == [0, 1]
+
+
+def test_a_plan_used_up_outside_the_goal_is_searched_again_not_labelled_stop():
+    """A used-up plan whose last pose the robot matches within the plan tolerance, but
+    outside the goal (a continuous driver's pose off the plan's by rounding): the expert
+    searches again and labels a move, where the at-goal label (0, 0) would stop the robot
+    there until the episode times out."""
+    env = TransformedEnv(
+        SE2NavEnv([MapSpec("cul_de_sac", 4, 0)], batch_size=[1], sampling="cycle", seed=0,
+                  action="continuous"),
+        SE2LatticeExpert(),
+    )
+    expert = env.transform
+    td = env.reset()
+    st = expert._state
+    start = env.base_env.pose[0].double().numpy()
+    # the plan "used up" where the robot stands, far from the goal
+    st["plan_len"][0], st["plan_idx"][0], st["plan_full"][0] = 0, 0, True
+    st["plan_pose"][0, 0] = start
+    sought = int(expert.num_searches[0]) + int(expert.num_reused_plans[0])
+    td["action"] = torch.zeros(1, 2)  # stand still: the pose stays the plan's last pose
+    nxt = env.step(td)["next"]
+    assert torch.equal(env.base_env.pose[0].double(), torch.as_tensor(start))
+    # searched again (here the memo answers: the reset's search had the same inputs)
+    assert int(expert.num_searches[0]) + int(expert.num_reused_plans[0]) == sought + 1
+    assert bool(nxt["expert_reachable"].all())
+    primitives = env.base_env.primitives
+    assert torch.equal(nxt["expert_action"][0], primitives[nxt["expert_primitive"][0]])
+    assert float(nxt["expert_action"][0].abs().sum()) > 0  # a move, not the stop label

@@ -60,7 +60,11 @@ plan then moves one primitive on. It searches again only:
 - at a reset (the episode's first plan);
 - when the pose leaves the plan (another driver chose another action, or a collision);
 - when a newly mapped obstacle blocks the rest of the plan (one of its collision points);
-- when a plan longer than the stored capacity runs out before the goal.
+- when a plan longer than the stored capacity runs out before the goal;
+- when the plan is used up but the robot is outside the goal: the pose follows the plan
+  within ``plan_tolerance``, so the plan's last pose can be within ``goal_radius`` and the
+  robot's not (a continuous-action driver off the primitives by float rounding or a
+  residual). Without this search the at-goal label below would stop the robot there.
 
 Otherwise the plan ahead is still valid, and with exact bins still a shortest one:
 obstacles only appear, so the paths of the new map are paths of the old one, and the plan
@@ -68,7 +72,8 @@ ahead, the tail of a shortest path, is among the shortest from the robot's pose 
 still free (the grid planner's argument, :mod:`memnav_rl.experts.planner`). When no plan exists the label is primitive 0
 with ``(0, 0)`` and ``"expert_reachable"`` False, and it searches again only once the pose
 changes (from the same pose, on a map with more obstacles, there is still no plan). At the
-goal (the plan used up) the label is primitive 0 with ``(0, 0)``, reachable.
+goal (the plan used up, the robot within ``goal_radius``) the label is primitive 0 with
+``(0, 0)``, reachable.
 
 A label call maps every env and marks the envs that need a search (compiled with numba,
 ``@njit(cache=True, nogil=True)``, as the other experts' loops), answers those searches
@@ -582,12 +587,14 @@ def _near(x, y, theta, pose, tol):
 
 
 @njit(cache=True, nogil=True)
-def _map_batch(lo, hi, occ, scans, poses, extents, reset, active, beam_offsets, max_range,
-               rows, cols, ts, touch, counts, fresh, geo, params, tol, plan_prim, plan_pose,
-               plan_len, plan_full, plan_idx, has_plan, failed, failed_pose, pending):
+def _map_batch(lo, hi, occ, scans, poses, goals, extents, reset, active, beam_offsets,
+               max_range, rows, cols, ts, touch, counts, fresh, geo, params, tol, plan_prim,
+               plan_pose, plan_len, plan_full, plan_idx, has_plan, failed, failed_pose,
+               pending):
     """Map envs ``lo..hi-1`` and move their plans on; set ``pending`` where a search is
     needed (a reset; the pose left the plan; a new obstacle blocks it; a stored plan ran
-    out; no plan, and the pose moved since the last failed search). Every array written is
+    out; a plan used up with the robot outside the goal; no plan, and the pose moved since
+    the last failed search). Every array written is
     one env's row or the scan's scratch, so disjoint ranges run at once given their own
     scratch each."""
     for b in range(lo, hi):
@@ -612,6 +619,12 @@ def _map_batch(lo, hi, occ, scans, poses, extents, reset, active, beam_offsets, 
                 need = True  # the pose left the plan
             if not need and i == plan_len[b] and not plan_full[b]:
                 need = True  # a plan longer than the buffer ran out before the goal
+            if not need and i == plan_len[b]:
+                # the plan ended within the goal, but the pose is only within the plan's
+                # tolerance of its end: outside the goal (the env goes on), search again
+                gx, gy = goals[b, 1] + 0.5, goals[b, 0] + 0.5
+                if (x - gx) * (x - gx) + (y - gy) * (y - gy) > params[1] * params[1]:
+                    need = True
             if not need and n_new > 0:
                 # the plan ahead cleared every obstacle known before this scan (obstacles
                 # only appear), so only its new cells (fresh[:n_new]) can block it: a step
@@ -1107,7 +1120,8 @@ class SE2LatticeExpert(_ExpertTransform):
         st = self._state
         lat, scan = st["lattice"], st["scans"][k]
         _map_batch(
-            lo, hi, st["occ"], lidar, pose, st["extent"], reset, active, scan["offsets"],
+            lo, hi, st["occ"], lidar, pose, st["goal"], st["extent"], reset, active,
+            scan["offsets"],
             st["max_range"], scan["rows"], scan["cols"], scan["ts"], scan["touch"],
             scan["counts"], scan["fresh"], lat.geometry(), lat.params, self.plan_tolerance,
             st["plan_prim"], st["plan_pose"], st["plan_len"], st["plan_full"], st["plan_idx"],
