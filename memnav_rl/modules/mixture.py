@@ -330,17 +330,20 @@ class MixtureHead(nn.Module):
         return self.logits(features), loc, scale
 
 
-ANCHORED_LOG_STD_MIN = -7.0
+ANCHORED_LOG_STD_MIN = -12.0
 """Lower bound, and start, of an :class:`AnchoredMixtureHead` component's ``log_std``
-(``scale >= e^-7 ≈ 0.0009`` half-ranges: 0.0005 m/s and 0.0014 rad/s on the SE(2) box).
+(``scale >= e^-12 ≈ 6e-6`` half-ranges: 3e-6 m/s and 1e-5 rad/s on the SE(2) box).
 
 - *Why this low.* The free mixture needs its floor at ``LOG_STD_MIN`` (-3) because a
   latent component can win the responsibilities from one exactly repeated dimension
   alone; under ``"anchored_nll"`` the component is the label's nearest anchor, not latent,
-  so that cannot happen. A low floor keeps a sampled action as close to its primitive as
-  the lattice expert's labels are: with the floor at -3 the sampled ``ω`` of a DAgger
-  worker strays by 0.078 rad/s (one standard deviation), which turns the robot off the
-  primitives' heading lattice within a few steps.
+  so that cannot happen. A sampled action should stay as close to its primitive as the
+  lattice expert's plan check does (``plan_tolerance``, 1e-3 m and rad): a heading that
+  strays further makes the expert search again from a pose off the primitives' lattice.
+  At this floor a sampled ``ω`` turns the robot 5e-6 rad per 0.5-s step, so a random
+  walk of 1,500 steps strays about 2e-4 rad. At -7 (0.0014 rad/s) it strays past the
+  tolerance within a few steps, and two LSTMs trained so reached 22 and 52 % of the interp
+  cul-de-sacs; at -3 (0.078 rad/s) an LSTM reached 46 % (docs/se2.md).
 - *Why it starts there.* A label on its anchor pulls the scale toward the floor. Started
   at the mixture's e^-1, that pull takes about as many Adam steps as a 300,000-frame run
   has, with the sampled actions off the primitives meanwhile; and under a state-dependent
