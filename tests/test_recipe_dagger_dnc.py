@@ -38,7 +38,7 @@ def test_a_bad_config_value_is_one_line_naming_the_key_and_exit_code_2(tmp_path,
 
 
 @pytest.mark.parametrize("overrides, message", [
-    (["env.continuous_head=gmm"], "env.continuous_head must be one of ('gaussian', 'mixture'), got 'gmm'"),
+    (["env.continuous_head=gmm"], "env.continuous_head must be one of ('gaussian', 'mixture', 'anchored'), got 'gmm'"),
     (["env.components=0"], "env.components must be an int >= 1, got 0"),
     (["env.continuous_head=mixture", "loss.continuous=mse"],
      "loss.continuous must be one of ('mixture_nll',) or null with env.continuous_head='mixture', "
