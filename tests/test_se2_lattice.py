@@ -293,6 +293,12 @@ def test_continuous_labels_drive_the_same_path_as_the_primitive_labels():
         assert outcome.tolist() == [1.0, 1.0]
         # after its goal an env goes on stepping by the at-goal label: compare up to it
         poses[action] = [td["next", "pose"][b, : steps[b]] for b in range(2)]
+        # every reachable label, the at-goal ones included, is its primitive's (v, omega):
+        # never a stop that no primitive makes
+        reach = td["next", "expert_reachable"].squeeze(-1)
+        table = env.base_env.primitives
+        assert torch.equal(td["next", "expert_action"][reach],
+                           table[td["next", "expert_primitive"][reach]])
     # the continuous env clamps |ω| to w_max, which the float32 w_max primitives exceed by
     # 4e-8 rad/s: the paths agree to float32 rounding, not bit for bit
     for b in range(2):

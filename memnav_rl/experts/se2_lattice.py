@@ -72,8 +72,9 @@ ahead, the tail of a shortest path, is among the shortest from the robot's pose 
 still free (the grid planner's argument, :mod:`memnav_rl.experts.planner`). When no plan exists the label is primitive 0
 with ``(0, 0)`` and ``"expert_reachable"`` False, and it searches again only once the pose
 changes (from the same pose, on a map with more obstacles, there is still no plan). At the
-goal (the plan used up, the robot within ``goal_radius``) the label is primitive 0 with
-``(0, 0)``, reachable.
+goal (the plan used up, the robot within ``goal_radius``) the label is primitive 0 with its
+``(v, ω)``, reachable: the same label in both action interfaces, and one that moves the
+robot, should the env's goal test and the expert's part on a boundary rounding.
 
 A label call maps every env and marks the envs that need a search (compiled with numba,
 ``@njit(cache=True, nogil=True)``, as the other experts' loops), answers those searches
@@ -694,13 +695,15 @@ def _search_batch(envs, start, occ, poses, goals, extents, reset, geo, params, m
 
 def _plan_labels(st: dict, active: np.ndarray, vw: np.ndarray):
     """The labels of the ``active`` envs from their plans: the next primitive, its ``(v, ω)``
-    and whether a plan exists (primitive 0 and ``(0, 0)`` without one, or at its end)."""
+    and whether a plan exists (primitive 0 at a plan's end, with its ``(v, ω)``; primitive 0
+    and ``(0, 0)`` without a plan, unreachable)."""
     idx = st["plan_idx"][active]
-    ok = st["has_plan"][active] & (idx < st["plan_len"][active])
+    has_plan = st["has_plan"][active]
+    ok = has_plan & (idx < st["plan_len"][active])
     rows = np.flatnonzero(active)
     prim = np.where(ok, st["plan_prim"][rows, np.minimum(idx, st["plan_prim"].shape[1] - 1)], 0)
-    action = np.where(ok[:, None], vw[prim], 0.0)
-    return prim, action, st["has_plan"][active]
+    action = np.where(has_plan[:, None], vw[prim], 0.0)
+    return prim, action, has_plan
 
 
 # --------------------------------------------------------------------------- search buffers
