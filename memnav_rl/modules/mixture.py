@@ -272,23 +272,6 @@ class ClampedMixture(torch.distributions.MixtureSameFamily):
         return mixture_log_prob(self.logits, self.loc, self.scale, value)
 
 
-def _log_std_layer(hidden: int, width: int) -> nn.Linear:
-    """The linear map of the features to ``width`` raw log-std values, whose bias starts
-    the squashed log-std (:func:`_bounded_scale`) at ``_LOG_STD_INIT``."""
-    layer = nn.Linear(hidden, width)
-    with torch.no_grad():
-        fraction = (_LOG_STD_INIT - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
-        layer.bias.fill_(math.log(fraction / (1.0 - fraction)))
-    return layer
-
-
-def _bounded_scale(raw: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
-    """``half · exp(log_std)``, with ``log_std`` the sigmoid of ``raw`` mapped onto
-    ``[LOG_STD_MIN, LOG_STD_MAX]``; ``raw`` ``[*S, A]``, ``half_range`` ``[A]``."""
-    log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * torch.sigmoid(raw)
-    return half_range * log_std.exp()
-
-
 class MixtureHead(nn.Module):
     """``features [*B, H] -> (logits [*B, K], loc [*B, K, A], scale [*B, K, A])`` on a box.
 
@@ -311,13 +294,15 @@ class MixtureHead(nn.Module):
         width = self.components * self.action_dim
         self.logits = nn.Linear(hidden, self.components)
         self.loc = nn.Linear(hidden, width)
-        # log_std starts near _LOG_STD_INIT (exactly there for zero features).
-        self.log_std = _log_std_layer(hidden, width)
+        self.log_std = nn.Linear(hidden, width)
         with torch.no_grad():
             # Spread the components' initial means over the box: with nn.Linear's small
             # default bias they would start on top of one another, and components that
             # start alike get alike gradients and stay alike.
             self.loc.bias.uniform_(-1.0, 1.0)
+            # log_std starts near _LOG_STD_INIT (exactly there for zero features).
+            fraction = (_LOG_STD_INIT - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
+            self.log_std.bias.fill_(math.log(fraction / (1.0 - fraction)))
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
 
@@ -326,8 +311,9 @@ class MixtureHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         shape = (*features.shape[:-1], self.components, self.action_dim)
         loc = self.center + self.half_range * torch.tanh(self.loc(features).reshape(shape))
-        scale = _bounded_scale(self.log_std(features).reshape(shape), self.half_range)
-        return self.logits(features), loc, scale
+        unit = torch.sigmoid(self.log_std(features).reshape(shape))
+        log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * unit
+        return self.logits(features), loc, self.half_range * log_std.exp()
 
 
 ANCHORED_LOG_STD_MIN = -12.0
