@@ -238,17 +238,6 @@ class DAggerLoss(LossModule):
         if objective not in DAGGER_OBJECTIVES:
             raise ValueError(f"objective must be one of {DAGGER_OBJECTIVES}, got {objective!r}")
         self.objective = objective
-        self._anchored_head: tuple[AnchoredMixtureHead, ...] = ()  # a tuple: not a submodule
-        if objective == "anchored_nll":
-            heads = [m for m in policy.modules() if isinstance(m, AnchoredMixtureHead)] if (
-                isinstance(policy, nn.Module)) else []
-            if len(heads) != 1:
-                raise ValueError(
-                    f"objective='anchored_nll' needs a policy with one AnchoredMixtureHead "
-                    f"(make_policy(..., action='continuous', continuous_head='anchored', "
-                    f"anchors=...)), found {len(heads)}"
-                )
-            self._anchored_head = (heads[0],)
         self.accuracy_tolerance = _check_tolerance(accuracy_tolerance)
         if l2_norm not in L2_NORMS:
             raise ValueError(f"l2_norm must be one of {L2_NORMS}, got {l2_norm!r}")
@@ -256,6 +245,16 @@ class DAggerLoss(LossModule):
         self.l2_norm = l2_norm
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy must be a TensorDictModule, got {type(policy).__name__}")
+        self._anchored_head: tuple[AnchoredMixtureHead, ...] = ()  # a tuple: not a submodule
+        if objective == "anchored_nll":
+            heads = [m for m in policy.modules() if isinstance(m, AnchoredMixtureHead)]
+            if len(heads) != 1:
+                raise ValueError(
+                    f"objective='anchored_nll' needs a policy with one AnchoredMixtureHead "
+                    f"(make_policy(..., action='continuous', continuous_head='anchored', "
+                    f"anchors=...)), found {len(heads)}"
+                )
+            self._anchored_head = (heads[0],)
         self._window_layout = window_state_layout(policy)  # refuses shared state keys
         own_params, own_coef = _regularization_of(policy)
         coef = own_coef if l2_lambda is None else l2_lambda

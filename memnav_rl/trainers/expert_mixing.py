@@ -75,7 +75,7 @@ def _action_spec_of(policy: TensorDictModuleBase) -> TensorSpec | None:
     if spec is None:
         return None
     if isinstance(spec, Composite):
-        return spec.get("action", None) if "action" in spec.keys() else None
+        return spec.get("action", None)
     return spec
 
 
