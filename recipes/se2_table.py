@@ -65,6 +65,7 @@ from memnav_rl.evaluation import (  # noqa: E402
     seed_interval,
     wilson_interval,
 )
+from memnav_rl.trainers import NOISE_ON  # noqa: E402
 
 ARCHS = ("ff", "lstm", "dnc")
 #: ``--expert``: the teacher of the runs (``env.expert``; recipes/se2_utils.py's EXPERTS).
@@ -96,14 +97,16 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   train_kind: str = "cul_de_sac", expert: str = "pursuit",
                   head: str = "gaussian", components: int | None = None,
                   start_offsets: list[int] | None = None,
-                  window: int | None = None, noise: float | None = None) -> list[str]:
+                  window: int | None = None, noise: float | None = None,
+                  noise_on: str | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
     ``gaussian`` or ``mixture``; ``components``: the mixture's K, ``env.components``, when
     given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), the
     truncated-BPTT ``window`` (``collector.window``, when given), the acting policy's
-    ``noise`` (``loss.noise``, when given), a short budget, beta
+    ``noise`` (``loss.noise``, when given) and where it acts (``noise_on``:
+    ``loss.noise_on``, ``all`` or ``expert``, when given), a short budget, beta
     1 -> 0 over the first half, validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
@@ -115,6 +118,8 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         raise ValueError(f"window (collector.window) must be >= 1, got {window}")
     if noise is not None and not 0 <= noise <= 1:
         raise ValueError(f"noise (loss.noise) must be in [0, 1], got {noise}")
+    if noise_on is not None and noise_on not in NOISE_ON:
+        raise ValueError(f"noise_on (loss.noise_on) must be one of {NOISE_ON}, got {noise_on!r}")
     return [
         "env=se2",
         f"env.action={action}",
@@ -132,6 +137,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         *([f"collector.window={window}"] if window is not None else []),
         f"loss.beta.frames={frames // 2}",
         *([f"loss.noise={noise}"] if noise is not None else []),
+        *([f"loss.noise_on={noise_on}"] if noise_on is not None else []),
         "optim.lr=2e-3",
         "optim.decay=null",  # constant, as the committed results/se2_* runs trained
         f"logger.validate_every={frames // 2}",
@@ -146,10 +152,10 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
          expert: str = "pursuit", head: str = "gaussian", components: int | None = None,
          start_offsets: list[int] | None = None, window: int | None = None,
-         noise: float | None = None) -> None:
+         noise: float | None = None, noise_on: str | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
            *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components,
-                          start_offsets, window, noise)]
+                          start_offsets, window, noise, noise_on)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -442,7 +448,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
           head: str = "gaussian", components: int | None = None,
           start_offsets: list[int] | None = None, window: int | None = None,
-          noise: float | None = None) -> str:
+          noise: float | None = None, noise_on: str | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -463,6 +469,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"{' --start-offsets ' + ' '.join(map(str, start_offsets)) if start_offsets else ''}"
         f"{'' if window is None else ' --window ' + str(window)}"
         f"{'' if noise is None else ' --noise ' + str(noise)}"
+        f"{'' if noise_on is None else ' --noise-on ' + noise_on}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
         f"{' --sampled ' + str(draws) if draws else ''}"
@@ -750,6 +757,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--noise", type=float, default=None,
                         help="the probability per step that the acting action is a uniform "
                              "random one (loss.noise; default the config's 0)")
+    parser.add_argument("--noise-on", default=None, choices=list(NOISE_ON),
+                        help="where --noise acts (loss.noise_on): all, any acting step "
+                             "(the config's default), or expert, only the steps the expert "
+                             "was to act (DART's form)")
     parser.add_argument("--components", type=int, default=None,
                         help="--head mixture: the mixture's K (env.components; default the "
                              "config's)")
@@ -808,6 +819,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--window must be >= 1, got {args.window}")
     if args.noise is not None and not 0 <= args.noise <= 1:
         parser.error(f"--noise must be in [0, 1], got {args.noise}")
+    if args.noise_on is not None and not args.noise:
+        parser.error(f"--noise-on {args.noise_on} needs a --noise above 0")
     if args.frames < 160:
         parser.error(f"--frames must be >= 160 (two windows of 8 learners x 5 steps x 2 workers), got {args.frames}")
     out = args.out.absolute()
@@ -816,7 +829,8 @@ def main(argv: list[str] | None = None) -> None:
             for arch in args.archs:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
-                         args.head, args.components, args.start_offsets, args.window, args.noise)
+                         args.head, args.components, args.start_offsets, args.window, args.noise,
+                         args.noise_on)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -835,7 +849,7 @@ def main(argv: list[str] | None = None) -> None:
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
                  args.sampled, args.expert, sets, args.head, args.components, args.start_offsets,
-                 args.window, args.noise)
+                 args.window, args.noise, args.noise_on)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

@@ -38,7 +38,7 @@ from memnav_rl.modules import ARCHS
 from memnav_rl.modules import make_policy as _make_policy
 from memnav_rl.objectives import DAggerLoss
 from memnav_rl.objectives.dagger import L2_NORMS
-from memnav_rl.trainers import GreedyValidation, LinearBeta, LRDecay
+from memnav_rl.trainers import NOISE_ON, GreedyValidation, LinearBeta, LRDecay
 
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = (None, "cosine", "linear")
@@ -165,6 +165,7 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     noise = loss.get("noise")
     if noise is not None and not 0 <= check_number("loss.noise", noise, positive=False) <= 1:
         raise ConfigError("loss.noise", noise, "a number in [0, 1] (or null: no noise)")
+    check_choice("loss.noise_on", loss.get("noise_on", "all"), NOISE_ON)
     check_choice("logger.backend", logger.get("backend", "csv") or "", LOGGERS)
     for key in ("log_every", "validate_every"):
         if key in logger:

@@ -611,6 +611,15 @@ def test_noise_reaches_the_acting_policy_wherever_it_runs(mode):
         batches = [batch for batch in trainer.collect()]
     assert batches and all(bool(b["noise_acted"].all()) for b in batches)
     assert not any(bool(b["expert_acted"].any()) for b in batches)
+    # noise_on="expert" with beta 0: the policy alone acts, so no step is replaced; a worker
+    # that lost the setting would replace every one
+    dart = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode=mode, num_workers=1, frames_per_batch=20,
+        total_frames=40, beta=0.0, noise=1.0, noise_on="expert", progress_bar=False,
+    )
+    with dart:
+        batches = [batch for batch in dart.collect()]
+    assert batches and not any(bool(b["noise_acted"].any()) for b in batches)
     with pytest.raises(ValueError, match="noise must lie in"):
         AsyncDAgger(_ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
                     total_frames=40, noise=-0.1, progress_bar=False)

@@ -136,6 +136,33 @@ def test_noise_replaces_the_acting_action_exactly_where_its_draw_falls():
     assert mix.out_keys[-1] == "noise_acted"
 
 
+def test_noise_on_the_expert_replaces_only_the_steps_the_expert_was_to_act():
+    """DART's form: the same draws as ``noise_on="all"``, but a swap lands only where the
+    beta draw gave the step to the expert; the policy's own steps are never replaced."""
+    from torchrl.data import Categorical
+
+    spec = Categorical(7)
+    td = TensorDict({"observation": torch.zeros(256, 3), "expert_action": torch.full((256,), 1)}, [256])
+    mix = ExpertMixing(_constant_policy(0), beta=0.5, noise=0.25, action_spec=spec, noise_on="expert")
+    torch.manual_seed(11)
+    out = mix(td.clone())
+    torch.manual_seed(11)
+    take = torch.rand(256) < 0.5
+    swap = (torch.rand(256) < 0.25) & take
+    random = spec.rand((256,))
+    expected = torch.where(swap, random, take.long())
+    assert torch.equal(out["action"], expected) and torch.equal(out["noise_acted"], swap)
+    assert torch.equal(out["expert_acted"], take & ~swap)
+    assert 15 < int(swap.sum()) < 50  # 32 expected: a quarter of the expert's half
+    assert not out["noise_acted"][~take].any()  # against the "all" form's swaps there
+    # beta 0: the policy alone acts, so no step is replaced however large the noise
+    alone = ExpertMixing(_constant_policy(3), beta=0.0, noise=1.0, action_spec=spec, noise_on="expert")
+    out = alone(td.clone())
+    assert not out["noise_acted"].any() and bool((out["action"] == 3).all())
+    with pytest.raises(ValueError, match=r"noise_on must be one of \('all', 'expert'\), got 'policy'"):
+        ExpertMixing(_constant_policy(0), noise=0.1, action_spec=spec, noise_on="policy")
+
+
 def test_noise_draws_from_the_policy_s_own_spec_continuous_ones_inside_the_box():
     from memnav_rl.modules import make_policy
 

@@ -436,3 +436,11 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
                                                        noise=0.1)
     with pytest.raises(ValueError, match="noise"):
         se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=1.5)
+    dart = se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=0.1,
+                                   noise_on="expert")
+    assert dart[dart.index("loss.noise=0.1") + 1] == "loss.noise_on=expert"
+    assert "--noise 0.1 --noise-on expert --train-kind both" in se2_table.table(
+        tmp_path, ["lstm"], [0], 1000, "primitives", "both", expert="lattice", noise=0.1,
+        noise_on="expert")
+    with pytest.raises(ValueError, match="noise_on"):
+        se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=0.1, noise_on="x")

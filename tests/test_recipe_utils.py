@@ -167,6 +167,7 @@ def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides)
     ("loss.reduction=mean", "loss.reduction must be one of ('window', 'step'), got 'mean'"),
     ("loss.beta.start=2", "loss.beta.start must be a number in [0, 1], got 2"),
     ("loss.noise=2", "loss.noise must be a number in [0, 1] (or null: no noise), got 2"),
+    ("loss.noise_on=policy", "loss.noise_on must be one of ('all', 'expert'), got 'policy'"),
     ("logger.backend=mlflow", "logger.backend must be one of ('csv', 'tensorboard', 'wandb', ''), got 'mlflow'"),
     ("logger.progress_bar=maybe", "logger.progress_bar must be one of (True, False), got 'maybe'"),
     ("eval.set=test", "eval.set must be one of ('interp', 'extrap'), got 'test'"),

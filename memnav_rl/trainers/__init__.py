@@ -21,7 +21,7 @@ from memnav_rl.trainers.checkpoint import (
     restore_checkpoint,
     save_checkpoint,
 )
-from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta
+from memnav_rl.trainers.expert_mixing import NOISE_ON, ExpertMixing, LinearBeta
 from memnav_rl.trainers.lr_decay import LRDecay
 from memnav_rl.trainers.signals import TrainingInterrupted
 from memnav_rl.trainers.window_state import WindowStateCollector
@@ -29,6 +29,7 @@ from memnav_rl.trainers.window_state import WindowStateCollector
 __all__ = [
     "BACKENDS",
     "LAUNCHERS",
+    "NOISE_ON",
     "AsyncDAgger",
     "CollectorBackend",
     "DistributedBackend",

@@ -289,6 +289,9 @@ class AsyncDAgger:
         noise: probability per env and step that the acting action is replaced by a
             uniform draw from the policy's action spec (:class:`ExpertMixing`; DART-style
             noise injection); ``0.0`` (default) is the paper.
+        noise_on: ``"all"`` (default): the noise may replace any acting action;
+            ``"expert"``: only the actions the expert was to take (DART's form: the noise
+            fades with ``beta``).
         max_grad_norm: clip the gradient norm to this value (``None``: no clipping).
         lr_schedule: a callable ``frames -> factor`` (e.g. :class:`LRDecay`): before each
             optimizer step every parameter group's learning rate is set to the rate it was
@@ -363,6 +366,7 @@ class AsyncDAgger:
         optimizer: torch.optim.Optimizer | None = None,
         beta: float | Callable[[int], float] = 0.0,
         noise: float = 0.0,
+        noise_on: str = "all",
         max_grad_norm: float | None = None,
         lr_schedule: Callable[[int], float] | None = None,
         validator: Callable[[TensorDictModuleBase], Mapping[str, float]] | None = None,
@@ -469,7 +473,7 @@ class AsyncDAgger:
         # The acting copy is separate from the learner: the workers receive it whole.
         keys = getattr(self.loss_module, "tensor_keys", None)  # the label the loss fits
         self._learner_actor = ExpertMixing(
-            policy, beta=self._beta_now(), noise=noise,
+            policy, beta=self._beta_now(), noise=noise, noise_on=noise_on,
             expert_key=getattr(keys, "expert_action", "expert_action"),
         )
         self.collector = None

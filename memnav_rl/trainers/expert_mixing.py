@@ -11,7 +11,9 @@ from the action spec with that probability per environment and step: noise injec
 the acting policy, as DART does into the supervisor's (Laskey et al. 2017, "DART: Noise
 Injection for Robust Imitation Learning"). The visited states then include the recoveries
 from actions neither the expert nor the policy would take, and each is labelled by the
-expert as any other.
+expert as any other. ``noise_on="expert"`` draws the noise only on the steps the expert
+was to act, as DART does: the noise then fades with ``beta``, and once the policy alone
+acts no random action is taken.
 """
 
 from __future__ import annotations
@@ -24,7 +26,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, TensorSpec
 
-__all__ = ["ExpertMixing", "LinearBeta"]
+__all__ = ["NOISE_ON", "ExpertMixing", "LinearBeta"]
+
+NOISE_ON: tuple[str, ...] = ("all", "expert")
+"""Where :class:`ExpertMixing`'s noise may replace the acting action: on every step, or
+only on the steps the expert was to act (DART's noise in the supervisor)."""
 
 
 class LinearBeta:
@@ -61,6 +67,12 @@ class LinearBeta:
         return f"LinearBeta(start={self.start}, end={self.end}, frames_to_end={self.frames_to_end})"
 
 
+def _check_noise_on(value: str) -> str:
+    if value not in NOISE_ON:
+        raise ValueError(f"noise_on must be one of {NOISE_ON}, got {value!r}")
+    return value
+
+
 def _check_noise(value: float) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
         raise ValueError(f"noise must be a float in [0, 1], got {value!r}")
@@ -95,15 +107,16 @@ class ExpertMixing(TensorDictModuleBase):
     expert's ``"expert_primitive"``) with probability ``beta``; a continuous action
     ``[*B, A]`` is replaced whole. With probability ``noise`` the action is then replaced
     by ``action_spec.rand()`` (default: the policy's own ``spec["action"]``, as
-    ``make_policy``'s actors have; module doc). Writes
+    ``make_policy``'s actors have; module doc): on any step with ``noise_on="all"``, only
+    on a step the expert was to act with ``noise_on="expert"``. Writes
     ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
     acted, ``"expert_acted"`` ``[*B]`` bool (the expert's action was taken) and, with
     ``noise > 0``, ``"noise_acted"`` ``[*B]`` bool (a random action was). ``beta``,
     ``noise`` and ``version`` are buffers, so they travel to the workers with the weights.
 
     Raises:
-        ValueError: for ``beta`` or ``noise`` outside ``[0, 1]``, or ``noise > 0`` without
-            an action spec to draw from.
+        ValueError: for ``beta`` or ``noise`` outside ``[0, 1]``, ``noise > 0`` without
+            an action spec to draw from, or ``noise_on`` not in :data:`NOISE_ON`.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -124,8 +137,10 @@ class ExpertMixing(TensorDictModuleBase):
         expert_key: Any = "expert_action",
         noise: float = 0.0,
         action_spec: TensorSpec | None = None,
+        noise_on: str = "all",
     ) -> None:
         super().__init__()
+        self.noise_on = _check_noise_on(noise_on)
         self.policy = policy
         self.expert_key = expert_key
         self.register_buffer("beta", torch.tensor(_check_beta(beta, 0)))
@@ -161,6 +176,8 @@ class ExpertMixing(TensorDictModuleBase):
         noise = float(self.noise)
         if noise > 0.0:  # no draws at 0: the acting policy stays what it was without noise
             swap = torch.rand(batch, device=action.device) < noise
+            if self.noise_on == "expert":
+                swap = swap & take
             random = self.action_spec.rand(batch).to(device=action.device, dtype=action.dtype)
             wide = swap.reshape(*batch, *([1] * (action.ndim - len(batch))))
             tensordict.set("action", torch.where(wide, random, action))

@@ -52,6 +52,8 @@ loss:
     frames: 100000
   noise: 0.0               # probability per step that the acting action is a uniform random
                            # one instead (DART-style noise injection; 0: the paper)
+  noise_on: all            # all: any acting step | expert: only the steps the expert was to
+                           # act (DART's form: the noise fades with beta)
 
 logger:
   backend: csv             # csv | tensorboard | wandb | "" (none)
