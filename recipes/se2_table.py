@@ -38,7 +38,7 @@ time-outs without collision of the pure-pursuit-taught runs under ``--before`` (
 (:func:`cycle_rows`). It writes ``DIR/cycles.csv`` and ``DIR/cycles.md`` and, with
 ``--docs``, the table between the page's ``se2-cycles`` markers:
 
-    python recipes/se2_table.py --pictures results/se2_lattice/pictures --docs docs/se2.md
+    python recipes/se2_table.py --pictures results/se2_lattice_noise03/pictures --docs docs/se2.md
 """
 
 from __future__ import annotations
@@ -515,7 +515,9 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
     the lowest of ``seeds`` whose run is finished (its ``eval_interp.json`` on disk); its
     config keeps the ``model`` section (``load_policy``) and the run's ``env`` section (the
     action interface and ``SE2NavEnv`` settings that ``recipes/evaluate.py`` scores it
-    with). A zoo file already there is replaced. Returns the files written."""
+    with) and, as ``"source"``, the run's directory relative to the repository (``None``
+    for a run outside it: a committed file names no machine's path). A zoo file already
+    there is replaced. Returns the files written."""
     from memnav_rl.trainers.checkpoint import load_checkpoint, load_policy, save_checkpoint
 
     written = []
@@ -528,7 +530,12 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
             policy, config = load_policy(best)
             counters = dict(load_checkpoint(best)["counters"])
             target = Path(zoo) / f"se2_{arch}.pt"
-            save_checkpoint(target, policy, None, {"model": dict(policy.config), "env": config["env"]},
+            try:
+                source = run_dir.absolute().relative_to(REPO).as_posix()
+            except ValueError:
+                source = None
+            save_checkpoint(target, policy, None,
+                            {"model": dict(policy.config), "env": config["env"], "source": source},
                             {**counters, "seed": seed})
             written.append(target)
             break

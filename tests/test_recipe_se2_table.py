@@ -233,7 +233,7 @@ def test_set_eval_scores_best_pt_on_each_sets_maps_and_keeps_what_is_there(tmp_p
         se2_table.set_env({}, "extrap_walls")
 
 
-def test_the_zoo_takes_the_lowest_finished_seeds_weights_and_its_env(tmp_path):
+def test_the_zoo_takes_the_lowest_finished_seeds_weights_and_its_env(tmp_path, monkeypatch):
     from memnav_rl.trainers import load_policy
     from memnav_rl.trainers.checkpoint import load_checkpoint
 
@@ -244,14 +244,18 @@ def test_the_zoo_takes_the_lowest_finished_seeds_weights_and_its_env(tmp_path):
     assert written == [tmp_path / "zoo" / "se2_lstm.pt"]
     policy, config = load_policy(written[0])
     assert config["env"]["name"] == "se2" and config["env"]["expert"] == "lattice"
+    assert config["source"] is None  # a run outside the repository: no machine's path kept
     ckpt = load_checkpoint(written[0])
     assert ckpt["optimizer"] is None and ckpt["counters"] == {"frames": 1001, "seed": 1}
+    monkeypatch.setattr(se2_table, "REPO", tmp_path.parent)  # a run inside the repository:
+    _, config = load_policy(se2_table.write_zoo(tmp_path, tmp_path / "zoo", ["lstm"], [1])[0])
+    assert config["source"] == f"{tmp_path.name}/lstm_seed1"  # its path relative to it
     for key, value in seed1.state_dict().items():
         assert torch.equal(policy.state_dict()[key], value), key
 
 
 ZOO = Path(__file__).resolve().parents[1] / "results" / "zoo"
-LATTICE_RUNS = Path(__file__).resolve().parents[1] / "results" / "se2_lattice"
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("arch", ["ff", "lstm", "dnc"])
@@ -274,7 +278,8 @@ def test_the_committed_se2_zoo_policy_is_the_primitives_interface_and_drives_as_
     # the zoo's weights are the run's best.pt: greedy, they drive the first interp cul-de-sacs
     # (and the first one the run failed, if any) exactly as the run's committed evaluation says
     seed = load_checkpoint(path)["counters"]["seed"]
-    ref = SE2EvalResult.from_json(LATTICE_RUNS / f"{arch}_seed{seed}" / "eval_interp.json").episodes
+    assert config["source"].endswith(f"/{arch}_seed{seed}")  # the run it came from, committed
+    ref = SE2EvalResult.from_json(REPO / config["source"] / "eval_interp.json").episodes
     culs = [m for m in se2_eval_set("interp").maps if m.kind == "cul_de_sac"]
     picks = [0, 1, *[i for i, e in enumerate(ref) if not e["success"]][:1]]
     got = evaluate_se2(policy, [culs[i] for i in picks], 400, action="primitives").episodes
