@@ -135,7 +135,7 @@ def _make_trainer(cfg: DictConfig, env: ModuleType, run_dir: Path) -> AsyncDAgge
         loss_module=loss,
         optimizer=optimizer,
         beta=utils.make_beta(cfg.loss.beta),
-        noise=float(cfg.loss.get("noise") or 0.0),
+        noise=utils.make_beta(cfg.loss.get("noise")),
         noise_on=str(cfg.loss.get("noise_on", "all")),
         max_grad_norm=cfg.optim.max_grad_norm,
         lr_schedule=utils.make_lr_schedule(cfg.optim, cfg.collector.total_frames),

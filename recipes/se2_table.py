@@ -98,7 +98,7 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
                   head: str = "gaussian", components: int | None = None,
                   start_offsets: list[int] | None = None,
                   window: int | None = None, noise: float | None = None,
-                  noise_on: str | None = None) -> list[str]:
+                  noise_on: str | None = None, noise_to: float | None = None) -> list[str]:
     """The recipe's overrides of one run: SE(2) training maps of ``train_kind``
     (``"cul_de_sac"`` or ``"both"``), the teacher ``expert`` (``env.expert``: ``pursuit``
     or ``lattice``), for continuous actions the policy's ``head`` (``env.continuous_head``:
@@ -106,7 +106,9 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
     given), the training maps' ``start_offsets`` (``env.start_offsets``, when given), the
     truncated-BPTT ``window`` (``collector.window``, when given), the acting policy's
     ``noise`` (``loss.noise``, when given) and where it acts (``noise_on``:
-    ``loss.noise_on``, ``all`` or ``expert``, when given), a short budget, beta
+    ``loss.noise_on``, ``all`` or ``expert``, when given; ``noise_to``: the noise moves
+    linearly from ``noise`` to it over the run's frames, ``loss.noise={start, end,
+    frames}``), a short budget, beta
     1 -> 0 over the first half, validation on every 4th training map, evaluation on the interp cul-de-sacs."""
     if head not in HEADS:
         raise ValueError(f"head must be one of {HEADS}, got {head!r}")
@@ -118,6 +120,9 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         raise ValueError(f"window (collector.window) must be >= 1, got {window}")
     if noise is not None and not 0 <= noise <= 1:
         raise ValueError(f"noise (loss.noise) must be in [0, 1], got {noise}")
+    if noise_to is not None and (noise is None or not 0 <= noise_to <= 1):
+        raise ValueError(f"noise_to must be in [0, 1] and needs a noise, got {noise_to} "
+                         f"with noise={noise}")
     if noise_on is not None and noise_on not in NOISE_ON:
         raise ValueError(f"noise_on (loss.noise_on) must be one of {NOISE_ON}, got {noise_on!r}")
     return [
@@ -136,7 +141,9 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
         f"collector.total_frames={frames}",
         *([f"collector.window={window}"] if window is not None else []),
         f"loss.beta.frames={frames // 2}",
-        *([f"loss.noise={noise}"] if noise is not None else []),
+        *([f"loss.noise={noise}"] if noise is not None and noise_to is None else []),
+        *([f"loss.noise={{start:{noise},end:{noise_to},frames:{frames}}}"]
+          if noise_to is not None else []),
         *([f"loss.noise_on={noise_on}"] if noise_on is not None else []),
         "optim.lr=2e-3",
         "optim.decay=null",  # constant, as the committed results/se2_* runs trained
@@ -152,10 +159,11 @@ def run_overrides(arch: str, seed: int, frames: int, action: str, out: Path,
 def _run(arch: str, seed: int, frames: int, action: str, out: Path, train_kind: str,
          expert: str = "pursuit", head: str = "gaussian", components: int | None = None,
          start_offsets: list[int] | None = None, window: int | None = None,
-         noise: float | None = None, noise_on: str | None = None) -> None:
+         noise: float | None = None, noise_on: str | None = None,
+         noise_to: float | None = None) -> None:
     cmd = [sys.executable, str(RECIPE),
            *run_overrides(arch, seed, frames, action, out, train_kind, expert, head, components,
-                          start_offsets, window, noise, noise_on)]
+                          start_offsets, window, noise, noise_on, noise_to)]
     print(f"$ {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     log = out / f"{arch}_seed{seed}.log"
@@ -448,7 +456,8 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
           names: list[str] | tuple[str, ...] = ("interp_cul_de_sac",),
           head: str = "gaussian", components: int | None = None,
           start_offsets: list[int] | None = None, window: int | None = None,
-          noise: float | None = None, noise_on: str | None = None) -> str:
+          noise: float | None = None, noise_on: str | None = None,
+          noise_to: float | None = None) -> str:
     """The Markdown table of the runs found under ``out``; with ``draws``, a column of the
     success with sampled actions (mean over that many draws per run). With more ``names``
     than the runs' own ``interp_cul_de_sac`` (:data:`SETS`), first the success per set
@@ -469,6 +478,7 @@ def table(out: Path, archs: list[str], seeds: list[int], frames: int, action: st
         f"{' --start-offsets ' + ' '.join(map(str, start_offsets)) if start_offsets else ''}"
         f"{'' if window is None else ' --window ' + str(window)}"
         f"{'' if noise is None else ' --noise ' + str(noise)}"
+        f"{'' if noise_to is None else ' --noise-to ' + str(noise_to)}"
         f"{'' if noise_on is None else ' --noise-on ' + noise_on}"
         f"{'' if train_kind == 'cul_de_sac' else ' --train-kind ' + train_kind}"
         f"{'' if expert == 'pursuit' else ' --expert ' + expert}"
@@ -764,6 +774,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--noise", type=float, default=None,
                         help="the probability per step that the acting action is a uniform "
                              "random one (loss.noise; default the config's 0)")
+    parser.add_argument("--noise-to", type=float, default=None, metavar="P",
+                        help="the noise moves linearly from --noise to P over the run's "
+                             "frames (loss.noise={start, end, frames})")
     parser.add_argument("--noise-on", default=None, choices=list(NOISE_ON),
                         help="where --noise acts (loss.noise_on): all, any acting step "
                              "(the config's default), or expert, only the steps the expert "
@@ -826,6 +839,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--window must be >= 1, got {args.window}")
     if args.noise is not None and not 0 <= args.noise <= 1:
         parser.error(f"--noise must be in [0, 1], got {args.noise}")
+    if args.noise_to is not None and (args.noise is None or not 0 <= args.noise_to <= 1):
+        parser.error(f"--noise-to must be in [0, 1] and needs --noise, got {args.noise_to}")
     if args.noise_on is not None and not args.noise:
         parser.error(f"--noise-on {args.noise_on} needs a --noise above 0")
     if args.frames < 160:
@@ -837,7 +852,7 @@ def main(argv: list[str] | None = None) -> None:
                 if not (out / f"{arch}_seed{seed}" / "eval_interp.json").is_file():
                     _run(arch, seed, args.frames, args.action, out, args.train_kind, args.expert,
                          args.head, args.components, args.start_offsets, args.window, args.noise,
-                         args.noise_on)
+                         args.noise_on, args.noise_to)
     if args.sampled < 0:
         parser.error(f"--sampled must be >= 0, got {args.sampled}")
     sets = [n for n in SETS if n in args.sets]  # the table's order, whatever the command's
@@ -856,7 +871,7 @@ def main(argv: list[str] | None = None) -> None:
                     sampled_eval(run_dir, args.sampled)
     text = table(out, args.archs, args.seeds, args.frames, args.action, args.train_kind,
                  args.sampled, args.expert, sets, args.head, args.components, args.start_offsets,
-                 args.window, args.noise, args.noise_on)
+                 args.window, args.noise, args.noise_on, args.noise_to)
     (out / "table.md").write_text(text + "\n")
     print(text)
     if args.zoo is not None:

@@ -153,18 +153,9 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     check_choice("loss.l2_group", loss.get("l2_group", "auto"), L2_GROUPS)
     check_choice("loss.reduction", loss.get("reduction", "window"), REDUCTIONS)
     check_flag("loss.mask_unreachable", loss.get("mask_unreachable", True))
-    beta = loss.get("beta")
-    if isinstance(beta, Mapping):
-        for key in ("start", "end"):
-            value = check_number(f"loss.beta.{key}", beta.get(key, 0.0), positive=False)
-            if value > 1:
-                raise ConfigError(f"loss.beta.{key}", beta[key], "a number in [0, 1]")
-        check_int("loss.beta.frames", beta.get("frames", 1))
-    elif beta is not None and not 0 <= check_number("loss.beta", beta, positive=False) <= 1:
-        raise ConfigError("loss.beta", beta, "a number in [0, 1] or {start, end, frames}")
-    noise = loss.get("noise")
-    if noise is not None and not 0 <= check_number("loss.noise", noise, positive=False) <= 1:
-        raise ConfigError("loss.noise", noise, "a number in [0, 1] (or null: no noise)")
+    _check_schedule("loss.beta", loss.get("beta"), "a number in [0, 1] or {start, end, frames}")
+    _check_schedule("loss.noise", loss.get("noise"),
+                    "a number in [0, 1], {start, end, frames} (or null: no noise)")
     check_choice("loss.noise_on", loss.get("noise_on", "all"), NOISE_ON)
     check_choice("logger.backend", logger.get("backend", "csv") or "", LOGGERS)
     for key in ("log_every", "validate_every"):
@@ -419,8 +410,22 @@ def make_optimizer(
     return torch.optim.Adam(policy.parameters(), lr=lr, eps=eps)
 
 
+def _check_schedule(key: str, value: Any, accepted: str) -> None:
+    """A probability of the config (``loss.beta``, ``loss.noise``): null, a number in
+    ``[0, 1]``, or ``{start, end, frames}`` for a linear schedule (:func:`make_beta`)."""
+    if isinstance(value, Mapping):
+        for part in ("start", "end"):
+            number = check_number(f"{key}.{part}", value.get(part, 0.0), positive=False)
+            if number > 1:
+                raise ConfigError(f"{key}.{part}", value[part], "a number in [0, 1]")
+        check_int(f"{key}.frames", value.get("frames", 1))
+    elif value is not None and not 0 <= check_number(key, value, positive=False) <= 1:
+        raise ConfigError(key, value, accepted)
+
+
 def make_beta(beta_cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:
-    """``beta`` of the trainer: a float, or ``{start, end, frames}`` for :class:`LinearBeta`."""
+    """``beta`` of the trainer: a float, or ``{start, end, frames}`` for :class:`LinearBeta`;
+    ``loss.noise`` takes the same forms (its linear schedule is a :class:`LinearBeta` too)."""
     if beta_cfg is None:
         return 0.0
     if isinstance(beta_cfg, (int, float)):

@@ -620,6 +620,25 @@ def test_noise_reaches_the_acting_policy_wherever_it_runs(mode):
     with dart:
         batches = [batch for batch in dart.collect()]
     assert batches and not any(bool(b["noise_acted"].any()) for b in batches)
+    # a schedule: noise 1 at frame 0, 0 from frame 20 on (LinearBeta); a weight push sets
+    # the workers' noise to the schedule's value at the frames trained so far
+    scheduled = AsyncDAgger(
+        _ff(), functools.partial(_env, 4), mode=mode, num_workers=1, frames_per_batch=20,
+        total_frames=200, beta=0.0, noise=LinearBeta(1.0, 0.0, 20), progress_bar=False,
+    )
+    shares = []
+    with scheduled:
+        for batch in scheduled.collect():
+            shares.append(float(batch["noise_acted"].float().mean()))
+            if len(shares) == 1:
+                scheduled.counters["frames"] += 20
+                scheduled.push_weights()
+            if len(shares) == 4:  # a batch or two may have been collected before the push
+                break
+    assert shares[0] == 1.0 and shares[-1] == 0.0
+    with pytest.raises(ValueError, match="noise schedule returned 2"):
+        AsyncDAgger(_ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
+                    total_frames=40, noise=lambda frames: 2.0, progress_bar=False)
     with pytest.raises(ValueError, match="noise must lie in"):
         AsyncDAgger(_ff(), functools.partial(_env, 4), mode="single", frames_per_batch=20,
                     total_frames=40, noise=-0.1, progress_bar=False)

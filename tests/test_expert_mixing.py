@@ -163,6 +163,27 @@ def test_noise_on_the_expert_replaces_only_the_steps_the_expert_was_to_act():
         ExpertMixing(_constant_policy(0), noise=0.1, action_spec=spec, noise_on="policy")
 
 
+def test_a_marked_noise_at_zero_writes_its_key_and_draws_nothing():
+    """``mark_noise`` (a scheduled noise): at 0 the step writes ``noise_acted`` all False
+    and draws nothing, so a window's steps keep one key set while the schedule moves."""
+    from torchrl.data import Categorical
+
+    mix = ExpertMixing(_constant_policy(2), beta=0.0, noise=0.0, action_spec=Categorical(7),
+                       mark_noise=True)
+    assert mix.out_keys[-1] == "noise_acted"
+    after = _next_draw_after(mix, 5, seed=4)
+    torch.manual_seed(4)
+    assert torch.equal(after, torch.rand(1))  # no draw at 0
+    out = mix(TensorDict({"observation": torch.zeros(5, 3), "expert_action": torch.zeros(5, dtype=torch.long)}, [5]))
+    assert not out["noise_acted"].any() and out["action"].tolist() == [2] * 5
+    mix.noise.fill_(1.0)  # the schedule moved: every action is now a draw
+    torch.manual_seed(0)
+    out = mix(TensorDict({"observation": torch.zeros(5, 3), "expert_action": torch.zeros(5, dtype=torch.long)}, [5]))
+    assert bool(out["noise_acted"].all())
+    with pytest.raises(ValueError, match="needs an action spec"):
+        ExpertMixing(_constant_policy(0), mark_noise=True)
+
+
 def test_noise_draws_from_the_policy_s_own_spec_continuous_ones_inside_the_box():
     from memnav_rl.modules import make_policy
 

@@ -447,5 +447,14 @@ def test_the_mixture_table_judges_the_continuous_targets(tmp_path):
     assert "--noise 0.1 --noise-on expert --train-kind both" in se2_table.table(
         tmp_path, ["lstm"], [0], 1000, "primitives", "both", expert="lattice", noise=0.1,
         noise_on="expert")
+    scheduled = se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=0.1,
+                                        noise_to=0.0)
+    assert "loss.noise={start:0.1,end:0.0,frames:3000}" in scheduled
+    assert not any(o.startswith("loss.noise=0") for o in scheduled)
+    assert "--noise 0.1 --noise-to 0.0 --train-kind both" in se2_table.table(
+        tmp_path, ["lstm"], [0], 1000, "primitives", "both", expert="lattice", noise=0.1,
+        noise_to=0.0)
+    with pytest.raises(ValueError, match="noise_to"):
+        se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise_to=0.0)
     with pytest.raises(ValueError, match="noise_on"):
         se2_table.run_overrides("lstm", 0, 3000, "primitives", tmp_path, noise=0.1, noise_on="x")

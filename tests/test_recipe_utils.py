@@ -166,7 +166,8 @@ def test_the_shipped_configs_and_the_studys_overrides_pass_the_checks(overrides)
     ("loss.l2_group=all", "loss.l2_group must be one of ('auto', 'lstm'), got 'all'"),
     ("loss.reduction=mean", "loss.reduction must be one of ('window', 'step'), got 'mean'"),
     ("loss.beta.start=2", "loss.beta.start must be a number in [0, 1], got 2"),
-    ("loss.noise=2", "loss.noise must be a number in [0, 1] (or null: no noise), got 2"),
+    ("loss.noise=2", "loss.noise must be a number in [0, 1], {start, end, frames} (or null: no "
+                     "noise), got 2"),
     ("loss.noise_on=policy", "loss.noise_on must be one of ('all', 'expert'), got 'policy'"),
     ("logger.backend=mlflow", "logger.backend must be one of ('csv', 'tensorboard', 'wandb', ''), got 'mlflow'"),
     ("logger.progress_bar=maybe", "logger.progress_bar must be one of (True, False), got 'maybe'"),
@@ -181,6 +182,17 @@ def test_a_bad_value_names_its_key_the_value_and_the_accepted_ones(override, mes
         _check(_compose(override))
     assert str(err.value) == message
     assert err.value.key == override.split("=")[0]
+
+
+def test_a_noise_schedule_is_checked_as_beta_s_and_built_as_a_linear_one():
+    with pytest.raises(utils.ConfigError) as err:
+        _check(_compose("loss.noise={start:1.5,end:0,frames:10}"))
+    assert str(err.value) == "loss.noise.start must be a number in [0, 1], got 1.5"
+    assert err.value.key == "loss.noise.start"
+    noise = utils.make_beta(_compose("loss.noise={start:0.1,end:0,frames:300000}").loss.noise)
+    assert (noise(0), noise(150_000), noise(300_000), noise(600_000)) == (
+        pytest.approx(0.1), pytest.approx(0.05), 0.0, 0.0)
+    assert utils.make_beta(_compose().loss.noise) == 0.0  # the default: no noise
 
 
 def test_process_start_is_before_this_test_and_after_the_machine_booted():

@@ -55,7 +55,7 @@ from memnav_rl.trainers.checkpoint import (
     restore_checkpoint,
     save_checkpoint,
 )
-from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta, _check_beta
+from memnav_rl.trainers.expert_mixing import ExpertMixing, LinearBeta, _check_beta, _check_noise
 from memnav_rl.trainers.signals import (
     TrainingInterrupted,
     _children_block_sigint,
@@ -288,7 +288,9 @@ class AsyncDAgger:
             (e.g. :class:`LinearBeta`); ``0.0`` is the paper.
         noise: probability per env and step that the acting action is replaced by a
             uniform draw from the policy's action spec (:class:`ExpertMixing`; DART-style
-            noise injection); ``0.0`` (default) is the paper.
+            noise injection): a float, or a callable ``frames -> noise`` (e.g.
+            :class:`LinearBeta` as a linear schedule), set on the workers with each weight
+            push as beta is; ``0.0`` (default) is the paper.
         noise_on: ``"all"`` (default): the noise may replace any acting action;
             ``"expert"``: only the actions the expert was to take (DART's form: the noise
             fades with ``beta``).
@@ -365,7 +367,7 @@ class AsyncDAgger:
         loss_module: DAggerLoss | None = None,
         optimizer: torch.optim.Optimizer | None = None,
         beta: float | Callable[[int], float] = 0.0,
-        noise: float = 0.0,
+        noise: float | Callable[[int], float] = 0.0,
         noise_on: str = "all",
         max_grad_norm: float | None = None,
         lr_schedule: Callable[[int], float] | None = None,
@@ -406,6 +408,8 @@ class AsyncDAgger:
             raise TypeError(f"beta must be a float or a callable frames -> float, got {beta!r}")
         if not callable(beta):
             _check_beta(float(beta), 0)
+        if not (callable(noise) or isinstance(noise, (int, float))):
+            raise TypeError(f"noise must be a float or a callable frames -> float, got {noise!r}")
         if max_grad_norm is not None and not max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be > 0 or None, got {max_grad_norm!r}")
         if lr_schedule is not None and not callable(lr_schedule):
@@ -436,6 +440,7 @@ class AsyncDAgger:
             else torch.optim.RMSprop(policy.parameters(), lr=1e-4)
         )
         self.beta = beta
+        self.noise = noise
         self.max_grad_norm = max_grad_norm
         self.lr_schedule = lr_schedule
         # the rates the optimizer was built with: the schedule's factor multiplies these
@@ -473,7 +478,8 @@ class AsyncDAgger:
         # The acting copy is separate from the learner: the workers receive it whole.
         keys = getattr(self.loss_module, "tensor_keys", None)  # the label the loss fits
         self._learner_actor = ExpertMixing(
-            policy, beta=self._beta_now(), noise=noise, noise_on=noise_on,
+            policy, beta=self._beta_now(), noise=self._noise_now(), noise_on=noise_on,
+            mark_noise=callable(noise) or float(noise) > 0,
             expert_key=getattr(keys, "expert_action", "expert_action"),
         )
         self.collector = None
@@ -497,6 +503,18 @@ class AsyncDAgger:
             return _check_beta(self.beta(frames), frames)
         return float(self.beta)
 
+    def _noise_now(self) -> float:
+        if not callable(self.noise):
+            return float(self.noise)
+        frames = int(self.counters["frames"]) if hasattr(self, "counters") else 0
+        value = self.noise(frames)
+        try:
+            return _check_noise(value)
+        except ValueError:
+            raise ValueError(
+                f"the noise schedule returned {value} at frames={frames}; expected [0, 1]"
+            ) from None
+
     def _remaining_frames(self) -> int:
         left = self.total_frames - int(self.counters["frames"])
         # the collector needs a multiple of frames_per_batch
@@ -518,6 +536,7 @@ class AsyncDAgger:
         if self.seed is not None:
             torch.manual_seed(self.seed + int(self.counters["updates"]))
         self._learner_actor.beta.fill_(self._beta_now())
+        self._learner_actor.noise.fill_(self._noise_now())
         self._learner_actor.version.fill_(int(self.counters["updates"]))
         acting = copy.deepcopy(self._learner_actor)
         for p in acting.parameters():
@@ -720,6 +739,7 @@ class AsyncDAgger:
     def push_weights(self) -> None:
         """Send the learner's ``theta`` (and the current beta, version) to every worker."""
         self._learner_actor.beta.fill_(self._beta_now())
+        self._learner_actor.noise.fill_(self._noise_now())
         self._learner_actor.version.fill_(int(self.counters["updates"]))
         if self.collector is not None:
             self.backend.push_weights(self.collector, self._acting_weights())

@@ -111,12 +111,16 @@ class ExpertMixing(TensorDictModuleBase):
     on a step the expert was to act with ``noise_on="expert"``. Writes
     ``"policy_version"`` ``[*B]`` int64, the number of updates behind the weights that
     acted, ``"expert_acted"`` ``[*B]`` bool (the expert's action was taken) and, with
-    ``noise > 0``, ``"noise_acted"`` ``[*B]`` bool (a random action was). ``beta``,
-    ``noise`` and ``version`` are buffers, so they travel to the workers with the weights.
+    ``noise > 0`` or ``mark_noise=True``, ``"noise_acted"`` ``[*B]`` bool (a random action
+    was; all False while ``noise`` is 0, with no draw). ``mark_noise`` (default: ``noise >
+    0``) is for a noise that a schedule moves: the key is then in every step's output, also
+    while the noise is 0. ``beta``, ``noise`` and ``version`` are buffers, so they travel to
+    the workers with the weights.
 
     Raises:
-        ValueError: for ``beta`` or ``noise`` outside ``[0, 1]``, ``noise > 0`` without
-            an action spec to draw from, or ``noise_on`` not in :data:`NOISE_ON`.
+        ValueError: for ``beta`` or ``noise`` outside ``[0, 1]``, ``noise > 0`` or
+            ``mark_noise`` without an action spec to draw from, or ``noise_on`` not in
+            :data:`NOISE_ON`.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -138,6 +142,7 @@ class ExpertMixing(TensorDictModuleBase):
         noise: float = 0.0,
         action_spec: TensorSpec | None = None,
         noise_on: str = "all",
+        mark_noise: bool | None = None,
     ) -> None:
         super().__init__()
         self.noise_on = _check_noise_on(noise_on)
@@ -147,7 +152,8 @@ class ExpertMixing(TensorDictModuleBase):
         self.register_buffer("noise", torch.tensor(_check_noise(noise)))
         self.register_buffer("version", torch.zeros((), dtype=torch.int64))
         self.action_spec = action_spec if action_spec is not None else _action_spec_of(policy)
-        if float(self.noise) > 0 and self.action_spec is None:
+        self.mark_noise = float(self.noise) > 0 if mark_noise is None else bool(mark_noise)
+        if (float(self.noise) > 0 or self.mark_noise) and self.action_spec is None:
             raise ValueError(
                 f"noise={noise} needs an action spec to draw random actions from: pass "
                 "action_spec, or use a policy with spec['action'] (make_policy's actors)"
@@ -157,7 +163,7 @@ class ExpertMixing(TensorDictModuleBase):
             in_keys.append(expert_key)
         self.in_keys = in_keys
         self.out_keys = [*policy.out_keys, "policy_version", "expert_acted"]
-        if float(self.noise) > 0:
+        if float(self.noise) > 0 or self.mark_noise:
             self.out_keys.append("noise_acted")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -183,6 +189,8 @@ class ExpertMixing(TensorDictModuleBase):
             tensordict.set("action", torch.where(wide, random, action))
             take = take & ~swap
             tensordict.set("noise_acted", swap)
+        elif self.mark_noise:  # a scheduled noise at 0: the key stays, no draw
+            tensordict.set("noise_acted", torch.zeros(batch, dtype=torch.bool, device=action.device))
         tensordict.set("expert_acted", take)
         tensordict.set("policy_version", self.version.expand(batch).clone())
         return tensordict

@@ -51,7 +51,8 @@ loss:
     end: 0.0               # ... then only the policy acts (the paper's beta = 0)
     frames: 100000
   noise: 0.0               # probability per step that the acting action is a uniform random
-                           # one instead (DART-style noise injection; 0: the paper)
+                           # one instead (DART-style noise injection; 0: the paper), or
+                           # {start, end, frames}: linear in frames, as beta
   noise_on: all            # all: any acting step | expert: only the steps the expert was to
                            # act (DART's form: the noise fades with beta)
 
