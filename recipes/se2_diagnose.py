@@ -474,9 +474,7 @@ def main(argv: list[str] | None = None) -> None:
     _write_csv(args.out / "labels.csv", labels)
     text = report(fits, labels, args)
     (args.out / "diagnose.md").write_text(text + "\n")
-    print(text)
-    if args.docs is not None:
-        se2_table._write_docs(args.docs, text, args.marker)
+    se2_table.publish(text, args.docs, args.marker)
 
 
 if __name__ == "__main__":

@@ -110,10 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     command = "python recipes/se2_short_us.py " + shlex.join(
         ["--archs", *args.archs, "--lengths", *map(str, args.lengths)])
     text = table(rows, args.lengths, strategies, command)
-    print(text)
-    if args.docs is not None:
-        se2_table._write_docs(args.docs, text, args.marker)
-        print(f"\nwrote the table into {args.docs}")
+    se2_table.publish(text, args.docs, args.marker)
 
 
 if __name__ == "__main__":

@@ -747,6 +747,15 @@ def pictures_and_cycles(out: Path, zoo: Path, before: Path, archs: list[str],
                         out if page is None else Path(page).parent)
 
 
+def publish(text: str, docs: Path | None, marker: str) -> None:
+    """Print ``text``; with ``docs``, also write it between that page's ``marker`` markers
+    (:func:`markers`). The SE(2) recipes' tables all end this way."""
+    print(text)
+    if docs is not None:
+        _write_docs(docs, text, marker)
+        print(f"\nwrote the table into {docs}")
+
+
 def _write_docs(path: Path, text: str, name: str = "se2-table") -> None:
     start, end = markers(name)
     page = path.read_text()
@@ -825,10 +834,7 @@ def main(argv: list[str] | None = None) -> None:
                                    else ["--from-zoo", _shown(args.from_zoo)])))
         text = pictures_and_cycles(args.pictures, args.from_zoo, args.before, args.archs,
                                    args.seeds, command, args.docs)
-        print(text)
-        if args.docs is not None:
-            _write_docs(args.docs, text, args.marker or "se2-cycles")
-            print(f"\nwrote the table into {args.docs}")
+        publish(text, args.docs, args.marker or "se2-cycles")
         return
     args.marker = args.marker or "se2-table"
     if args.head != "gaussian" and args.action != "continuous":
@@ -873,13 +879,10 @@ def main(argv: list[str] | None = None) -> None:
                  args.sampled, args.expert, sets, args.head, args.components, args.start_offsets,
                  args.window, args.noise, args.noise_on, args.noise_to)
     (out / "table.md").write_text(text + "\n")
-    print(text)
+    publish(text, args.docs, args.marker)
     if args.zoo is not None:
         for path in write_zoo(out, args.zoo, args.archs, args.seeds):
             print(f"wrote {path}")
-    if args.docs is not None:
-        _write_docs(args.docs, text, args.marker)
-        print(f"\nwrote the table into {args.docs}")
 
 
 if __name__ == "__main__":
