@@ -737,7 +737,7 @@ class AsyncDAgger:
         return float(self.optimizer.param_groups[0]["lr"])
 
     def push_weights(self) -> None:
-        """Send the learner's ``theta`` (and the current beta, version) to every worker."""
+        """Send the learner's ``theta`` (and the current beta, noise, version) to every worker."""
         self._learner_actor.beta.fill_(self._beta_now())
         self._learner_actor.noise.fill_(self._noise_now())
         self._learner_actor.version.fill_(int(self.counters["updates"]))
