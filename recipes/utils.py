@@ -412,7 +412,7 @@ def make_optimizer(
 
 def _check_schedule(key: str, value: Any, accepted: str) -> None:
     """A probability of the config (``loss.beta``, ``loss.noise``): null, a number in
-    ``[0, 1]``, or ``{start, end, frames}`` for a linear schedule (:func:`make_beta`)."""
+    ``[0, 1]``, or ``{start, end, frames}`` for a linear schedule (:func:`make_schedule`)."""
     if isinstance(value, Mapping):
         for part in ("start", "end"):
             number = check_number(f"{key}.{part}", value.get(part, 0.0), positive=False)
@@ -423,18 +423,19 @@ def _check_schedule(key: str, value: Any, accepted: str) -> None:
         raise ConfigError(key, value, accepted)
 
 
-def make_beta(beta_cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:
-    """``beta`` of the trainer: a float, or ``{start, end, frames}`` for :class:`LinearBeta`;
-    ``loss.noise`` takes the same forms (its linear schedule is a :class:`LinearBeta` too)."""
-    if beta_cfg is None:
+def make_schedule(cfg: Mapping[str, Any] | float | None) -> float | LinearBeta:
+    """A probability of the trainer that may move with the frames (``loss.beta``,
+    ``loss.noise``): 0 for null, a float, or ``{start, end, frames}`` for a linear schedule
+    (:class:`LinearBeta`; a constant one is its float)."""
+    if cfg is None:
         return 0.0
-    if isinstance(beta_cfg, (int, float)):
-        return float(beta_cfg)
-    start = float(beta_cfg.get("start", 0.0))
-    end = float(beta_cfg.get("end", 0.0))
+    if isinstance(cfg, (int, float)):
+        return float(cfg)
+    start = float(cfg.get("start", 0.0))
+    end = float(cfg.get("end", 0.0))
     if start == end:
         return start
-    return LinearBeta(start, end, int(beta_cfg.get("frames", 1)))
+    return LinearBeta(start, end, int(cfg.get("frames", 1)))
 
 
 def make_lr_schedule(optim_cfg: Mapping[str, Any], total_frames: int) -> LRDecay | None:

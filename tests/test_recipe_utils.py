@@ -189,10 +189,10 @@ def test_a_noise_schedule_is_checked_as_beta_s_and_built_as_a_linear_one():
         _check(_compose("loss.noise={start:1.5,end:0,frames:10}"))
     assert str(err.value) == "loss.noise.start must be a number in [0, 1], got 1.5"
     assert err.value.key == "loss.noise.start"
-    noise = utils.make_beta(_compose("loss.noise={start:0.1,end:0,frames:300000}").loss.noise)
+    noise = utils.make_schedule(_compose("loss.noise={start:0.1,end:0,frames:300000}").loss.noise)
     assert (noise(0), noise(150_000), noise(300_000), noise(600_000)) == (
         pytest.approx(0.1), pytest.approx(0.05), 0.0, 0.0)
-    assert utils.make_beta(_compose().loss.noise) == 0.0  # the default: no noise
+    assert utils.make_schedule(_compose().loss.noise) == 0.0  # the default: no noise
 
 
 def test_process_start_is_before_this_test_and_after_the_machine_booted():
