@@ -45,14 +45,6 @@ def run_misses(out: Path, arch: str) -> dict[int, list[int]]:
     return dict(sorted(found.items()))
 
 
-def _shown(path: Path) -> str:
-    path = Path(path).absolute()
-    try:
-        return path.relative_to(REPO).as_posix()
-    except ValueError:
-        return path.name
-
-
 def _lengths(missed: list[int]) -> str:
     return ", ".join(map(str, missed)) if missed else "–"
 
@@ -79,7 +71,7 @@ def misses_table(outs: list[Path], archs: list[str]) -> str:
 
     for out, arch, runs in rows:
         per_seed = "; ".join(f"{seed}: {_lengths(m)}" for seed, m in runs.items())
-        lines.append("| " + " | ".join([f"`{_shown(out)}`", arch.upper(), ", ".join(map(str, runs)),
+        lines.append("| " + " | ".join([f"`{se2_table._shown(out)}`", arch.upper(), ", ".join(map(str, runs)),
                                         *counts(list(runs.values())), per_seed]) + " |")
     for arch in archs:
         pooled = [m for _, a, runs in rows if a == arch for m in runs.values()]
@@ -102,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         if not out.is_dir():
             parser.error(f"no such table directory: {out}")
     command = "python recipes/se2_misses.py " + shlex.join(
-        ["--archs", *args.archs, *[_shown(o) for o in args.outs]])
+        ["--archs", *args.archs, *[se2_table._shown(o) for o in args.outs]])
     text = (misses_table(args.outs, args.archs)
             + "\n\nGreedy, the 50 interp cul-de-sacs per run (lengths 3–19 odd), from each"
             " run's committed `eval_interp.json`; a run misses a length when it fails any of"

@@ -540,12 +540,9 @@ def write_zoo(out: Path, zoo: Path, archs: list[str], seeds: list[int]) -> list[
             policy, config = load_policy(best)
             counters = dict(load_checkpoint(best)["counters"])
             target = Path(zoo) / f"se2_{arch}.pt"
-            try:
-                source = run_dir.absolute().relative_to(REPO).as_posix()
-            except ValueError:
-                source = None
             save_checkpoint(target, policy, None,
-                            {"model": dict(policy.config), "env": config["env"], "source": source},
+                            {"model": dict(policy.config), "env": config["env"],
+                             "source": repo_relative(run_dir)},
                             {**counters, "seed": seed})
             written.append(target)
             break
@@ -666,11 +663,17 @@ def cycle_rows(after: dict[str, SE2EvalResult], before: Path, archs: list[str],
     return rows
 
 
+def repo_relative(path: Path) -> str | None:
+    """``path`` relative to the repository, as POSIX text, or ``None`` outside it: what a
+    committed page or file may name (no machine's paths)."""
+    path = Path(path).absolute()
+    return path.relative_to(REPO).as_posix() if path.is_relative_to(REPO) else None
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the repository where it lies inside it (no machine paths in
-    the page)."""
-    path = Path(path).absolute()
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+    the page; :func:`repo_relative`), else as given, absolute, so a command stays one to run."""
+    return repo_relative(path) or str(Path(path).absolute())
 
 
 def cycles_table(rows: list[dict], archs: list[str], before: Path, pictures: list[Path],

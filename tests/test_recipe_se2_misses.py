@@ -30,9 +30,9 @@ def test_each_run_s_missed_lengths_are_counted_per_table_and_pooled(tmp_path):
     assert se2_misses.run_misses(a, "lstm") == {0: [], 1: [3, 7], 2: [3]}
     text = se2_misses.misses_table([a, b], ["lstm", "dnc", "ff"])
     lines = text.splitlines()
-    assert _cells(lines[2]) == [f"`{a.name}`", "LSTM", "0, 1, 2", "1 of 3", "2 of 3", "1 of 3",
+    assert _cells(lines[2]) == [f"`{a}`", "LSTM", "0, 1, 2", "1 of 3", "2 of 3", "1 of 3",
                                 "0: –; 1: 3, 7; 2: 3"]
-    assert _cells(lines[3]) == [f"`{b.name}`", "LSTM", "5", "0 of 1", "0 of 1", "1 of 1", "5: 9"]
+    assert _cells(lines[3]) == [f"`{b}`", "LSTM", "5", "0 of 1", "0 of 1", "1 of 1", "5: 9"]
     assert _cells(lines[4])[1:] == ["DNC", "0", "1 of 1", "0 of 1", "0 of 1", "0: –"]
     pooled = [x for x in lines if x.startswith("| **all")]
     assert _cells(pooled[0]) == ["**all of the above**", "LSTM", "–", "1 of 4", "2 of 4", "2 of 4", "–"]
